@@ -1,0 +1,89 @@
+"""The NMPC controller: one optimization per sample, with a fallback on failure."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lionmpc.control.problem import NMPCConfig
+from lionmpc.control.transcription import StepSolution, Transcription
+from lionmpc.models.dae import DAEModel
+
+
+def make_transcription(model: DAEModel, config: NMPCConfig) -> Transcription:
+    """Build the transcription named by ``config.transcription``."""
+    problem = config.resolve(model)
+    if config.transcription == "shooting":
+        from lionmpc.control.shooting import SingleShooting
+
+        return SingleShooting(model, problem)
+    from lionmpc.control.collocation import DirectCollocation
+
+    return DirectCollocation(model, problem)
+
+
+@dataclass
+class ControlMove:
+    """What :meth:`NMPC.step` returns: the input to apply and how it was found.
+
+    Attributes:
+        u: input to apply over the next interval (within the input bounds).
+        solution: the optimizer's result for this step.
+        fallback: True when the solve failed and ``u`` is the fallback input
+            (the previous plan shifted by one interval, else the previous input).
+    """
+
+    u: np.ndarray
+    solution: StepSolution
+    fallback: bool
+
+
+class NMPC:
+    """Receding-horizon controller (paper Table I) around one transcription.
+
+    Args:
+        model: the controller's model (may differ from the plant).
+        config: the NMPC configuration.
+
+    ``step(t, x, z, u_prev)`` solves the problem at time ``t`` [s] and returns a
+    :class:`ControlMove`. A failed solve never raises: the move falls back to the
+    previous plan shifted by one interval (or, before any plan exists, the previous
+    input), clipped to the input bounds, and the failure is recorded.
+    """
+
+    def __init__(self, model: DAEModel, config: NMPCConfig) -> None:
+        self.model = model
+        self.config = config
+        self.transcription = make_transcription(model, config)
+        self.problem = self.transcription.problem
+        self._last: StepSolution | None = None
+        self._last_good: StepSolution | None = None
+        self._steps_since_good = 0
+
+    def reset(self) -> None:
+        """Forget the warm start (call before a new closed-loop run)."""
+        self._last = self._last_good = None
+        self._steps_since_good = 0
+
+    def step(self, t: float, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray) -> ControlMove:
+        """Solve at time ``t`` [s] from plant state ``(x, z)``; ``u_prev`` was applied last."""
+        v_set = self.problem.setpoint_horizon(t)
+        sol = self.transcription.solve(x, z, u_prev, v_set, warm=self._last_good)
+        usable = sol.success and np.all(np.isfinite(sol.U))
+        if usable:
+            self._last = self._last_good = sol
+            self._steps_since_good = 0
+            u = sol.U[0]
+            fallback = False
+        else:
+            self._last = sol
+            self._steps_since_good += 1
+            k = self._steps_since_good
+            if self._last_good is not None and k < self._last_good.U.shape[0]:
+                u = self._last_good.U[k]
+            else:
+                u = np.ravel(u_prev)
+            fallback = True
+        u = np.clip(np.asarray(u, dtype=float), self.problem.u_lb, self.problem.u_ub)
+        return ControlMove(u=u, solution=sol, fallback=fallback)

@@ -1,0 +1,238 @@
+"""The NMPC problem statement (paper Formulation II, Table I).
+
+At each sampling instant t_k the controller solves, over ``p`` intervals of length
+``dt`` with ``m <= p`` free moves (moves beyond ``m`` are held)::
+
+    min_U  sum_{i=1..p} (v_i - v_set,i)^T Q (v_i - v_set,i)
+         + sum_{i=1..m} (U_i - U_{i-1})^T R (U_i - U_{i-1})
+    s.t.   DAE over each interval with input U_i,  U_j = U_m for j > m,
+           u_LB <= U_i <= u_UB,   y_LB <= y(t_k + i dt) <= y_UB  (named outputs)
+
+``v`` are named outputs of the model (the controlled variables) and ``v_set`` may be
+constant, an array on the sample grid, or a function of time (servo problem).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lionmpc.models.dae import DAEModel
+from lionmpc.models.simulator import IntegratorOptions
+
+Setpoint = float | Sequence[float] | np.ndarray | Callable[[float], Any]
+
+
+class ConfigurationError(ValueError):
+    """An NMPC configuration is inconsistent or out of range."""
+
+
+def _as_matrix(name: str, value: Any, n: int) -> np.ndarray:
+    """Scalar -> s*I, vector -> diag, matrix -> itself; must be symmetric PSD, n x n."""
+    a = np.asarray(value, dtype=float)
+    if a.ndim == 0:
+        a = float(a) * np.eye(n)
+    elif a.ndim == 1:
+        if a.size != n:
+            raise ConfigurationError(f"{name} has {a.size} entries, expected {n}")
+        a = np.diag(a)
+    if a.shape != (n, n):
+        raise ConfigurationError(f"{name} must be a scalar, a vector of {n} or a {n}x{n} matrix,"
+                                 f" got shape {a.shape}")
+    if not np.all(np.isfinite(a)) or not np.allclose(a, a.T):
+        raise ConfigurationError(f"{name} must be finite and symmetric")
+    if np.min(np.linalg.eigvalsh(a)) < -1e-12:
+        raise ConfigurationError(f"{name} must be positive semi-definite")
+    return a
+
+
+def _as_bounds(name: str, value: Any, n: int) -> tuple[np.ndarray, np.ndarray]:
+    lb, ub = value
+    lb = np.broadcast_to(np.asarray(lb, dtype=float), (n,)).copy()
+    ub = np.broadcast_to(np.asarray(ub, dtype=float), (n,)).copy()
+    if np.any(np.isnan(lb)) or np.any(np.isnan(ub)):
+        raise ConfigurationError(f"{name} must not contain NaN")
+    if np.any(lb > ub):
+        raise ConfigurationError(f"{name}: lower bound {lb.tolist()} above upper bound "
+                                 f"{ub.tolist()}")
+    return lb, ub
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Configuration of a nonlinear MPC (validated and immutable).
+
+    Attributes:
+        p: prediction horizon, in sampling intervals (>= 1).
+        m: control horizon, free moves (1 <= m <= p); moves m+1..p repeat move m.
+        dt: sampling time [s] (> 0).
+        controlled: name(s) of the model outputs tracked in the objective (``v``).
+        setpoint: ``v_set``: a constant (scalar or one value per controlled variable),
+            an array on the sample grid (``setpoint[k]`` is the target at ``t = k dt``;
+            shape (N,) or (N, n_v); held after its end), or a function ``t [s] -> value``.
+        Q: tracking weight: scalar, vector (diagonal) or n_v x n_v matrix.
+        R: move-suppression weight on ``U_i - U_{i-1}``: scalar, vector or nu x nu matrix.
+        u_bounds: ``(u_LB, u_UB)``, scalars or one value per input, in the input's units.
+        output_bounds: ``{output name: (lower, upper)}`` enforced at the sample points
+            of the horizon (use ``-inf``/``inf`` for one-sided bounds).
+        constraint_substeps: output bounds are enforced at this many evenly spaced
+            points per interval (1 = the sample points only, as in the paper).
+        soft_constraints: relax output bounds with slacks and an exact L1 penalty, so a
+            plant state already past a bound (model-plant mismatch) gives a solvable
+            problem instead of an infeasible one. With hard constraints such a step fails
+            and the fallback input is used.
+        soft_penalty: weight of the L1 penalty on the slacks (per unit of the output);
+            it must exceed the constraints' multipliers for the penalty to be exact.
+        transcription: ``"shooting"`` (sequential; the paper's method) or
+            ``"collocation"`` (simultaneous; direct collocation, the paper's future work).
+        solver: NLP solver: ``"ipopt"`` or ``"sqpmethod"`` (CasADi SQP with qrqp).
+        integrator: integrator used in the prediction model of the shooting method.
+        max_iter: iteration limit of the NLP solver.
+        tol: NLP convergence tolerance.
+        collocation_degree: Radau collocation degree per interval (collocation only).
+        collocation_elements: finite elements per interval (collocation only).
+        u_scale: typical magnitude of each input, used to scale the decision variables.
+        solver_options: extra options passed to ``casadi.nlpsol``.
+    """
+
+    p: int
+    m: int
+    dt: float
+    controlled: str | Sequence[str]
+    setpoint: Setpoint
+    Q: Any = 1.0
+    R: Any = 0.0
+    u_bounds: tuple[Any, Any] = (-math.inf, math.inf)
+    output_bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    constraint_substeps: int = 1
+    soft_constraints: bool = True
+    soft_penalty: float = 1e4
+    transcription: str = "shooting"
+    solver: str = "sqpmethod"
+    integrator: IntegratorOptions = field(default_factory=IntegratorOptions)
+    max_iter: int = 100
+    tol: float = 1e-8
+    collocation_degree: int = 3
+    collocation_elements: int = 2
+    u_scale: Any = 1.0
+    solver_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.p, int | np.integer) or self.p < 1:
+            raise ConfigurationError(f"p (prediction horizon) must be an integer >= 1, got "
+                                     f"{self.p!r}")
+        if not isinstance(self.m, int | np.integer) or not 1 <= self.m <= self.p:
+            raise ConfigurationError(f"m (control horizon) must be an integer in [1, p={self.p}]"
+                                     f", got {self.m!r}")
+        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
+            raise ConfigurationError(f"dt (sampling time) must be > 0 s, got {self.dt!r}")
+        if isinstance(self.controlled, str):
+            object.__setattr__(self, "controlled", (self.controlled,))
+        else:
+            object.__setattr__(self, "controlled", tuple(self.controlled))
+        if not self.controlled:
+            raise ConfigurationError("controlled must name at least one model output")
+        if self.constraint_substeps < 1:
+            raise ConfigurationError("constraint_substeps must be >= 1")
+        if self.transcription not in ("shooting", "collocation"):
+            raise ConfigurationError("transcription must be 'shooting' or 'collocation', got "
+                                     f"{self.transcription!r}")
+        if self.solver not in ("ipopt", "sqpmethod"):
+            raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
+                                     f"{self.solver!r}")
+        if not self.soft_penalty > 0:
+            raise ConfigurationError("soft_penalty must be > 0")
+        if self.max_iter < 1 or not self.tol > 0:
+            raise ConfigurationError("max_iter must be >= 1 and tol > 0")
+        if self.collocation_degree < 1 or self.collocation_elements < 1:
+            raise ConfigurationError("collocation_degree and collocation_elements must be >= 1")
+        for name, b in self.output_bounds.items():
+            _as_bounds(f"output_bounds[{name!r}]", b, 1)
+        if not callable(self.setpoint):
+            sp = np.asarray(self.setpoint, dtype=float)
+            if not np.all(np.isfinite(sp)):
+                raise ConfigurationError("setpoint must be finite")
+
+    @property
+    def n_v(self) -> int:
+        """Number of controlled variables."""
+        return len(self.controlled)
+
+    def resolve(self, model: DAEModel) -> ResolvedProblem:
+        """Check the configuration against a model and return the numeric problem data."""
+        for name in (*self.controlled, *self.output_bounds):
+            try:
+                model.output_index(name)
+            except KeyError as err:
+                raise ConfigurationError(err.args[0]) from None
+        u_lb, u_ub = _as_bounds("u_bounds", self.u_bounds, model.nu)
+        names = tuple(self.output_bounds)
+        y_lb = np.array([float(self.output_bounds[n][0]) for n in names])
+        y_ub = np.array([float(self.output_bounds[n][1]) for n in names])
+        u_scale = np.broadcast_to(np.asarray(self.u_scale, dtype=float), (model.nu,)).copy()
+        if np.any(u_scale <= 0):
+            raise ConfigurationError("u_scale must be > 0")
+        # validate the setpoint shape once, on a probe horizon
+        prob = ResolvedProblem(
+            config=self, Q=_as_matrix("Q", self.Q, self.n_v), R=_as_matrix("R", self.R, model.nu),
+            u_lb=u_lb, u_ub=u_ub, bounded_outputs=names, y_lb=y_lb, y_ub=y_ub,
+            controlled_index=np.array([model.output_index(n) for n in self.controlled]),
+            bounded_index=np.array([model.output_index(n) for n in names], dtype=int),
+            u_scale=u_scale,
+        )
+        prob.setpoint_horizon(0.0)
+        return prob
+
+
+@dataclass(frozen=True)
+class ResolvedProblem:
+    """Numeric data of an :class:`NMPCConfig` checked against one model."""
+
+    config: NMPCConfig
+    Q: np.ndarray
+    R: np.ndarray
+    u_lb: np.ndarray
+    u_ub: np.ndarray
+    bounded_outputs: tuple[str, ...]
+    y_lb: np.ndarray
+    y_ub: np.ndarray
+    controlled_index: np.ndarray
+    bounded_index: np.ndarray
+    u_scale: np.ndarray
+
+    def setpoint_at(self, t: float) -> np.ndarray:
+        """``v_set`` at time ``t`` [s], shape (n_v,)."""
+        cfg = self.config
+        n_v = cfg.n_v
+        if callable(cfg.setpoint):
+            val = np.asarray(cfg.setpoint(float(t)), dtype=float)
+        else:
+            sp = np.asarray(cfg.setpoint, dtype=float)
+            if sp.ndim == 0 or (sp.ndim == 1 and sp.size == n_v and n_v > 1):
+                val = np.broadcast_to(sp, (n_v,))
+            else:
+                if sp.ndim == 1:
+                    sp = sp[:, None]
+                k = min(max(round(t / cfg.dt), 0), sp.shape[0] - 1)
+                val = sp[k]
+        val = np.ravel(val)
+        if val.size == 1 and n_v > 1:
+            val = np.repeat(val, n_v)
+        if val.shape != (n_v,):
+            raise ConfigurationError(
+                f"setpoint must give {n_v} value(s) per time (one per controlled variable "
+                f"{list(cfg.controlled)}); as an array it must have shape (N,) or (N, {n_v}); "
+                f"got {val.size} value(s) at t = {t:g} s"
+            )
+        if not np.all(np.isfinite(val)):
+            raise ConfigurationError(f"setpoint is not finite at t = {t:g} s")
+        return val
+
+    def setpoint_horizon(self, t: float) -> np.ndarray:
+        """``v_set`` at ``t + i dt``, i = 1..p, shape (p, n_v)."""
+        dt = self.config.dt
+        return np.array([self.setpoint_at(t + i * dt) for i in range(1, self.config.p + 1)])

@@ -1,0 +1,1 @@
+"""Models: the DAE interface, the thin-film electrode and the P2D cell."""

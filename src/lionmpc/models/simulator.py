@@ -1,0 +1,176 @@
+"""Step a :class:`~lionmpc.models.dae.DAEModel` forward in time with CasADi integrators.
+
+The :class:`Simulator` is the *plant* of a closed loop (and the "one simulation
+call" of the paper's Table III): it holds the input constant over one sampling
+interval ``dt`` and integrates the DAE with IDAS, after re-solving the algebraic
+states for the new input (consistent initialization at every input jump).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.models.dae import ConsistencyError, DAEModel
+
+
+class SimulationError(RuntimeError):
+    """The DAE integrator failed (e.g. the state left the model's domain)."""
+
+
+@dataclass(frozen=True)
+class IntegratorOptions:
+    """Options of the DAE integrator.
+
+    Attributes:
+        method: a CasADi integrator plugin that handles DAEs: ``"idas"`` (variable
+            order BDF, adaptive; the default and the accuracy reference) or
+            ``"collocation"`` (fixed-step Radau IIA collocation).
+        abstol: absolute tolerance (in the model's own, scaled variables).
+        reltol: relative tolerance.
+        max_num_steps: IDAS step limit per call.
+        finite_elements: number of fixed steps per interval for ``"collocation"``.
+        degree: collocation degree (stages) for ``"collocation"``.
+        extra: further CasADi integrator options, passed through unchanged.
+    """
+
+    method: str = "idas"
+    abstol: float = 1e-8
+    reltol: float = 1e-8
+    max_num_steps: int = 20000
+    finite_elements: int = 4
+    degree: int = 3
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.method not in ("idas", "collocation"):
+            raise ValueError(
+                f"IntegratorOptions.method must be 'idas' or 'collocation', got {self.method!r}"
+            )
+        if not self.abstol > 0 or not self.reltol > 0:
+            raise ValueError("IntegratorOptions.abstol and reltol must be > 0")
+        if self.finite_elements < 1 or self.degree < 1:
+            raise ValueError("IntegratorOptions.finite_elements and degree must be >= 1")
+
+    def casadi_options(self) -> dict[str, Any]:
+        """The option dict for ``casadi.integrator``."""
+        if self.method == "idas":
+            opts: dict[str, Any] = {
+                "abstol": self.abstol,
+                "reltol": self.reltol,
+                "max_num_steps": self.max_num_steps,
+                "calc_ic": True,
+            }
+        else:
+            opts = {
+                "number_of_finite_elements": self.finite_elements,
+                "interpolation_order": self.degree,
+                "collocation_scheme": "radau",
+                "rootfinder": "newton",
+                "rootfinder_options": {"abstol": 1e-10, "max_iter": 50, "error_on_fail": False},
+            }
+        opts.update(self.extra)
+        return opts
+
+
+def make_integrator(
+    model: DAEModel, grid: float | np.ndarray, options: IntegratorOptions | None = None,
+    name: str = "F",
+) -> ca.Function:
+    """A CasADi integrator of ``model`` from t = 0 over ``grid`` [s].
+
+    ``grid`` is either the interval length ``dt`` (outputs at ``dt`` only) or an
+    increasing array of output times > 0 (outputs at each).
+    Inputs ``x0, z0, p=u``; outputs ``xf, zf`` (one column per output time).
+    """
+    options = options or IntegratorOptions()
+    tout = np.atleast_1d(np.asarray(grid, dtype=float))
+    if tout.size == 0 or np.any(tout <= 0) or np.any(np.diff(tout) <= 0):
+        raise ValueError("grid must be dt > 0 or an increasing array of times > 0 [s]")
+    tf = float(tout[0]) if tout.size == 1 else tout
+    return ca.integrator(
+        name, options.method, model.integrator_dae(), 0.0, tf, options.casadi_options()
+    )
+
+
+class Simulator:
+    """Plant simulator: one call advances the DAE by ``dt`` with a constant input.
+
+    Args:
+        model: the plant model.
+        dt: sampling interval [s].
+        options: integrator options (IDAS by default).
+        substeps: number of evenly spaced output points per interval returned by
+            :meth:`step_dense` (used to check constraints between samples).
+    """
+
+    def __init__(
+        self, model: DAEModel, dt: float, options: IntegratorOptions | None = None,
+        substeps: int = 1,
+    ) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {dt}")
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.model = model
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.options = options or IntegratorOptions()
+        self.t_sub = self.dt * np.arange(1, self.substeps + 1) / self.substeps
+        grid = self.t_sub if self.substeps > 1 else self.dt
+        self._F = make_integrator(model, grid, self.options, name=f"{model.name}_plant")
+
+    def step(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one interval from ``(x, z)`` under input ``u``.
+
+        The algebraic states are first made consistent with the new input.
+        Returns ``(x_next, z_next)``; raises :class:`SimulationError` if the
+        integrator fails or returns non-finite values.
+        """
+        X, Z, _ = self.step_dense(x, z, u)
+        return X[-1], Z[-1]
+
+    def step_dense(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Like :meth:`step`, but returns ``(X, Z, z_start)``: states at the
+        ``substeps`` output times ``t_sub`` [s after the interval start], shapes
+        (substeps, nx) and (substeps, nz), and the algebraic state made consistent
+        with ``u`` at the interval start.
+        """
+        u = np.ravel(np.asarray(u, dtype=float))
+        try:
+            z = self.model.consistent_algebraic(x, u, z)
+        except ConsistencyError as err:
+            raise SimulationError(str(err)) from err
+        try:
+            res = self._F(x0=np.ravel(x), z0=z, p=u)
+        except RuntimeError as err:
+            raise SimulationError(f"{self.model.name}: integrator failed: {err}") from err
+        X = np.asarray(res["xf"]).reshape(self.model.nx, -1, order="F").T
+        Z = np.asarray(res["zf"]).reshape(self.model.nz, -1, order="F").T
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Z))):
+            raise SimulationError(f"{self.model.name}: integrator returned non-finite values")
+        return X, Z, z
+
+    def simulate(
+        self, x0: Any, z0: Any, u_sequence: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Open-loop simulation over ``len(u_sequence)`` intervals.
+
+        Returns ``(t, X, Z)`` with ``t`` [s] of shape (N+1,), ``X`` (N+1, nx), ``Z`` (N+1, nz);
+        row k of Z is the algebraic state at the end of interval k (row 0: initial).
+        """
+        U = np.atleast_2d(np.asarray(u_sequence, dtype=float))
+        if U.shape[1] != self.model.nu and U.shape[0] == self.model.nu:
+            U = U.T
+        x = np.ravel(np.asarray(x0, dtype=float))
+        z = self.model.consistent_algebraic(x, U[0], z0)
+        X, Z = [x], [z]
+        for u in U:
+            x, z = self.step(x, z, u)
+            X.append(x)
+            Z.append(z)
+        t = self.dt * np.arange(len(X))
+        return t, np.array(X), np.array(Z)
