@@ -98,8 +98,8 @@ class Transcription(ABC):
         return ca.MX(0, 1), ca.MX(0)
 
     def _bound_rows(
-        self, y: ca.MX, s: ca.MX
-    ) -> tuple[list[ca.MX], list[float], list[float]]:
+        self, y: Any, s: Any
+    ) -> tuple[list[Any], list[float], list[float]]:
         """Constraint rows ``y_LB <= y_j (+/- s_j) <= y_UB`` for the bounded outputs."""
         prob = self.problem
         rows, lbg, ubg = [], [], []
@@ -116,11 +116,12 @@ class Transcription(ABC):
                 ubg.append(np.inf)
         return rows, lbg, ubg
 
-    def _move_cost(self, U: ca.MX, u_prev: ca.MX) -> ca.MX:
+    def _move_cost(self, U: Any, u_prev: Any) -> Any:
+        """``sum_i (U_i - U_{i-1})^T R (U_i - U_{i-1})`` for SX or MX moves ``U`` (nu, m)."""
         R = self.problem.R
+        J: Any = 0
         if not np.any(R):
-            return ca.MX(0)
-        J = ca.MX(0)
+            return J
         prev = u_prev
         for i in range(self.config.m):
             du = U[:, i] - prev
@@ -128,7 +129,8 @@ class Transcription(ABC):
             prev = U[:, i]
         return J
 
-    def _tracking_cost(self, y: ca.MX, v_set: ca.MX) -> ca.MX:
+    def _tracking_cost(self, y: Any, v_set: Any) -> Any:
+        """``(v - v_set)^T Q (v - v_set)`` for the controlled entries of outputs ``y``."""
         e = y[[int(i) for i in self.problem.controlled_index]] - v_set
         return ca.mtimes([e.T, ca.DM(self.problem.Q), e])
 

@@ -1,0 +1,174 @@
+"""Simultaneous transcription: direct collocation (the paper's future work).
+
+The states are decision variables too. Each sampling interval is split into
+``collocation_elements`` finite elements; on each, the differential states are a
+Lagrange polynomial through the element's start and ``collocation_degree`` Radau
+points, and the DAE holds at the Radau points::
+
+    sum_r C[r, j] X_r = h f(X_j, Z_j, u),    0 = g(X_j, Z_j, u),    j = 1..d
+    X_start(next element) = X_end(this element)   (continuity; Radau: X_end = X_d)
+
+The initial state is fixed to the measured one. The whole NLP is CasADi SX with
+exact Hessians; IPOPT solves it. Output bounds hold at the sample points, or, with
+``constraint_substeps > 1``, at every collocation point (between samples too).
+
+The initial guess at every sample is one simulation of the shifted previous plan
+from the current state (IDAS on the collocation grid), so it is consistent with the
+DAE and warm in the inputs; its time is included in the reported solve time.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.control.problem import ResolvedProblem
+from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
+from lionmpc.models.dae import DAEModel
+from lionmpc.models.simulator import make_integrator
+
+
+class DirectCollocation(Transcription):
+    """Direct Radau collocation over the horizon (simultaneous approach)."""
+
+    def __init__(self, model: DAEModel, problem: ResolvedProblem) -> None:
+        super().__init__(model, problem)
+        cfg = self.config
+        nx, nz, nu, p, m = model.nx, model.nz, model.nu, cfg.p, cfg.m
+        d, ne = cfg.collocation_degree, cfg.collocation_elements
+        h = cfg.dt / ne
+        tau = ca.collocation_points(d, "radau")
+        C, D, _ = ca.collocation_coeff(tau)
+        C, D = np.asarray(C), np.asarray(D).ravel()
+        f = model.dae_function
+        out = model.output_function
+
+        x0 = ca.SX.sym("x0", nx)
+        u_prev = ca.SX.sym("u_prev", nu)
+        v_set = ca.SX.sym("v_set", cfg.n_v, p)
+        Us = ca.SX.sym("U", nu, m)
+        U = ca.diag(ca.DM(problem.u_scale)) @ Us
+        s = ca.SX.sym("s", len(problem.bounded_outputs)) if (
+            cfg.soft_constraints and problem.bounded_outputs) else ca.SX(0, 1)
+        J = cfg.soft_penalty * ca.sum1(s) if s.numel() else ca.SX(0)
+        J += self._move_cost(U, u_prev)
+
+        w, g, lbg, ubg = [ca.vec(Us), s], [], [], []
+        y_pred = []
+        Xk = x0
+        n_points = p * ne * d
+        Xc_all = ca.SX.sym("Xc", nx, n_points)
+        Zc_all = ca.SX.sym("Zc", nz, n_points)
+        w += [ca.vec(Xc_all), ca.vec(Zc_all)]
+        col = 0
+        for i in range(p):
+            ui = U[:, min(i, m - 1)]
+            for e in range(ne):
+                Xc = Xc_all[:, col:col + d]
+                Zc = Zc_all[:, col:col + d]
+                Xs = ca.horzcat(Xk, Xc)
+                for j in range(d):
+                    ode, alg = f(Xc[:, j], Zc[:, j], ui)
+                    g += [Xs @ C[:, j] - h * ode, alg]
+                    lbg += [0.0] * (nx + nz)
+                    ubg += [0.0] * (nx + nz)
+                    last = e == ne - 1 and j == d - 1
+                    if problem.bounded_outputs and (cfg.constraint_substeps > 1 or last):
+                        rows, lo, hi = self._bound_rows(out(Xc[:, j], Zc[:, j], ui), s)
+                        g += rows
+                        lbg += lo
+                        ubg += hi
+                Xk = Xs @ D
+                col += d
+            y = out(Xk, Zc_all[:, col - 1], ui)
+            y_pred.append(y.T)
+            J += self._tracking_cost(y, v_set[:, i])
+
+        wv = ca.vertcat(*w)
+        par = ca.vertcat(x0, u_prev, ca.vec(v_set))
+        nlp = {"x": wv, "p": par, "f": J, "g": ca.vertcat(*g)}
+        self._solver = ca.nlpsol(f"{model.name}_collocation", cfg.solver, nlp,
+                                 self._nlp_options())
+        self._predict = ca.Function("predict", [wv, par], [ca.vertcat(*y_pred)])
+        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        n_u, n_s = nu * m, s.numel()
+        self._u_slice = slice(0, n_u)
+        self._slack_slice = slice(n_u, n_u + n_s)
+        self._x_slice = slice(n_u + n_s, n_u + n_s + nx * n_points)
+        self._z_slice = slice(self._x_slice.stop, self._x_slice.stop + nz * n_points)
+        us = problem.u_scale
+        inf = np.full(nx * n_points + nz * n_points, np.inf)
+        self._lbx = np.concatenate([np.tile(problem.u_lb / us, m), np.zeros(n_s), -inf])
+        self._ubx = np.concatenate([np.tile(problem.u_ub / us, m), np.full(n_s, np.inf), inf])
+        self._n_slack, self._n_points = n_s, n_points
+        # collocation times inside the horizon, for the initial-guess simulation
+        t_el = np.concatenate([e * h + h * np.asarray(tau) for e in range(ne)])
+        self._t_grid = np.concatenate([i * cfg.dt + t_el for i in range(p)])
+        self._guess_F = make_integrator(model, self._t_grid[:ne * d], cfg.integrator,
+                                        name=f"{model.name}_guess")
+
+    def _default_solver_options(self) -> dict[str, Any]:
+        if self.config.solver == "ipopt":
+            return {"ipopt.warm_start_init_point": "no"}
+        return {}
+
+    def _guess(self, x0: np.ndarray, z0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Decision vector from a simulation of the plan ``U`` (p, nu) from ``x0``."""
+        cfg, nx, nz = self.config, self.model.nx, self.model.nz
+        ne, d = cfg.collocation_elements, cfg.collocation_degree
+        X, Z = [], []
+        x, z = np.ravel(x0), np.ravel(z0)
+        for i in range(cfg.p):
+            res = self._guess_F(x0=x, z0=z, p=U[i])
+            Xi = np.asarray(res["xf"]).reshape(nx, ne * d, order="F")
+            Zi = np.asarray(res["zf"]).reshape(nz, ne * d, order="F")
+            X.append(Xi)
+            Z.append(Zi)
+            x, z = Xi[:, -1], Zi[:, -1]
+        Xa, Za = np.hstack(X), np.hstack(Z)
+        us = self.problem.u_scale
+        return np.concatenate([(U[: cfg.m] / us).ravel(), np.zeros(self._n_slack),
+                               Xa.ravel(order="F"), Za.ravel(order="F")])
+
+    def solve(
+        self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+        warm: StepSolution | None = None,
+    ) -> StepSolution:
+        cfg, prob, nu = self.config, self.problem, self.model.nu
+        u_prev = np.ravel(np.asarray(u_prev, dtype=float))
+        if warm is not None:
+            U0 = np.vstack([warm.U[1:], warm.U[-1:]])
+        else:
+            U0 = np.tile(u_prev, (cfg.p, 1))
+        U0 = np.clip(U0, prob.u_lb, prob.u_ub)
+        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel()])
+        t0 = time.perf_counter()
+        try:
+            w0 = self._guess(x0, z0, U0)
+        except RuntimeError:  # the guess simulation failed: start from constant states
+            w0 = np.concatenate([(U0[: cfg.m] / prob.u_scale).ravel(), np.zeros(self._n_slack),
+                                 np.tile(np.ravel(x0), self._n_points),
+                                 np.tile(np.ravel(z0), self._n_points)])
+        args = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
+                "lbg": self._lbg, "ubg": self._ubg}
+        sol, stats, elapsed, err = self._run_solver(self._solver, args)
+        elapsed = time.perf_counter() - t0  # the guess simulation counts too
+        if sol is None:
+            return StepSolution(U=U0, y_pred=np.full((cfg.p, len(self.model.outputs)), np.nan),
+                                success=False, status=f"exception: {err}",
+                                iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
+                                objective=np.nan, max_slack=np.nan)
+        w = np.asarray(sol["x"]).ravel()
+        U = expand_plan(w[self._u_slice].reshape(cfg.m, nu) * prob.u_scale, cfg.p)
+        slack = w[self._slack_slice]
+        return StepSolution(
+            U=U, y_pred=np.asarray(self._predict(w, par)),
+            success=bool(stats.get("success", False)),
+            status=str(stats.get("return_status", "unknown")),
+            iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
+            objective=float(sol["f"]), max_slack=float(slack.max()) if slack.size else 0.0,
+            w=w, lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel(),
+        )
