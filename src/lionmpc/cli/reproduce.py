@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-STUDIES = ("thinfilm",)
+STUDIES = ("thinfilm", "p2d-model")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -147,7 +147,7 @@ def run_closed_loop(
     n_steps: int,
     u0: np.ndarray | float | None = None,
     estimator: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-    stop: Callable[[ClosedLoopResult | None, dict[str, float]], bool] | None = None,
+    stop: Callable[[dict[str, float]], bool] | None = None,
     progress: bool = False,
     desc: str = "NMPC",
 ) -> ClosedLoopResult:
@@ -162,8 +162,9 @@ def run_closed_loop(
             if finite, else 0.
         estimator: maps the plant state to the controller's state estimate
             (default: full state feedback, the identity).
-        stop: optional early stop ``stop(None, outputs_at_t_k) -> bool`` checked
-            before each step with the plant outputs of the previous interval's end.
+        stop: optional early stop ``stop(outputs) -> bool``, called before each step
+            (after the first) with the plant outputs (name -> value) at the end of the
+            previous interval.
         progress: show a progress bar (tqdm, on stderr).
         desc: progress-bar label.
     """
@@ -198,7 +199,7 @@ def run_closed_loop(
         steps = tqdm(steps, desc=desc, unit="step", leave=False)
     for k in steps:
         t = k * plant.dt
-        if stop is not None and k > 0 and stop(None, dict(zip(names, y_dense[-1], strict=True))):
+        if stop is not None and k > 0 and stop(dict(zip(names, y_dense[-1], strict=True))):
             stop_reason = "stop condition met"
             break
         xh, zh = estimator(x, z)

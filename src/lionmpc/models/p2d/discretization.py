@@ -1,0 +1,173 @@
+"""Orthogonal collocation of the P2D model in x (per region) and in the particle radius.
+
+Through-plane (x): each region (p, s, n) is mapped to ``xi in [0, 1]`` and the unknowns
+are represented by the Lagrange polynomial through ``[0, xi_1..xi_N, 1]``, where the
+``N`` interior nodes are the Gauss-Legendre points (roots of the shifted Legendre
+polynomial, ``scipy.special.roots_jacobi(N, 0, 0)``). The boundary values are unknowns
+of their own, so interface conditions (and the plating overpotential at ``x = lp + ls``)
+sit at exact nodes. The PDEs are collocated at the interior nodes; the boundary nodes
+carry the boundary / interface conditions.
+
+Because the N-point Gauss rule integrates polynomials of degree ``2N - 1`` exactly, the
+interior-node quadrature integrates the collocated divergence terms exactly: the
+discrete salt and solid-lithium balances close to round-off (see :class:`RegionGrid`).
+
+Particles (r): with spherical symmetry the concentration is a polynomial in
+``u = (r / Rp)^2`` (Villadsen-Michelsen). Interior nodes are the Gauss-Jacobi points of
+weight ``u^(1/2)`` (``roots_jacobi(M, 0, 0.5)``), plus the surface ``u = 1``. The same
+argument makes the quadrature of the volume average exact for the collocated equations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from scipy.special import roots_jacobi
+
+SOLID_MODELS = ("full", "fast")
+
+
+def lagrange_differentiation_matrices(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and second derivative matrices of the Lagrange interpolant through ``nodes``.
+
+    ``(D1 @ f)[i]`` is the derivative at ``nodes[i]`` of the polynomial interpolating the
+    values ``f`` (barycentric formula, stable for the node sets used here).
+    """
+    x = np.asarray(nodes, dtype=float)
+    n = x.size
+    diff = x[:, None] - x[None, :]
+    np.fill_diagonal(diff, 1.0)
+    w = 1.0 / np.prod(diff, axis=1)  # barycentric weights
+    D1 = (w[None, :] / w[:, None]) / diff
+    np.fill_diagonal(D1, 0.0)
+    np.fill_diagonal(D1, -D1.sum(axis=1))
+    D2 = D1 @ D1
+    # keep exact row sums (derivatives of constants vanish)
+    D2[np.diag_indices(n)] -= D2.sum(axis=1)
+    return D1, D2
+
+
+@dataclass(frozen=True)
+class RegionGrid:
+    """Collocation grid of one region mapped to ``xi in [0, 1]``.
+
+    Attributes:
+        n: number of interior nodes.
+        xi: all nodes ``[0, interior..., 1]`` (length ``n + 2``).
+        D1, D2: first and second derivative matrices with respect to ``xi``.
+        w: Gauss-Legendre weights of the interior nodes on [0, 1] (sum 1); the integral
+            over the region of a quantity ``f`` known at the interior nodes is
+            ``l * w @ f``.
+    """
+
+    n: int
+    xi: np.ndarray
+    D1: np.ndarray
+    D2: np.ndarray
+    w: np.ndarray
+
+    @classmethod
+    def gauss(cls, n: int) -> RegionGrid:
+        """Grid with ``n`` Gauss-Legendre interior points."""
+        r, wr = roots_jacobi(n, 0.0, 0.0)
+        xi = np.concatenate([[0.0], (r + 1.0) / 2.0, [1.0]])
+        D1, D2 = lagrange_differentiation_matrices(xi)
+        return cls(n=n, xi=xi, D1=D1, D2=D2, w=wr / 2.0)
+
+    @property
+    def interior(self) -> slice:
+        """Slice of the interior nodes in the node vector."""
+        return slice(1, self.n + 1)
+
+
+@dataclass(frozen=True)
+class RadialGrid:
+    """Symmetric collocation in a sphere, in ``u = (r/Rp)^2`` (Villadsen-Michelsen).
+
+    Attributes:
+        m: number of interior nodes.
+        u: nodes ``[interior..., 1]`` (length ``m + 1``).
+        r: the same nodes as ``r / Rp``.
+        lap: matrix of the dimensionless Laplacian ``(1/r^2) d/dr (r^2 d/dr)`` (r in
+            units of Rp), i.e. ``6 d/du + 4 u d^2/du^2``.
+        grad_surf: row vector: ``d/dr`` at the surface (in units of 1/Rp).
+        w_avg: weights of the interior nodes for the volume average
+            ``3 int_0^1 r^2 c dr`` (sum 1; exact for the collocated equations).
+    """
+
+    m: int
+    u: np.ndarray
+    r: np.ndarray
+    lap: np.ndarray
+    grad_surf: np.ndarray
+    w_avg: np.ndarray
+
+    @classmethod
+    def gauss_jacobi(cls, m: int) -> RadialGrid:
+        """Grid with ``m`` interior Gauss-Jacobi nodes of weight ``u^(1/2)``."""
+        g, wg = roots_jacobi(m, 0.0, 0.5)
+        u = np.concatenate([(g + 1.0) / 2.0, [1.0]])
+        D1, D2 = lagrange_differentiation_matrices(u)
+        lap = 6.0 * D1 + 4.0 * u[:, None] * D2
+        # int_{-1}^{1} (1+x)^0.5 f dx = 2^1.5 int_0^1 u^0.5 f du; average = 3/2 int u^0.5 f du
+        w_avg = wg / 2.0**1.5 * 1.5
+        return cls(m=m, u=u, r=np.sqrt(u), lap=lap, grad_surf=2.0 * D1[-1], w_avg=w_avg)
+
+    @cached_property
+    def surface_elimination(self) -> tuple[np.ndarray, float]:
+        """``(a, b)`` with ``c_surf = a @ c_interior + b * (dc/dr)_surf``.
+
+        Solves the surface row ``grad_surf @ c = g`` for the surface value.
+        """
+        gs = self.grad_surf
+        return -gs[:-1] / gs[-1], 1.0 / gs[-1]
+
+
+@dataclass(frozen=True)
+class P2DDiscretization:
+    """Spatial discretization of the P2D model.
+
+    Attributes:
+        n_p, n_s, n_n: interior collocation points in the positive electrode, separator
+            and negative electrode (1 to 12; the paper uses 3).
+        solid: ``"full"`` (radial collocation with ``n_r`` interior points: the accuracy
+            reference) or ``"fast"`` (two-parameter volume-averaged polynomial
+            approximation of Subramanian et al. 2005: average concentration and average
+            flux, two states per particle).
+        n_r: interior radial points per particle for ``solid="full"``.
+    """
+
+    n_p: int = 3
+    n_s: int = 3
+    n_n: int = 3
+    solid: str = "fast"
+    n_r: int = 10
+
+    def __post_init__(self) -> None:
+        for name in ("n_p", "n_s", "n_n"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or not 1 <= v <= 12:
+                raise ValueError(f"P2DDiscretization.{name} must be an integer in [1, 12], "
+                                 f"got {v!r}")
+        if self.solid not in SOLID_MODELS:
+            raise ValueError(f"P2DDiscretization.solid must be one of {SOLID_MODELS}, "
+                             f"got {self.solid!r}")
+        if isinstance(self.n_r, bool) or not isinstance(self.n_r, int | np.integer) or not (
+                1 <= self.n_r <= 30):
+            raise ValueError(f"P2DDiscretization.n_r must be an integer in [1, 30], "
+                             f"got {self.n_r!r}")
+
+    @classmethod
+    def uniform(cls, n: int, solid: str = "fast", n_r: int = 10) -> P2DDiscretization:
+        """The same number ``n`` of interior points in every region."""
+        return cls(n_p=n, n_s=n, n_n=n, solid=solid, n_r=n_r)
+
+    def region(self, name: str) -> RegionGrid:
+        """The :class:`RegionGrid` of ``"p"``, ``"s"`` or ``"n"``."""
+        return RegionGrid.gauss(int(getattr(self, f"n_{name}")))
+
+    def radial(self) -> RadialGrid:
+        """The radial grid of the ``"full"`` solid model."""
+        return RadialGrid.gauss_jacobi(int(self.n_r))

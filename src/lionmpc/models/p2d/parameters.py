@@ -1,0 +1,274 @@
+"""Parameters of the isothermal P2D cell (paper Table AIII), in SI units.
+
+Regions: ``p`` positive electrode (x = 0 at its current collector), ``s`` separator,
+``n`` negative electrode. The Table AIII solid concentrations describe a *charged*
+cell; they fix the cyclable lithium inventory from which the SOC window is derived
+(SPEC section 3, [choice]): SOC 100 % is the Table AIII state
+(``theta_n = cs0_n / cs_max_n``), SOC 0 % the state of the same inventory whose
+open-circuit voltage is :attr:`P2DParameters.ocv_min` (2.8 V).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+from scipy.optimize import brentq
+
+from lionmpc._validation import check_positive, check_range
+from lionmpc.models.p2d.properties import U_n, U_p
+
+
+@dataclass(frozen=True)
+class P2DParameters:
+    """Isothermal P2D parameters (defaults: paper Table AIII, SI units).
+
+    Attributes:
+        l_p: Positive electrode thickness [m].
+        l_s: Separator thickness [m].
+        l_n: Negative electrode thickness [m].
+        eps_p: Positive electrode porosity (electrolyte volume fraction) [-].
+        eps_s: Separator porosity [-].
+        eps_n: Negative electrode porosity [-].
+        epsf_p: Positive electrode filler (inactive) volume fraction [-].
+        epsf_n: Negative electrode filler (inactive) volume fraction [-].
+        brugg_p: Positive electrode Bruggeman exponent [-].
+        brugg_s: Separator Bruggeman exponent [-].
+        brugg_n: Negative electrode Bruggeman exponent [-].
+        cs_max_p: Maximum concentration in positive electrode particles [mol.m-3].
+        cs_max_n: Maximum concentration in negative electrode particles [mol.m-3].
+        cs0_p: Positive particle concentration of the charged reference state [mol.m-3].
+        cs0_n: Negative particle concentration of the charged reference state [mol.m-3].
+        c0: Initial (and reference) electrolyte concentration [mol.m-3].
+        Ds_p: Positive particle diffusivity [m2.s-1].
+        Ds_n: Negative particle diffusivity [m2.s-1].
+        k_p: Positive electrode reaction rate constant [m2.5.mol-0.5.s-1].
+        k_n: Negative electrode reaction rate constant [m2.5.mol-0.5.s-1].
+        Rp_p: Positive particle radius [m].
+        Rp_n: Negative particle radius [m].
+        sigma_p: Positive electrode solid conductivity [S.m-1].
+        sigma_n: Negative electrode solid conductivity [S.m-1].
+        F: Faraday constant [C.mol-1].
+        R: Ideal gas constant [J.mol-1.K-1].
+        T: Temperature [K].
+        t_plus: Cation transference number [-].
+        ocv_min: Open-circuit voltage that defines SOC 0 % [V] (SPEC [choice]: 2.8 V).
+    """
+
+    l_p: float = 41.6e-6
+    l_s: float = 25e-6
+    l_n: float = 48e-6
+    eps_p: float = 0.3
+    eps_s: float = 0.4
+    eps_n: float = 0.3
+    epsf_p: float = 0.12
+    epsf_n: float = 0.038
+    brugg_p: float = 1.5
+    brugg_s: float = 1.5
+    brugg_n: float = 1.5
+    cs_max_p: float = 51830.0
+    cs_max_n: float = 31080.0
+    cs0_p: float = 18646.0
+    cs0_n: float = 24578.0
+    c0: float = 1200.0
+    Ds_p: float = 2e-14
+    Ds_n: float = 1.5e-14
+    k_p: float = 6.3066e-10
+    k_n: float = 6.3466e-10
+    Rp_p: float = 7.5e-6
+    Rp_n: float = 10e-6
+    sigma_p: float = 100.0
+    sigma_n: float = 100.0
+    F: float = 96487.0
+    R: float = 8.314
+    T: float = 298.15
+    t_plus: float = 0.38
+    ocv_min: float = 2.8
+
+    def __post_init__(self) -> None:
+        units = {"l_": "m", "cs": "mol.m-3", "c0": "mol.m-3", "Ds": "m2.s-1",
+                 "k_": "m2.5.mol-0.5.s-1", "Rp": "m", "si": "S.m-1", "F": "C.mol-1",
+                 "R": "J.mol-1.K-1", "T": "K", "oc": "V"}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise TypeError(f"P2DParameters.{f.name} must be a real number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"P2DParameters.{f.name} must be finite, got {value!r}")
+        for name in ("l_p", "l_s", "l_n", "cs_max_p", "cs_max_n", "c0", "Ds_p", "Ds_n",
+                     "k_p", "k_n", "Rp_p", "Rp_n", "sigma_p", "sigma_n", "F", "R", "T",
+                     "ocv_min"):
+            check_positive(f"P2DParameters.{name}", getattr(self, name),
+                           units.get(name[:2], ""))
+        for name in ("eps_p", "eps_s", "eps_n"):
+            check_range(f"P2DParameters.{name}", getattr(self, name), 0, 1,
+                        lo_open=True, hi_open=True)
+        for name in ("epsf_p", "epsf_n"):
+            check_range(f"P2DParameters.{name}", getattr(self, name), 0, 1, hi_open=True)
+        for name in ("brugg_p", "brugg_s", "brugg_n"):
+            check_range(f"P2DParameters.{name}", getattr(self, name), 0, 10)
+        check_range("P2DParameters.t_plus", self.t_plus, 0, 1, hi_open=True)
+        for r in ("p", "n"):
+            tot = getattr(self, f"eps_{r}") + getattr(self, f"epsf_{r}")
+            if not tot < 1:
+                raise ValueError(
+                    f"P2DParameters: eps_{r} + epsf_{r} must be < 1 (no room left for "
+                    f"active material), got {tot:g}"
+                )
+            cs0, csmax = getattr(self, f"cs0_{r}"), getattr(self, f"cs_max_{r}")
+            check_range(f"P2DParameters.cs0_{r}", cs0, 0, csmax, lo_open=True,
+                        hi_open=True, unit="mol.m-3 (0 < cs0 < cs_max)")
+
+    # ----- construction ------------------------------------------------------------------
+    def replace(self, **changes: float) -> P2DParameters:
+        """A copy with the named fields replaced (unknown names raise ``KeyError``)."""
+        names = [f.name for f in dataclasses.fields(self)]
+        unknown = sorted(set(changes) - set(names))
+        if unknown:
+            raise KeyError(
+                f"unknown P2D parameter(s) {', '.join(unknown)}; known: {', '.join(names)}"
+            )
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def table_aiii(cls) -> P2DParameters:
+        """The paper's Table AIII parameters (the *plant* of the P2D control studies)."""
+        return cls()
+
+    @classmethod
+    def table_aiv_plant(cls) -> P2DParameters:
+        """Plant of the model-plant mismatch studies (Table AIV): Table AIII itself."""
+        return cls()
+
+    @classmethod
+    def table_aiv_model(cls) -> P2DParameters:
+        """Controller model of Table AIV: ``Ds_p = 2.4e-14`` m2/s, ``k_p = 7.567e-10``."""
+        return cls(Ds_p=2.4e-14, k_p=7.567e-10)
+
+    def as_dict(self) -> dict[str, float]:
+        """All fields as a name -> value dict."""
+        return dataclasses.asdict(self)
+
+    # ----- derived quantities --------------------------------------------------------------
+    def solid_fraction(self, region: str) -> float:
+        """Active-material volume fraction ``1 - eps - eps_f`` of ``"p"`` or ``"n"`` [-]."""
+        return 1.0 - getattr(self, f"eps_{region}") - getattr(self, f"epsf_{region}")
+
+    def specific_area(self, region: str) -> float:
+        """Specific interfacial area ``a = 3 (1 - eps - eps_f) / Rp`` [m-1]."""
+        return 3.0 * self.solid_fraction(region) / getattr(self, f"Rp_{region}")
+
+    def sigma_eff(self, region: str) -> float:
+        """Effective solid conductivity ``sigma (1 - eps - eps_f)`` [S.m-1]."""
+        return getattr(self, f"sigma_{region}") * self.solid_fraction(region)
+
+    @property
+    def L(self) -> float:
+        """Cell thickness ``l_p + l_s + l_n`` [m]."""
+        return self.l_p + self.l_s + self.l_n
+
+    def _solid_capacity(self, region: str) -> float:
+        """Moles of sites per m^2 of cell, ``(1 - eps - eps_f) l cs_max`` [mol.m-2]."""
+        return self.solid_fraction(region) * getattr(self, f"l_{region}") * getattr(
+            self, f"cs_max_{region}")
+
+    @property
+    def lithium_inventory(self) -> float:
+        """Cyclable lithium in both electrodes' solids [mol.m-2] (Table AIII state)."""
+        return (self._solid_capacity("p") * self.cs0_p / self.cs_max_p
+                + self._solid_capacity("n") * self.cs0_n / self.cs_max_n)
+
+    def theta_p_of_theta_n(self, theta_n: float) -> float:
+        """Positive stoichiometry that keeps :attr:`lithium_inventory` at ``theta_n`` [-]."""
+        return (self.lithium_inventory - self._solid_capacity("n") * theta_n) / (
+            self._solid_capacity("p"))
+
+    @property
+    def theta_max(self) -> float:
+        """Negative-electrode stoichiometry at SOC 100 %: ``cs0_n / cs_max_n`` [-]."""
+        return self.cs0_n / self.cs_max_n
+
+    @cached_property
+    def theta_min(self) -> float:
+        """Negative-electrode stoichiometry at SOC 0 % [-].
+
+        Root of ``U_p(theta_p(theta_n)) - U_n(theta_n) = ocv_min`` along the constant
+        lithium inventory (about 0.0062 for Table AIII, with ``theta_p`` about 0.980).
+        """
+        def f(th: float) -> float:
+            return float(U_p(self.theta_p_of_theta_n(th)) - U_n(th)) - self.ocv_min
+
+        lo = 1e-9
+        # theta_p must stay <= 1 along the search interval
+        th_p1 = (self.lithium_inventory - self._solid_capacity("p")) / self._solid_capacity("n")
+        lo = max(lo, th_p1 + 1e-12)
+        hi = self.theta_max
+        if not f(lo) < 0 < f(hi):
+            raise ValueError(
+                f"P2DParameters: the open-circuit voltage of this lithium inventory does not "
+                f"cross ocv_min = {self.ocv_min} V between theta_n = {lo:.3g} and "
+                f"{hi:.4g} (OCV {f(lo) + self.ocv_min:.3f}..{f(hi) + self.ocv_min:.3f} V)"
+            )
+        return float(brentq(f, lo, hi, xtol=1e-14, rtol=1e-14))
+
+    @property
+    def capacity_Ah_per_m2(self) -> float:
+        """Capacity between SOC 0 % and 100 % [A.h.m-2] (about 20.8 for Table AIII)."""
+        return self.capacity_C_per_m2 / 3600.0
+
+    @property
+    def capacity_C_per_m2(self) -> float:
+        """Capacity between SOC 0 % and 100 % [C.m-2]."""
+        return self._solid_capacity("n") * (self.theta_max - self.theta_min) * self.F
+
+    @property
+    def one_c_current(self) -> float:
+        """Current density that passes the capacity in one hour [A.m-2] (about 20.8)."""
+        return self.capacity_Ah_per_m2
+
+    def stoichiometries(self, soc: float) -> tuple[float, float]:
+        """``(theta_p, theta_n)`` of a rested cell at ``soc`` [%] (inventory preserved)."""
+        check_range("soc", soc, 0.0, 100.0, unit="%")
+        th_n = self.theta_min + soc / 100.0 * (self.theta_max - self.theta_min)
+        return self.theta_p_of_theta_n(th_n), th_n
+
+    def ocv_at_soc(self, soc: float) -> float:
+        """Open-circuit voltage of a rested cell at ``soc`` [%] [V]."""
+        th_p, th_n = self.stoichiometries(soc)
+        return float(U_p(th_p) - U_n(th_n))
+
+    @cached_property
+    def ocv_limits(self) -> tuple[float, float]:
+        """Range of the open-circuit voltage of this lithium inventory [V].
+
+        Over all stoichiometries in ``[1e-4, 1 - 1e-4]`` (both electrodes) that keep
+        :attr:`lithium_inventory`; cut-off voltages must lie inside it.
+        """
+        import numpy as np
+
+        cn, cp = self._solid_capacity("n"), self._solid_capacity("p")
+        d = 1e-4
+        lo = max(d, (self.lithium_inventory - cp * (1 - d)) / cn)
+        hi = min(1 - d, (self.lithium_inventory - cp * d) / cn)
+        th_n = np.linspace(lo, hi, 4001)
+        v = U_p(self.theta_p_of_theta_n(th_n)) - U_n(th_n)
+        return float(np.min(v)), float(np.max(v))
+
+    def parameter_units(self) -> dict[str, str]:
+        """Field name -> unit string (from the class docstring)."""
+        out: dict[str, str] = {}
+        for line in (type(self).__doc__ or "").splitlines():
+            line = line.strip()
+            if ":" in line and line.endswith("]") and "[" in line:
+                name = line.split(":", 1)[0]
+                out[name] = line[line.rindex("[") + 1:-1]
+        return out
+
+
+def _as_params(p: Any) -> P2DParameters:
+    if not isinstance(p, P2DParameters):
+        raise TypeError(f"expected P2DParameters, got {type(p).__name__}")
+    return p

@@ -1,0 +1,172 @@
+"""P2D model studies of the paper's appendix: convergence (Fig. A1) and model vs plant (Fig. A2).
+
+Each function writes a PNG and a CSV into ``out_dir`` and returns a small summary dict.
+Both use a 3C charge (63 A/m^2) of a rested cell from SOC 0 % to 4.2 V. Voltages are
+compared from t >= 30 s: the first seconds after the current step from SOC 0 % are
+very stiff (U_n is steep at theta_n = 0.006) and depend on the radial resolution
+(SPEC section 3, numerical notes).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cc
+
+I_3C = 63.0  # A/m^2
+V_MAX = 4.2  # V
+T_COMPARE = 30.0  # s: compare curves from here on
+
+
+def _charge(cell: P2DCell, dt_out: float = 5.0) -> Any:
+    return simulate_cc(cell, I_3C, 0.0, v_max=V_MAX, t_max=3600.0, dt_out=dt_out)
+
+
+def _common_grid(sols: list[Any], dt: float = 5.0) -> np.ndarray:
+    t_end = min(float(s.t[-1]) for s in sols)
+    return np.arange(T_COMPARE, t_end + 1e-9, dt)
+
+
+def convergence_study(
+    n_values: tuple[int, ...] = (1, 2, 3, 4, 5), solid: str = "fast", n_r: int = 10,
+    params: P2DParameters | None = None,
+) -> dict[str, Any]:
+    """Run the 3C charge for each number of collocation points ``N`` (all regions).
+
+    Returns ``{"solutions": {N: P2DSolution}, "cells": {N: P2DCell}, "t": grid [s],
+    "dV_max": {N: max |V_N - V_Nmax| [V] on t >= 30 s}, "deta_max": {...} [V]}``.
+    """
+    params = params or P2DParameters()
+    cells = {n: P2DCell(params, P2DDiscretization.uniform(n, solid=solid, n_r=n_r))
+             for n in n_values}
+    sols = {n: _charge(c) for n, c in cells.items()}
+    t = _common_grid(list(sols.values()))
+    ref = sols[max(n_values)]
+    v_ref = np.interp(t, ref.t, ref.V)
+    e_ref = np.interp(t, ref.t, ref.eta_plating)
+    dV = {n: float(np.max(np.abs(np.interp(t, s.t, s.V) - v_ref))) for n, s in sols.items()}
+    de = {n: float(np.max(np.abs(np.interp(t, s.t, s.eta_plating) - e_ref)))
+          for n, s in sols.items()}
+    return {"solutions": sols, "cells": cells, "t": t, "dV_max": dV, "deta_max": de}
+
+
+def run_convergence(out_dir: str | Path, solid: str = "fast") -> dict[str, Any]:
+    """Paper Fig. A1: voltage, plating overpotential and end-of-charge electrolyte profile
+    for N = 1..5 collocation points per region. Writes ``p2d_convergence.png`` and
+    ``p2d_convergence.csv`` (time series) and ``p2d_convergence_profiles.csv``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    res = convergence_study(solid=solid)
+    sols, cells = res["solutions"], res["cells"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    frames = []
+    prof_rows = []
+    for n, s in sols.items():
+        axes[0].plot(s.t, s.V, label=f"N = {n}")
+        axes[1].plot(s.t, s.eta_plating, label=f"N = {n}")
+        pr = cells[n].profiles(s.x[-1], s.z[-1], float(s.I_app[-1]))
+        axes[2].plot(pr["x"] * 1e6, pr["c"], "o-", ms=3, label=f"N = {n}")
+        df = s.to_frame()[["Time [s]", s.labels["V"], s.labels["eta_plating"]]].copy()
+        df.insert(0, "N", n)
+        frames.append(df)
+        prof_rows.append(pd.DataFrame({"N": n, "x [m]": pr["x"],
+                                       "Electrolyte concentration [mol.m-3]": pr["c"]}))
+    axes[0].set(xlabel="Time [s]", ylabel="Cell voltage [V]")
+    axes[1].set(xlabel="Time [s]", ylabel="Lithium plating overpotential [V]")
+    axes[2].set(xlabel="x [um]", ylabel="Electrolyte concentration at end [mol.m-3]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"P2D convergence, 3C charge from SOC 0 % ({solid} solid model)")
+    fig.tight_layout()
+    png = out / "p2d_convergence.png"
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    csv = out / "p2d_convergence.csv"
+    pd.concat(frames).to_csv(csv, index=False)
+    pd.concat(prof_rows).to_csv(out / "p2d_convergence_profiles.csv", index=False)
+    return {
+        "png": str(png), "csv": str(csv),
+        "dV_max_vs_N5 [V]": res["dV_max"], "deta_max_vs_N5 [V]": res["deta_max"],
+        "t_end [s]": {n: float(s.t[-1]) for n, s in sols.items()},
+    }
+
+
+def run_model_plant(out_dir: str | Path, n: int = 3) -> dict[str, Any]:
+    """Paper Fig. A2: plant (Table AIII) vs controller model (Table AIV) at 3C.
+
+    Writes ``p2d_model_plant.png`` and ``p2d_model_plant.csv``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    disc = P2DDiscretization.uniform(n)
+    runs = {
+        "plant (Table AIII)": _charge(P2DCell(P2DParameters.table_aiv_plant(), disc)),
+        "model (Table AIV)": _charge(P2DCell(P2DParameters.table_aiv_model(), disc)),
+    }
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    frames = []
+    for name, s in runs.items():
+        axes[0].plot(s.t, s.V, label=name)
+        axes[1].plot(s.t, s.eta_plating, label=name)
+        df = s.to_frame()
+        df.insert(0, "Case", name)
+        frames.append(df)
+    axes[0].set(xlabel="Time [s]", ylabel="Cell voltage [V]")
+    axes[1].set(xlabel="Time [s]", ylabel="Lithium plating overpotential [V]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    fig.suptitle("Model-plant mismatch, 3C charge from SOC 0 %")
+    fig.tight_layout()
+    png = out / "p2d_model_plant.png"
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    csv = out / "p2d_model_plant.csv"
+    pd.concat(frames).to_csv(csv, index=False)
+    plant, model = runs.values()
+    t = _common_grid([plant, model])
+    dv = np.interp(t, model.t, model.V) - np.interp(t, plant.t, plant.V)
+    return {
+        "png": str(png), "csv": str(csv),
+        "t_v_max plant [s]": float(plant.t[-1]), "t_v_max model [s]": float(model.t[-1]),
+        "max |V_model - V_plant| [V]": float(np.max(np.abs(dv))),
+    }
+
+
+__all__ = ["convergence_study", "run_convergence", "run_model_plant"]
+
+
+def reproduce_p2d_model(out_dir: str | Path) -> dict[str, Any]:
+    """Figs. A1 (convergence, full radial solid model) and A2 (model vs plant) with a
+    markdown summary ``p2d-model-summary.md`` in ``out_dir``."""
+    from lionmpc.studies._report import markdown_table, write_text
+
+    out = Path(out_dir)
+    conv = run_convergence(out, solid="full")
+    mp = run_model_plant(out)
+    rows = [[n, f"{conv['dV_max_vs_N5 [V]'][n] * 1e3:.2f}",
+             f"{conv['deta_max_vs_N5 [V]'][n] * 1e3:.2f}", f"{conv['t_end [s]'][n]:.1f}"]
+            for n in sorted(conv["dV_max_vs_N5 [V]"])]
+    text = ("# P2D model: convergence (Fig. A1) and model-plant mismatch (Fig. A2)\n\n"
+            "3C (63 A/m2) charge from SOC 0 % to 4.2 V, full radial solid model; "
+            "differences against N = 5, from t >= 30 s.\n\n"
+            + markdown_table(["N per region", "max |dV| [mV]", "max |d eta_plating| [mV]",
+                              "time to 4.2 V [s]"], rows))
+    write_text(out / "p2d-model-summary.md", text)
+    return {"convergence": conv, "model_plant": mp}
