@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-STUDIES = ("thinfilm", "p2d-model")
+STUDIES = ("thinfilm", "p2d-model", "p2d")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -49,6 +49,7 @@ class DirectCollocation(Transcription):
         x0 = ca.SX.sym("x0", nx)
         u_prev = ca.SX.sym("u_prev", nu)
         v_set = ca.SX.sym("v_set", cfg.n_v, p)
+        bias = ca.SX.sym("y_bias", len(problem.bounded_outputs))
         Us = ca.SX.sym("U", nu, m)
         U = ca.diag(ca.DM(problem.u_scale)) @ Us
         s = ca.SX.sym("s", len(problem.bounded_outputs)) if (
@@ -77,7 +78,7 @@ class DirectCollocation(Transcription):
                     ubg += [0.0] * (nx + nz)
                     last = e == ne - 1 and j == d - 1
                     if problem.bounded_outputs and (cfg.constraint_substeps > 1 or last):
-                        rows, lo, hi = self._bound_rows(out(Xc[:, j], Zc[:, j], ui), s)
+                        rows, lo, hi = self._bound_rows(out(Xc[:, j], Zc[:, j], ui), s, bias)
                         g += rows
                         lbg += lo
                         ubg += hi
@@ -88,7 +89,7 @@ class DirectCollocation(Transcription):
             J += self._tracking_cost(y, v_set[:, i])
 
         wv = ca.vertcat(*w)
-        par = ca.vertcat(x0, u_prev, ca.vec(v_set))
+        par = ca.vertcat(x0, u_prev, ca.vec(v_set), bias)
         nlp = {"x": wv, "p": par, "f": J, "g": ca.vertcat(*g)}
         self._solver = ca.nlpsol(f"{model.name}_collocation", cfg.solver, nlp,
                                  self._nlp_options())
@@ -112,7 +113,11 @@ class DirectCollocation(Transcription):
 
     def _default_solver_options(self) -> dict[str, Any]:
         if self.config.solver == "ipopt":
-            return {"ipopt.warm_start_init_point": "no"}
+            # AMD ordering and a small MUMPS workspace: on these banded KKT systems the
+            # default ordering and 1000 % workspace cost ~5x more per iteration.
+            # The primal guess is a simulation, so start close to the barrier's end.
+            return {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
+                    "ipopt.mumps_pivot_order": 0, "ipopt.mumps_mem_percent": 5}
         return {}
 
     def _guess(self, x0: np.ndarray, z0: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -133,9 +138,21 @@ class DirectCollocation(Transcription):
         return np.concatenate([(U[: cfg.m] / us).ravel(), np.zeros(self._n_slack),
                                Xa.ravel(order="F"), Za.ravel(order="F")])
 
+    def _shifted(self, w_prev: np.ndarray, U0: np.ndarray) -> np.ndarray:
+        """The previous solution shifted by one interval (last interval repeated)."""
+        cfg, nx, nz = self.config, self.model.nx, self.model.nz
+        k = cfg.collocation_elements * cfg.collocation_degree
+        X = w_prev[self._x_slice].reshape(nx, self._n_points, order="F")
+        Z = w_prev[self._z_slice].reshape(nz, self._n_points, order="F")
+        X = np.hstack([X[:, k:], X[:, -k:]])
+        Z = np.hstack([Z[:, k:], Z[:, -k:]])
+        return np.concatenate([(U0[: cfg.m] / self.problem.u_scale).ravel(),
+                               np.zeros(self._n_slack), X.ravel(order="F"),
+                               Z.ravel(order="F")])
+
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
-        warm: StepSolution | None = None,
+        warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
     ) -> StepSolution:
         cfg, prob, nu = self.config, self.problem, self.model.nu
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
@@ -144,14 +161,19 @@ class DirectCollocation(Transcription):
         else:
             U0 = np.tile(u_prev, (cfg.p, 1))
         U0 = np.clip(U0, prob.u_lb, prob.u_ub)
-        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel()])
+        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel(),
+                              self._bias(y_bias)])
         t0 = time.perf_counter()
-        try:
-            w0 = self._guess(x0, z0, U0)
-        except RuntimeError:  # the guess simulation failed: start from constant states
-            w0 = np.concatenate([(U0[: cfg.m] / prob.u_scale).ravel(), np.zeros(self._n_slack),
-                                 np.tile(np.ravel(x0), self._n_points),
-                                 np.tile(np.ravel(z0), self._n_points)])
+        if warm is not None and warm.w is not None and self.config.warm_start == "shift":
+            w0 = self._shifted(warm.w, U0)
+        else:
+            try:
+                w0 = self._guess(x0, z0, U0)
+            except RuntimeError:  # the guess simulation failed: start from constant states
+                w0 = np.concatenate([(U0[: cfg.m] / prob.u_scale).ravel(),
+                                     np.zeros(self._n_slack),
+                                     np.tile(np.ravel(x0), self._n_points),
+                                     np.tile(np.ravel(z0), self._n_points)])
         args = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
                 "lbg": self._lbg, "ubg": self._ubg}
         sol, stats, elapsed, err = self._run_solver(self._solver, args)

@@ -66,10 +66,30 @@ class NMPC:
         self._last = self._last_good = None
         self._steps_since_good = 0
 
-    def step(self, t: float, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray) -> ControlMove:
-        """Solve at time ``t`` [s] from plant state ``(x, z)``; ``u_prev`` was applied last."""
+    def output_bias(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
+                    y_meas: np.ndarray) -> np.ndarray:
+        """Measured minus model output of each bounded output at state ``(x, z)`` and
+        input ``u_prev`` (the correction used when ``config.output_correction``)."""
+        z = self.model.consistent_algebraic(x, u_prev, z)
+        y_model = np.asarray(self.model.output_function(x, z, u_prev)).ravel()
+        idx = self.problem.bounded_index
+        return np.ravel(y_meas)[idx] - y_model[idx]
+
+    def step(
+        self, t: float, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
+        y_meas: np.ndarray | None = None,
+    ) -> ControlMove:
+        """Solve at time ``t`` [s] from state estimate ``(x, z)``; ``u_prev`` was applied
+        last; ``y_meas`` are the plant's measured outputs (model output order), used by
+        ``output_correction``."""
         v_set = self.problem.setpoint_horizon(t)
-        sol = self.transcription.solve(x, z, u_prev, v_set, warm=self._last_good)
+        bias = None
+        if self.config.output_correction and y_meas is not None:
+            try:
+                bias = self.output_bias(x, z, u_prev, y_meas)
+            except RuntimeError:  # consistent initialization failed: no correction
+                bias = None
+        sol = self.transcription.solve(x, z, u_prev, v_set, warm=self._last_good, y_bias=bias)
         usable = sol.success and np.all(np.isfinite(sol.U))
         if usable:
             self._last = self._last_good = sol

@@ -203,7 +203,7 @@ def run_closed_loop(
             stop_reason = "stop condition met"
             break
         xh, zh = estimator(x, z)
-        move = controller.step(t, xh, zh, u_prev)
+        move = controller.step(t, xh, zh, u_prev, y_meas=y_dense[-1])
         sol = move.solution
         try:
             Xs, Zs, z_start = plant.step_dense(x, z, move.u)

@@ -95,6 +95,15 @@ class NMPCConfig:
         tol: NLP convergence tolerance.
         collocation_degree: Radau collocation degree per interval (collocation only).
         collocation_elements: finite elements per interval (collocation only).
+        warm_start: initial guess of the collocation states at each sample:
+            ``"simulate"`` (simulate the shifted plan from the measured state; robust)
+            or ``"shift"`` (shift the previous solution by one interval; cheaper).
+        output_correction: offset-free constraint handling: at each step the bounded
+            outputs' predictions are shifted by the measured plant output minus the
+            model's output at the estimated state (a constant output-disturbance
+            model), so parametric mismatch does not make the plant overshoot a bound
+            the model respects. Needs the measured outputs (``run_closed_loop`` passes
+            them).
         u_scale: typical magnitude of each input, used to scale the decision variables.
         solver_options: extra options passed to ``casadi.nlpsol``.
     """
@@ -118,6 +127,8 @@ class NMPCConfig:
     tol: float = 1e-8
     collocation_degree: int = 3
     collocation_elements: int = 2
+    warm_start: str = "simulate"
+    output_correction: bool = False
     u_scale: Any = 1.0
     solver_options: Mapping[str, Any] = field(default_factory=dict)
 
@@ -148,6 +159,9 @@ class NMPCConfig:
             raise ConfigurationError("soft_penalty must be > 0")
         if self.max_iter < 1 or not self.tol > 0:
             raise ConfigurationError("max_iter must be >= 1 and tol > 0")
+        if self.warm_start not in ("simulate", "shift"):
+            raise ConfigurationError("warm_start must be 'simulate' or 'shift', got "
+                                     f"{self.warm_start!r}")
         if self.collocation_degree < 1 or self.collocation_elements < 1:
             raise ConfigurationError("collocation_degree and collocation_elements must be >= 1")
         for name, b in self.output_bounds.items():

@@ -42,6 +42,7 @@ class SingleShooting(Transcription):
         z = ca.MX.sym("z0", nz)
         u_prev = ca.MX.sym("u_prev", nu)
         v_set = ca.MX.sym("v_set", cfg.n_v, p)
+        bias = ca.MX.sym("y_bias", len(problem.bounded_outputs))
 
         J = penalty + self._move_cost(U, u_prev)
         g, lbg, ubg, y_pred = [], [], [], []
@@ -52,7 +53,7 @@ class SingleShooting(Transcription):
             X, Z = res["xf"], res["zf"]
             for j in range(ns):
                 yj = h(X[:, j], Z[:, j], ui)
-                rows, lo, hi = self._bound_rows(yj, s)
+                rows, lo, hi = self._bound_rows(yj, s, bias)
                 g += rows
                 lbg += lo
                 ubg += hi
@@ -62,7 +63,7 @@ class SingleShooting(Transcription):
             J += self._tracking_cost(y, v_set[:, i])
 
         w = ca.vertcat(ca.vec(Us), s)
-        par = ca.vertcat(x, z, u_prev, ca.vec(v_set))
+        par = ca.vertcat(x, z, u_prev, ca.vec(v_set), bias)
         nlp = {"x": w, "p": par, "f": J, "g": ca.vertcat(*g) if g else ca.MX(0, 1)}
         self._solver = ca.nlpsol(f"{model.name}_shooting", cfg.solver, nlp, self._nlp_options())
         self._predict = ca.Function("predict", [w, par], [ca.vertcat(*y_pred)])
@@ -91,11 +92,12 @@ class SingleShooting(Transcription):
 
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
-        warm: StepSolution | None = None,
+        warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
     ) -> StepSolution:
         cfg, nu = self.config, self.model.nu
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
-        par = np.concatenate([np.ravel(x0), np.ravel(z0), u_prev, np.asarray(v_set).T.ravel()])
+        par = np.concatenate([np.ravel(x0), np.ravel(z0), u_prev, np.asarray(v_set).T.ravel(),
+                              self._bias(y_bias)])
         w0 = self.initial_guess(u_prev, warm)
         args: dict[str, Any] = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
                                 "lbg": self._lbg, "ubg": self._ubg}

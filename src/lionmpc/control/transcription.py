@@ -98,13 +98,17 @@ class Transcription(ABC):
         return ca.MX(0, 1), ca.MX(0)
 
     def _bound_rows(
-        self, y: Any, s: Any
+        self, y: Any, s: Any, bias: Any
     ) -> tuple[list[Any], list[float], list[float]]:
-        """Constraint rows ``y_LB <= y_j (+/- s_j) <= y_UB`` for the bounded outputs."""
+        """Constraint rows ``y_LB <= y_j + bias_j (+/- s_j) <= y_UB`` (bounded outputs).
+
+        ``bias`` is the output-correction parameter (zero unless
+        ``NMPCConfig.output_correction`` is on).
+        """
         prob = self.problem
         rows, lbg, ubg = [], [], []
         for j, idx in enumerate(prob.bounded_index):
-            yj = y[int(idx)]
+            yj = y[int(idx)] + bias[j]
             sj = s[j] if s.numel() else 0
             if np.isfinite(prob.y_ub[j]):
                 rows.append(yj - sj)
@@ -150,7 +154,7 @@ class Transcription(ABC):
     @abstractmethod
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
-        warm: StepSolution | None = None,
+        warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
     ) -> StepSolution:
         """Solve the NMPC problem from state ``(x0, z0)``.
 
@@ -159,7 +163,13 @@ class Transcription(ABC):
             u_prev: the input applied over the previous interval (for the move cost).
             v_set: setpoints at the p sample points of the horizon, shape (p, n_v).
             warm: the previous step's solution; its shifted plan is the initial guess.
+            y_bias: correction added to each bounded output's prediction (plant minus
+                model output at the current state), shape (n_bounded,); default 0.
         """
+
+    def _bias(self, y_bias: np.ndarray | None) -> np.ndarray:
+        n = len(self.problem.bounded_outputs)
+        return np.zeros(n) if y_bias is None else np.ravel(np.asarray(y_bias, dtype=float))
 
     def predict(self, x0: np.ndarray, z0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Model outputs at the p sample points for an input plan ``U`` (p, nu)."""

@@ -1,10 +1,17 @@
 """Map a full-order P2D plant state onto a reduced-order controller model.
 
-The plant resolves the particles radially (``solid="full"``); a controller may use
-the fast two-parameter solid model (``solid="fast"``: volume-averaged stoichiometry
-and volume-averaged flux per particle) to keep each NMPC step in milliseconds. With
-the same through-plane discretization the electrolyte states and all algebraic
-states coincide; per particle the map is
+The plant resolves the particles radially (``solid="full"``, many radial points); a
+controller may use fewer radial collocation points, or the fast two-parameter solid
+model (``solid="fast"``: volume-averaged stoichiometry and volume-averaged flux per
+particle), to keep each NMPC step in milliseconds. With the same through-plane
+discretization the electrolyte states and all algebraic states coincide; per
+particle the map is:
+
+*radial collocation -> radial collocation* (any ``n_r``): the plant's radial
+polynomial in ``u = (r/Rp)^2`` (through its interior nodes and the surface value) is
+evaluated at the model's interior nodes;
+
+*radial collocation -> fast model*:
 
     theta_avg = volume average of the radial profile          (exact quadrature)
     q_avg     = (35/8) (theta_surf - theta_avg) + Rp j / (8 Ds cs_max)   [scaled]
@@ -18,16 +25,18 @@ overpotential) and its lithium inventory. ``Ds`` is the controller model's own.
 from __future__ import annotations
 
 import numpy as np
+from scipy.interpolate import BarycentricInterpolator
 
 from lionmpc.models.p2d import P2DCell
 
 
-class FullToFastStateMap:
-    """Callable ``(x_full, z) -> (x_fast, z)`` between two P2D cells.
+class P2DStateMap:
+    """Callable ``(x_plant, z) -> (x_model, z)`` between two P2D discretizations.
 
     Args:
-        plant: the cell whose state is measured (any solid model).
-        model: the controller's cell, ``solid="fast"``, same ``n_p, n_s, n_n``.
+        plant: the cell whose state is measured.
+        model: the controller's cell: same ``n_p, n_s, n_n``; ``solid="fast"``, or
+            ``solid="full"`` with any ``n_r`` (then the plant must be ``"full"`` too).
     """
 
     def __init__(self, plant: P2DCell, model: P2DCell) -> None:
@@ -36,10 +45,11 @@ class FullToFastStateMap:
             raise ValueError("plant and model need the same through-plane points (n_p, n_s, "
                              f"n_n): got {(dp.n_p, dp.n_s, dp.n_n)} and "
                              f"{(dm.n_p, dm.n_s, dm.n_n)}")
-        if dm.solid != "fast":
-            raise ValueError(f"the model must use solid='fast', got {dm.solid!r}")
+        if dp.solid == "fast" and dm.solid != "fast":
+            raise ValueError("a plant with solid='fast' can only feed a model with "
+                             "solid='fast'")
         self.plant, self.model = plant, model
-        self._identity = dp.solid == "fast"
+        self._identity = dp.solid == dm.solid and (dp.solid == "fast" or dp.n_r == dm.n_r)
 
     def __call__(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._identity:
@@ -57,9 +67,17 @@ class FullToFastStateMap:
             Ds, Rp = getattr(par, f"Ds_{r}"), getattr(par, f"Rp_{r}")
             th_avg = prof["cs_avg"][sl] / cs_max
             th_surf = prof["cs_surf"][sl] / cs_max
-            j = prof["j"][sl]
-            q = 35.0 / 8.0 * (th_surf - th_avg) + Rp * j / (8.0 * Ds * cs_max)
-            block = np.empty(2 * th_avg.size)
-            block[0::2], block[1::2] = th_avg, q
+            if model.radial is None:
+                j = prof["j"][sl]
+                q = 35.0 / 8.0 * (th_surf - th_avg) + Rp * j / (8.0 * Ds * cs_max)
+                block = np.empty(2 * th_avg.size)
+                block[0::2], block[1::2] = th_avg, q
+            else:
+                m_p = plant.radial.m
+                th = np.asarray(x)[xs_p[f"sol_{r}"]].reshape(-1, m_p)  # row: one particle
+                nodes = plant.radial.u
+                block = np.concatenate([
+                    BarycentricInterpolator(nodes, np.append(th_k, ths_k))(model.radial.u[:-1])
+                    for th_k, ths_k in zip(th, th_surf, strict=True)])
             x_new[xs_m[f"sol_{r}"]] = block
         return x_new, np.asarray(z)

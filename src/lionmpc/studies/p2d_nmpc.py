@@ -15,7 +15,7 @@ Model fidelity [decision]: the plant resolves the particles radially
 (``solid="full"``, the accuracy reference); the controller uses the fast
 two-parameter solid model with the same through-plane collocation (3 points per
 region, the paper's OC = 3), fed through :class:`~lionmpc.estimation.state_map.
-FullToFastStateMap`. The simultaneous transcription (direct collocation, IPOPT) is
+P2DStateMap`. The simultaneous transcription (direct collocation, IPOPT) is
 the default because it is the faster one at equal accuracy
 (``benchmarks/bench_p2d_nmpc.py`` times both).
 """
@@ -31,10 +31,13 @@ from typing import Any
 import numpy as np
 
 from lionmpc.control import NMPC, ClosedLoopResult, NMPCConfig, run_closed_loop
-from lionmpc.estimation.state_map import FullToFastStateMap
+from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cccv
 from lionmpc.models.simulator import Simulator
 from lionmpc.studies._report import fmt_time, markdown_table, median_time, write_text
+
+#: length of the Formulation VI servo run [s] (the setpoint is constant after 3000 s)
+VI_DURATION_S = 3600.0
 
 #: The paper's Table III (MATLAB): one optimization call and one simulation call [s]
 PAPER_TIMES_S = {"IV": (45.0, 0.8), "V": (55.0, 0.8), "VI": (65.0, 0.66)}
@@ -71,12 +74,18 @@ class P2DStudy:
         dt: sampling time [s].
         n_points: collocation points per region (plant and model).
         plant_solid, model_solid: solid-diffusion model of plant and controller.
+        plant_n_r, model_n_r: radial collocation points (``solid="full"``).
         transcription, solver: NMPC transcription and NLP solver.
         t_max: longest charge [s]; charges also stop at ``soc_stop`` [%].
         soc_stop: stop the charge once the plant SOC reaches this [%].
         substeps: plant output points per interval (constraint checks between samples).
         soft_penalty: L1 penalty weight on output-bound slacks (per V).
         i_cut: CV cut-off current of the CC-CV baseline [A/m^2].
+        collocation_degree, collocation_elements, warm_start: simultaneous transcription
+            settings (one Radau element of degree 2 per 30 s interval: the closed loop
+            matches degree 3 to 1e-3 % SOC; see tests/studies).
+        m_charge: control horizon of Formulations IV and V (the paper: 1; the stress
+            study also runs m = p = 4).
     """
 
     I_max: float = 63.0
@@ -87,7 +96,9 @@ class P2DStudy:
     dt: float = 30.0
     n_points: int = 3
     plant_solid: str = "full"
-    model_solid: str = "fast"
+    model_solid: str = "full"
+    plant_n_r: int = 10
+    model_n_r: int = 4
     transcription: str = "collocation"
     solver: str = "ipopt"
     t_max: float = 5400.0
@@ -95,14 +106,20 @@ class P2DStudy:
     substeps: int = 3
     soft_penalty: float = 1e6
     i_cut: float = 1.0
+    collocation_degree: int = 2
+    collocation_elements: int = 1
+    warm_start: str = "shift"
+    m_charge: int = 1
 
     def cells(self) -> tuple[P2DCell, P2DCell]:
         """(plant, controller model) cells."""
         n = self.n_points
         plant = P2DCell(P2DParameters.table_aiv_plant(),
-                        P2DDiscretization.uniform(n, solid=self.plant_solid), name="plant")
+                        P2DDiscretization.uniform(n, solid=self.plant_solid,
+                                                  n_r=self.plant_n_r), name="plant")
         model = P2DCell(P2DParameters.table_aiv_model(),
-                        P2DDiscretization.uniform(n, solid=self.model_solid), name="model")
+                        P2DDiscretization.uniform(n, solid=self.model_solid,
+                                                  n_r=self.model_n_r), name="model")
         return plant, model
 
     def config(self, formulation: str) -> NMPCConfig:
@@ -113,9 +130,13 @@ class P2DStudy:
         common = {"dt": self.dt, "Q": 1.0, "R": 0.0, "u_bounds": (0.0, self.I_max),
                   "output_bounds": bounds, "transcription": self.transcription,
                   "solver": self.solver, "u_scale": self.I_max,
-                  "soft_penalty": self.soft_penalty}
+                  "soft_penalty": self.soft_penalty,
+                  "collocation_degree": self.collocation_degree,
+                  "collocation_elements": self.collocation_elements,
+                  "warm_start": self.warm_start}
         if formulation in ("IV", "V"):
-            return NMPCConfig(p=4, m=1, controlled="SOC", setpoint=100.0, **common)
+            return NMPCConfig(p=4, m=self.m_charge, controlled="SOC", setpoint=100.0,
+                              **common)
         if formulation == "VI":
             return NMPCConfig(p=3, m=2, controlled="V", setpoint=voltage_setpoint, **common)
         raise ValueError(f"formulation must be 'IV', 'V' or 'VI', got {formulation!r}")
@@ -144,9 +165,16 @@ class ChargeRun:
     t_sim_call: float = float("nan")
 
     def time_to_soc(self, level: float) -> float:
-        """First time [s] the plant SOC reaches ``level`` [%] (NaN if never)."""
-        idx = np.nonzero(self.SOC >= level)[0]
-        return float(self.t[idx[0]]) if idx.size else float("nan")
+        """First time [s] the plant SOC reaches ``level`` [%], linearly interpolated
+        between output points (NaN if never)."""
+        idx = np.nonzero(level <= self.SOC)[0]
+        if not idx.size:
+            return float("nan")
+        i = int(idx[0])
+        if i == 0:
+            return float(self.t[0])
+        s0, s1, t0, t1 = self.SOC[i - 1], self.SOC[i], self.t[i - 1], self.t[i]
+        return float(t0 + (level - s0) / (s1 - s0) * (t1 - t0))
 
     def summary(self) -> dict[str, float]:
         """Charging metrics: times to 80/95/99 % SOC [s], min plating overpotential [V]
@@ -199,8 +227,7 @@ def run_nmpc(
         def stop(y: dict[str, float]) -> bool:
             return y["SOC"] >= study.soc_stop
     res = run_closed_loop(ctrl, plant, x0, z0, steps, u0=0.0,
-                          estimator=FullToFastStateMap(plant_cell, model_cell)
-                          if model_cell.discretization.solid == "fast" else None,
+                          estimator=P2DStateMap(plant_cell, model_cell),
                           stop=stop, progress=progress, desc=f"Formulation {formulation}")
     x_mid = res.x[len(res.x) // 2]
     z_mid = res.z[len(res.z) // 2]
@@ -309,6 +336,28 @@ def violation_table(runs: list[ChargeRun], study: P2DStudy) -> str:
                            "max slack used [mV]"], rows)
 
 
+def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun]) -> str:
+    """A paragraph comparing our plating results with the paper's claim (from the data)."""
+    def neg(run: ChargeRun) -> str:
+        s = run.summary()
+        if s["eta_min_V"] < 0:
+            return (f"goes negative (min {s['eta_min_V'] * 1e3:.1f} mV, "
+                    f"{s['t_eta_negative_s']:.0f} s below zero)")
+        return f"stays positive (min {s['eta_min_V'] * 1e3:.1f} mV)"
+
+    lines = ["\n## Where the plating constraint binds\n",
+             "The paper reports eta_plating < 0 under CC-CV and Formulation IV at 63 A/m2. "
+             "With the Table AIII parameters as printed (and validated against PyBaMM's DFN) "
+             f"we find: CC-CV at 63 A/m2 {neg(cccv)}; Formulation IV {neg(form_iv)}.",
+             "Stress study at 168 A/m2: " + "; ".join(f"{r.name} {neg(r)}" for r in stress)
+             + ".",
+             "With the paper's tuning (p = 4, m = 1) one move is held for 120 s, so the "
+             "controller tapers the current before the 4.2 V bound and, at 168 A/m2, before "
+             "the anode surface saturates; with m = p = 4 it keeps the maximum current longer "
+             "and the plating constraint of Formulation V is what keeps eta_plating >= 0."]
+    return "\n".join(lines) + "\n"
+
+
 def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = None) -> dict:
     """Figs. 4-6, the stress study, CSVs, summary, violation and timing tables."""
     out = Path(out)
@@ -316,12 +365,16 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
     cells = study.cells()
     runs: dict[str, ChargeRun] = {}
     for form in ("IV", "V", "VI"):
-        runs[form] = run_nmpc(study, form, progress=progress, cells=cells)
+        n = round(VI_DURATION_S / study.dt) if form == "VI" else None
+        runs[form] = run_nmpc(study, form, progress=progress, cells=cells, n_steps=n)
     cccv = run_cccv(study, plant_cell=cells[0])
     stress = dataclasses.replace(study, I_max=168.0)
+    stress_m4 = dataclasses.replace(stress, m_charge=4)
     stress_runs = [run_cccv(stress, "stress-cccv", plant_cell=cells[0]),
                    run_nmpc(stress, "IV", "stress-formulation-IV", progress, cells=cells),
-                   run_nmpc(stress, "V", "stress-formulation-V", progress, cells=cells)]
+                   run_nmpc(stress, "V", "stress-formulation-V", progress, cells=cells),
+                   run_nmpc(stress_m4, "IV", "stress-formulation-IV-m4", progress, cells=cells),
+                   run_nmpc(stress_m4, "V", "stress-formulation-V-m4", progress, cells=cells)]
     all_runs = [runs["IV"], runs["V"], runs["VI"], cccv, *stress_runs]
     for run in all_runs:
         p = out / f"{run.name}.csv"
@@ -338,12 +391,17 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
     vi = runs["VI"].closed_loop
     err = vi.output("V") - vi.setpoint[:, 0]
     rms_vi = float(np.sqrt(np.mean(err[10:] ** 2)))
-    text = ("# P2D NMPC studies (plant: Table AIII, full radial solid; controller: Table "
-            "AIV, fast solid)\n\n## Charging summary (plant)\n\n" + summary_table(all_runs) +
+    text = (f"# P2D NMPC studies\n\nPlant: Table AIII, {study.plant_solid} solid model "
+            f"(n_r = {study.plant_n_r}); controller: Table AIV, {study.model_solid} solid "
+            f"model (n_r = {study.model_n_r}); {study.n_points} collocation points per region;"
+            f" {study.transcription} transcription ({study.solver}).\n\n"
+            "## Charging summary (plant)\n\n" + summary_table(all_runs) +
             "\n## Constraint violations in the plant (dense, between samples)\n\n" +
             violation_table(all_runs, study) +
             f"\nFormulation VI voltage tracking RMS error (from t = 300 s): "
-            f"{rms_vi * 1e3:.1f} mV\n")
+            f"{rms_vi * 1e3:.1f} mV (the 3.85 V step down is below the open-circuit "
+            "voltage there and unreachable with I_app >= 0)\n" + plating_findings(
+                cccv, runs["IV"], stress_runs))
     write_text(out / "p2d-summary.md", text)
     write_text(out / "p2d-timing.md", "# P2D NMPC timing (this machine; paper Table III)\n\n"
                + timing_table(runs))
