@@ -90,7 +90,7 @@ class DirectCollocation(Transcription):
 
         wv = ca.vertcat(*w)
         par = ca.vertcat(x0, u_prev, ca.vec(v_set), bias)
-        nlp = {"x": wv, "p": par, "f": J, "g": ca.vertcat(*g)}
+        nlp = {"x": wv, "p": par, "f": cfg.cost_scale * J, "g": ca.vertcat(*g)}
         self._solver = ca.nlpsol(f"{model.name}_collocation", cfg.solver, nlp,
                                  self._nlp_options())
         self._predict = ca.Function("predict", [wv, par], [ca.vertcat(*y_pred)])
@@ -191,6 +191,7 @@ class DirectCollocation(Transcription):
             success=bool(stats.get("success", False)),
             status=str(stats.get("return_status", "unknown")),
             iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
-            objective=float(sol["f"]), max_slack=float(slack.max()) if slack.size else 0.0,
+            objective=float(sol["f"]) / cfg.cost_scale,
+            max_slack=float(slack.max()) if slack.size else 0.0,
             w=w, lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel(),
         )

@@ -104,6 +104,9 @@ class NMPCConfig:
             model), so parametric mismatch does not make the plant overshoot a bound
             the model respects. Needs the measured outputs (``run_closed_loop`` passes
             them).
+        cost_scale: the NLP solver minimizes ``cost_scale * J`` (reported objectives are
+            unscaled). Choose it so that the scaled cost is O(1)-O(100): e.g. 1e-4 for
+            SOC tracking in % (J ~ 1e4), which the SQP's absolute tolerances need.
         u_scale: typical magnitude of each input, used to scale the decision variables.
         solver_options: extra options passed to ``casadi.nlpsol``.
     """
@@ -129,6 +132,7 @@ class NMPCConfig:
     collocation_elements: int = 2
     warm_start: str = "simulate"
     output_correction: bool = False
+    cost_scale: float = 1.0
     u_scale: Any = 1.0
     solver_options: Mapping[str, Any] = field(default_factory=dict)
 
@@ -155,6 +159,8 @@ class NMPCConfig:
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
                                      f"{self.solver!r}")
+        if not (math.isfinite(self.cost_scale) and self.cost_scale > 0):
+            raise ConfigurationError(f"cost_scale must be > 0, got {self.cost_scale!r}")
         if not self.soft_penalty > 0:
             raise ConfigurationError("soft_penalty must be > 0")
         if self.max_iter < 1 or not self.tol > 0:

@@ -64,7 +64,8 @@ class SingleShooting(Transcription):
 
         w = ca.vertcat(ca.vec(Us), s)
         par = ca.vertcat(x, z, u_prev, ca.vec(v_set), bias)
-        nlp = {"x": w, "p": par, "f": J, "g": ca.vertcat(*g) if g else ca.MX(0, 1)}
+        g_all = ca.vertcat(*g) if g else ca.MX(0, 1)
+        nlp = {"x": w, "p": par, "f": cfg.cost_scale * J, "g": g_all}
         self._solver = ca.nlpsol(f"{model.name}_shooting", cfg.solver, nlp, self._nlp_options())
         self._predict = ca.Function("predict", [w, par], [ca.vertcat(*y_pred)])
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
@@ -119,6 +120,7 @@ class SingleShooting(Transcription):
             U=U, y_pred=y_pred, success=bool(stats.get("success", False)),
             status=str(stats.get("return_status", "unknown")),
             iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
-            objective=float(sol["f"]), max_slack=float(slack.max()) if slack.size else 0.0,
+            objective=float(sol["f"]) / cfg.cost_scale,
+            max_slack=float(slack.max()) if slack.size else 0.0,
             w=w, lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel(),
         )

@@ -134,11 +134,14 @@ class P2DStudy:
                   "collocation_degree": self.collocation_degree,
                   "collocation_elements": self.collocation_elements,
                   "warm_start": self.warm_start}
+        # cost_scale brings the NLP objective to O(1): (SOC error in %)^2 ~ 1e4 and
+        # (voltage error in V)^2 ~ 1e-2 at the start of a charge
         if formulation in ("IV", "V"):
             return NMPCConfig(p=4, m=self.m_charge, controlled="SOC", setpoint=100.0,
-                              **common)
+                              cost_scale=1e-4, **common)
         if formulation == "VI":
-            return NMPCConfig(p=3, m=2, controlled="V", setpoint=voltage_setpoint, **common)
+            return NMPCConfig(p=3, m=2, controlled="V", setpoint=voltage_setpoint,
+                              cost_scale=1e2, **common)
         raise ValueError(f"formulation must be 'IV', 'V' or 'VI', got {formulation!r}")
 
 
