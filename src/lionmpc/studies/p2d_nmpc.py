@@ -333,7 +333,7 @@ def violation_table(runs: list[ChargeRun], study: P2DStudy) -> str:
         e = res.violation("eta_plating", lower=study.eta_min)
         rows.append([run.name, f"{v['max_above'] * 1e3:.2f}", f"{v['fraction'] * 100:.1f}",
                      f"{e['max_below'] * 1e3:.2f}", f"{e['fraction'] * 100:.1f}",
-                     f"{float(np.nanmax(res.max_slack)) * 1e3:.2f}"])
+                     f"{max(float(np.nanmax(res.max_slack)), 0.0) * 1e3:.2f}"])
     return markdown_table(["run", "max V above V_max [mV]", "points above [%]",
                            "max eta below eta_min [mV]", "points below [%]",
                            "max slack used [mV]"], rows)
