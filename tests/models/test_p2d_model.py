@@ -54,9 +54,11 @@ def test_lithium_salt_and_charge_conservation(cell: P2DCell, charge) -> None:
 def test_algebraic_residual_along_charge(cell: P2DCell, charge) -> None:
     res = max(np.max(np.abs(cell.dae.residual(x, z, [I_3C])))
               for x, z in zip(charge.x[1:], charge.z[1:], strict=True))
-    # IDAS tolerance 1e-6 on O(1) scaled unknowns; output points are interpolated by
-    # the BDF polynomial, so the residual there is a small multiple of the tolerance
-    assert res < 1e-4
+    # IDAS tolerance (1e-5) on O(1) scaled unknowns; output points are interpolated by
+    # the BDF polynomial, so the residual there is a small multiple (< 100x) of it
+    from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+
+    assert res < 100 * DEFAULT_OPTIONS.reltol
 
 
 def test_charge_sign_and_shape(charge) -> None:

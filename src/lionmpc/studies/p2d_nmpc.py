@@ -33,6 +33,7 @@ import numpy as np
 from lionmpc.control import NMPC, ClosedLoopResult, NMPCConfig, run_closed_loop
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cccv
+from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import Simulator
 from lionmpc.studies._report import fmt_time, markdown_table, median_time, write_text
 
@@ -222,7 +223,7 @@ def run_nmpc(
     """Closed-loop charge with Formulation IV, V or VI; stops at ``soc_stop`` (IV, V)."""
     plant_cell, model_cell = cells or study.cells()
     ctrl = NMPC(model_cell.dae, study.config(formulation))
-    plant = Simulator(plant_cell.dae, study.dt, substeps=study.substeps)
+    plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
     x0, z0 = plant_cell.initial_state(study.soc0)
     steps = n_steps or round(study.t_max / study.dt)
     stop: Callable[[dict[str, float]], bool] | None = None

@@ -31,10 +31,12 @@ from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.p2d.model import P2DCell
 from lionmpc.models.simulator import IntegratorOptions
 
-#: Integrator settings of the protocols: IDAS, tolerances 1e-6 on the O(1) scaled
-#: unknowns (cell voltage accurate to ~1 uV against tolerances of 1e-10).
+#: Integrator settings of the protocols: IDAS, tolerances 1e-5 on the O(1) scaled
+#: unknowns. Against tolerances of 1e-10 (N = 3, n_r = 10): 3C charge max |dV| 5 uV,
+#: |d eta_plating| 4 uV, cut-off time to 1 ms; 1C discharge 14 uV; well below the
+#: 0.5 mV spatial error, and ~25 % faster than 1e-6.
 DEFAULT_OPTIONS = IntegratorOptions(
-    abstol=1e-6, reltol=1e-6, max_num_steps=50000,
+    abstol=1e-5, reltol=1e-5, max_num_steps=50000,
     extra={"disable_internal_warnings": True, "show_eval_warnings": False},
 )
 
