@@ -15,7 +15,12 @@ def main(argv: list[str] | None = None) -> int:
     reproduce.add_parser(sub)
     simulate.add_parser(sub)
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, KeyError) as err:  # bad input: a clear message, no traceback
+        msg = err.args[0] if err.args else str(err)
+        print(f"lionmpc {args.command}: error: {msg}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

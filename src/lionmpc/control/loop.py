@@ -1,10 +1,12 @@
 """The receding-horizon closed loop (paper Table I) and its result object.
 
-The loop is the do-mpc contract, in three lines per sample::
+The loop is the do-mpc contract, in three lines per sample (estimate, optimize,
+apply)::
 
-    move = controller.step(t, x_hat, z_hat, u_prev)   # optimize, take U_1
+    x_hat, z_hat = estimator(x, z)                   # full state feedback (default), or
+    x_hat, z_hat = estimator.observe(y, u_prev)      # output feedback (e.g. an EKF)
+    move = controller.step(t, x_hat, z_hat, u_prev)  # optimize, take U_1
     x, z = plant.step(x, z, move.u)                  # the plant is a separate model
-    x_hat, z_hat = estimator(x, z)                   # full state feedback by default
 
 A plant failure (e.g. the plant leaves its model's domain) stops the run and is
 recorded in ``ClosedLoopResult.stop_reason``: the data up to that point are kept.
@@ -13,7 +15,7 @@ recorded in ``ClosedLoopResult.stop_reason``: the data up to that point are kept
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +41,7 @@ class ClosedLoopResult:
         objective, max_slack: optimal cost and largest soft-constraint relaxation.
         y_pred: predicted outputs at the p sample points of each step, (N, p, ny).
         x, z: plant states at t_k (before the step's input is applied), (N+1, n).
+        x_hat: the controller's state estimate at t_k, (N, nx of the controller model).
     Between samples (for constraint checks in the plant):
         t_dense, y_dense: plant outputs at ``substeps`` points per interval and at
             t_0 (with each interval's own input), shapes (M,), (M, ny).
@@ -60,6 +63,7 @@ class ClosedLoopResult:
     y_pred: np.ndarray
     x: np.ndarray
     z: np.ndarray
+    x_hat: np.ndarray
     t_dense: np.ndarray
     y_dense: np.ndarray
     output_names: tuple[str, ...]
@@ -146,7 +150,9 @@ def run_closed_loop(
     z0: np.ndarray,
     n_steps: int,
     u0: np.ndarray | float | None = None,
-    estimator: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+    estimator: Any = None,
+    measurement_noise: Mapping[str, float] | None = None,
+    seed: int | None = None,
     stop: Callable[[dict[str, float]], bool] | None = None,
     progress: bool = False,
     desc: str = "NMPC",
@@ -160,8 +166,15 @@ def run_closed_loop(
         n_steps: number of NMPC steps (>= 1).
         u0: input applied before t = 0 (for the move cost); default the lower bound
             if finite, else 0.
-        estimator: maps the plant state to the controller's state estimate
-            (default: full state feedback, the identity).
+        estimator: full state feedback by default (the identity). A callable
+            ``(x, z) -> (x_hat, z_hat)`` maps the plant state to the controller's model
+            (e.g. :class:`~lionmpc.estimation.state_map.P2DStateMap`). An object with
+            ``observe(y, u_prev) -> (x_hat, z_hat)`` (e.g.
+            :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) gets only the measured
+            plant outputs: output feedback.
+        measurement_noise: standard deviation per output name of Gaussian noise added
+            to the plant outputs the controller and estimator see (output units).
+        seed: seed of the measurement-noise generator.
         stop: optional early stop ``stop(outputs) -> bool``, called before each step
             (after the first) with the plant outputs (name -> value) at the end of the
             previous interval.
@@ -178,7 +191,14 @@ def run_closed_loop(
         u_prev = np.where(np.isfinite(prob.u_lb), prob.u_lb, 0.0)
     else:
         u_prev = np.broadcast_to(np.asarray(u0, dtype=float), (model.nu,)).copy()
-    estimator = estimator or (lambda x, z: (x, z))
+    rng = np.random.default_rng(seed)
+    noise_std = np.zeros(len(model.output_names))
+    for name, std in (measurement_noise or {}).items():
+        noise_std[model.output_index(name)] = float(std)
+    output_feedback = hasattr(estimator, "observe")
+    if estimator is None:
+        def estimator(x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return x, z
     controller.reset()
     h = plant.model.output_function
     names = model.output_names
@@ -187,7 +207,7 @@ def run_closed_loop(
     z = model.consistent_algebraic(x, u_prev, z0)
     rows: dict[str, list] = {k: [] for k in (
         "t", "u", "y", "sp", "st", "it", "status", "ok", "fb", "obj", "slack", "pred")}
-    X, Z = [x], [z]
+    X, Z, X_hat = [x], [z], []
     t_dense = [0.0]
     y_dense = [np.asarray(h(x, z, u_prev)).ravel()]
     stop_reason = None
@@ -202,8 +222,12 @@ def run_closed_loop(
         if stop is not None and k > 0 and stop(dict(zip(names, y_dense[-1], strict=True))):
             stop_reason = "stop condition met"
             break
-        xh, zh = estimator(x, z)
-        move = controller.step(t, xh, zh, u_prev, y_meas=y_dense[-1])
+        y_meas = y_dense[-1] + noise_std * rng.standard_normal(noise_std.size)
+        if output_feedback:
+            xh, zh = estimator.observe(y_meas, u_prev)
+        else:
+            xh, zh = estimator(x, z)
+        move = controller.step(t, xh, zh, u_prev, y_meas=y_meas)
         sol = move.solution
         try:
             Xs, Zs, z_start = plant.step_dense(x, z, move.u)
@@ -211,6 +235,7 @@ def run_closed_loop(
             stop_reason = f"plant failed at t = {t:g} s: {err}"
             break
         rows["t"].append(t)
+        X_hat.append(xh)
         rows["u"].append(move.u)
         rows["y"].append(np.asarray(h(x, z_start, move.u)).ravel())
         rows["sp"].append(prob.setpoint_at(t))
@@ -244,7 +269,7 @@ def run_closed_loop(
         objective=np.array(rows["obj"], dtype=float),
         max_slack=np.array(rows["slack"], dtype=float),
         y_pred=np.array(rows["pred"]).reshape(n, controller.config.p, ny),
-        x=np.array(X), z=np.array(Z),
+        x=np.array(X), z=np.array(Z), x_hat=np.array(X_hat),
         t_dense=np.array(t_dense), y_dense=np.array(y_dense),
         output_names=names, output_labels=dict(model.output_labels),
         input_names=tuple(model.u_names) or tuple(f"u{i}" for i in range(model.nu)),

@@ -1,1 +1,7 @@
-"""lionmpc.estimation."""
+"""State estimation: plant-to-model state maps (full state feedback) and an extended
+Kalman filter (output feedback)."""
+
+from lionmpc.estimation.ekf import ExtendedKalmanFilter
+from lionmpc.estimation.state_map import P2DStateMap
+
+__all__ = ["ExtendedKalmanFilter", "P2DStateMap"]

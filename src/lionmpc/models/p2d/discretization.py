@@ -137,6 +137,16 @@ class P2DDiscretization:
             approximation of Subramanian et al. 2005: average concentration and average
             flux, two states per particle).
         n_r: interior radial points per particle for ``solid="full"``.
+
+    Accuracy (3C = 63 A/m^2 charge from SOC 0 % to 4.2 V, N = 3 per region):
+
+    * ``"full"`` against PyBaMM's DFN (fine mesh): 0.20 mV RMS, 0.49 mV max voltage
+      difference from t = 30 s; ``n_r = 5`` gives the same, ``n_r = 4`` is within
+      1.5 mV of ``n_r = 10`` even at 8C.
+    * ``"fast"`` against ``"full"``: up to 27 mV around t = 60 s (the polynomial profile
+      misses the steep surface layer after the current step from rest), 7.6 mV from
+      t = 100 s, 1.5 mV from t = 200 s; 4.2 V is reached 1.2 s earlier. Against PyBaMM:
+      5.2 mV RMS, 26.9 mV max. At 8C the fast model is 22 mV off (``n_r = 3``: 3.5 mV).
     """
 
     n_p: int = 3

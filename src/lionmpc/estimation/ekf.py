@@ -1,0 +1,127 @@
+"""Extended Kalman filter on a sampled DAE: output feedback instead of full state feedback.
+
+The paper assumes the full plant state is measured and names state estimation as
+future work. This filter estimates the differential states of a
+:class:`~lionmpc.models.dae.DAEModel` from measured outputs (e.g. the cell voltage)::
+
+    x_{k+1} = F(x_k, u_k) + w_k,        w_k ~ N(0, Q_w)     (one interval dt, IDAS)
+    y_k     = h(x_k, z(x_k, u_{k-1}), u_{k-1}) + v_k,   v_k ~ N(0, R_v)
+
+``A = dF/dx`` comes from the integrator's forward sensitivities (CasADi), and the
+output Jacobian eliminates the algebraic states exactly:
+``C = h_x - h_z g_z^{-1} g_x``. Use it as the ``estimator`` of
+:func:`~lionmpc.control.loop.run_closed_loop`, which calls :meth:`observe` with the
+measured outputs every sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.models.dae import DAEModel
+from lionmpc.models.simulator import IntegratorOptions, make_integrator
+
+
+def _cov(name: str, value: Any, n: int) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.ndim == 0:
+        a = float(a) * np.eye(n)
+    elif a.ndim == 1:
+        a = np.diag(a)
+    if a.shape != (n, n) or not np.allclose(a, a.T) or np.min(np.linalg.eigvalsh(a)) < 0:
+        raise ValueError(f"{name} must be a scalar, a vector of {n} or a symmetric positive "
+                         f"semi-definite {n}x{n} matrix")
+    return a
+
+
+class ExtendedKalmanFilter:
+    """EKF for a DAE model sampled every ``dt`` seconds.
+
+    Args:
+        model: the estimator's model (usually the controller's model).
+        dt: sampling time [s].
+        measured: names of the measured outputs (e.g. ``("V",)``).
+        Q_w: process-noise covariance of the differential states (scalar, diagonal
+            vector or matrix), in the model's own state units per interval.
+        R_v: measurement-noise covariance (units of the measured outputs squared).
+        x0: initial estimate; z0: guess of the algebraic states; P0: its covariance.
+        options: integrator options of the prediction.
+        x_lb, x_ub: bounds of the model's domain; corrected estimates are projected on
+            them (a linearized update can jump out of, e.g., 0 < mole fraction < 1).
+    """
+
+    def __init__(
+        self, model: DAEModel, dt: float, measured: Sequence[str], Q_w: Any, R_v: Any,
+        x0: Any, z0: Any, P0: Any, options: IntegratorOptions | None = None,
+        x_lb: Any = -np.inf, x_ub: Any = np.inf,
+    ) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {dt}")
+        self.model, self.dt = model, float(dt)
+        self.measured = tuple(measured)
+        if not self.measured:
+            raise ValueError("measured must name at least one output")
+        self._idx = [model.output_index(n) for n in self.measured]
+        nx, nz, nu = model.nx, model.nz, model.nu
+        self.Q_w = _cov("Q_w", Q_w, nx)
+        self.R_v = _cov("R_v", R_v, len(self.measured))
+        F = make_integrator(model, self.dt, options or IntegratorOptions(), name="ekf_pred")
+        X, Z, U = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("u", nu)
+        res = F(x0=X, z0=Z, p=U)
+        self._predict_fn = ca.Function("ekf_predict", [X, Z, U],
+                                       [res["xf"], res["zf"], ca.jacobian(res["xf"], X)])
+        y = ca.vertcat(*[model.outputs[n] for n in self.measured])
+        self._meas_fn = ca.Function(
+            "ekf_meas", [model.x, model.z, model.u],
+            [y, ca.jacobian(y, model.x), ca.jacobian(y, model.z),
+             ca.jacobian(model.alg, model.x), ca.jacobian(model.alg, model.z)])
+        self.x = np.ravel(np.asarray(x0, dtype=float)).copy()
+        self.z = np.ravel(np.asarray(z0, dtype=float)).copy()
+        self.P = _cov("P0", P0, nx)
+        self.x_lb = np.broadcast_to(np.asarray(x_lb, dtype=float), (nx,)).copy()
+        self.x_ub = np.broadcast_to(np.asarray(x_ub, dtype=float), (nx,)).copy()
+        if np.any(self.x_lb >= self.x_ub):
+            raise ValueError("x_lb must be below x_ub")
+        self._started = False
+        self.innovations: list[np.ndarray] = []
+
+    def predict(self, u: Any) -> None:
+        """Propagate the estimate and covariance over one interval with input ``u``."""
+        u = np.ravel(np.asarray(u, dtype=float))
+        self.z = self.model.consistent_algebraic(self.x, u, self.z)  # the input jumped
+        xf, zf, A = self._predict_fn(self.x, self.z, u)
+        A = np.asarray(A)
+        self.x, self.z = np.asarray(xf).ravel(), np.asarray(zf).ravel()
+        self.P = A @ self.P @ A.T + self.Q_w
+
+    def update(self, y: Any, u: Any) -> None:
+        """Correct with measurements ``y`` (of :attr:`measured`) taken under input ``u``."""
+        u = np.ravel(np.asarray(u, dtype=float))
+        self.z = self.model.consistent_algebraic(self.x, u, self.z)
+        y_hat, hx, hz, gx, gz = (np.asarray(v) for v in self._meas_fn(self.x, self.z, u))
+        C = hx - hz @ np.linalg.solve(gz, gx) if self.model.nz else hx
+        S = C @ self.P @ C.T + self.R_v
+        K = np.linalg.solve(S, C @ self.P).T
+        innov = np.ravel(y) - y_hat.ravel()
+        self.innovations.append(innov)
+        self.x = np.clip(self.x + K @ innov, self.x_lb, self.x_ub)
+        I_KC = np.eye(self.model.nx) - K @ C
+        self.P = I_KC @ self.P @ I_KC.T + K @ self.R_v @ K.T  # Joseph form
+        self.z = self.model.consistent_algebraic(self.x, u, self.z)
+
+    def observe(self, y_outputs: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray]:
+        """One sample: predict over the interval that just ended (from the second
+        sample on) with the input applied over it, ``u_prev``, then update with the
+        measured outputs. ``y_outputs`` holds *all* model outputs in the model's order
+        (as the closed loop measures them); the filter uses its :attr:`measured`
+        entries. Returns the estimate ``(x, z)``."""
+        u_prev = np.ravel(np.asarray(u_prev, dtype=float))
+        if self._started:  # u_prev was applied over the interval that just ended
+            self.predict(u_prev)
+        self.update(np.ravel(y_outputs)[self._idx], u_prev)
+        self._started = True
+        return self.x.copy(), self.z.copy()
