@@ -121,3 +121,18 @@ def test_infeasible_step_is_handled(cells, soft):
         assert move.u[0] == pytest.approx(0.0, abs=1e-3)
     else:
         assert move.fallback and not move.solution.success
+
+
+@pytest.mark.slow
+def test_output_feedback_with_ekf(cells):
+    from lionmpc.studies.p2d_nmpc import run_nmpc_output_feedback
+
+    run, soc_hat = run_nmpc_output_feedback(STUDY, soc_guess=20.0, cells=cells)
+    res = run.closed_loop
+    err = soc_hat - res.output("SOC")
+    # from a 20 % initial error the voltage-only EKF gets within 5 % after a third of the
+    # charge; model-plant mismatch leaves a bias of a few % (reported, not hidden)
+    assert abs(err[0]) == pytest.approx(20.0, abs=0.5)
+    assert np.max(np.abs(err[len(err) // 3:])) < 5.0
+    assert run.SOC[-1] > 90.0
+    assert res.violation("V", upper=4.2)["max_above"] <= 5e-3

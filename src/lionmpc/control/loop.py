@@ -223,10 +223,14 @@ def run_closed_loop(
             stop_reason = "stop condition met"
             break
         y_meas = y_dense[-1] + noise_std * rng.standard_normal(noise_std.size)
-        if output_feedback:
-            xh, zh = estimator.observe(y_meas, u_prev)
-        else:
-            xh, zh = estimator(x, z)
+        try:
+            if output_feedback:
+                xh, zh = estimator.observe(y_meas, u_prev)
+            else:
+                xh, zh = estimator(x, z)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
+            stop_reason = f"estimator failed at t = {t:g} s: {err}"
+            break
         move = controller.step(t, xh, zh, u_prev, y_meas=y_meas)
         sol = move.solution
         try:

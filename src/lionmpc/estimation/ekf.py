@@ -22,7 +22,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.models.dae import DAEModel
+from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.simulator import IntegratorOptions, make_integrator
 
 
@@ -88,6 +88,8 @@ class ExtendedKalmanFilter:
             raise ValueError("x_lb must be below x_ub")
         self._started = False
         self.innovations: list[np.ndarray] = []
+        #: updates rejected because the corrected state had no consistent algebraic state
+        self.skipped_updates = 0
 
     def predict(self, u: Any) -> None:
         """Propagate the estimate and covariance over one interval with input ``u``."""
@@ -108,10 +110,15 @@ class ExtendedKalmanFilter:
         K = np.linalg.solve(S, C @ self.P).T
         innov = np.ravel(y) - y_hat.ravel()
         self.innovations.append(innov)
-        self.x = np.clip(self.x + K @ innov, self.x_lb, self.x_ub)
+        x_new = np.clip(self.x + K @ innov, self.x_lb, self.x_ub)
+        try:
+            z_new = self.model.consistent_algebraic(x_new, u, self.z)
+        except ConsistencyError:  # the corrected state left the model's domain
+            self.skipped_updates += 1
+            return
+        self.x, self.z = x_new, z_new
         I_KC = np.eye(self.model.nx) - K @ C
         self.P = I_KC @ self.P @ I_KC.T + K @ self.R_v @ K.T  # Joseph form
-        self.z = self.model.consistent_algebraic(self.x, u, self.z)
 
     def observe(self, y_outputs: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray]:
         """One sample: predict over the interval that just ended (from the second

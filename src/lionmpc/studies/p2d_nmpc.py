@@ -240,6 +240,39 @@ def run_nmpc(
     return _from_closed_loop(name or f"formulation-{formulation}", res, t_sim)
 
 
+def run_nmpc_output_feedback(
+    study: P2DStudy, soc_guess: float = 20.0, v_noise: float = 1e-3, Q_w: float = 1e-6,
+    name: str = "formulation-IV-ekf", cells: tuple[P2DCell, P2DCell] | None = None,
+    n_steps: int = 90, seed: int = 0,
+) -> tuple[ChargeRun, np.ndarray]:
+    """Formulation IV with *output feedback*: an EKF on the controller's model estimates
+    the state from the measured voltage only (noise ``v_noise`` [V] std), starting from
+    a wrong initial SOC ``soc_guess`` [%] (the plant starts at ``study.soc0``).
+
+    Returns the run and the estimated SOC at each step [%].
+    """
+    from lionmpc.estimation.ekf import ExtendedKalmanFilter
+
+    plant_cell, model_cell = cells or study.cells()
+    dae = model_cell.dae
+    xs = model_cell.layout.x_slices()
+    lb, ub = np.full(dae.nx, 1e-4), np.full(dae.nx, 1 - 1e-4)  # stoichiometries
+    for key in ("c_p", "c_s", "c_n"):  # electrolyte c / c0
+        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
+    xg, zg = model_cell.initial_state(soc_guess)
+    ekf = ExtendedKalmanFilter(dae, study.dt, ["V"], Q_w=Q_w, R_v=v_noise**2, x0=xg, z0=zg,
+                               P0=1e-2, options=DEFAULT_OPTIONS, x_lb=lb, x_ub=ub)
+    x0, z0 = plant_cell.initial_state(study.soc0)
+    plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
+    res = run_closed_loop(NMPC(dae, study.config("IV")), plant, x0, z0, n_steps, u0=0.0,
+                          estimator=ekf, measurement_noise={"V": v_noise}, seed=seed,
+                          stop=lambda y: y["SOC"] >= study.soc_stop)
+    u_prev = np.vstack([[0.0], res.u[:-1]])
+    soc_hat = np.array([dae.evaluate_outputs(xh, dae.consistent_algebraic(xh, u, zg), u)["SOC"]
+                        for xh, u in zip(res.x_hat, u_prev, strict=True)])
+    return _from_closed_loop(name, res, float("nan")), soc_hat
+
+
 def run_cccv(study: P2DStudy, name: str = "cccv", plant_cell: P2DCell | None = None
              ) -> ChargeRun:
     """CC at ``I_max`` to ``V_max``, then CV at ``V_max`` until ``i_cut`` or SOC stop."""
@@ -362,6 +395,21 @@ def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun
     return "\n".join(lines) + "\n"
 
 
+def output_feedback_findings(run: ChargeRun, est_err: np.ndarray, full: ChargeRun) -> str:
+    """A paragraph on the EKF run: SOC estimation error [%] and the final plant SOC."""
+    k = len(est_err) // 3
+    return ("\n## Output feedback (the paper's future work)\n\n"
+            "Formulation IV with an extended Kalman filter on the controller's model, "
+            "measuring only the cell voltage (1 mV noise), from an initial SOC guess of 20 % "
+            f"(true 0 %): SOC estimation error {abs(est_err[0]):.1f} % at t = 0, at most "
+            f"{np.max(np.abs(est_err[k:])):.1f} % from t = {run.closed_loop.t[k]:.0f} s, "
+            f"{est_err[-1]:+.1f} % at the end; final plant SOC {run.SOC[-1]:.1f} % (full "
+            f"state feedback: {full.SOC[-1]:.1f} %). The remaining bias comes from the "
+            "model-plant mismatch (Table AIV kinetics and diffusion): with the voltage as the "
+            "only measurement the filter reads the model's lower overpotential as a higher "
+            "SOC.\n")
+
+
 def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = None) -> dict:
     """Figs. 4-6, the stress study, CSVs, summary, violation and timing tables."""
     out = Path(out)
@@ -379,7 +427,8 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
                    run_nmpc(stress, "V", "stress-formulation-V", progress, cells=cells),
                    run_nmpc(stress_m4, "IV", "stress-formulation-IV-m4", progress, cells=cells),
                    run_nmpc(stress_m4, "V", "stress-formulation-V-m4", progress, cells=cells)]
-    all_runs = [runs["IV"], runs["V"], runs["VI"], cccv, *stress_runs]
+    ekf_run, soc_hat = run_nmpc_output_feedback(study, cells=cells)
+    all_runs = [runs["IV"], runs["V"], runs["VI"], cccv, *stress_runs, ekf_run]
     for run in all_runs:
         p = out / f"{run.name}.csv"
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -392,6 +441,11 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
                  "Formulation VI: voltage servo tracking", study)
     plot_charges(stress_runs, out / "stress-168A.png",
                  "Stress study: I_max = 168 A/m2 (~8C)", stress)
+    plot_charges([runs["IV"], ekf_run], out / "output-feedback-ekf.png",
+                 "Formulation IV: full state feedback vs EKF on the voltage (SOC guess 20 %)",
+                 study)
+    soc_true = ekf_run.closed_loop.output("SOC")
+    est_err = soc_hat - soc_true
     vi = runs["VI"].closed_loop
     err = vi.output("V") - vi.setpoint[:, 0]
     rms_vi = float(np.sqrt(np.mean(err[10:] ** 2)))
@@ -404,8 +458,9 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
             violation_table(all_runs, study) +
             f"\nFormulation VI voltage tracking RMS error (from t = 300 s): "
             f"{rms_vi * 1e3:.1f} mV (the 3.85 V step down is below the open-circuit "
-            "voltage there and unreachable with I_app >= 0)\n" + plating_findings(
-                cccv, runs["IV"], stress_runs))
+            "voltage there and unreachable with I_app >= 0)\n"
+            + plating_findings(cccv, runs["IV"], stress_runs)
+            + output_feedback_findings(ekf_run, est_err, runs["IV"]))
     write_text(out / "p2d-summary.md", text)
     write_text(out / "p2d-timing.md", "# P2D NMPC timing (this machine; paper Table III)\n\n"
                + timing_table(runs))
