@@ -14,6 +14,7 @@ A PyBaMM comparison can be added as further ``bench_*`` functions and listed in 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from collections.abc import Callable
@@ -34,17 +35,19 @@ def _median(fun: Callable[[], object], repeats: int) -> float:
 
 
 def bench_full_charge(solid: str = "fast", repeats: int = 20,
-                      options: IntegratorOptions | None = None) -> float:
+                      options: IntegratorOptions | None = None, n_r: int = 10) -> float:
     """Median seconds of one 3C charge SOC 0 % -> 4.2 V (N = 3)."""
-    cell = P2DCell(discretization=P2DDiscretization(n_p=3, n_s=3, n_n=3, solid=solid))
+    cell = P2DCell(discretization=P2DDiscretization(n_p=3, n_s=3, n_n=3, solid=solid,
+                                                    n_r=n_r))
     return _median(lambda: simulate_cc(cell, 63.0, 0.0, v_max=4.2, options=options),
                    repeats)
 
 
 def bench_step_30s(solid: str = "fast", repeats: int = 50,
-                   options: IntegratorOptions | None = None) -> tuple[float, float]:
+                   options: IntegratorOptions | None = None, n_r: int = 10
+                   ) -> tuple[float, float]:
     """Median seconds of one 30 s ``Simulator.step`` and of its consistent init alone."""
-    cell = P2DCell(discretization=P2DDiscretization(solid=solid))
+    cell = P2DCell(discretization=P2DDiscretization(solid=solid, n_r=n_r))
     x, z = simulate_cc(cell, 63.0, 0.0, t_max=300.0).final_state
     sim = Simulator(cell.dae, 30.0, options or DEFAULT_OPTIONS)
     step = _median(lambda: sim.step(x, z, [63.0]), repeats)
@@ -52,38 +55,42 @@ def bench_step_30s(solid: str = "fast", repeats: int = 50,
     return step, init
 
 
+#: settings timed: the defaults, and the fastest at equal accuracy (IDAS tolerance 1e-4:
+#: 0.04 mV from 1e-10; n_r = 5: same 0.2 mV error against PyBaMM as n_r = 10; JIT)
+SETTINGS = {
+    "default (tol 1e-5, n_r 10)": (DEFAULT_OPTIONS, 10),
+    "tol 1e-4, n_r 5": (dataclasses.replace(DEFAULT_OPTIONS, abstol=1e-4, reltol=1e-4), 5),
+    "tol 1e-4, n_r 5, jit": (dataclasses.replace(DEFAULT_OPTIONS, abstol=1e-4, reltol=1e-4,
+                                                 jit=True), 5),
+}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--jit", action="store_true", help="also time JIT-compiled IDAS (gcc)")
+    ap.add_argument("--no-jit", action="store_true", help="skip the JIT settings (no gcc)")
     ap.add_argument("--pybamm", action="store_true",
                     help="also time PyBaMM's DFN (pybamm_reference.py) and print ratios")
     args = ap.parse_args(argv)
-    variants = {"no jit": DEFAULT_OPTIONS}
-    if args.jit:
-        variants["jit"] = IntegratorOptions(
-            abstol=DEFAULT_OPTIONS.abstol, reltol=DEFAULT_OPTIONS.reltol,
-            max_num_steps=DEFAULT_OPTIONS.max_num_steps,
-            extra={**DEFAULT_OPTIONS.extra, "jit": True, "compiler": "shell",
-                   "jit_options": {"flags": ["-O2"]}})
-    for name, opts in variants.items():
-        for solid in ("fast", "full"):
-            t = bench_full_charge(solid, args.repeats, opts)
-            print(f"[{name}] 3C charge SOC 0 -> 4.2 V, N=3, solid={solid}: "
-                  f"{t * 1e3:.2f} ms (median of {args.repeats})")
-        step, init = bench_step_30s("fast", 5 * args.repeats, opts)
-        print(f"[{name}] Simulator.step 30 s, N=3 fast: {step * 1e3:.3f} ms "
-              f"(of which consistent init {init * 1e3:.3f} ms)")
+    settings = {k: v for k, v in SETTINGS.items() if not (args.no_jit and v[0].jit)}
+    for name, (opts, n_r) in settings.items():
+        t_full = bench_full_charge("full", args.repeats, opts, n_r=n_r)
+        t_fast = bench_full_charge("fast", args.repeats, opts)
+        step, init = bench_step_30s("full", 5 * args.repeats, opts, n_r=n_r)
+        print(f"[{name}] 3C charge SOC 0 -> 4.2 V, N=3: full solid {t_full * 1e3:.2f} ms, "
+              f"fast solid {t_fast * 1e3:.2f} ms; one 30 s step (full solid) "
+              f"{step * 1e3:.3f} ms (consistent init {init * 1e3:.3f} ms)")
     if args.pybamm:
-        print(bench_pybamm_comparison(max(3, args.repeats // 4)))
+        print(bench_pybamm_comparison(max(3, args.repeats // 4), settings))
 
 
-def bench_pybamm_comparison(repeats: int = 5) -> str:
+def bench_pybamm_comparison(repeats: int = 5, settings: dict | None = None) -> str:
     """lionmpc (N = 3, full solid) against PyBaMM's DFN: timings and PyBaMM/lionmpc ratios.
 
     PyBaMM (optional) is timed by ``pybamm_reference.py``: the full charge on its default
     mesh and on the coarsest mesh at least as accurate as lionmpc's N = 3 model against
-    the converged reference, and 30 s ``solver.step`` calls.
+    the converged reference, and 30 s ``solver.step`` calls; model built once, solve only
+    (as for lionmpc: integrators, and JIT code, are built in the warm-up call).
     """
     import sys
     from pathlib import Path
@@ -93,10 +100,14 @@ def bench_pybamm_comparison(repeats: int = 5) -> str:
 
     err = pr.lionmpc_voltage_error(3, "full")
     pyb = pr.pybamm_timings(err["rms_V_mV"], err["max_V_mV"], repeats)
-    ours = {"full_charge": bench_full_charge("full", repeats),
-            "step_30s": bench_step_30s("full", 5 * repeats)[0]}
-    return (f"lionmpc N=3 full vs PyBaMM reference: V rms {err['rms_V_mV']:.2f} mV, "
-            f"max {err['max_V_mV']:.2f} mV\n" + pr.comparison_table(ours, pyb))
+    out = []
+    for name, (opts, n_r) in (settings or SETTINGS).items():
+        e = pr.lionmpc_voltage_error(3, "full", n_r=n_r)
+        ours = {"full_charge": bench_full_charge("full", repeats, opts, n_r=n_r),
+                "step_30s": bench_step_30s("full", 5 * repeats, opts, n_r=n_r)[0]}
+        out.append(f"lionmpc [{name}] vs PyBaMM reference: V rms {e['rms_V_mV']:.2f} mV, "
+                   f"max {e['max_V_mV']:.2f} mV\n" + pr.comparison_table(ours, pyb))
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

@@ -343,11 +343,12 @@ def main() -> None:
     print(comparison_table(lionmpc_timings(repeats=args.repeats), out))
 
 
-def lionmpc_voltage_error(n: int = 3, solid: str = "full") -> dict:
+def lionmpc_voltage_error(n: int = 3, solid: str = "full", n_r: int = 10) -> dict:
     """lionmpc's RMS/max voltage error [mV] on the 63 A/m^2 charge (vs the reference)."""
     from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cc
 
-    cell = P2DCell(P2DParameters(), P2DDiscretization(n_p=n, n_s=n, n_n=n, solid=solid))
+    cell = P2DCell(P2DParameters(), P2DDiscretization(n_p=n, n_s=n, n_n=n, solid=solid,
+                                                      n_r=n_r))
     sol = simulate_cc(cell, 63.0, 0.0, v_max=4.2, t_max=1500.0, dt_out=1.0)
     ref = reference_table(CHARGE)
     t_ref = ref["Time [s]"].to_numpy()

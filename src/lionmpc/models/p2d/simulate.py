@@ -255,8 +255,9 @@ def _run_segment(
         if g >= 0:
             return x, z, t, reason
     k_next = chunk
+    fail_at = math.inf  # output index at which an earlier call failed (domain left)
     while done < n_int:
-        k = _round_calls(max(1, min(k_next, n_int - done)))
+        k = _round_calls(max(1, min(k_next, n_int - done, (fail_at - done) // 2)))
         F = _integrator(cell, dae, k, options)
         try:
             res = F(x0=x, z0=z, p=[u, k * dt])
@@ -265,7 +266,9 @@ def _run_segment(
             if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Z))):
                 raise RuntimeError("non-finite states")
         except RuntimeError as err:
-            if k > 1:  # retry with shorter calls to keep what is valid
+            if k > 1:  # retry with shorter calls to keep what is valid; never run into
+                # the failure again (each failed IDAS call costs ~10 ms before giving up)
+                fail_at = min(fail_at, done + k)
                 k_next = k // 4
                 continue
             return _locate_failure(cell, dae, u, x, z, t, dt, rec, str(err), options)
@@ -283,9 +286,13 @@ def _run_segment(
                 x, z, t = X[:, col - 1], Z[:, col - 1], t + col * dt
             ya = Y[:, col - 1] if col > 0 else y_prev
             g_a = np.array([float(events[i][1](_ydict(names, ya))) for i in which])
-            xe, ze, he, ie = _locate_event(
-                cell, dae, u, x, z, dt, [events[i] for i in which], g_a,
-                (X[:, col], Z[:, col], G[which, col]), options)
+            located = _locate_event_dense(cell, dae, u, x, z, dt,
+                                          [events[i] for i in which], options)
+            if located is None:  # fall back on the iterative search
+                located = _locate_event(
+                    cell, dae, u, x, z, dt, [events[i] for i in which], g_a,
+                    (X[:, col], Z[:, col], G[which, col]), options)
+            xe, ze, he, ie = located
             ye = np.asarray(dae.output_function(xe, ze, uu)).ravel()
             rec.add(np.array([t + he]), ye[None, :], xe[None, :], ze[None, :])
             return xe, ze, t + he, events[which[ie]][0]
@@ -312,19 +319,121 @@ def _next_chunk(G: np.ndarray, k: int, chunk: int) -> int:
     """Size of the next IDAS call: a little past the extrapolated first crossing.
 
     Integrating far beyond a cut-off wastes time and may leave the model's domain
-    (e.g. a CC charge continued past 4.2 V), so the call length follows a linear
-    extrapolation of the event functions over the last output intervals.
+    (e.g. a discharge continued past its knee), so the call length follows an
+    extrapolation of the event functions over the last output intervals: quadratic
+    through the last three points (the voltage is S-shaped in a charge and accelerates
+    into the knee of a discharge), linear where that has no root ahead.
     """
     if k < 2:
         return min(chunk, _GRAIN)
-    slope = G[:, -1] - G[:, -2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        n_cross = np.where(slope > 0, -G[:, -1] / slope, np.inf)
-    n = float(np.min(n_cross))
+    n = min(_steps_to_crossing(g) for g in G)
     if not math.isfinite(n):
         return chunk
-    m = max(4, math.ceil(1.3 * n) + 2)
+    m = max(4, math.ceil(1.25 * n) + 3)
     return int(min(chunk, _GRAIN * math.ceil(m / _GRAIN)))
+
+
+def _steps_to_crossing(g: np.ndarray) -> float:
+    """Output intervals until ``g`` (sampled every interval, last value < 0) reaches 0."""
+    lin = g[-1] - g[-2]
+    n_lin = -g[-1] / lin if lin > 0 else math.inf
+    if g.size < 3:
+        return n_lin
+    a = 0.5 * (g[-1] - 2.0 * g[-2] + g[-3])
+    b = 0.5 * (g[-1] - g[-3]) + a  # derivative at the last point of a s^2 + b s + c
+    c = g[-1]
+    if abs(a) < 1e-14:
+        return n_lin
+    disc = b * b - 4.0 * a * c
+    if disc < 0:
+        return n_lin
+    roots = [(-b - math.sqrt(disc)) / (2 * a), (-b + math.sqrt(disc)) / (2 * a)]
+    ahead = [r for r in roots if r > 0]
+    return min(ahead) if ahead else n_lin
+
+
+_LOCATE_K = 32  # sub-intervals of the output interval that holds a crossing
+
+
+def _locate_event_dense(
+    cell: P2DCell, dae: DAEModel, u: float, x: np.ndarray, z: np.ndarray, dt: float,
+    events: list[Event], options: IntegratorOptions,
+) -> tuple[np.ndarray, np.ndarray, float, int] | None:
+    """Locate the earliest crossing in ``(0, dt]`` with *one* IDAS call.
+
+    The output interval is re-integrated with ``_LOCATE_K`` dense outputs (IDAS
+    interpolates them, so this costs about one extra call, not ``_LOCATE_K``), and the
+    first sub-interval (``dt / 32``, 0.3 s at 10 s outputs) where an event function
+    changes sign is found. Inside it the differential state is interpolated linearly
+    (smooth on that scale) and the algebraic state re-solved exactly, and the crossing
+    is found by the Illinois method on the interpolation fraction: no further IDAS
+    calls. Returns ``(x, z, h, i)`` like :func:`_locate_event`, or ``None`` if the call
+    fails or the search does not converge (the caller then uses :func:`_locate_event`).
+    """
+    F = _integrator(cell, dae, _LOCATE_K, options)
+    names = dae.output_names
+    uu = np.array([float(u)])
+    try:
+        res = F(x0=x, z0=z, p=[u, dt])
+    except RuntimeError:
+        return None
+    X = np.asarray(res["xf"]).reshape(-1, _LOCATE_K)
+    Z = np.asarray(res["zf"]).reshape(-1, _LOCATE_K)
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Z))):
+        return None
+    Y = np.asarray(_outputs_map(cell, dae, _LOCATE_K)(X, Z, u)).reshape(-1, _LOCATE_K)
+    yd = _ydict(names, Y)
+    G = np.array([np.asarray(ev[1](yd)).ravel() for ev in events]).reshape(len(events), -1)
+    y0 = np.asarray(dae.output_function(x, z, uu)).ravel()
+    g0 = np.array([float(ev[1](_ydict(names, y0))) for ev in events])
+    Gf = np.hstack([g0[:, None], G])  # columns: 0, dt/K, ..., dt
+    fired = np.argwhere(Gf[:, 1:] >= 0)
+    if not fired.size:
+        return None
+    col = int(fired[:, 1].min()) + 1  # first sub-point at or past a crossing
+    which = [int(i) for i in fired[fired[:, 1] == col - 1][:, 0]]
+    x_a = x if col == 1 else X[:, col - 2]
+    z_a = z if col == 1 else Z[:, col - 2]
+    x_b, z_b = X[:, col - 1], Z[:, col - 1]
+    tol = np.array([ev[2] for ev in events])[which]
+
+    def g_at(frac: float, z_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # x is smooth over the sub-interval: interpolate it, re-solve z exactly (IDAS's
+        # interpolated z is only as consistent as its tolerance, coarser than the event's)
+        xf = x_a + frac * (x_b - x_a)
+        zf = dae.consistent_algebraic(xf, uu, z_guess)
+        yf = _ydict(names, np.asarray(dae.output_function(xf, zf, uu)).ravel())
+        return xf, zf, np.array([float(events[i][1](yf)) for i in which])
+
+    try:
+        lo, hi = 0.0, 1.0
+        _, _, ga = g_at(0.0, z_a)
+        xe, ze, ge = g_at(1.0, z_b)
+        Ga, Gb = float(np.max(ga)), float(np.max(ge))
+        if not Ga < 0 <= Gb:
+            return None
+        side = 0
+        for _ in range(30):  # Illinois on the interpolation fraction
+            frac = lo - Ga * (hi - lo) / (Gb - Ga)
+            xm, zm, gm = g_at(frac, z_a + frac * (z_b - z_a))
+            Gm = float(np.max(gm))
+            if Gm >= 0:  # keep the point on the fired side
+                xe, ze, ge, hi, Gb = xm, zm, gm, frac, Gm
+                if np.all(gm <= tol):
+                    break
+                if side == 1:
+                    Ga /= 2.0
+                side = 1
+            else:
+                lo, Ga = frac, Gm
+                if side == -1:
+                    Gb /= 2.0
+                side = -1
+        else:
+            return None
+    except ConsistencyError:
+        return None
+    return xe, ze, dt * (col - 1 + hi) / _LOCATE_K, which[int(np.argmax(ge))]
 
 
 def _locate_event(
