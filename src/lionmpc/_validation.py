@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 def check_positive(name: str, value: float, unit: str = "") -> float:
@@ -32,3 +37,23 @@ def check_range(
         u = f" {unit}" if unit else ""
         raise ValueError(f"{name} must be in {left}{lo:g}, {hi:g}{right}{u}, got {value!r}")
     return v
+
+
+def replace_fields(obj: T, what: str, changes: dict[str, Any]) -> T:
+    """``dataclasses.replace`` that names unknown fields: ``KeyError`` listing the known
+    ones (``what`` names the kind, e.g. ``"P2D"``). The copy is validated by its
+    ``__post_init__``."""
+    names = [f.name for f in dataclasses.fields(obj)]  # type: ignore[arg-type]
+    unknown = sorted(set(changes) - set(names))
+    if unknown:
+        raise KeyError(f"unknown {what} parameter(s) {', '.join(unknown)}; "
+                       f"known: {', '.join(names)}")
+    return dataclasses.replace(obj, **changes)  # type: ignore[type-var]
+
+
+def frame_to_csv(frame: Any, path: str | Path) -> Path:
+    """Write a pandas DataFrame to ``path`` (CSV, no index), creating folders."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frame.to_csv(path, index=False)
+    return path

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from lionmpc._validation import frame_to_csv
 from lionmpc.control.controller import NMPC
 from lionmpc.models.simulator import SimulationError, Simulator
 
@@ -137,10 +138,7 @@ class ClosedLoopResult:
 
     def to_csv(self, path: str | Path) -> Path:
         """Write :meth:`to_frame` to ``path`` (CSV); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.to_frame().to_csv(path, index=False)
-        return path
+        return frame_to_csv(self.to_frame(), path)
 
 
 def run_closed_loop(

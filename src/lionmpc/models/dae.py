@@ -156,13 +156,23 @@ class DAEModel:
             f"{self.name}_outputs", [self.x, self.z, self.u], [y], ["x", "z", "u"], ["y"]
         )
 
-    @cached_property
-    def _rootfinder(self) -> ca.Function:
+    def _newton(self, line_search: bool) -> ca.Function:
         g = ca.Function("g", [self.z, ca.vertcat(self.x, self.u)], [self.alg])
         return ca.rootfinder(
-            f"{self.name}_init", "newton", g,
-            {"abstol": 1e-12, "max_iter": 100, "error_on_fail": False, "line_search": True},
+            f"{self.name}_init{'_ls' if line_search else ''}", "newton", g,
+            {"abstol": 1e-12, "max_iter": 100 if line_search else 20,
+             "error_on_fail": False, "line_search": line_search},
         )
+
+    @cached_property
+    def _rootfinder(self) -> ca.Function:
+        """Newton with a line search: robust from poor guesses (e.g. a rest state)."""
+        return self._newton(line_search=True)
+
+    @cached_property
+    def _rootfinder_fast(self) -> ca.Function:
+        """Plain Newton: a few iterations from a good guess (the usual case)."""
+        return self._newton(line_search=False)
 
     def integrator_dae(self) -> dict[str, ca.SX]:
         """The DAE as the dict ``casadi.integrator`` takes (inputs enter as ``p``)."""
@@ -181,7 +191,8 @@ class DAEModel:
     def consistent_algebraic(
         self, x: Any, u: Any, z_guess: Any, tol: float = 1e-8
     ) -> np.ndarray:
-        """Solve ``g(x, z, u) = 0`` for ``z`` by Newton's method from ``z_guess``.
+        """Solve ``g(x, z, u) = 0`` for ``z`` by Newton's method from ``z_guess``
+        (plain Newton first; Newton with a line search if that fails).
 
         This is the consistent initialization done at t = 0 and again whenever the
         input jumps at a sample instant. Raises :class:`ConsistencyError` if the
@@ -190,8 +201,11 @@ class DAEModel:
         if self.nz == 0:
             return np.zeros(0)
         xu = np.concatenate([np.ravel(x), np.ravel(u)])
-        z = np.asarray(self._rootfinder(np.ravel(z_guess), xu)).ravel()
+        z = np.asarray(self._rootfinder_fast(np.ravel(z_guess), xu)).ravel()
         res = np.max(np.abs(self.residual(x, z, u)))
+        if not np.isfinite(res) or res > tol:  # plain Newton failed: line search
+            z = np.asarray(self._rootfinder(np.ravel(z_guess), xu)).ravel()
+            res = np.max(np.abs(self.residual(x, z, u)))
         if not np.isfinite(res) or res > tol:
             raise ConsistencyError(
                 f"model {self.name!r}: consistent initialization failed "

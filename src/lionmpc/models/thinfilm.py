@@ -15,13 +15,12 @@ film), so ``rho V / W = 3.668e-7 mol/cm^2``.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from lionmpc._validation import check_positive, check_range
+from lionmpc._validation import check_positive, check_range, replace_fields
 from lionmpc.models.dae import DAEModel
 
 
@@ -70,13 +69,7 @@ class ThinFilmParameters:
 
     def replace(self, **changes: float) -> ThinFilmParameters:
         """A copy with some parameters changed (validated); unknown names raise."""
-        names = {f.name for f in dataclasses.fields(self)}
-        unknown = set(changes) - names
-        if unknown:
-            raise KeyError(
-                f"unknown thin-film parameter(s) {sorted(unknown)}; known: {sorted(names)}"
-            )
-        return dataclasses.replace(self, **changes)
+        return replace_fields(self, "thin-film", changes)
 
     def equilibrium_potential(self, y: float) -> float:
         """Interface potential z [V] at zero applied current for mole fraction ``y``.

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from lionmpc._validation import frame_to_csv
 from lionmpc.control import NMPC, ClosedLoopResult, NMPCConfig, run_closed_loop
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cccv
@@ -430,9 +431,7 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
     ekf_run, soc_hat = run_nmpc_output_feedback(study, cells=cells)
     all_runs = [runs["IV"], runs["V"], runs["VI"], cccv, *stress_runs, ekf_run]
     for run in all_runs:
-        p = out / f"{run.name}.csv"
-        p.parent.mkdir(parents=True, exist_ok=True)
-        run.to_frame().to_csv(p, index=False)
+        frame_to_csv(run.to_frame(), out / f"{run.name}.csv")
     plot_charges([runs["IV"], cccv], out / "fig4-formulation-IV-vs-cccv.png",
                  "Formulation IV (SOC tracking, 2.8-4.2 V) vs CC-CV, 63 A/m2", study)
     plot_charges([runs["V"], runs["IV"], cccv], out / "fig5-formulation-V-plating.png",

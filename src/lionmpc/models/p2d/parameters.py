@@ -18,7 +18,7 @@ from typing import Any
 
 from scipy.optimize import brentq
 
-from lionmpc._validation import check_positive, check_range
+from lionmpc._validation import check_positive, check_range, replace_fields
 from lionmpc.models.p2d.properties import U_n, U_p
 
 
@@ -125,13 +125,7 @@ class P2DParameters:
     # ----- construction ------------------------------------------------------------------
     def replace(self, **changes: float) -> P2DParameters:
         """A copy with the named fields replaced (unknown names raise ``KeyError``)."""
-        names = [f.name for f in dataclasses.fields(self)]
-        unknown = sorted(set(changes) - set(names))
-        if unknown:
-            raise KeyError(
-                f"unknown P2D parameter(s) {', '.join(unknown)}; known: {', '.join(names)}"
-            )
-        return dataclasses.replace(self, **changes)
+        return replace_fields(self, "P2D", changes)
 
     @classmethod
     def table_aiii(cls) -> P2DParameters:

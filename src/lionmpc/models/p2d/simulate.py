@@ -26,7 +26,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc._validation import check_positive, check_range
+from lionmpc._validation import check_positive, check_range, frame_to_csv
 from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.p2d.model import P2DCell
 from lionmpc.models.simulator import IntegratorOptions
@@ -125,10 +125,7 @@ class P2DSolution:
 
     def to_csv(self, path: str | Path) -> Path:
         """Write :meth:`to_frame` to ``path`` (CSV); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.to_frame().to_csv(path, index=False)
-        return path
+        return frame_to_csv(self.to_frame(), path)
 
     def plot(self, axes: Sequence[Any] | None = None) -> Any:
         """Plot current, voltage, SOC and plating overpotential vs time (4 axes)."""
@@ -366,9 +363,10 @@ def _locate_event_dense(
     first sub-interval (``dt / 32``, 0.3 s at 10 s outputs) where an event function
     changes sign is found. Inside it the differential state is interpolated linearly
     (smooth on that scale) and the algebraic state re-solved exactly, and the crossing
-    is found by the Illinois method on the interpolation fraction: no further IDAS
-    calls. Returns ``(x, z, h, i)`` like :func:`_locate_event`, or ``None`` if the call
-    fails or the search does not converge (the caller then uses :func:`_locate_event`).
+    is found by the Illinois method on the interpolation fraction, to the event
+    tolerance on either side: no further IDAS calls. Returns ``(x, z, h, i)`` like
+    :func:`_locate_event`, or ``None`` if the call fails or the search does not converge
+    (the caller then uses :func:`_locate_event`).
     """
     F = _integrator(cell, dae, _LOCATE_K, options)
     names = dae.output_names
@@ -417,10 +415,11 @@ def _locate_event_dense(
             frac = lo - Ga * (hi - lo) / (Gb - Ga)
             xm, zm, gm = g_at(frac, z_a + frac * (z_b - z_a))
             Gm = float(np.max(gm))
-            if Gm >= 0:  # keep the point on the fired side
+            if abs(Gm) <= float(np.min(tol)):  # on the crossing to the event tolerance
+                xe, ze, ge, hi = xm, zm, gm, frac
+                break
+            if Gm >= 0:
                 xe, ze, ge, hi, Gb = xm, zm, gm, frac, Gm
-                if np.all(gm <= tol):
-                    break
                 if side == 1:
                     Ga /= 2.0
                 side = 1
