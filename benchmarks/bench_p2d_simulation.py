@@ -73,24 +73,28 @@ def main(argv: list[str] | None = None) -> None:
                     help="also time PyBaMM's DFN (pybamm_reference.py) and print ratios")
     args = ap.parse_args(argv)
     settings = {k: v for k, v in SETTINGS.items() if not (args.no_jit and v[0].jit)}
+    ours = {}
     for name, (opts, n_r) in settings.items():
         t_full = bench_full_charge("full", args.repeats, opts, n_r=n_r)
         t_fast = bench_full_charge("fast", args.repeats, opts)
         step, init = bench_step_30s("full", 5 * args.repeats, opts, n_r=n_r)
+        ours[name] = {"full_charge": t_full, "step_30s": step, "n_r": n_r}
         print(f"[{name}] 3C charge SOC 0 -> 4.2 V, N=3: full solid {t_full * 1e3:.2f} ms, "
               f"fast solid {t_fast * 1e3:.2f} ms; one 30 s step (full solid) "
               f"{step * 1e3:.3f} ms (consistent init {init * 1e3:.3f} ms)")
     if args.pybamm:
-        print(bench_pybamm_comparison(max(3, args.repeats // 4), settings))
+        print(bench_pybamm_comparison(ours, max(3, args.repeats // 4)))
 
 
-def bench_pybamm_comparison(repeats: int = 5, settings: dict | None = None) -> str:
+def bench_pybamm_comparison(ours: dict[str, dict], repeats: int = 5) -> str:
     """lionmpc (N = 3, full solid) against PyBaMM's DFN: timings and PyBaMM/lionmpc ratios.
 
-    PyBaMM (optional) is timed by ``pybamm_reference.py``: the full charge on its default
-    mesh and on the coarsest mesh at least as accurate as lionmpc's N = 3 model against
-    the converged reference, and 30 s ``solver.step`` calls; model built once, solve only
-    (as for lionmpc: integrators, and JIT code, are built in the warm-up call).
+    ``ours``: setting name -> {"full_charge", "step_30s" (median seconds), "n_r"}, as
+    measured by :func:`main` before PyBaMM is imported. PyBaMM (optional) is timed by
+    ``pybamm_reference.py``: the full charge on its default mesh and on the coarsest
+    mesh at least as accurate as lionmpc's N = 3 model against the converged
+    reference, and 30 s ``solver.step`` calls; model built once, solve only (as for
+    lionmpc: integrators, and JIT code, are built in the warm-up call).
     """
     import sys
     from pathlib import Path
@@ -101,12 +105,10 @@ def bench_pybamm_comparison(repeats: int = 5, settings: dict | None = None) -> s
     err = pr.lionmpc_voltage_error(3, "full")
     pyb = pr.pybamm_timings(err["rms_V_mV"], err["max_V_mV"], repeats)
     out = []
-    for name, (opts, n_r) in (settings or SETTINGS).items():
-        e = pr.lionmpc_voltage_error(3, "full", n_r=n_r)
-        ours = {"full_charge": bench_full_charge("full", repeats, opts, n_r=n_r),
-                "step_30s": bench_step_30s("full", 5 * repeats, opts, n_r=n_r)[0]}
+    for name, t in ours.items():
+        e = pr.lionmpc_voltage_error(3, "full", n_r=t["n_r"])
         out.append(f"lionmpc [{name}] vs PyBaMM reference: V rms {e['rms_V_mV']:.2f} mV, "
-                   f"max {e['max_V_mV']:.2f} mV\n" + pr.comparison_table(ours, pyb))
+                   f"max {e['max_V_mV']:.2f} mV\n" + pr.comparison_table(t, pyb))
     return "\n".join(out)
 
 
