@@ -114,7 +114,7 @@ def reproduce_thinfilm(out: Path, progress: bool = True) -> dict:
     text = "# Thin-film NMPC: computation time per step (this machine)\n\n"
     text += markdown_table(
         ["formulation", "median NMPC step", "max NMPC step", "speed-up vs paper ~1 s",
-         "time to |y - 0.9| <= 0.01 [s]", "fallback steps"], rows)
+         "time to within 0.01 of y_set [s]", "fallback steps"], rows)
     text += (f"\nOne simulation call (one 100 s plant interval, IDAS): {fmt_time(t_sim)} "
              f"(paper ~0.0088 s; speed-up {PAPER_SIMULATION_S / t_sim:.0f}x).\n")
     write_text(out / "thinfilm-timing.md", text)
