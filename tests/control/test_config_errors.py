@@ -20,6 +20,7 @@ BASE = {"p": 3, "m": 3, "dt": 100.0, "controlled": "y", "setpoint": 0.9, "u_boun
         ({"transcription": "magic"}, "transcription must be 'shooting' or 'collocation'"),
         ({"solver": "fmincon"}, "solver must be 'ipopt' or 'sqpmethod'"),
         ({"output_bounds": {"z": (1.0, 0.0)}}, "lower bound .* above upper bound"),
+        ({"output_correction": True}, "output_correction must be 'off', 'state' or"),
     ],
 )
 def test_bad_config(change, match):

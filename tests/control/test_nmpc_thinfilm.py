@@ -123,6 +123,20 @@ def test_output_bound_on_potential_holds_in_plant(tf_model, tf_plant_model, tf_x
     assert np.any((res.u[:, 0] < 2.5) & (y < 0.8))
 
 
+def test_output_correction_reduces_plant_violation(tf_model, tf_plant_model, tf_x0z0):
+    # W + 10 % makes the plant's potential run ahead of the model's; correcting the
+    # bounded output by the one-step prediction error keeps the plant at the bound
+    viol = {}
+    for mode in ("off", "prediction"):
+        cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 3),
+                         output_bounds={"z": (-np.inf, 0.44)}, output_correction=mode)
+        res = run_closed_loop(NMPC(tf_model, cfg), Simulator(tf_plant_model, 100.0), *tf_x0z0,
+                              30)
+        viol[mode] = res.violation("z", upper=0.44)["max_above"]
+    assert viol["prediction"] <= viol["off"]
+    assert viol["prediction"] < 5e-4  # 0.5 mV: the correction lags one sample
+
+
 def test_failed_solve_uses_fallback_and_is_recorded(tf_model, tf_plant_model, tf_x0z0):
     cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 2),
                      max_iter=1)

@@ -11,7 +11,7 @@ from lionmpc.control import NMPC, NMPCConfig
 from lionmpc.studies.p2d_nmpc import P2DStudy, run_cccv, run_nmpc
 
 STUDY = P2DStudy()
-STRESS = dataclasses.replace(STUDY, I_max=168.0)
+STRESS = dataclasses.replace(STUDY, I_max=168.0, output_correction="prediction")
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,9 @@ def test_stress_plating_constraint(stress):
         if run.closed_loop is not None:
             u = run.closed_loop.u
             assert u.min() >= 0.0 and u.max() <= 168.0
+            # with the prediction-error correction the plant respects 4.2 V to 5 mV even
+            # at 8C with m = p = 4 (without it: +41 mV, see the study summary)
+            assert run.closed_loop.violation("V", upper=4.2)["max_above"] <= 5e-3
 
 
 def test_formulation_vi_tracks_voltage(cells):

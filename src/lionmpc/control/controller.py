@@ -68,11 +68,20 @@ class NMPC:
 
     def output_bias(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
                     y_meas: np.ndarray) -> np.ndarray:
-        """Measured minus model output of each bounded output at state ``(x, z)`` and
-        input ``u_prev`` (the correction used when ``config.output_correction``)."""
+        """Measured minus model output of each bounded output (the correction used when
+        ``config.output_correction`` is on).
+
+        ``"prediction"``: against the previous solution's prediction for this sample
+        (when the previous move was that solution's, not a fallback); otherwise, and
+        for ``"state"``: against the model's output at state ``(x, z)`` under ``u_prev``.
+        """
+        idx = self.problem.bounded_index
+        last = self._last
+        if (self.config.output_correction == "prediction" and last is not None
+                and last is self._last_good and np.all(np.isfinite(last.y_pred[0]))):
+            return np.ravel(y_meas)[idx] - last.y_pred[0][idx]
         z = self.model.consistent_algebraic(x, u_prev, z)
         y_model = np.asarray(self.model.output_function(x, z, u_prev)).ravel()
-        idx = self.problem.bounded_index
         return np.ravel(y_meas)[idx] - y_model[idx]
 
     def step(
@@ -84,7 +93,7 @@ class NMPC:
         ``output_correction``."""
         v_set = self.problem.setpoint_horizon(t)
         bias = None
-        if self.config.output_correction and y_meas is not None:
+        if self.config.output_correction != "off" and y_meas is not None:
             try:
                 bias = self.output_bias(x, z, u_prev, y_meas)
             except RuntimeError:  # consistent initialization failed: no correction

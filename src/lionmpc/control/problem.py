@@ -98,11 +98,14 @@ class NMPCConfig:
         warm_start: initial guess of the collocation states at each sample:
             ``"simulate"`` (simulate the shifted plan from the measured state; robust)
             or ``"shift"`` (shift the previous solution by one interval; cheaper).
-        output_correction: offset-free constraint handling: at each step the bounded
-            outputs' predictions are shifted by the measured plant output minus the
-            model's output at the estimated state (a constant output-disturbance
-            model), so parametric mismatch does not make the plant overshoot a bound
-            the model respects. Needs the measured outputs (``run_closed_loop`` passes
+        output_correction: offset-free constraint handling: the bounded outputs'
+            predictions are shifted over the whole horizon by a measured mismatch (a
+            constant output-disturbance model), so model-plant mismatch does not make the
+            plant overshoot a bound the model respects. ``"off"``; ``"state"``: measured
+            plant output minus the model's output at the estimated state; ``"prediction"``:
+            measured output minus the one-step-ahead prediction made at the previous
+            sample (captures dynamic mismatch; ``"state"`` is used at the first sample
+            and after a fallback). Needs the measured outputs (``run_closed_loop`` passes
             them).
         cost_scale: the NLP solver minimizes ``cost_scale * J`` (reported objectives are
             unscaled). Choose it so that the scaled cost is O(1)-O(100): e.g. 1e-4 for
@@ -131,7 +134,7 @@ class NMPCConfig:
     collocation_degree: int = 3
     collocation_elements: int = 2
     warm_start: str = "simulate"
-    output_correction: bool = False
+    output_correction: str = "off"
     cost_scale: float = 1.0
     u_scale: Any = 1.0
     solver_options: Mapping[str, Any] = field(default_factory=dict)
@@ -165,6 +168,9 @@ class NMPCConfig:
             raise ConfigurationError("soft_penalty must be > 0")
         if self.max_iter < 1 or not self.tol > 0:
             raise ConfigurationError("max_iter must be >= 1 and tol > 0")
+        if self.output_correction not in ("off", "state", "prediction"):
+            raise ConfigurationError("output_correction must be 'off', 'state' or "
+                                     f"'prediction', got {self.output_correction!r}")
         if self.warm_start not in ("simulate", "shift"):
             raise ConfigurationError("warm_start must be 'simulate' or 'shift', got "
                                      f"{self.warm_start!r}")

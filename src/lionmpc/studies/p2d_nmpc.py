@@ -88,6 +88,11 @@ class P2DStudy:
             matches degree 3 to 1e-3 % SOC; see tests/studies).
         m_charge: control horizon of Formulations IV and V (the paper: 1; the stress
             study also runs m = p = 4).
+        output_correction: offset-free constraint handling of the NMPC (see
+            :class:`~lionmpc.control.problem.NMPCConfig`). ``"off"`` as in the paper for
+            Formulations IV-VI (no plant violation at 63 A/m^2); the stress study uses
+            ``"prediction"`` [decision]: without it the mismatched model lets the plant
+            exceed 4.2 V by up to 41 mV at 8C with m = p = 4.
     """
 
     I_max: float = 63.0
@@ -112,6 +117,7 @@ class P2DStudy:
     collocation_elements: int = 1
     warm_start: str = "shift"
     m_charge: int = 1
+    output_correction: str = "off"
 
     def cells(self) -> tuple[P2DCell, P2DCell]:
         """(plant, controller model) cells."""
@@ -135,7 +141,8 @@ class P2DStudy:
                   "soft_penalty": self.soft_penalty,
                   "collocation_degree": self.collocation_degree,
                   "collocation_elements": self.collocation_elements,
-                  "warm_start": self.warm_start}
+                  "warm_start": self.warm_start,
+                  "output_correction": self.output_correction}
         # cost_scale brings the NLP objective to O(1): (SOC error in %)^2 ~ 1e4 and
         # (voltage error in V)^2 ~ 1e-2 at the start of a charge
         if formulation in ("IV", "V"):
@@ -379,9 +386,9 @@ def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun
     def neg(run: ChargeRun) -> str:
         s = run.summary()
         if s["eta_min_V"] < 0:
-            return (f"goes negative (min {s['eta_min_V'] * 1e3:.1f} mV, "
+            return (f"goes negative (min {s['eta_min_V'] * 1e3:.2f} mV, "
                     f"{s['t_eta_negative_s']:.0f} s below zero)")
-        return f"stays positive (min {s['eta_min_V'] * 1e3:.1f} mV)"
+        return f"stays positive (min {s['eta_min_V'] * 1e3:.2f} mV)"
 
     lines = ["\n## Where the plating constraint binds\n",
              "The paper reports eta_plating < 0 under CC-CV and Formulation IV at 63 A/m2. "
@@ -392,7 +399,11 @@ def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun
              "With the paper's tuning (p = 4, m = 1) one move is held for 120 s, so the "
              "controller tapers the current before the 4.2 V bound and, at 168 A/m2, before "
              "the anode surface saturates; with m = p = 4 it keeps the maximum current longer "
-             "and the plating constraint of Formulation V is what keeps eta_plating >= 0."]
+             "and the plating constraint of Formulation V is what keeps eta_plating >= 0.",
+             "The stress runs use the one-step prediction-error output correction "
+             "(output_correction='prediction'): without it the mismatched model "
+             "under-predicts the 8C voltage by ~40 mV within an interval and the plant "
+             "exceeds 4.2 V by up to 41 mV (m = p = 4)."]
     return "\n".join(lines) + "\n"
 
 
@@ -421,7 +432,7 @@ def reproduce_p2d(out: Path, progress: bool = True, study: P2DStudy | None = Non
         n = round(VI_DURATION_S / study.dt) if form == "VI" else None
         runs[form] = run_nmpc(study, form, progress=progress, cells=cells, n_steps=n)
     cccv = run_cccv(study, plant_cell=cells[0])
-    stress = dataclasses.replace(study, I_max=168.0)
+    stress = dataclasses.replace(study, I_max=168.0, output_correction="prediction")
     stress_m4 = dataclasses.replace(stress, m_charge=4)
     stress_runs = [run_cccv(stress, "stress-cccv", plant_cell=cells[0]),
                    run_nmpc(stress, "IV", "stress-formulation-IV", progress, cells=cells),
