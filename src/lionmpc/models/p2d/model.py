@@ -175,7 +175,8 @@ class P2DCell:
         phi1 = {"p": zp1[0] + s1["p"] * dphi1["p"], "n": s1["n"] * zn1}
         jt = {"p": z[zs["j_p"]], "n": z[zs["j_n"]]}
 
-        # ---- solid: surface and average stoichiometries at the interior nodes
+        # ---- solid diffusion in spherical particles (dcs/dt = 1/r^2 d/dr(r^2 Ds dcs/dr),
+        #      dcs/dr(Rp) = -j/Ds): surface and average stoichiometries at interior nodes
         th_surf: dict[str, ca.SX] = {}
         th_avg: dict[str, ca.SX] = {}
         sol_rhs: dict[str, ca.SX] = {}
@@ -206,7 +207,9 @@ class P2DCell:
                 rhs = Ds / Rp**2 * (ca.mtimes(lap_i, th) + ca.mtimes(lap_s, ths.T))
                 sol_rhs[r] = ca.reshape(rhs, m * n, 1)
 
-        # ---- electrolyte: transport at all nodes of each region
+        # ---- electrolyte mass balance (eps dc/dt = d/dx(D_eff dc/dx) + a (1 - t+) j) and
+        #      electrolyte current / charge balance (i2 = -kappa_eff dPhi2/dx + ...,
+        #      di2/dx = a F j): transport at all nodes of each region
         alg: list[ca.SX] = []
         c_rhs: dict[str, ca.SX] = {}
         i2: dict[str, ca.SX] = {}
@@ -246,7 +249,8 @@ class P2DCell:
             i2["p"][0], i2["p"][-1] - i2["s"][0], i2["s"][-1] - i2["n"][0], i2["n"][-1],
         ) / Iref)
 
-        # ---- solid potential
+        # ---- solid potential: Ohm's law in the solid (sigma_eff d2Phi1/dx2 = a F j),
+        #      sigma_eff dPhi1/dx = -I_app at the collectors, 0 at the separator
         for r in ("p", "n"):
             G = g[r]
             # sigma_eff dPhi1/dx / I_ref and sigma_eff d2Phi1/dx2 l / I_ref
@@ -275,7 +279,9 @@ class P2DCell:
         ode = ca.vertcat(c_rhs["p"], c_rhs["s"], c_rhs["n"], sol_rhs["p"], sol_rhs["n"])
         alg_v = ca.vertcat(*alg)
 
-        # ---- outputs
+        # ---- outputs: cell voltage V = Phi1(0) - Phi1(L); state of charge (paper Eq. 17,
+        #      anode-limited); lithium plating overpotential (paper Eq. 18)
+        #      eta_plating = Phi1 - Phi2 at x = lp + ls
         wn = ca.DM(g["n"].w)
         wp = ca.DM(g["p"].w)
         theta_n_avg = ca.dot(wn, th_avg["n"])
