@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (files, no screen)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -43,7 +44,7 @@ def plot_closed_loop(
         axes: existing axes to draw into (one per panel), else a new figure.
     Returns the Matplotlib figure.
     """
-    plt = _pyplot()
+    plt = pyplot()
     first = next(iter(runs.values()))
     inputs = list(inputs) or list(first.input_names)
     n = len(inputs) + len(outputs)

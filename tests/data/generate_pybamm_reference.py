@@ -106,15 +106,15 @@ def u_p(theta):
     return -10.72 * theta**4 + 23.88 * theta**3 - 16.77 * theta**2 + 2.595 * theta + 4.563
 
 
-def u_n(theta):
-    """Negative-electrode OCP [V] (SPEC section 3)."""
+def u_n(theta, exp=np.exp, arctan=np.arctan):
+    """Negative-electrode OCP [V] (SPEC section 3); ``exp``/``arctan`` of NumPy or PyBaMM."""
     return (
         0.1493
-        + 0.8493 * np.exp(-61.79 * theta)
-        + 0.3824 * np.exp(-665.8 * theta)
-        - np.exp(39.42 * theta - 41.92)
-        - 0.03131 * np.arctan(25.59 * theta - 4.099)
-        - 0.009434 * np.arctan(32.49 * theta - 15.74)
+        + 0.8493 * exp(-61.79 * theta)
+        + 0.3824 * exp(-665.8 * theta)
+        - exp(39.42 * theta - 41.92)
+        - 0.03131 * arctan(25.59 * theta - 4.099)
+        - 0.009434 * arctan(32.49 * theta - 15.74)
     )
 
 
@@ -200,17 +200,10 @@ def parameter_values(soc0: float, current: float):
         return F * K_P * c_e**0.5 * c_s_surf**0.5 * (c_s_max - c_s_surf) ** 0.5
 
     def ocp_n(sto):
-        return (
-            0.1493
-            + 0.8493 * pybamm.exp(-61.79 * sto)
-            + 0.3824 * pybamm.exp(-665.8 * sto)
-            - pybamm.exp(39.42 * sto - 41.92)
-            - 0.03131 * pybamm.arctan(25.59 * sto - 4.099)
-            - 0.009434 * pybamm.arctan(32.49 * sto - 15.74)
-        )
+        return u_n(sto, exp=pybamm.exp, arctan=pybamm.arctan)
 
     def ocp_p(sto):
-        return -10.72 * sto**4 + 23.88 * sto**3 - 16.77 * sto**2 + 2.595 * sto + 4.563
+        return u_p(sto)  # a polynomial: the same expression works on PyBaMM symbols
 
     theta_n0, theta_p0 = stoichiometries(soc0)
     values = {

@@ -65,10 +65,9 @@ def run(args: argparse.Namespace) -> int:
     stem = f"p2d_{args.protocol}"
     csv = sol.to_csv(out / f"{stem}.csv")
     png = out / f"{stem}.png"
-    import matplotlib
+    from lionmpc.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig = sol.plot()
     fig.suptitle(f"P2D {args.protocol.upper()}: {sol.reason} at t = {sol.t[-1]:.0f} s")

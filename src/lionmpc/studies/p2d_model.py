@@ -57,10 +57,9 @@ def run_convergence(out_dir: str | Path, solid: str = "fast") -> dict[str, Any]:
     """Paper Fig. A1: voltage, plating overpotential and end-of-charge electrolyte profile
     for N = 1..5 collocation points per region. Writes ``p2d_convergence.png`` and
     ``p2d_convergence.csv`` (time series) and ``p2d_convergence_profiles.csv``."""
-    import matplotlib
+    from lionmpc.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import pandas as pd
 
     out = Path(out_dir)
@@ -106,10 +105,9 @@ def run_model_plant(out_dir: str | Path, n: int = 3) -> dict[str, Any]:
 
     Writes ``p2d_model_plant.png`` and ``p2d_model_plant.csv``.
     """
-    import matplotlib
+    from lionmpc.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import pandas as pd
 
     out = Path(out_dir)

@@ -293,10 +293,9 @@ def run_cccv(study: P2DStudy, name: str = "cccv", plant_cell: P2DCell | None = N
 
 def plot_charges(runs: list[ChargeRun], path: Path, title: str, study: P2DStudy) -> None:
     """Current, voltage, SOC and plating overpotential vs time, runs overlaid."""
-    import matplotlib
+    from lionmpc.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(4, 1, figsize=(7, 9), sharex=True)
     for run in runs:
