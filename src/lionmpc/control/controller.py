@@ -32,11 +32,17 @@ class ControlMove:
         solution: the optimizer's result for this step.
         fallback: True when the solve failed and ``u`` is the fallback input
             (the previous plan shifted by one interval, else the previous input).
+        reason: why the fallback was used (empty when it was not), e.g.
+            ``"solver failed: Maximum_Iterations_Exceeded"`` or ``"deadline missed"``.
+        clipped: the input to apply had to be clipped to the input bounds (the
+            optimizer's or the fallback's value lay outside them).
     """
 
     u: np.ndarray
     solution: StepSolution
     fallback: bool
+    reason: str = ""
+    clipped: bool = False
 
 
 class NMPC:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -37,6 +37,12 @@ class StepSolution:
             the prediction) in the bounded output's units.
         w: the raw decision vector (for warm starts).
         lam_x, lam_g: multipliers (for warm starts).
+        prediction_error: largest |transcription prediction - IDAS simulation of the
+            same model under the same plan| per bounded/controlled output name over the
+            horizon's constraint points, in the output's units (empty when not checked).
+        deadline_missed: the solve took longer than ``NMPCConfig.deadline``.
+        plan_violation: how far the optimizer's raw plan lies outside the input bounds
+            (max over entries, input units; 0 when inside).
     """
 
     U: np.ndarray
@@ -50,6 +56,9 @@ class StepSolution:
     w: np.ndarray | None = None
     lam_x: np.ndarray | None = None
     lam_g: np.ndarray | None = None
+    prediction_error: dict[str, float] = field(default_factory=dict)
+    deadline_missed: bool = False
+    plan_violation: float = 0.0
 
 
 class Transcription(ABC):
