@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from lionmpc.control.problem import NMPCConfig
+from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.transcription import StepSolution, Transcription
 from lionmpc.models.dae import DAEModel
+from lionmpc.models.simulator import IntegratorOptions, make_integrator
 
 
 def make_transcription(model: DAEModel, config: NMPCConfig) -> Transcription:
@@ -45,6 +47,58 @@ class ControlMove:
     clipped: bool = False
 
 
+#: integrator of the prediction check (``NMPCConfig.prediction_check``): IDAS at
+#: tolerances tight enough (1e-9) that its own error is far below the 0.1 mV scale
+CHECK_INTEGRATOR = IntegratorOptions(abstol=1e-9, reltol=1e-9, max_num_steps=100000)
+
+#: a plan entry more than this far outside the input bounds (relative to u_scale) is
+#: reported as ``plan_violation`` and the applied input marked ``clipped``
+PLAN_BOUND_TOL = 1e-6
+
+
+class PredictionCheck:
+    """Simulates a plan with IDAS on the controller's model and compares the outputs
+    with the transcription's predictions at the constraint points (bounded outputs) and
+    at the sample points (controlled outputs)."""
+
+    def __init__(self, model: DAEModel, problem: ResolvedProblem) -> None:
+        cfg = problem.config
+        self.model, self.problem = model, problem
+        n = cfg.constraint_substeps
+        grid = cfg.dt * np.arange(1, n + 1) / n
+        self._F = make_integrator(model, grid if n > 1 else cfg.dt, CHECK_INTEGRATOR,
+                                  name=f"{model.name}_check")
+
+    def errors(self, x0: np.ndarray, z0: np.ndarray, sol: StepSolution) -> dict[str, float]:
+        """``{output name: max |prediction - IDAS|}`` [output units] over the horizon."""
+        model, prob, cfg = self.model, self.problem, self.problem.config
+        n, nx, nz = cfg.constraint_substeps, model.nx, model.nz
+        h = model.output_function
+        x, z = np.ravel(x0), np.ravel(z0)
+        y_con, y_end = [], []
+        for i in range(cfg.p):
+            u = sol.U[i]
+            if i < cfg.m:
+                z = model.consistent_algebraic(x, u, z)
+                y_con.append(np.asarray(h(x, z, u)).ravel())
+            res = self._F(x0=x, z0=z, p=u)
+            X = np.asarray(res["xf"]).reshape(nx, n, order="F")
+            Z = np.asarray(res["zf"]).reshape(nz, n, order="F")
+            for j in range(n):
+                y_con.append(np.asarray(h(X[:, j], Z[:, j], u)).ravel())
+            x, z = X[:, -1], Z[:, -1]
+            y_end.append(y_con[-1])
+        err: dict[str, float] = {}
+        if sol.y_con is not None and len(prob.bounded_index):
+            d = np.abs(np.asarray(sol.y_con) - np.array(y_con))
+            for name, idx in zip(prob.bounded_outputs, prob.bounded_index, strict=True):
+                err[name] = float(np.max(d[:, int(idx)]))
+        d = np.abs(np.asarray(sol.y_pred) - np.array(y_end))
+        for name, idx in zip(cfg.controlled, prob.controlled_index, strict=True):
+            err[name] = max(err.get(name, 0.0), float(np.max(d[:, int(idx)])))
+        return err
+
+
 class NMPC:
     """Receding-horizon controller (paper Table I) around one transcription.
 
@@ -53,9 +107,13 @@ class NMPC:
         config: the NMPC configuration.
 
     ``step(t, x, z, u_prev)`` solves the problem at time ``t`` [s] and returns a
-    :class:`ControlMove`. A failed solve never raises: the move falls back to the
-    previous plan shifted by one interval (or, before any plan exists, the previous
-    input), clipped to the input bounds, and the failure is recorded.
+    :class:`ControlMove`. A failed solve never raises, and neither does a missed
+    deadline (``NMPCConfig.deadline``): the move falls back to the last good plan
+    shifted by the number of steps since it was computed, and once that plan is used
+    up to the safe input (``NMPCConfig.safe_input``, by default zero current); the
+    reason is recorded (``ControlMove.reason``). The applied input is always clipped to
+    the input bounds; a raw plan outside them is reported
+    (``StepSolution.plan_violation``, ``ControlMove.clipped``).
     """
 
     def __init__(self, model: DAEModel, config: NMPCConfig) -> None:
@@ -63,6 +121,7 @@ class NMPC:
         self.config = config
         self.transcription = make_transcription(model, config)
         self.problem = self.transcription.problem
+        self._check = PredictionCheck(model, self.problem) if config.prediction_check else None
         self._last: StepSolution | None = None
         self._last_good: StepSolution | None = None
         self._steps_since_good = 0
@@ -71,6 +130,43 @@ class NMPC:
         """Forget the warm start (call before a new closed-loop run)."""
         self._last = self._last_good = None
         self._steps_since_good = 0
+
+    # -- warm state, for checkpoints and resumed runs -------------------------------------
+    _ARRAYS = ("U", "y_pred", "w", "lam_x", "lam_g")
+
+    @classmethod
+    def _pack(cls, sol: StepSolution | None) -> dict[str, Any] | None:
+        if sol is None:
+            return None
+        d: dict[str, Any] = {k: (None if getattr(sol, k) is None else
+                                 np.asarray(getattr(sol, k)).tolist()) for k in cls._ARRAYS}
+        d.update(success=bool(sol.success), status=str(sol.status))
+        return d
+
+    @classmethod
+    def _unpack(cls, d: dict[str, Any] | None) -> StepSolution | None:
+        if d is None:
+            return None
+        arr = {k: (None if d.get(k) is None else np.asarray(d[k], dtype=float))
+               for k in cls._ARRAYS}
+        return StepSolution(U=arr["U"], y_pred=arr["y_pred"], success=bool(d["success"]),
+                            status=str(d["status"]), iterations=0, solve_time=0.0,
+                            objective=float("nan"), max_slack=0.0, w=arr["w"],
+                            lam_x=arr["lam_x"], lam_g=arr["lam_g"])
+
+    def warm_state(self) -> dict[str, Any]:
+        """The controller's memory between steps (warm start, fallback plan, counter) as
+        plain JSON-serializable data; :meth:`restore_warm_state` takes it back."""
+        same = self._last is self._last_good
+        return {"last_good": self._pack(self._last_good),
+                "last": None if same else self._pack(self._last),
+                "last_is_good": same, "steps_since_good": int(self._steps_since_good)}
+
+    def restore_warm_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`warm_state` returned (e.g. when resuming a run)."""
+        self._last_good = self._unpack(state["last_good"])
+        self._last = self._last_good if state["last_is_good"] else self._unpack(state["last"])
+        self._steps_since_good = int(state["steps_since_good"])
 
     def output_bias(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
                     y_meas: np.ndarray) -> np.ndarray:
@@ -97,28 +193,59 @@ class NMPC:
         """Solve at time ``t`` [s] from state estimate ``(x, z)``; ``u_prev`` was applied
         last; ``y_meas`` are the plant's measured outputs (model output order), used by
         ``output_correction``."""
-        v_set = self.problem.setpoint_horizon(t)
+        cfg, prob = self.config, self.problem
+        v_set = prob.setpoint_horizon(t)
         bias = None
-        if self.config.output_correction != "off" and y_meas is not None:
+        if cfg.output_correction != "off" and y_meas is not None:
             try:
                 bias = self.output_bias(x, z, u_prev, y_meas)
             except RuntimeError:  # consistent initialization failed: no correction
                 bias = None
         sol = self.transcription.solve(x, z, u_prev, v_set, warm=self._last_good, y_bias=bias)
-        usable = sol.success and np.all(np.isfinite(sol.U))
-        if usable:
+        finite = bool(np.all(np.isfinite(sol.U)))
+        if finite:
+            below = np.max(prob.u_lb - sol.U, initial=0.0)
+            above = np.max(sol.U - prob.u_ub, initial=0.0)
+            sol.plan_violation = float(max(below, above, 0.0))
+        else:
+            sol.plan_violation = float("nan")
+        sol.deadline_missed = bool(sol.solve_time > cfg.deadline)
+        reason = ""
+        if not sol.success:
+            reason = f"solver failed: {sol.status}"
+        elif not finite:
+            reason = "solver returned a non-finite plan"
+        elif sol.deadline_missed:
+            reason = (f"deadline missed: solve took {sol.solve_time:.3g} s > "
+                      f"{cfg.deadline:.3g} s")
+        if not reason and self._check is not None:
+            try:
+                sol.prediction_error = self._check.errors(x, z, sol)
+            except RuntimeError:  # the check's IDAS run failed: say so, keep the plan
+                sol.prediction_error = {n: float("nan") for n in
+                                        (*prob.bounded_outputs, *cfg.controlled)}
+        if not reason:
             self._last = self._last_good = sol
             self._steps_since_good = 0
-            u = sol.U[0]
+            u_cand = sol.U[0]
             fallback = False
         else:
             self._last = sol
             self._steps_since_good += 1
             k = self._steps_since_good
             if self._last_good is not None and k < self._last_good.U.shape[0]:
-                u = self._last_good.U[k]
+                u_cand = self._last_good.U[k]
+                reason += f"; applied the plan of {k} step(s) ago"
             else:
-                u = np.ravel(u_prev)
+                u_cand = prob.u_safe
+                reason += "; no plan left: applied the safe input"
             fallback = True
-        u = np.clip(np.asarray(u, dtype=float), self.problem.u_lb, self.problem.u_ub)
-        return ControlMove(u=u, solution=sol, fallback=fallback)
+        u_cand = np.asarray(u_cand, dtype=float)
+        u = np.clip(u_cand, prob.u_lb, prob.u_ub)
+        tol = PLAN_BOUND_TOL * prob.u_scale
+        clipped = bool(np.any(np.abs(u - u_cand) > tol))
+        if clipped and not fallback:
+            reason = (f"plan outside the input bounds by {sol.plan_violation:.3g}: "
+                      "applied input clipped")
+        return ControlMove(u=u, solution=sol, fallback=fallback, reason=reason,
+                           clipped=clipped)

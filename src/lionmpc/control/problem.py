@@ -27,6 +27,10 @@ from lionmpc.models.simulator import IntegratorOptions
 Setpoint = float | Sequence[float] | np.ndarray | Callable[[float], Any]
 
 
+#: NLP solver used when ``NMPCConfig.solver`` is None, per transcription
+DEFAULT_SOLVER = {"shooting": "sqpmethod", "collocation": "ipopt"}
+
+
 class ConfigurationError(ValueError):
     """An NMPC configuration is inconsistent or out of range."""
 
@@ -77,19 +81,30 @@ class NMPCConfig:
         Q: tracking weight: scalar, vector (diagonal) or n_v x n_v matrix.
         R: move-suppression weight on ``U_i - U_{i-1}``: scalar, vector or nu x nu matrix.
         u_bounds: ``(u_LB, u_UB)``, scalars or one value per input, in the input's units.
-        output_bounds: ``{output name: (lower, upper)}`` enforced at the sample points
-            of the horizon (use ``-inf``/``inf`` for one-sided bounds).
-        constraint_substeps: output bounds are enforced at this many evenly spaced
-            points per interval (1 = the sample points only, as in the paper).
+        output_bounds: ``{output name: (lower, upper)}`` enforced at the constraint
+            points of the horizon (use ``-inf``/``inf`` for one-sided bounds).
+        constraint_substeps: ``n``, the constraint points per interval, the same in
+            every transcription. In interval i (input ``U_i``, from ``t_k + i dt``) the
+            output bounds hold at ``t_k + i dt + j dt / n`` for j = 1..n (j = n is the
+            sample point; n = 1 is the paper's choice) and, where the input may change
+            (i < m), also at j = 0 *just after* the input change (the right limit: the
+            algebraic states, and with them V and eta_plating, jump with the current).
+            The collocation transcription needs ``collocation_elements`` to be a
+            multiple of n (the points are element ends).
         soft_constraints: relax output bounds with slacks and an exact L1 penalty, so a
             plant state already past a bound (model-plant mismatch) gives a solvable
             problem instead of an infeasible one. With hard constraints such a step fails
             and the fallback input is used.
-        soft_penalty: weight of the L1 penalty on the slacks (per unit of the output);
-            it must exceed the constraints' multipliers for the penalty to be exact.
+        soft_penalty: weight of the exact L1 penalty: one slack ``s_r >= 0`` per
+            constraint row (per point, output and side), the cost adds
+            ``soft_penalty * sum_r s_r`` (per unit of the output). It is exact (the soft
+            problem has the hard problem's solution whenever that is feasible) when it
+            exceeds the constraints' multipliers; a point that needs slack does not
+            relax any other point.
         transcription: ``"shooting"`` (sequential; the paper's method) or
             ``"collocation"`` (simultaneous; direct collocation, the paper's future work).
-        solver: NLP solver: ``"ipopt"`` or ``"sqpmethod"`` (CasADi SQP with qrqp).
+        solver: NLP solver: ``"ipopt"`` or ``"sqpmethod"`` (CasADi SQP with qrqp);
+            ``None`` (default): the transcription's default, :data:`DEFAULT_SOLVER`.
         integrator: integrator used in the prediction model of the shooting method.
         max_iter: iteration limit of the NLP solver.
         tol: NLP convergence tolerance.
@@ -98,6 +113,20 @@ class NMPCConfig:
         warm_start: initial guess of the collocation states at each sample:
             ``"simulate"`` (simulate the shifted plan from the measured state; robust)
             or ``"shift"`` (shift the previous solution by one interval; cheaper).
+        warm_start_duals: also pass the previous solution's multipliers, shifted by one
+            interval like the primal guess, to the solver (``lam_x0``, ``lam_g0``).
+        deadline: wall-time budget of one NMPC step [s]; ``None`` (default): the sampling
+            time ``dt``. A solve that takes longer is not applied: the fallback input is
+            (the last good plan shifted, then ``safe_input``) and the step is marked.
+            IPOPT is also told the budget (``max_wall_time``); CasADi's sqpmethod has no
+            time limit, so there it is checked after the solve.
+        safe_input: the input applied when no usable plan is left (failed solves or
+            missed deadlines beyond the last plan); ``None`` (default): the input inside
+            ``u_bounds`` nearest to zero (no current).
+        prediction_check: after each solve, simulate the chosen plan with IDAS (tight
+            tolerances, ``controller.CHECK_INTEGRATOR``) on the same model and report the
+            largest difference to the transcription's prediction at the constraint
+            points, per bounded and controlled output (``StepSolution.prediction_error``).
         output_correction: offset-free constraint handling: the bounded outputs'
             predictions are shifted over the whole horizon by a measured mismatch (a
             constant output-disturbance model), so model-plant mismatch does not make the
@@ -127,13 +156,17 @@ class NMPCConfig:
     soft_constraints: bool = True
     soft_penalty: float = 1e4
     transcription: str = "shooting"
-    solver: str = "sqpmethod"
+    solver: str | None = None
     integrator: IntegratorOptions = field(default_factory=IntegratorOptions)
     max_iter: int = 100
     tol: float = 1e-8
     collocation_degree: int = 3
     collocation_elements: int = 2
     warm_start: str = "simulate"
+    warm_start_duals: bool = True
+    deadline: float | None = None
+    safe_input: Any = None
+    prediction_check: bool = True
     output_correction: str = "off"
     cost_scale: float = 1.0
     u_scale: Any = 1.0
@@ -154,20 +187,33 @@ class NMPCConfig:
             object.__setattr__(self, "controlled", tuple(self.controlled))
         if not self.controlled:
             raise ConfigurationError("controlled must name at least one model output")
-        if self.constraint_substeps < 1:
-            raise ConfigurationError("constraint_substeps must be >= 1")
+        if (not isinstance(self.constraint_substeps, int | np.integer)
+                or self.constraint_substeps < 1):
+            raise ConfigurationError("constraint_substeps must be an integer >= 1, got "
+                                     f"{self.constraint_substeps!r}")
         if self.transcription not in ("shooting", "collocation"):
             raise ConfigurationError("transcription must be 'shooting' or 'collocation', got "
                                      f"{self.transcription!r}")
+        if self.solver is None:
+            object.__setattr__(self, "solver", DEFAULT_SOLVER.get(self.transcription, "ipopt"))
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
                                      f"{self.solver!r}")
+        if self.deadline is None:
+            object.__setattr__(self, "deadline", float(self.dt))
+        if not (isinstance(self.deadline, int | float) and math.isfinite(self.deadline)
+                and self.deadline > 0):
+            raise ConfigurationError(f"deadline must be > 0 s (or None for dt), got "
+                                     f"{self.deadline!r}")
         if not (math.isfinite(self.cost_scale) and self.cost_scale > 0):
             raise ConfigurationError(f"cost_scale must be > 0, got {self.cost_scale!r}")
-        if not self.soft_penalty > 0:
-            raise ConfigurationError("soft_penalty must be > 0")
-        if self.max_iter < 1 or not self.tol > 0:
-            raise ConfigurationError("max_iter must be >= 1 and tol > 0")
+        if not (math.isfinite(self.soft_penalty) and self.soft_penalty > 0):
+            raise ConfigurationError(f"soft_penalty must be > 0 and finite, got "
+                                     f"{self.soft_penalty!r}")
+        if not isinstance(self.max_iter, int | np.integer) or self.max_iter < 1:
+            raise ConfigurationError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise ConfigurationError(f"tol must be > 0, got {self.tol!r}")
         if self.output_correction not in ("off", "state", "prediction"):
             raise ConfigurationError("output_correction must be 'off', 'state' or "
                                      f"'prediction', got {self.output_correction!r}")
@@ -176,8 +222,17 @@ class NMPCConfig:
                                      f"{self.warm_start!r}")
         if self.collocation_degree < 1 or self.collocation_elements < 1:
             raise ConfigurationError("collocation_degree and collocation_elements must be >= 1")
+        if (self.transcription == "collocation"
+                and self.collocation_elements % self.constraint_substeps):
+            raise ConfigurationError(
+                f"collocation_elements ({self.collocation_elements}) must be a multiple of "
+                f"constraint_substeps ({self.constraint_substeps}): the constraint points "
+                "are element ends")
         for name, b in self.output_bounds.items():
             _as_bounds(f"output_bounds[{name!r}]", b, 1)
+        if self.safe_input is not None and not np.all(np.isfinite(
+                np.asarray(self.safe_input, dtype=float))):
+            raise ConfigurationError(f"safe_input must be finite, got {self.safe_input!r}")
         if not callable(self.setpoint):
             sp = np.asarray(self.setpoint, dtype=float)
             if not np.all(np.isfinite(sp)):
@@ -200,15 +255,23 @@ class NMPCConfig:
         y_lb = np.array([float(self.output_bounds[n][0]) for n in names])
         y_ub = np.array([float(self.output_bounds[n][1]) for n in names])
         u_scale = np.broadcast_to(np.asarray(self.u_scale, dtype=float), (model.nu,)).copy()
-        if np.any(u_scale <= 0):
-            raise ConfigurationError("u_scale must be > 0")
+        if np.any(~np.isfinite(u_scale)) or np.any(u_scale <= 0):
+            raise ConfigurationError(f"u_scale must be > 0 and finite, got {self.u_scale!r}")
+        if self.safe_input is None:
+            u_safe = np.clip(np.zeros(model.nu), u_lb, u_ub)
+        else:
+            u_safe = np.broadcast_to(np.asarray(self.safe_input, dtype=float),
+                                     (model.nu,)).copy()
+            if np.any(u_safe < u_lb) or np.any(u_safe > u_ub):
+                raise ConfigurationError(f"safe_input {u_safe.tolist()} must lie within "
+                                         f"u_bounds [{u_lb.tolist()}, {u_ub.tolist()}]")
         # validate the setpoint shape once, on a probe horizon
         prob = ResolvedProblem(
             config=self, Q=_as_matrix("Q", self.Q, self.n_v), R=_as_matrix("R", self.R, model.nu),
             u_lb=u_lb, u_ub=u_ub, bounded_outputs=names, y_lb=y_lb, y_ub=y_ub,
             controlled_index=np.array([model.output_index(n) for n in self.controlled]),
             bounded_index=np.array([model.output_index(n) for n in names], dtype=int),
-            u_scale=u_scale,
+            u_scale=u_scale, u_safe=u_safe,
         )
         prob.setpoint_horizon(0.0)
         return prob
@@ -229,6 +292,22 @@ class ResolvedProblem:
     controlled_index: np.ndarray
     bounded_index: np.ndarray
     u_scale: np.ndarray
+    u_safe: np.ndarray
+
+    def constraint_points(self) -> list[tuple[int, int]]:
+        """The constraint points of the horizon, in time order, as ``(i, j)``: interval
+        i = 0..p-1, point j = 0..n (time ``i dt + j dt / n`` after the sample; j = 0
+        is the right limit just after the input change and is present only for i < m,
+        where the input may change). See :attr:`NMPCConfig.constraint_substeps`."""
+        cfg = self.config
+        n = cfg.constraint_substeps
+        return [(i, j) for i in range(cfg.p) for j in range(0 if i < cfg.m else 1, n + 1)]
+
+    def constraint_times(self) -> np.ndarray:
+        """Times of :meth:`constraint_points` after the sample instant [s]."""
+        cfg = self.config
+        n = cfg.constraint_substeps
+        return np.array([(i + j / n) * cfg.dt for i, j in self.constraint_points()])
 
     def setpoint_at(self, t: float) -> np.ndarray:
         """``v_set`` at time ``t`` [s], shape (n_v,)."""

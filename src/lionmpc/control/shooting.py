@@ -22,7 +22,15 @@ from lionmpc.models.simulator import make_integrator
 
 
 class SingleShooting(Transcription):
-    """Single shooting over an inner DAE solve (paper Formulation II)."""
+    """Single shooting over an inner DAE solve (paper Formulation II).
+
+    The output bounds hold at the constraint points of
+    :meth:`~lionmpc.control.problem.ResolvedProblem.constraint_points`: the integrator
+    reports the state at ``j dt / n`` (j = 1..n) of each interval, and the right limit
+    after each input change (interval start, i < m) comes from a Newton solve of
+    ``g(x, z, U_i) = 0`` inside the NLP (CasADi ``rootfinder``, derivatives by the
+    implicit function theorem).
+    """
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem) -> None:
         super().__init__(model, problem)
@@ -33,48 +41,63 @@ class SingleShooting(Transcription):
         F = make_integrator(model, grid if ns > 1 else cfg.dt, cfg.integrator,
                             name=f"{model.name}_pred")
         h = model.output_function
+        zsolve = None
+        if nz and problem.bounded_outputs:
+            G = ca.Function("g", [model.z, ca.vertcat(model.x, model.u)], [model.alg])
+            zsolve = ca.rootfinder(f"{model.name}_zstart", "newton", G,
+                                   {"abstol": 1e-12, "max_iter": 30, "error_on_fail": False})
 
         Us = ca.MX.sym("U", nu, m)  # scaled moves
         scale = ca.DM(problem.u_scale)
         U = ca.diag(scale) @ Us
-        s, penalty = self._slack_terms(len(problem.bounded_outputs))
         x = ca.MX.sym("x0", nx)
         z = ca.MX.sym("z0", nz)
         u_prev = ca.MX.sym("u_prev", nu)
         v_set = ca.MX.sym("v_set", cfg.n_v, p)
         bias = ca.MX.sym("y_bias", len(problem.bounded_outputs))
 
-        J = penalty + self._move_cost(U, u_prev)
-        g, lbg, ubg, y_pred = [], [], [], []
+        J = self._move_cost(U, u_prev)
+        items, y_pred, y_con = [], [], []
         xk, zk = x, z
         for i in range(p):
             ui = U[:, min(i, m - 1)]
+            if i < m:  # right limit just after the input change
+                z_start = zsolve(zk, ca.vertcat(xk, ui)) if zsolve is not None else zk
+                y0 = h(xk, z_start, ui)
+                items += self._bound_items(y0, bias, (i, 0))
+                y_con.append(y0.T)
+                zk = z_start
             res = F(x0=xk, z0=zk, p=ui)
             X, Z = res["xf"], res["zf"]
             for j in range(ns):
                 yj = h(X[:, j], Z[:, j], ui)
-                rows, lo, hi = self._bound_rows(yj, s, bias)
-                g += rows
-                lbg += lo
-                ubg += hi
+                items += self._bound_items(yj, bias, (i, j + 1))
+                y_con.append(yj.T)
             xk, zk = X[:, -1], Z[:, -1]
             y = h(xk, zk, ui)
             y_pred.append(y.T)
             J += self._tracking_cost(y, v_set[:, i])
 
+        s, penalty, g, lbg, ubg, gkeys = self._soft_rows(items, ca.MX)
+        J += penalty
         w = ca.vertcat(ca.vec(Us), s)
         par = ca.vertcat(x, z, u_prev, ca.vec(v_set), bias)
         g_all = ca.vertcat(*g) if g else ca.MX(0, 1)
         nlp = {"x": w, "p": par, "f": cfg.cost_scale * J, "g": g_all}
         self._solver = ca.nlpsol(f"{model.name}_shooting", cfg.solver, nlp, self._nlp_options())
-        self._predict = ca.Function("predict", [w, par], [ca.vertcat(*y_pred)])
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._predict = ca.Function("predict", [w, par],
+                                    [ca.vertcat(*y_pred), ca.vertcat(*y_con)])
+        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         self._u_slice = slice(0, nu * m)
         self._slack_slice = slice(nu * m, nu * m + s.numel())
         us = problem.u_scale
         self._lbx = np.concatenate([np.tile(problem.u_lb / us, m), np.zeros(s.numel())])
         self._ubx = np.concatenate([np.tile(problem.u_ub / us, m), np.full(s.numel(), np.inf)])
         self._n_slack = s.numel()
+        xkeys = [(i, "u", e) for i in range(m) for e in range(nu)] + gkeys
+        self._x_shift = self._shift_map(xkeys)
+        self._g_shift = self._shift_map(gkeys)
+        self._t_con = problem.constraint_times()
 
     def _default_solver_options(self) -> dict[str, Any]:
         if self.config.solver == "ipopt":
@@ -82,45 +105,54 @@ class SingleShooting(Transcription):
         return {"hessian_approximation": "limited-memory"}
 
     def initial_guess(self, u_prev: np.ndarray, warm: StepSolution | None) -> np.ndarray:
-        """Shifted previous plan (or ``u_prev`` held), clipped to the input bounds."""
+        """Shifted previous plan (or ``u_prev`` held), clipped to the input bounds; the
+        slacks shifted with it."""
         cfg, prob = self.config, self.problem
         if warm is not None and warm.U is not None:
             U = np.vstack([warm.U[1:cfg.m + 1], warm.U[-1:]])[: cfg.m]
         else:
             U = np.tile(np.ravel(u_prev), (cfg.m, 1))
         U = np.clip(U, prob.u_lb, prob.u_ub)
-        return np.concatenate([(U / prob.u_scale).ravel(), np.zeros(self._n_slack)])
+        s0 = np.zeros(self._n_slack)
+        if warm is not None and warm.w is not None and warm.w.size == self._lbx.size:
+            shifted = self._apply_shift(warm.w, self._x_shift)
+            s0 = np.maximum(shifted[self._slack_slice], 0.0)
+        return np.concatenate([(U / prob.u_scale).ravel(), s0])
 
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
         warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
     ) -> StepSolution:
         cfg, nu = self.config, self.model.nu
+        ny = len(self.model.outputs)
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
         par = np.concatenate([np.ravel(x0), np.ravel(z0), u_prev, np.asarray(v_set).T.ravel(),
                               self._bias(y_bias)])
         w0 = self.initial_guess(u_prev, warm)
         args: dict[str, Any] = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
                                 "lbg": self._lbg, "ubg": self._ubg}
+        self._dual_guess(warm, args)
         sol, stats, elapsed, err = self._run_solver(self._solver, args)
         if sol is None:
             U = expand_plan(w0[self._u_slice].reshape(cfg.m, nu) * self.problem.u_scale, cfg.p)
-            return StepSolution(U=U, y_pred=np.full((cfg.p, len(self.model.outputs)), np.nan),
+            return StepSolution(U=U, y_pred=np.full((cfg.p, ny), np.nan),
                                 success=False, status=f"exception: {err}",
                                 iterations=int(stats.get("iter_count", 0)),
                                 solve_time=elapsed, objective=np.nan, max_slack=np.nan)
         w = np.asarray(sol["x"]).ravel()
         U = expand_plan(w[self._u_slice].reshape(cfg.m, nu) * self.problem.u_scale, cfg.p)
         try:
-            y_pred = np.asarray(self._predict(w, par))
+            y_pred, y_con = (np.asarray(a) for a in self._predict(w, par))
         except RuntimeError:
-            y_pred = np.full((cfg.p, len(self.model.outputs)), np.nan)
+            y_pred = np.full((cfg.p, ny), np.nan)
+            y_con = np.full((self._t_con.size, ny), np.nan)
         slack = w[self._slack_slice]
         return StepSolution(
             U=U, y_pred=y_pred, success=bool(stats.get("success", False)),
             status=str(stats.get("return_status", "unknown")),
             iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
             objective=float(sol["f"]) / cfg.cost_scale,
-            max_slack=float(slack.max()) if slack.size else 0.0,
+            max_slack=max(float(slack.max()), 0.0) if slack.size else 0.0,
             w=w, lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel(),
+            t_con=self._t_con, y_con=y_con,
         )

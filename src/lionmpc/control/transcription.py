@@ -37,6 +37,9 @@ class StepSolution:
             the prediction) in the bounded output's units.
         w: the raw decision vector (for warm starts).
         lam_x, lam_g: multipliers (for warm starts).
+        t_con, y_con: the constraint points' times after the sample [s] and the
+            transcription's predicted outputs there, shapes (n_con,), (n_con, ny) (see
+            :meth:`~lionmpc.control.problem.ResolvedProblem.constraint_points`).
         prediction_error: largest |transcription prediction - IDAS simulation of the
             same model under the same plan| per bounded/controlled output name over the
             horizon's constraint points, in the output's units (empty when not checked).
@@ -56,6 +59,8 @@ class StepSolution:
     w: np.ndarray | None = None
     lam_x: np.ndarray | None = None
     lam_g: np.ndarray | None = None
+    t_con: np.ndarray | None = None
+    y_con: np.ndarray | None = None
     prediction_error: dict[str, float] = field(default_factory=dict)
     deadline_missed: bool = False
     plan_violation: float = 0.0
@@ -83,6 +88,7 @@ class Transcription(ABC):
                 "ipopt.acceptable_tol": 1e-6, "error_on_fail": False,
                 "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
                 "ipopt.warm_start_bound_push": 1e-8, "ipopt.warm_start_mult_bound_push": 1e-8,
+                "ipopt.max_wall_time": float(cfg.deadline),
             }
         else:
             opts = {
@@ -99,35 +105,45 @@ class Transcription(ABC):
     def _default_solver_options(self) -> dict[str, Any]:
         return {}
 
-    def _slack_terms(self, n_bounded: int) -> tuple[ca.MX, ca.MX]:
-        """(slack vector, L1 penalty) for soft output bounds; empty when hard."""
-        if self.config.soft_constraints and n_bounded:
-            s = ca.MX.sym("s", n_bounded)
-            return s, self.config.soft_penalty * ca.sum1(s)
-        return ca.MX(0, 1), ca.MX(0)
-
-    def _bound_rows(
-        self, y: Any, s: Any, bias: Any
-    ) -> tuple[list[Any], list[float], list[float]]:
-        """Constraint rows ``y_LB <= y_j + bias_j (+/- s_j) <= y_UB`` (bounded outputs).
+    def _bound_items(self, y: Any, bias: Any, key: tuple) -> list[tuple[Any, float, float,
+                                                                        tuple]]:
+        """Constraint rows ``y_LB <= y_j + bias_j <= y_UB`` of one constraint point as
+        ``(expression, lower, upper, key)``: one row per bounded output and finite side.
 
         ``bias`` is the output-correction parameter (zero unless
-        ``NMPCConfig.output_correction`` is on).
+        ``NMPCConfig.output_correction`` is on); ``key`` = (interval, point) names the
+        point (used to shift multipliers for warm starts).
         """
         prob = self.problem
-        rows, lbg, ubg = [], [], []
+        items = []
         for j, idx in enumerate(prob.bounded_index):
             yj = y[int(idx)] + bias[j]
-            sj = s[j] if s.numel() else 0
             if np.isfinite(prob.y_ub[j]):
-                rows.append(yj - sj)
-                lbg.append(-np.inf)
-                ubg.append(prob.y_ub[j])
+                items.append((yj, -np.inf, float(prob.y_ub[j]), (*key, j, "ub")))
             if np.isfinite(prob.y_lb[j]):
-                rows.append(yj + sj)
-                lbg.append(prob.y_lb[j])
-                ubg.append(np.inf)
-        return rows, lbg, ubg
+                items.append((yj, float(prob.y_lb[j]), np.inf, (*key, j, "lb")))
+        return items
+
+    def _soft_rows(self, items: list, sym: type) -> tuple[Any, Any, list, list, list, list]:
+        """Turn bound items into NLP rows, with one slack per row when soft (exact L1).
+
+        Returns ``(s, penalty, rows, lbg, ubg, keys)``: ``s`` the slack symbols (>= 0,
+        one per row; empty when hard), ``penalty = soft_penalty * sum(s)``; an upper
+        bound row reads ``y - s_r <= y_UB``, a lower one ``y + s_r >= y_LB``.
+        """
+        cfg = self.config
+        soft = cfg.soft_constraints and bool(items)
+        s = sym.sym("s", len(items)) if soft else sym(0, 1)
+        rows, lbg, ubg, keys = [], [], [], []
+        for r, (expr, lo, hi, key) in enumerate(items):
+            if soft:
+                expr = expr - s[r] if np.isfinite(hi) else expr + s[r]
+            rows.append(expr)
+            lbg.append(lo)
+            ubg.append(hi)
+            keys.append(key)
+        penalty = cfg.soft_penalty * ca.sum1(s) if soft else sym(0)
+        return s, penalty, rows, lbg, ubg, keys
 
     def _move_cost(self, U: Any, u_prev: Any) -> Any:
         """``sum_i (U_i - U_{i-1})^T R (U_i - U_{i-1})`` for SX or MX moves ``U`` (nu, m)."""
@@ -157,7 +173,46 @@ class Transcription(ABC):
         except RuntimeError as exc:  # e.g. IDAS failure inside a function evaluation
             sol, err = None, str(exc).strip().splitlines()[-1][:200]
         elapsed = time.perf_counter() - t0
-        return sol, solver.stats(), elapsed, err
+        try:  # stats() itself raises when the solver failed before its first iteration
+            stats = dict(solver.stats())
+        except RuntimeError:
+            stats = {}
+        return sol, stats, elapsed, err
+
+    # -- warm starts of the multipliers ---------------------------------------------------
+    @staticmethod
+    def _shift_map(keys: list[tuple]) -> np.ndarray:
+        """Index map for shifting per-interval quantities by one interval: entry r is the
+        index of the row with key ``(i + 1, *rest)`` for row r's key ``(i, *rest)``, or
+        the row itself when there is none (the last interval repeats); -1 for rows
+        without an interval key (set to zero)."""
+        where = {k: r for r, k in enumerate(keys)}
+        out = np.arange(len(keys))
+        for r, k in enumerate(keys):
+            if k is None:
+                out[r] = -1
+                continue
+            nxt = (k[0] + 1, *k[1:])
+            out[r] = where.get(nxt, r)
+        return out
+
+    @staticmethod
+    def _apply_shift(values: np.ndarray | None, index: np.ndarray) -> np.ndarray | None:
+        if values is None or values.size != index.size:
+            return None
+        out = values[np.maximum(index, 0)].copy()
+        out[index < 0] = 0.0
+        return out
+
+    def _dual_guess(self, warm: StepSolution | None, args: dict[str, Any]) -> None:
+        """Add the shifted multipliers of ``warm`` to the solver arguments ``args``."""
+        if warm is None or not self.config.warm_start_duals:
+            return
+        lam_x = self._apply_shift(warm.lam_x, self._x_shift)
+        lam_g = self._apply_shift(warm.lam_g, self._g_shift)
+        if lam_x is not None and lam_g is not None:
+            args["lam_x0"] = lam_x
+            args["lam_g0"] = lam_g
 
     # -- the interface ------------------------------------------------------------------
     @abstractmethod
