@@ -148,7 +148,11 @@ class DirectCollocation(Transcription):
             # AMD ordering and a small MUMPS workspace: on these banded KKT systems the
             # default ordering and 1000 % workspace cost ~5x more per iteration.
             # The primal guess is a simulation, so start close to the barrier's end.
+            # The adaptive barrier update: with the monotone one, the first sample at
+            # which an output bound enters the horizon took > 100 iterations from the
+            # warm start (8C, m = p = 4), against 8 with the adaptive one.
             return {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
+                    "ipopt.mu_strategy": "adaptive",
                     "ipopt.mumps_pivot_order": 0, "ipopt.mumps_mem_percent": 5}
         return {}
 

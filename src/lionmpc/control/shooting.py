@@ -29,7 +29,8 @@ class SingleShooting(Transcription):
     reports the state at ``j dt / n`` (j = 1..n) of each interval, and the right limit
     after each input change (interval start, i < m) comes from a Newton solve of
     ``g(x, z, U_i) = 0`` inside the NLP (CasADi ``rootfinder``, derivatives by the
-    implicit function theorem).
+    implicit function theorem); the interior points take their algebraic states from
+    the same Newton solve.
     """
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem) -> None:
@@ -42,6 +43,10 @@ class SingleShooting(Transcription):
                             name=f"{model.name}_pred")
         h = model.output_function
         zsolve = None
+        # The algebraic states at interior output times come from a Newton solve of
+        # g(X_j, z, u) = 0, not from the integrator's zf: CasADi's IDAS adjoint fails
+        # (IDA_ERR_FAIL in the backward problem) for seeds on zf at interior grid
+        # points, and z is a function of (x, u) anyway (index 1).
         if nz and problem.bounded_outputs:
             G = ca.Function("g", [model.z, ca.vertcat(model.x, model.u)], [model.alg])
             zsolve = ca.rootfinder(f"{model.name}_zstart", "newton", G,
@@ -70,7 +75,10 @@ class SingleShooting(Transcription):
             res = F(x0=xk, z0=zk, p=ui)
             X, Z = res["xf"], res["zf"]
             for j in range(ns):
-                yj = h(X[:, j], Z[:, j], ui)
+                zj = Z[:, j]
+                if j < ns - 1 and zsolve is not None:
+                    zj = zsolve(zj, ca.vertcat(X[:, j], ui))
+                yj = h(X[:, j], zj, ui)
                 items += self._bound_items(yj, bias, (i, j + 1))
                 y_con.append(yj.T)
             xk, zk = X[:, -1], Z[:, -1]
