@@ -48,8 +48,9 @@ class ControlMove:
 
 
 #: integrator of the prediction check (``NMPCConfig.prediction_check``): IDAS at
-#: tolerances tight enough (1e-9) that its own error is far below the 0.1 mV scale
-CHECK_INTEGRATOR = IntegratorOptions(abstol=1e-9, reltol=1e-9, max_num_steps=100000)
+#: tolerances tight enough (1e-8) that its own error is below 1 uV on the P2D cell
+#: (at 1e-5 it adds up to 0.07 mV of its own)
+CHECK_INTEGRATOR = IntegratorOptions(abstol=1e-8, reltol=1e-8, max_num_steps=100000)
 
 #: a plan entry more than this far outside the input bounds (relative to u_scale) is
 #: reported as ``plan_violation`` and the applied input marked ``clipped``
@@ -70,13 +71,15 @@ class PredictionCheck:
                                   name=f"{model.name}_check")
 
     def errors(self, x0: np.ndarray, z0: np.ndarray, sol: StepSolution) -> dict[str, float]:
-        """``{output name: max |prediction - IDAS|}`` [output units] over the horizon."""
+        """``{output name: max |prediction - IDAS|}`` [output units] over the first
+        interval or the whole horizon (``NMPCConfig.prediction_check``)."""
         model, prob, cfg = self.model, self.problem, self.problem.config
         n, nx, nz = cfg.constraint_substeps, model.nx, model.nz
         h = model.output_function
         x, z = np.ravel(x0), np.ravel(z0)
         y_con, y_end = [], []
-        for i in range(cfg.p):
+        n_int = cfg.p if cfg.prediction_check == "horizon" else 1
+        for i in range(n_int):
             u = sol.U[i]
             if i < cfg.m:
                 z = model.consistent_algebraic(x, u, z)
@@ -90,10 +93,10 @@ class PredictionCheck:
             y_end.append(y_con[-1])
         err: dict[str, float] = {}
         if sol.y_con is not None and len(prob.bounded_index):
-            d = np.abs(np.asarray(sol.y_con) - np.array(y_con))
+            d = np.abs(np.asarray(sol.y_con)[: len(y_con)] - np.array(y_con))
             for name, idx in zip(prob.bounded_outputs, prob.bounded_index, strict=True):
                 err[name] = float(np.max(d[:, int(idx)]))
-        d = np.abs(np.asarray(sol.y_pred) - np.array(y_end))
+        d = np.abs(np.asarray(sol.y_pred)[:n_int] - np.array(y_end))
         for name, idx in zip(cfg.controlled, prob.controlled_index, strict=True):
             err[name] = max(err.get(name, 0.0), float(np.max(d[:, int(idx)])))
         return err
@@ -121,7 +124,8 @@ class NMPC:
         self.config = config
         self.transcription = make_transcription(model, config)
         self.problem = self.transcription.problem
-        self._check = PredictionCheck(model, self.problem) if config.prediction_check else None
+        self._check = (PredictionCheck(model, self.problem)
+                       if config.prediction_check != "off" else None)
         self._last: StepSolution | None = None
         self._last_good: StepSolution | None = None
         self._steps_since_good = 0

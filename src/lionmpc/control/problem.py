@@ -109,7 +109,11 @@ class NMPCConfig:
         max_iter: iteration limit of the NLP solver.
         tol: NLP convergence tolerance.
         collocation_degree: Radau collocation degree per interval (collocation only).
-        collocation_elements: finite elements per interval (collocation only).
+        collocation_elements: finite elements per interval (collocation only). The
+            default, one element of degree 4, predicts the P2D cell's voltage and
+            plating overpotential within 0.18 mV of IDAS at the constraint points after
+            any current step up to 8C (degree 2: 11 mV; degree 5: 0.06 mV at 1.25x the
+            step time; tests/control/test_p2d_prediction_accuracy.py).
         warm_start: initial guess of the collocation states at each sample:
             ``"simulate"`` (simulate the shifted plan from the measured state; robust)
             or ``"shift"`` (shift the previous solution by one interval; cheaper).
@@ -123,10 +127,13 @@ class NMPCConfig:
         safe_input: the input applied when no usable plan is left (failed solves or
             missed deadlines beyond the last plan); ``None`` (default): the input inside
             ``u_bounds`` nearest to zero (no current).
-        prediction_check: after each solve, simulate the chosen plan with IDAS (tight
-            tolerances, ``controller.CHECK_INTEGRATOR``) on the same model and report the
-            largest difference to the transcription's prediction at the constraint
-            points, per bounded and controlled output (``StepSolution.prediction_error``).
+        prediction_check: after each solve, re-simulate the chosen plan with IDAS at
+            tight tolerances (``controller.CHECK_INTEGRATOR``, 1e-8) on the same model
+            and report the largest difference to the transcription's prediction, per
+            bounded output at the constraint points and per controlled output at the
+            sample points (``StepSolution.prediction_error``): ``"first"`` (default:
+            the first interval, the one the plant receives before the next solve; about
+            5 % of a P2D step), ``"horizon"`` (all p intervals; 15-30 %) or ``"off"``.
         output_correction: offset-free constraint handling: the bounded outputs'
             predictions are shifted over the whole horizon by a measured mismatch (a
             constant output-disturbance model), so model-plant mismatch does not make the
@@ -160,13 +167,13 @@ class NMPCConfig:
     integrator: IntegratorOptions = field(default_factory=IntegratorOptions)
     max_iter: int = 100
     tol: float = 1e-8
-    collocation_degree: int = 3
-    collocation_elements: int = 2
+    collocation_degree: int = 4
+    collocation_elements: int = 1
     warm_start: str = "simulate"
     warm_start_duals: bool = True
     deadline: float | None = None
     safe_input: Any = None
-    prediction_check: bool = True
+    prediction_check: str = "first"
     output_correction: str = "off"
     cost_scale: float = 1.0
     u_scale: Any = 1.0
@@ -214,6 +221,9 @@ class NMPCConfig:
             raise ConfigurationError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
         if not (math.isfinite(self.tol) and self.tol > 0):
             raise ConfigurationError(f"tol must be > 0, got {self.tol!r}")
+        if self.prediction_check not in ("off", "first", "horizon"):
+            raise ConfigurationError("prediction_check must be 'off', 'first' or 'horizon', "
+                                     f"got {self.prediction_check!r}")
         if self.output_correction not in ("off", "state", "prediction"):
             raise ConfigurationError("output_correction must be 'off', 'state' or "
                                      f"'prediction', got {self.output_correction!r}")
