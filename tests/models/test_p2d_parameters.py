@@ -45,12 +45,13 @@ def test_table_aiv_model() -> None:
 @pytest.mark.parametrize(
     ("kw", "match"),
     [
-        ({"l_p": -1e-6}, "l_p must be > 0"),
+        ({"l_p": -1e-6}, r"P2DParameters\.l_p must be in \[1e-07, 0\.001\] m, got -1e-06"),
         ({"eps_p": 1.2}, r"eps_p must be in \(0, 1\)"),
         ({"eps_n": 0.0}, r"eps_n must be in \(0, 1\)"),
         ({"eps_p": 0.5, "epsf_p": 0.5}, "eps_p \\+ epsf_p must be < 1"),
         ({"cs0_n": 40000.0}, "cs0_n must be in"),
-        ({"T": float("nan")}, "T must be finite"),
+        ({"T": float("nan")}, r"T must be in \[233\.15, 353\.15\] K, got nan"),
+        ({"c0": 1e-6}, r"c0 must be in \[100, 4000\] mol\.m-3, got 1e-06"),
     ],
 )
 def test_nonphysical_parameters_raise(kw: dict, match: str) -> None:

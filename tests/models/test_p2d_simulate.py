@@ -67,7 +67,7 @@ def test_bad_inputs(cell: P2DCell) -> None:
         simulate_cv(cell, 1.0, 50.0)
     with pytest.raises(ValueError, match="i_cut"):
         simulate_cccv(cell, 10.0, 4.2, 0.0, i_cut=20.0)
-    with pytest.raises(ValueError, match="t_max must be > 0"):
+    with pytest.raises(ValueError, match=r"t_max must be in \(0, 1e\+07\] s, got -1.0"):
         simulate_cc(cell, 10.0, 50.0, t_max=-1.0)
 
 

@@ -8,6 +8,8 @@ states for the new input (consistent initialization at every input jump).
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +17,15 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.models.dae import ConsistencyError, DAEModel
+
+#: Allowed integrator tolerances (in the model's scaled variables): below 1e-14 is
+#: under double-precision round-off, above 0.1 is no accuracy at all.
+TOLERANCE_RANGE = (1e-14, 0.1)
+#: Allowed IDAS step limit per call: the cap on the work of one integrator call.
+MAX_NUM_STEPS_RANGE = (1, 10_000_000)
+#: Allowed sampling interval of a :class:`Simulator` [s] and its dense output points.
+DT_RANGE = (1e-6, 1e7)
+SUBSTEPS_RANGE = (1, 10_000)
 
 
 class SimulationError(RuntimeError):
@@ -29,11 +40,14 @@ class IntegratorOptions:
         method: a CasADi integrator plugin that handles DAEs: ``"idas"`` (variable
             order BDF, adaptive; the default and the accuracy reference) or
             ``"collocation"`` (fixed-step Radau IIA collocation).
-        abstol: absolute tolerance (in the model's own, scaled variables).
-        reltol: relative tolerance.
-        max_num_steps: IDAS step limit per call.
-        finite_elements: number of fixed steps per interval for ``"collocation"``.
-        degree: collocation degree (stages) for ``"collocation"``.
+        abstol: absolute tolerance (in the model's own, scaled variables), in
+            [1e-14, 0.1].
+        reltol: relative tolerance, in [1e-14, 0.1].
+        max_num_steps: IDAS step limit per call, in [1, 1e7] (bounds the work of one
+            call: a call that needs more fails instead of running on).
+        finite_elements: number of fixed steps per interval for ``"collocation"``
+            (1..1000).
+        degree: collocation degree (stages) for ``"collocation"`` (1..9).
         jit: compile the DAE residual and its Jacobians to machine code with the
             system C compiler (CasADi JIT, ``gcc``): about 1.5-2x faster IDAS steps on
             the P2D model, at about 1 s of compilation per integrator built.
@@ -54,10 +68,22 @@ class IntegratorOptions:
             raise ValueError(
                 f"IntegratorOptions.method must be 'idas' or 'collocation', got {self.method!r}"
             )
-        if not self.abstol > 0 or not self.reltol > 0:
-            raise ValueError("IntegratorOptions.abstol and reltol must be > 0")
-        if self.finite_elements < 1 or self.degree < 1:
-            raise ValueError("IntegratorOptions.finite_elements and degree must be >= 1")
+        for name in ("abstol", "reltol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (
+                    TOLERANCE_RANGE[0] <= v <= TOLERANCE_RANGE[1]):
+                raise ValueError(f"IntegratorOptions.{name} must be in [{TOLERANCE_RANGE[0]:g}, "
+                                 f"{TOLERANCE_RANGE[1]:g}], got {v!r}")
+        for name, (lo, hi) in (("max_num_steps", MAX_NUM_STEPS_RANGE),
+                               ("finite_elements", (1, 1000)), ("degree", (1, 9))):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not lo <= v <= hi:
+                raise ValueError(f"IntegratorOptions.{name} must be an integer in "
+                                 f"[{lo}, {hi}], got {v!r}")
+        if not isinstance(self.jit, bool):
+            raise ValueError(f"IntegratorOptions.jit must be True or False, got {self.jit!r}")
+        if not isinstance(self.extra, dict):
+            raise ValueError(f"IntegratorOptions.extra must be a dict, got {self.extra!r}")
 
     def casadi_options(self) -> dict[str, Any]:
         """The option dict for ``casadi.integrator``."""
@@ -108,20 +134,27 @@ class Simulator:
 
     Args:
         model: the plant model.
-        dt: sampling interval [s].
+        dt: sampling interval [s], in [1e-6, 1e7].
         options: integrator options (IDAS by default).
         substeps: number of evenly spaced output points per interval returned by
-            :meth:`step_dense` (used to check constraints between samples).
+            :meth:`step_dense` (used to check constraints between samples), 1..10000.
     """
 
     def __init__(
         self, model: DAEModel, dt: float, options: IntegratorOptions | None = None,
         substeps: int = 1,
     ) -> None:
-        if not dt > 0:
-            raise ValueError(f"dt must be > 0 s, got {dt}")
-        if substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if not isinstance(model, DAEModel):
+            raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
+        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (
+                math.isfinite(dt) and DT_RANGE[0] <= dt <= DT_RANGE[1]):
+            raise ValueError(f"dt must be in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s, got {dt!r}")
+        if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or not (
+                SUBSTEPS_RANGE[0] <= substeps <= SUBSTEPS_RANGE[1]):
+            raise ValueError(f"substeps must be an integer in [{SUBSTEPS_RANGE[0]}, "
+                             f"{SUBSTEPS_RANGE[1]}], got {substeps!r}")
+        if options is not None and not isinstance(options, IntegratorOptions):
+            raise TypeError(f"options must be IntegratorOptions, got {type(options).__name__}")
         self.model = model
         self.dt = float(dt)
         self.substeps = int(substeps)

@@ -101,6 +101,7 @@ class P2DCell:
         params: cell parameters (default: Table AIII).
         discretization: spatial discretization (default: 3 points per region, fast
             solid model).
+        name: model name, a Python identifier.
 
     Attributes:
         params, discretization: as given.
@@ -121,6 +122,9 @@ class P2DCell:
         if not isinstance(self.discretization, P2DDiscretization):
             raise TypeError("discretization must be P2DDiscretization, got "
                             f"{type(self.discretization).__name__}")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ValueError(f"name must be an identifier (letters, digits, _; CasADi "
+                             f"function names derive from it), got {name!r}")
         self.name = name
         d = self.discretization
         self.grids: dict[str, RegionGrid] = {r: d.region(r) for r in ("p", "s", "n")}

@@ -11,20 +11,52 @@ open-circuit voltage is :attr:`P2DParameters.ocv_min` (2.8 V).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
 from scipy.optimize import brentq
 
-from lionmpc._validation import check_positive, check_range, replace_fields
+from lionmpc._validation import check_range, replace_fields
 from lionmpc.models.p2d.properties import U_n, U_p
+
+#: Allowed range of each parameter: ``name -> (lo, hi, lo_open, hi_open, unit)``.
+#: Decisions: wide physical ranges of lithium-ion cells, which hold Table AIII and
+#: +-30 % around it for the cell parameters. Lengths 0.1 um..1 mm (electrodes and
+#: separators are 10-200 um, particles 0.01-100 um); maximum solid concentrations
+#: 1e3..5e5 mol/m^3 (graphite 3.1e4, LiCoO2 5.2e4, silicon 2.8e5); electrolyte
+#: 100..4000 mol/m^3 (0.1-4 mol/L, the span of the Valoen-Reimers fits used for its
+#: properties; c0 = 1e-6 gave a 980 V "i_cut reached"); solid diffusivities
+#: 1e-18..1e-10 m^2/s; rate constants 1e-14..1e-6 m^2.5/(mol^0.5 s); solid
+#: conductivities 1e-3..1e8 S/m; Bruggeman exponents 1..5; temperatures -40..80 degC
+#: (233.15..353.15 K, the operating range of a lithium-ion cell); the Faraday and gas
+#: constants within 0.5 % of CODATA (the paper uses F = 96487); ``ocv_min`` 1.5..4 V.
+PARAMETER_RANGES: dict[str, tuple[float, float, bool, bool, str]] = {
+    **{f"l_{r}": (1e-7, 1e-3, False, False, "m") for r in "psn"},
+    **{f"eps_{r}": (0.0, 1.0, True, True, "") for r in "psn"},
+    **{f"epsf_{r}": (0.0, 1.0, False, True, "") for r in "pn"},
+    **{f"brugg_{r}": (1.0, 5.0, False, False, "") for r in "psn"},
+    **{f"cs_max_{r}": (1e3, 5e5, False, False, "mol.m-3") for r in "pn"},
+    **{f"cs0_{r}": (0.0, 5e5, True, True, "mol.m-3") for r in "pn"},
+    "c0": (100.0, 4000.0, False, False, "mol.m-3"),
+    **{f"Ds_{r}": (1e-18, 1e-10, False, False, "m2.s-1") for r in "pn"},
+    **{f"k_{r}": (1e-14, 1e-6, False, False, "m2.5.mol-0.5.s-1") for r in "pn"},
+    **{f"Rp_{r}": (1e-8, 1e-4, False, False, "m") for r in "pn"},
+    **{f"sigma_{r}": (1e-3, 1e8, False, False, "S.m-1") for r in "pn"},
+    "F": (96000.0, 97000.0, False, False, "C.mol-1"),
+    "R": (8.27, 8.36, False, False, "J.mol-1.K-1"),
+    "T": (233.15, 353.15, False, False, "K"),
+    "t_plus": (0.0, 1.0, False, True, ""),
+    "ocv_min": (1.5, 4.0, False, False, "V"),
+}
 
 
 @dataclass(frozen=True)
 class P2DParameters:
     """Isothermal P2D parameters (defaults: paper Table AIII, SI units).
+
+    Every field is checked against :data:`PARAMETER_RANGES` (NaN and inf rejected),
+    with ``eps + epsf < 1`` per electrode and ``0 < cs0 < cs_max``.
 
     Attributes:
         l_p: Positive electrode thickness [m].
@@ -89,28 +121,13 @@ class P2DParameters:
     ocv_min: float = 2.8
 
     def __post_init__(self) -> None:
-        units = {"l_": "m", "cs": "mol.m-3", "c0": "mol.m-3", "Ds": "m2.s-1",
-                 "k_": "m2.5.mol-0.5.s-1", "Rp": "m", "si": "S.m-1", "F": "C.mol-1",
-                 "R": "J.mol-1.K-1", "T": "K", "oc": "V"}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise TypeError(f"P2DParameters.{f.name} must be a real number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"P2DParameters.{f.name} must be finite, got {value!r}")
-        for name in ("l_p", "l_s", "l_n", "cs_max_p", "cs_max_n", "c0", "Ds_p", "Ds_n",
-                     "k_p", "k_n", "Rp_p", "Rp_n", "sigma_p", "sigma_n", "F", "R", "T",
-                     "ocv_min"):
-            check_positive(f"P2DParameters.{name}", getattr(self, name),
-                           units.get(name[:2], ""))
-        for name in ("eps_p", "eps_s", "eps_n"):
-            check_range(f"P2DParameters.{name}", getattr(self, name), 0, 1,
-                        lo_open=True, hi_open=True)
-        for name in ("epsf_p", "epsf_n"):
-            check_range(f"P2DParameters.{name}", getattr(self, name), 0, 1, hi_open=True)
-        for name in ("brugg_p", "brugg_s", "brugg_n"):
-            check_range(f"P2DParameters.{name}", getattr(self, name), 0, 10)
-        check_range("P2DParameters.t_plus", self.t_plus, 0, 1, hi_open=True)
+            lo, hi, lo_open, hi_open, unit = PARAMETER_RANGES[f.name]
+            check_range(f"P2DParameters.{f.name}", value, lo, hi, lo_open=lo_open,
+                        hi_open=hi_open, unit=unit)
         for r in ("p", "n"):
             tot = getattr(self, f"eps_{r}") + getattr(self, f"epsf_{r}")
             if not tot < 1:
