@@ -13,20 +13,19 @@ Curves are compared on the reference's output times with t >= 30 s (SPEC numeric
 note: the first seconds after the current step from SOC 0 % are stiff and resolution
 dependent), up to the earlier of the two cut-off times.
 
-Tolerances for the paper's discretization (3 collocation points per region, full
-radial solid model):
-
-* voltage RMS <= 5 mV, max <= 15 mV: the paper (Fig. A1) shows OC >= 3 within 10 mV of
-  its converged solution; the max is dominated by the last seconds before a cut-off,
-  where dV/dt is large and a small shift in time becomes a large voltage difference.
-* capacity to cut-off within 0.5 %: a time shift of ~5 s at 3C, ~15 s at 1C.
-* plating overpotential (Phi1 - Phi2 at x = lp + ls) within 5 mV, the margin the
-  plating-constrained NMPC (Formulation V) can afford.
+Tolerances are the values measured when the test was last calibrated plus a stated
+margin: 1.3x the measured value + 0.1 mV for voltages (the error is the spatial
+discretization's, deterministic; the margin covers the IDAS tolerance, 5-14 uV, and
+CasADi/SUNDIALS versions that move the integrator's steps), 1.3x + 2e-5 for the
+relative capacity error. A regression of a fraction of a millivolt fails the test.
+Measured (3 collocation points per region, full radial solid model, the paper's
+discretization), worst of the two experiments: V RMS 0.20 mV, V max 0.49 mV, plating
+overpotential max 0.49 mV, capacity 0.003 %. The max sits in the last seconds before
+a cut-off, where dV/dt is large.
 
 The other discretizations (N = 1, 2, 4, 5 full solid and N = 3 with the fast solid
-model) are *reported* (numbers printed) and asserted only against the looser bounds of
-:data:`SWEEP_BOUNDS` (the values measured when the test was written, with margin), so a
-regression in any of them is still caught.
+model) are held to their own measured values with the same margin
+(:data:`SWEEP_BOUNDS`).
 """
 
 from __future__ import annotations
@@ -41,15 +40,21 @@ import numpy as np
 import pandas as pd
 import pytest
 
+# lionmpc's own modules are imported plainly: an import error of ours fails the tests
+# (only PyBaMM, an optional third-party package, is importorskip'ed below)
+from lionmpc.models import p2d
+from lionmpc.models.p2d import properties as props
+
 DATA = Path(__file__).resolve().parents[1] / "data"
 HEADER = json.loads((DATA / "pybamm_reference.json").read_text())
 EXPERIMENTS = tuple(HEADER["experiments"])
 T_MIN = float(HEADER["compare_from_s"])  # 30 s
 
-V_RMS_TOL_MV = 5.0
-V_MAX_TOL_MV = 15.0
-CAPACITY_REL_TOL = 5e-3
-ETA_TOL_MV = 5.0
+# measured 0.20 / 0.49 / 0.49 mV and 3e-5; margin 1.3x + 0.1 mV (1.3x + 2e-5), see above
+V_RMS_TOL_MV = 0.36
+V_MAX_TOL_MV = 0.74
+CAPACITY_REL_TOL = 6e-5
+ETA_TOL_MV = 0.74
 
 
 def _generator():
@@ -68,10 +73,6 @@ def reference(name: str) -> pd.DataFrame:
     return pd.read_csv(DATA / HEADER["experiments"][name]["csv"])
 
 
-def _p2d():
-    return pytest.importorskip("lionmpc.models.p2d")
-
-
 #: output interval of lionmpc's runs [s]: fine enough that linear interpolation onto the
 #: reference times adds < 0.1 mV even in the last seconds before a cut-off
 DT_OUT = 1.0
@@ -80,7 +81,6 @@ DT_OUT = 1.0
 @cache
 def ours(name: str, n: int, solid: str) -> pd.DataFrame:
     """lionmpc's curve of experiment ``name`` with ``n`` points per region."""
-    p2d = _p2d()
     exp = HEADER["experiments"][name]
     current, soc0 = exp["current_density_A_m2"], exp["initial_soc_percent"]
     cell = p2d.P2DCell(p2d.P2DParameters(), p2d.P2DDiscretization(n_p=n, n_s=n, n_n=n, solid=solid))
@@ -154,7 +154,6 @@ def test_reference_files_are_consistent(name):
 
 def test_reference_soc_window_matches_lionmpc_parameters():
     """The reference's initial states are lionmpc's SOC 0 % and 100 %."""
-    p2d = _p2d()
     params = p2d.P2DParameters()
     assert HEADER["theta_n_min"] == pytest.approx(params.theta_min, rel=1e-9)
     assert HEADER["theta_n_max"] == pytest.approx(params.theta_max, rel=1e-12)
@@ -167,7 +166,6 @@ def test_reference_soc_window_matches_lionmpc_parameters():
 
 def test_reference_ocp_matches_lionmpc_properties():
     """The generator's OCPs (copied into PyBaMM) are lionmpc's."""
-    props = pytest.importorskip("lionmpc.models.p2d.properties")
     gen = _generator()
     theta = np.linspace(0.001, 0.999, 101)
     np.testing.assert_allclose(gen.u_p(theta), props.U_p(theta), rtol=0, atol=1e-13)
@@ -186,18 +184,18 @@ def test_p2d_n3_full_solid_matches_pybamm(name, capsys):
 
 
 #: (n, solid) -> bounds on (V rms, V max, eta_plating max) [mV] and |capacity error| [-].
-#: Measured when written (worst of the two experiments, mV): N=1 full 4.2 / 7.4 / 6.3,
-#: 0.22 %; N=2 full 0.8 / 1.6 / 1.5; N=4 and 5 full <= 0.1 / 0.44 / 0.44; N=3 fast
-#: 5.2 / 26.9 / 21.4, 0.13 % -- the two-parameter polynomial particle model is poor in
-#: the first ~100 s after the current step from SOC 0 % (max error at t = 60 s) and
-#: within 1.5 mV after 120 s. Cases that meet the N = 3 thresholds are held to them.
-_N3 = (V_RMS_TOL_MV, V_MAX_TOL_MV, ETA_TOL_MV, CAPACITY_REL_TOL)
+#: Measured (worst of the two experiments): N=1 full 4.24 / 7.38 / 6.30, 0.223 %;
+#: N=2 full 0.76 / 1.61 / 1.54, 0.029 %; N=4 and 5 full 0.09 / 0.45 / 0.44, 0.005 %;
+#: N=3 fast 5.19 / 26.87 / 21.44, 0.131 % -- the two-parameter polynomial particle
+#: model is poor in the first ~100 s after the current step from SOC 0 % (max error at
+#: t = 60 s) and within 1.5 mV after 120 s. Bounds: 1.3x measured + 0.1 mV (capacity
+#: 1.3x + 2e-5), as for N = 3.
 SWEEP_BOUNDS: dict[tuple[int, str], tuple[float, float, float, float]] = {
-    (1, "full"): (8.0, V_MAX_TOL_MV, 12.0, CAPACITY_REL_TOL),
-    (2, "full"): _N3,
-    (4, "full"): _N3,
-    (5, "full"): _N3,
-    (3, "fast"): (10.0, 40.0, 30.0, CAPACITY_REL_TOL),
+    (1, "full"): (5.6, 9.7, 8.3, 3.0e-3),
+    (2, "full"): (1.1, 2.2, 2.1, 4.0e-4),
+    (4, "full"): (0.22, 0.69, 0.68, 9e-5),
+    (5, "full"): (0.22, 0.69, 0.68, 9e-5),
+    (3, "fast"): (6.8, 35.0, 28.0, 1.8e-3),
 }
 
 

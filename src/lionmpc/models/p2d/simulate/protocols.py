@@ -296,6 +296,7 @@ def simulate_cc(
     """
     _check_cell(cell)
     t_max, dt_out = _check_times(t_max, dt_out)
+    I_app = _check_current(cell, "I_app", I_app)
     return _profile(cell, [t_max], [I_app], soc0, x0=x0, z0=z0, v_max=v_max, v_min=v_min,
                     dt_out=dt_out, options=options, chunk=chunk, max_points=max_points,
                     guard=guard, protocol="cc", t_max=t_max)
@@ -370,6 +371,14 @@ def simulate_cccv(
         rec.events.append((t, REASON_V_MAX))
         i_now = float(rec.y[-1][cell.dae.output_index("I_app")])
         zc = cell.z_for_cv(z, i_now)
+        if t == 0.0 and len(rec.t) == 1:
+            # v_max is exceeded as soon as the CC current flows: the charge starts in
+            # CV, and its t = 0 point is the CV state, not the never-applied CC one
+            with contextlib.suppress(ConsistencyError):
+                zc = cell.dae_cv.consistent_algebraic(x, np.array([v_max]), zc)
+                y = np.asarray(cell.dae_cv.output_function(x, zc, v_max)).ravel()
+                rec.t.clear(), rec.y.clear(), rec.x.clear(), rec.z.clear()
+                rec.add(np.array([0.0]), y[None, :], x[None, :], zc[None, :])
         ev_cv = [*domain_events(), i_cut_event(i_cut)]
         reason = None
         if t_max - t > 1e-9:

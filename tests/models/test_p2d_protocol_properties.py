@@ -1,0 +1,98 @@
+"""Property-based tests (hypothesis) of the P2D protocols under physical perturbations.
+
+Every Table AIII cell parameter is scaled by a random factor in [0.7, 1.3] (issue 8:
++-30 %); the temperature is moved by +-30 K instead (30 % of 298 K is no physical
+perturbation), and the constants F and R are not perturbed. The properties: building
+the parameters either succeeds or raises one ``ValueError`` naming the parameter; a
+CC-CV charge from a random SOC at a random current then returns a known stop reason
+(never an exception) and its cut-off holds on every output point.
+
+Fast suite: 10 examples; the slow-marked run: 80 (``pytest -m slow``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cccv
+
+PERTURBED = [n for n in P2DParameters.__dataclass_fields__ if n not in ("F", "R", "T",
+                                                                         "ocv_min")]
+V_MAX = 4.2
+#: event tolerance 1e-5 V; margin for the located point's re-solved algebraic state
+V_TOL = 1e-4
+KNOWN = ("i_cut reached", "t_max", "domain: ", "integrator failure")
+
+perturbation = st.fixed_dictionaries({
+    **{n: st.floats(0.7, 1.3) for n in PERTURBED},
+    "T": st.floats(-30.0, 30.0),
+})
+
+
+def _params(factors: dict[str, float]) -> P2DParameters | None:
+    base = P2DParameters()
+    kw = {n: getattr(base, n) * f for n, f in factors.items() if n != "T"}
+    kw["T"] = base.T + factors["T"]
+    try:
+        p = P2DParameters(**kw)
+        _ = p.one_c_current  # the SOC window (may not exist for this inventory)
+    except ValueError as err:
+        msg = str(err)
+        assert msg.startswith("P2DParameters") and "\n" not in msg
+        return None
+    return p
+
+
+def _check_cccv(factors, soc0, c_rate):
+    p = _params(factors)
+    if p is None:
+        return "rejected"
+    cell = P2DCell(p)
+    current = c_rate * cell.I_ref
+    i_cut = min(0.05 * cell.I_ref, 0.5 * current)
+    s = simulate_cccv(cell, current, V_MAX, soc0, i_cut=i_cut, t_max=3 * 3600.0,
+                      dt_out=30.0)
+    assert s.reason.startswith(KNOWN), s.reason
+    assert s.events[-1][1] == s.reason
+    assert np.all(np.isfinite(s.t)) and np.all(np.diff(s.t) > 0)
+    if s.t[-1] > 0 or not s.reason.startswith("domain"):
+        assert np.max(s.V) <= V_MAX + V_TOL, (s.reason, np.max(s.V))
+    assert np.max(s.I_app) <= current * (1 + 1e-12)  # CV never exceeds the CC current
+    if s.events[0][1] == "v_max reached":
+        cv = s.t > s.events[0][0]
+        assert np.all(np.abs(s.V[cv] - V_MAX) < 1e-6)
+    return s.reason
+
+
+@settings(max_examples=10, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(perturbation, st.floats(0.0, 90.0), st.floats(0.2, 8.0))
+def test_cccv_under_parameter_perturbations(factors, soc0, c_rate):
+    _check_cccv(factors, soc0, c_rate)
+
+
+@pytest.mark.slow
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(perturbation, st.floats(0.0, 99.0), st.floats(0.05, 20.0))
+def test_cccv_under_parameter_perturbations_long(factors, soc0, c_rate):
+    _check_cccv(factors, soc0, c_rate)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(st.sampled_from([*P2DParameters.__dataclass_fields__]),
+       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**9, 10**9)))
+def test_any_parameter_value_is_accepted_or_named(name, value):
+    """A random value of any field: accepted (then in its documented range) or a
+    one-line ``ValueError`` naming the field."""
+    from lionmpc.models.p2d.parameters import PARAMETER_RANGES
+
+    try:
+        p = P2DParameters(**{name: value})
+    except ValueError as err:
+        assert str(err).startswith("P2DParameters") and name in str(err)
+        return
+    lo, hi, _, _, _ = PARAMETER_RANGES[name]
+    assert lo <= getattr(p, name) <= hi
