@@ -1,7 +1,7 @@
 """Fault injection and hostile input for the P2D protocols (issue 8).
 
 Each test names what it would catch. Integrator faults are injected by wrapping the
-IDAS calls of :mod:`lionmpc.models.p2d.simulate.engine`; the counters compared are
+IDAS calls of :mod:`lionmpc.models.p2d.simulate.integrators`; the counters compared are
 integrator calls (``P2DSolution.stats``), never timings.
 """
 
@@ -21,7 +21,7 @@ from lionmpc.models.p2d import (
     simulate_cv,
     simulate_profile,
 )
-from lionmpc.models.p2d.simulate import engine, protocols
+from lionmpc.models.p2d.simulate import integrators, protocols
 from lionmpc.models.p2d.simulate.events import domain_events, first_fired, voltage_events
 from lionmpc.models.simulator import IntegratorOptions, Simulator
 from lionmpc.runtime import InterruptGuard, RunInterrupted
@@ -37,7 +37,7 @@ def inject(monkeypatch):
     """``inject(rule)``: every IDAS call ``(n, span [s])`` for which ``rule`` is true
     raises RuntimeError, as a failing IDAS call does. Returns the call log."""
     log: list[tuple[int, float]] = []
-    orig = engine._ChunkIntegrator.__call__
+    orig = integrators._ChunkIntegrator.__call__
 
     def install(rule):
         def wrapped(self, *, x0, z0, p):
@@ -47,7 +47,7 @@ def inject(monkeypatch):
                 raise RuntimeError("injected IDAS failure")
             return orig(self, x0=x0, z0=z0, p=p)
 
-        monkeypatch.setattr(engine._ChunkIntegrator, "__call__", wrapped)
+        monkeypatch.setattr(integrators._ChunkIntegrator, "__call__", wrapped)
         return log
 
     return install
@@ -263,6 +263,12 @@ def _hostile_api_cases():
     for kw, match in (({"name": "a b"}, "name must be an identifier"),
                       ({"params": {"c0": 1.0}}, "params must be P2DParameters")):
         cases.append((f"P2DCell {kw}", lambda kw=kw: P2DCell(**kw), match))
+    cases += [
+        ("rest_state nan", lambda: c().rest_state(NAN, 0.5), "theta_p must be in"),
+        ("initial_state inf", lambda: c().initial_state(INF), "soc must be in"),
+        ("profiles sizes", lambda: c().profiles([1.0, 2.0], [3.0]), "nx = 21"),
+        ("profiles nan u", lambda: c().profiles(*c().initial_state(50.0), u=NAN), "finite"),
+    ]
     return cases
 
 

@@ -3,7 +3,9 @@
 Every Table AIII cell parameter is scaled by a random factor in [0.7, 1.3] (issue 8:
 +-30 %); the temperature is moved by +-30 K instead (30 % of 298 K is no physical
 perturbation), and the constants F and R are not perturbed. The properties: building
-the parameters either succeeds or raises one ``ValueError`` naming the parameter; a
+the parameters either succeeds or raises one ``ValueError`` naming the parameter (e.g.
+``cs0`` above ``cs_max``, or no SOC window at ``ocv_min``); 4.2 V may lie outside the
+perturbed cell's open-circuit range (a ``ValueError`` naming ``v_max``); else a
 CC-CV charge from a random SOC at a random current then returns a known stop reason
 (never an exception) and its cut-off holds on every output point.
 
@@ -26,6 +28,8 @@ V_MAX = 4.2
 V_TOL = 1e-4
 KNOWN = ("i_cut reached", "t_max", "domain: ", "integrator failure")
 
+REJECTED: list[str] = []  # what the rejections named (for a local report)
+
 perturbation = st.fixed_dictionaries({
     **{n: st.floats(0.7, 1.3) for n in PERTURBED},
     "T": st.floats(-30.0, 30.0),
@@ -42,6 +46,7 @@ def _params(factors: dict[str, float]) -> P2DParameters | None:
     except ValueError as err:
         msg = str(err)
         assert msg.startswith("P2DParameters") and "\n" not in msg
+        REJECTED.append(msg.split(" must")[0].split(":")[0])
         return None
     return p
 
@@ -53,8 +58,12 @@ def _check_cccv(factors, soc0, c_rate):
     cell = P2DCell(p)
     current = c_rate * cell.I_ref
     i_cut = min(0.05 * cell.I_ref, 0.5 * current)
-    s = simulate_cccv(cell, current, V_MAX, soc0, i_cut=i_cut, t_max=3 * 3600.0,
-                      dt_out=30.0)
+    try:
+        s = simulate_cccv(cell, current, V_MAX, soc0, i_cut=i_cut, t_max=3 * 3600.0,
+                          dt_out=30.0)
+    except ValueError as err:  # 4.2 V outside this inventory's OCV range: named, clean
+        assert str(err).startswith("v_max must be in (") and "\n" not in str(err)
+        return "rejected: v_max"
     assert s.reason.startswith(KNOWN), s.reason
     assert s.events[-1][1] == s.reason
     assert np.all(np.isfinite(s.t)) and np.all(np.diff(s.t) > 0)

@@ -31,6 +31,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc._validation import check_range
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.p2d import properties as props
 from lionmpc.models.p2d.discretization import P2DDiscretization, RegionGrid
@@ -353,7 +354,10 @@ class P2DCell:
 
     # ----- states ------------------------------------------------------------------------
     def rest_state(self, theta_p: float, theta_n: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(x0, z0)`` of a rested cell with uniform stoichiometries and ``c = c0``."""
+        """``(x0, z0)`` of a rested cell with uniform stoichiometries (each in (0, 1))
+        and ``c = c0``."""
+        for name, th in (("theta_p", theta_p), ("theta_n", theta_n)):
+            check_range(name, th, 0.0, 1.0, lo_open=True, hi_open=True)
         lay = self.layout
         xs, zs = lay.x_slices(), lay.z_slices()
         x0 = np.ones(lay.nx)
@@ -413,7 +417,14 @@ class P2DCell:
         ``"x_solid"`` [m] with ``"Phi1"`` [V]; ``"x_reaction"`` [m] with ``"j"``
         [mol/(m^2 s)], ``"cs_surf"`` and ``"cs_avg"`` [mol/m^3].
         """
-        zz = np.ravel(z)[: self.layout.nz]
+        xx = np.ravel(np.asarray(x, dtype=float))
+        zz = np.ravel(np.asarray(z, dtype=float))[: self.layout.nz]
+        if xx.size != self.layout.nx or zz.size != self.layout.nz:
+            raise ValueError(f"x and z must have nx = {self.layout.nx} and at least "
+                             f"nz = {self.layout.nz} entries, got {xx.size} and {zz.size}")
+        if not (np.all(np.isfinite(xx)) and np.all(np.isfinite(zz)) and np.isfinite(u)):
+            raise ValueError("x, z and u must be finite")
+        x = xx
         res = self._profile_function(x=np.ravel(x), z=zz, u=float(u))
         out = {k: np.asarray(v).ravel() for k, v in res.items()}
         out.update(self.node_positions)
