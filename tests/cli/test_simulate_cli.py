@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from lionmpc.cli import _join_negative_values, main
@@ -230,6 +230,7 @@ def _check_fuzzed_run(args, out, capsys):
     cap = capsys.readouterr()
     assert "Traceback" not in cap.err
     assert code in (0, 1, 2), (args, code, cap.err)
+    event(f"exit {code}")
     if code == 2:
         lines = [ln for ln in cap.err.splitlines() if ln.strip()]
         assert lines[-1].startswith("lionmpc simulate: error: ")

@@ -54,21 +54,23 @@ def inject(monkeypatch):
 
 
 # ----- cut-offs independent of the output grid --------------------------------------------
-#: Measured (fast solid, N = 3, default IDAS tolerances 1e-5) over dt_out = 1, 10, 120 s:
-#: v_max switch time spread 0.7 ms (208 A/m^2) and 0.1 ms (1038); final SOC spread
-#: 1.3e-4 %; i_cut time spread 0.93 s -- the CV tail decays slowly (dI/dt ~ 2e-3
-#: A/m^2/s at 1 A/m^2), so the 1e-5 integrator tolerance moves the crossing by ~1 s.
-#: Tolerances: 10x the measured spread for the switch time and SOC, 2x for the i_cut time.
+#: Measured over dt_out = 1, 7, 10, 45, 120 s (N = 3, default IDAS tolerances 1e-5),
+#: fast solid / full solid: v_max switch time spread 0.81 / 3.6 ms, final SOC spread
+#: 4e-6 / 1.1e-5 %, i_cut time spread 0.97 / 1.05 s -- the CV tail decays slowly
+#: (dI/dt ~ 2e-3 A/m^2/s at 1 A/m^2), so the 1e-5 integrator tolerance on the current
+#: moves its crossing by ~1 s while the charge passed agrees. Tolerances: ~3x the worst
+#: measured switch spread, ~10x the SOC spread, 2x the i_cut time spread.
 SWITCH_TOL_S = 0.01
-SOC_TOL = 2e-3
+SOC_TOL = 1e-4
 I_CUT_TIME_TOL_S = 2.0
 
 
-@pytest.mark.parametrize("current", [208.0, 1038.0])
-def test_cccv_outcome_does_not_depend_on_output_grid(cell, current):
-    """Issue 8 item 2: at dt_out = 120 s the 10C charge skipped its cut-off and ended at
-    "theta hit 1, V 12.24 V"; 50C ended at 4.656 V with no CV phase at dt_out = 10 s."""
-    runs = {dt: simulate_cccv(cell, current, 4.2, 0.0, dt_out=dt) for dt in (1.0, 10.0, 120.0)}
+def _grid_runs(cell, current):
+    grids = (1.0, 7.0, 10.0, 45.0, 120.0)  # 7 and 45 s: no multiples of the 10 s event step
+    return {dt: simulate_cccv(cell, current, 4.2, 0.0, dt_out=dt) for dt in grids}
+
+
+def _check_grid_independence(runs):
     for dt, s in runs.items():
         assert s.reason == "i_cut reached", (dt, s.reason)
         assert [r for _, r in s.events] == ["v_max reached", "i_cut reached"], dt
@@ -81,7 +83,22 @@ def test_cccv_outcome_does_not_depend_on_output_grid(cell, current):
     assert max(end) - min(end) <= I_CUT_TIME_TOL_S
     assert max(soc) - min(soc) <= SOC_TOL
     # the grids themselves differ: dt_out is honoured (plus the located switch and stop)
-    assert len(runs[120.0].t) < len(runs[10.0].t) < len(runs[1.0].t)
+    n = [len(runs[dt].t) for dt in sorted(runs)]
+    assert n == sorted(n, reverse=True) and len(set(n)) == len(n)
+
+
+@pytest.mark.parametrize("current", [208.0, 1038.0])
+def test_cccv_outcome_does_not_depend_on_output_grid(cell, current):
+    """Issue 8 item 2: at dt_out = 120 s the 10C charge skipped its cut-off and ended at
+    "theta hit 1, V 12.24 V"; 50C ended at 4.656 V with no CV phase at dt_out = 10 s."""
+    _check_grid_independence(_grid_runs(cell, current))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("current", [63.0, 208.0, 1038.0])
+def test_cccv_grid_independence_full_solid(current):
+    _check_grid_independence(_grid_runs(P2DCell(discretization=P2DDiscretization(
+        solid="full")), current))
 
 
 def test_cutoff_found_after_integrator_failure_in_the_same_step(cell, inject):
@@ -121,6 +138,16 @@ def test_persistent_failure_stops_with_reason_and_keeps_the_data(cell, inject):
     assert not s.complete
     assert len(log) <= 40  # bounded: halving 12 times, not an endless retry
     assert len(s.t) > 10 and np.all(np.isfinite(s.V))  # what was computed is kept
+
+
+def test_idas_step_cap_ends_the_run_with_a_reason_not_a_hang(cell):
+    """``max_num_steps`` bounds every IDAS call: with 5 steps no call can cross a step,
+    and the run ends (bounded sub-stepping) with a recorded reason."""
+    s = simulate_cc(cell, 63.0, 0.0, v_max=4.2, t_max=600.0,
+                    options=IntegratorOptions(abstol=1e-5, reltol=1e-5, max_num_steps=5))
+    assert s.reason.startswith("integrator failure inside the domain")
+    assert not s.complete
+    assert s.stats["integrator_calls"] <= 40
 
 
 def test_work_limit_stops_with_reason(cell, monkeypatch):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cccv
@@ -80,14 +80,14 @@ def _check_cccv(factors, soc0, c_rate):
           suppress_health_check=[HealthCheck.too_slow])
 @given(perturbation, st.floats(0.0, 90.0), st.floats(0.2, 8.0))
 def test_cccv_under_parameter_perturbations(factors, soc0, c_rate):
-    _check_cccv(factors, soc0, c_rate)
+    event(_check_cccv(factors, soc0, c_rate).split(" (")[0])
 
 
 @pytest.mark.slow
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(perturbation, st.floats(0.0, 99.0), st.floats(0.05, 20.0))
 def test_cccv_under_parameter_perturbations_long(factors, soc0, c_rate):
-    _check_cccv(factors, soc0, c_rate)
+    event(_check_cccv(factors, soc0, c_rate).split(" (")[0])
 
 
 @settings(max_examples=25, deadline=None, derandomize=True)
