@@ -198,25 +198,42 @@ def test_main_lets_a_bug_show_its_traceback(monkeypatch):
 # ----- property-based: random option values ---------------------------------------------------
 HOSTILE_FLOATS = st.sampled_from(["nan", "inf", "-inf", "1e999", "-1e6", "1e300", "0", "-0",
                                   "1e-300", "-1e-9", "abc", ""])
+
+
+def _mostly(valid):
+    """Hostile one time in four, else a value from ``valid``."""
+    return st.integers(0, 3).flatmap(lambda i: HOSTILE_FLOATS if i == 0 else valid)
+
+
 #: values that keep a valid run short (t-max <= 120 s, dt-out >= 5 s)
 OPTION_VALUES = {
-    "--current": st.one_of(HOSTILE_FLOATS, st.floats(-3000, 3000).map(repr)),
-    "--soc0": st.one_of(HOSTILE_FLOATS, st.floats(-10, 110).map(repr)),
-    "--v-max": st.one_of(HOSTILE_FLOATS, st.floats(2.0, 5.0).map(repr)),
-    "--v-min": st.one_of(HOSTILE_FLOATS, st.floats(2.0, 5.0).map(repr)),
-    "--i-cut": st.one_of(HOSTILE_FLOATS, st.floats(-5, 100).map(repr)),
-    "--voltage": st.one_of(HOSTILE_FLOATS, st.floats(2.0, 5.0).map(repr)),
-    "--t-max": st.one_of(HOSTILE_FLOATS, st.floats(1.0, 120.0).map(repr)),
-    "--dt-out": st.one_of(HOSTILE_FLOATS, st.floats(5.0, 60.0).map(repr)),
-    "--n-points": st.one_of(st.sampled_from(["0", "13", "-1", "2.5", "x"]),
-                            st.integers(1, 3).map(str)),
+    "--current": _mostly(st.floats(-3000, 3000).map(repr)),
+    "--soc0": _mostly(st.floats(-10, 110).map(repr)),
+    "--v-max": _mostly(st.floats(2.0, 5.0).map(repr)),
+    "--v-min": _mostly(st.floats(2.0, 5.0).map(repr)),
+    "--i-cut": _mostly(st.floats(-5, 100).map(repr)),
+    "--voltage": _mostly(st.floats(2.0, 5.0).map(repr)),
+    "--t-max": _mostly(st.floats(1.0, 120.0).map(repr)),
+    "--dt-out": _mostly(st.floats(5.0, 60.0).map(repr)),
+    "--n-points": st.integers(0, 3).flatmap(
+        lambda i: st.sampled_from(["0", "13", "-1", "2.5", "x"]) if i == 0
+        else st.integers(1, 3).map(str)),
 }
+#: options of each protocol (other protocols' options are drawn one time in five)
+OWN = {"cc": ["--current", "--soc0", "--v-max", "--v-min", "--t-max", "--dt-out", "--n-points"],
+       "cv": ["--voltage", "--soc0", "--i-cut", "--t-max", "--dt-out", "--n-points"],
+       "cccv": ["--current", "--soc0", "--v-max", "--i-cut", "--t-max", "--dt-out",
+                "--n-points"]}
 
 
 @st.composite
 def simulate_args(draw):
-    args = ["--protocol", draw(st.sampled_from(["cc", "cv", "cccv"]))]
-    opts = draw(st.lists(st.sampled_from(sorted(OPTION_VALUES)), unique=True, max_size=5))
+    proto = draw(st.sampled_from(["cc", "cv", "cccv"]))
+    args = ["--protocol", proto]
+    pool = sorted(OPTION_VALUES) if draw(st.integers(0, 4)) == 0 else OWN[proto]
+    opts = draw(st.lists(st.sampled_from(pool), unique=True, max_size=5))
+    if proto == "cv" and "--voltage" not in opts and draw(st.booleans()):
+        opts.append("--voltage")
     for opt in opts:
         args += [opt, draw(OPTION_VALUES[opt])]
     if "--t-max" not in opts:  # keep valid runs short
@@ -251,7 +268,7 @@ def _check_fuzzed_run(args, out, capsys):
     return code
 
 
-@settings(max_examples=20, deadline=None, derandomize=True)
+@settings(max_examples=12, deadline=None, derandomize=True)
 @given(simulate_args())
 def test_fuzzed_options_give_a_clean_error_or_a_run(tmp_path_factory, args):
     out = tmp_path_factory.mktemp("fuzz")

@@ -23,7 +23,7 @@ from lionmpc.models.p2d import (
 )
 from lionmpc.models.p2d.simulate import integrators, protocols
 from lionmpc.models.p2d.simulate.events import domain_events, first_fired, voltage_events
-from lionmpc.models.simulator import IntegratorOptions, Simulator
+from lionmpc.models.simulator import IntegratorOptions, Simulator, make_integrator
 from lionmpc.runtime import InterruptGuard, RunInterrupted
 
 
@@ -284,6 +284,9 @@ def _hostile_api_cases():
                         ((1.0, "idas"), "options must be")):
         cases.append((f"Simulator {args}", lambda a=args: Simulator(c().dae, *a), match))
     cases.append(("Simulator model=None", lambda: Simulator(None, 1.0), "model must"))
+    for grid in (NAN, [1.0, NAN], [2.0, 1.0], -1.0, []):
+        cases.append((f"make_integrator grid={grid}",
+                      lambda g=grid: make_integrator(c().dae, g), "grid must be"))
     for kw, match in (({"n_p": 0}, "n_p"), ({"n_s": 13}, "n_s"), ({"n_n": NAN}, "n_n"),
                       ({"n_r": 2.0}, "n_r"), ({"solid": "gel"}, "solid")):
         cases.append((f"P2DDiscretization {kw}", lambda kw=kw: P2DDiscretization(**kw), match))

@@ -9,7 +9,9 @@ perturbed cell's open-circuit range (a ``ValueError`` naming ``v_max``); else a
 CC-CV charge from a random SOC at a random current then returns a known stop reason
 (never an exception) and its cut-off holds on every output point.
 
-Fast suite: 10 examples; the slow-marked run: 80 (``pytest -m slow``).
+A second strategy scales each ``cs0`` with its ``cs_max`` (stoichiometries kept), so
+that most examples build a cell and run the charge. Fast suite: 10 examples each; the
+slow-marked runs: 80 each (``pytest -m slow``).
 """
 
 from __future__ import annotations
@@ -36,8 +38,19 @@ perturbation = st.fixed_dictionaries({
 })
 
 
+#: the same, but each cs0 scaled with its cs_max (the stoichiometries kept): far fewer
+#: perturbed cells without a SOC window, so most examples run the CC-CV
+balanced_perturbation = st.fixed_dictionaries({
+    **{n: st.floats(0.7, 1.3) for n in PERTURBED if not n.startswith("cs0")},
+    "T": st.floats(-30.0, 30.0),
+})
+
+
 def _params(factors: dict[str, float]) -> P2DParameters | None:
     base = P2DParameters()
+    factors = dict(factors)
+    for r in ("p", "n"):
+        factors.setdefault(f"cs0_{r}", factors[f"cs_max_{r}"])
     kw = {n: getattr(base, n) * f for n, f in factors.items() if n != "T"}
     kw["T"] = base.T + factors["T"]
     try:
@@ -80,6 +93,20 @@ def _check_cccv(factors, soc0, c_rate):
           suppress_health_check=[HealthCheck.too_slow])
 @given(perturbation, st.floats(0.0, 90.0), st.floats(0.2, 8.0))
 def test_cccv_under_parameter_perturbations(factors, soc0, c_rate):
+    event(_check_cccv(factors, soc0, c_rate).split(" (")[0])
+
+
+@settings(max_examples=10, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(balanced_perturbation, st.floats(0.0, 90.0), st.floats(0.2, 8.0))
+def test_cccv_under_balanced_perturbations(factors, soc0, c_rate):
+    event(_check_cccv(factors, soc0, c_rate).split(" (")[0])
+
+
+@pytest.mark.slow
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(balanced_perturbation, st.floats(0.0, 99.0), st.floats(0.05, 20.0))
+def test_cccv_under_balanced_perturbations_long(factors, soc0, c_rate):
     event(_check_cccv(factors, soc0, c_rate).split(" (")[0])
 
 

@@ -121,7 +121,8 @@ def make_integrator(
     """
     options = options or IntegratorOptions()
     tout = np.atleast_1d(np.asarray(grid, dtype=float))
-    if tout.size == 0 or np.any(tout <= 0) or np.any(np.diff(tout) <= 0):
+    if (tout.size == 0 or not np.all(np.isfinite(tout)) or np.any(tout <= 0)
+            or np.any(np.diff(tout) <= 0)):
         raise ValueError("grid must be dt > 0 or an increasing array of times > 0 [s]")
     tf = float(tout[0]) if tout.size == 1 else tout
     return ca.integrator(
