@@ -1,4 +1,4 @@
-"""The receding-horizon closed loop (paper Table I) and its result object.
+"""The receding-horizon closed loop (paper Table I).
 
 The loop is the do-mpc contract, in three lines per sample (estimate, optimize,
 apply)::
@@ -8,137 +8,160 @@ apply)::
     move = controller.step(t, x_hat, z_hat, u_prev)  # optimize, take U_1
     x, z = plant.step(x, z, move.u)                  # the plant is a separate model
 
-A plant failure (e.g. the plant leaves its model's domain) stops the run and is
-recorded in ``ClosedLoopResult.stop_reason``: the data up to that point are kept.
+Nothing escapes :func:`run_closed_loop` [decision]: arguments are checked before any
+computation (``ValueError``/``FileExistsError`` naming the argument); once the run has
+started, any exception of the plant, the estimator, the controller, the ``stop``
+callback or the setpoint function, a non-finite estimate, input or plant output, and
+SIGINT/SIGTERM (through :class:`~lionmpc.runtime.InterruptGuard`, checked after each
+completed step) stop the run. The result keeps every completed step and says why it
+stopped (``outcome``, ``stop_reason``, ``interrupted``); the caller decides what to do
+(e.g. a study raises :class:`~lionmpc.runtime.RunInterrupted` when ``res.interrupted``).
+Only ``SystemExit`` and similar non-``Exception`` exits are re-raised, after the record
+has been closed with outcome ``"interrupted"``.
+
+With ``record=DIR`` every completed step is streamed to disk as it finishes, and
+``resume=True`` continues a partial record (see :mod:`lionmpc.control.recording`).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lionmpc._validation import frame_to_csv
 from lionmpc.control.controller import NMPC
-from lionmpc.models.simulator import SimulationError, Simulator
+from lionmpc.control.recording import (
+    CHECKPOINT,
+    FORMAT,
+    SIDECAR,
+    Recorder,
+    describe,
+    read_checkpoints,
+    read_sidecar,
+    result_from_record,
+    versions,
+)
+from lionmpc.control.result import ClosedLoopResult
+from lionmpc.models.simulator import Simulator
+from lionmpc.runtime import InterruptGuard
+
+__all__ = ["ClosedLoopResult", "run_closed_loop"]
+
+#: which outcome an exception in each stage of a step gives
+_STAGE_OUTCOME = {"stop": "callback failed", "setpoint": "callback failed",
+                  "estimator": "estimator failed", "controller": "controller failed",
+                  "plant": "plant failed", "record": "recording failed"}
+_STAGE_TEXT = {"stop": "stop callback", "setpoint": "setpoint", "estimator": "estimator",
+               "controller": "controller", "plant": "plant", "record": "recording"}
 
 
-@dataclass
-class ClosedLoopResult:
-    """Everything a closed-loop run produced, per sample and between samples.
+class _StepFailure(Exception):
+    """A stage returned unusable values (non-finite, wrong shape)."""
 
-    Per step k = 0..N-1 (the interval [t_k, t_k + dt)):
-        t: sample times t_k [s], shape (N,).
-        u: applied input over the interval, shape (N, nu).
-        y: plant outputs at t_k, evaluated with the input applied from t_k (the
-            right limit; algebraic states jump with the input), shape (N, ny).
-        setpoint: ``v_set(t_k)``, shape (N, n_v).
-        solve_time: wall time of the NMPC solve [s]; iterations; status; success;
-        fallback: True where the solve failed and the fallback input was applied.
-        objective, max_slack: optimal cost and largest soft-constraint relaxation.
-        y_pred: predicted outputs at the p sample points of each step, (N, p, ny).
-        x, z: plant states at t_k (before the step's input is applied), (N+1, n).
-        x_hat: the controller's state estimate at t_k, (N, nx of the controller model).
-    Between samples (for constraint checks in the plant):
-        t_dense, y_dense: plant outputs at ``substeps`` points per interval and at
-            t_0 (with each interval's own input), shapes (M,), (M, ny).
-    Also: output_names, output_labels, input_names, controlled, stop_reason
-    (None when all requested steps ran), wall_time of the whole run [s].
-    """
 
-    t: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    setpoint: np.ndarray
-    solve_time: np.ndarray
-    iterations: np.ndarray
-    status: list[str]
-    success: np.ndarray
-    fallback: np.ndarray
-    objective: np.ndarray
-    max_slack: np.ndarray
-    y_pred: np.ndarray
-    x: np.ndarray
-    z: np.ndarray
-    x_hat: np.ndarray
-    t_dense: np.ndarray
-    y_dense: np.ndarray
-    output_names: tuple[str, ...]
-    output_labels: dict[str, str]
-    input_names: tuple[str, ...]
-    controlled: tuple[str, ...]
-    stop_reason: str | None = None
-    wall_time: float = 0.0
-    meta: dict[str, Any] = field(default_factory=dict)
+def _one_line(text: Any, limit: int = 400) -> str:
+    s = " ".join(str(text).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
 
-    @property
-    def n_steps(self) -> int:
-        """Number of completed NMPC steps."""
-        return len(self.t)
 
-    def output(self, name: str, dense: bool = False) -> np.ndarray:
-        """One plant output per step (or on the dense grid with ``dense=True``)."""
+def _finite_vector(name: str, value: Any, size: int | None) -> np.ndarray:
+    a = np.ravel(np.asarray(value, dtype=float))
+    if size is not None and a.size != size:
+        raise _StepFailure(f"{name} has {a.size} entries, expected {size}")
+    if not np.all(np.isfinite(a)):
+        raise _StepFailure(f"{name} is not finite: {a.tolist()[:8]}")
+    return a
+
+
+def _check_args(controller: NMPC, plant: Simulator, x0: Any, z0: Any, n_steps: Any, u0: Any,
+                estimator: Any, measurement_noise: Any, seed: Any, stop: Any,
+                record: Any, resume: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    model = plant.model
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
+        raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+    if abs(plant.dt - controller.config.dt) > 1e-12 * controller.config.dt:
+        raise ValueError(f"plant dt = {plant.dt} s differs from the controller's dt = "
+                         f"{controller.config.dt} s")
+    x = np.ravel(np.asarray(x0, dtype=float))
+    if x.size != model.nx or not np.all(np.isfinite(x)):
+        raise ValueError(f"x0 must hold {model.nx} finite values (the plant's differential "
+                         f"states), got {x.size} value(s): {x.tolist()[:6]}")
+    z = np.ravel(np.asarray(z0, dtype=float))
+    if z.size != model.nz or not np.all(np.isfinite(z)):
+        raise ValueError(f"z0 must hold {model.nz} finite values (a guess of the plant's "
+                         f"algebraic states), got {z.size} value(s)")
+    prob = controller.problem
+    if u0 is None:
+        u = np.where(np.isfinite(prob.u_lb), prob.u_lb, 0.0)
+    else:
+        u = np.ravel(np.asarray(u0, dtype=float))
+        if u.size == 1:
+            u = np.repeat(u, model.nu)
+        if u.size != model.nu or not np.all(np.isfinite(u)):
+            raise ValueError(f"u0 must be a finite scalar or {model.nu} finite values, got "
+                             f"{u0!r}")
+    for name, std in (measurement_noise or {}).items():
+        model.output_index(name)  # KeyError naming the known outputs
+        if not (np.isfinite(std) and std >= 0):
+            raise ValueError(f"measurement_noise[{name!r}] must be a finite standard "
+                             f"deviation >= 0, got {std!r}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)
+                             or seed < 0):
+        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+    if stop is not None and not callable(stop):
+        raise ValueError(f"stop must be callable (outputs -> bool) or None, got {stop!r}")
+    if estimator is not None and not (callable(estimator) or hasattr(estimator, "observe")):
+        raise ValueError("estimator must be None, a callable (x, z) -> (x_hat, z_hat) or an "
+                         f"object with observe(y, u_prev); got {type(estimator).__name__}")
+    if resume and record is None:
+        raise ValueError("resume=True needs record=DIR (the folder of the run to continue)")
+    if record is not None:
+        folder = Path(record)
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"record must be a folder, got the file {folder}")
+        if not resume and (folder / SIDECAR).exists():
+            raise FileExistsError(f"record={folder} already holds a recorded run; pass "
+                                  "resume=True to continue it, or choose an empty folder")
         try:
-            i = self.output_names.index(name)
-        except ValueError:
-            raise KeyError(f"unknown output {name!r}; known: {self.output_names}") from None
-        return (self.y_dense if dense else self.y)[:, i]
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ValueError(f"record={folder}: cannot create the folder: {err}") from None
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ValueError(f"record={folder}: the folder is not writable")
+    return x, z, u
 
-    def violation(self, name: str, lower: float = -np.inf, upper: float = np.inf) -> dict:
-        """How often and by how much the *plant* output left ``[lower, upper]``.
 
-        Uses the dense (between-sample) plant trajectory. Returns a dict with
-        ``max_above`` and ``max_below`` (>= 0, in the output's units), ``n_points``
-        outside and ``fraction`` of the dense points outside, and ``time_outside`` [s]
-        (points outside times the dense spacing).
-        """
-        y = self.output(name, dense=True)
-        above = np.maximum(y - upper, 0.0)
-        below = np.maximum(lower - y, 0.0)
-        out = (above > 0) | (below > 0)
-        spacing = float(np.median(np.diff(self.t_dense))) if len(self.t_dense) > 1 else 0.0
-        return {"max_above": float(above.max(initial=0.0)),
-                "max_below": float(below.max(initial=0.0)),
-                "n_points": int(out.sum()), "fraction": float(out.mean()) if out.size else 0.0,
-                "time_outside": float(out.sum() * spacing)}
+def _resumability(controller: Any, estimator: Any) -> str:
+    """Why a run with these objects cannot be resumed ("" when it can)."""
+    if not (hasattr(controller, "warm_state") and hasattr(controller, "restore_warm_state")):
+        return (f"the controller ({type(controller).__name__}) has no warm_state()/"
+                "restore_warm_state()")
+    if hasattr(estimator, "observe") and not (hasattr(estimator, "get_state")
+                                              and hasattr(estimator, "set_state")):
+        return (f"the estimator ({type(estimator).__name__}) has observe() but no "
+                "get_state()/set_state()")
+    return ""
 
-    def timing(self) -> dict[str, float]:
-        """Min, median and max NMPC solve time per step [s]."""
-        st = self.solve_time[np.isfinite(self.solve_time)]
-        if not st.size:
-            return {"min": np.nan, "median": np.nan, "max": np.nan}
-        return {"min": float(st.min()), "median": float(np.median(st)), "max": float(st.max())}
 
-    def to_frame(self) -> Any:
-        """A tidy pandas DataFrame, one row per step, columns with units."""
-        import pandas as pd
-
-        cols: dict[str, Any] = {"Time [s]": self.t}
-        for j, name in enumerate(self.input_names):
-            label = self.output_labels.get(name, name)
-            key = label if label.lower().startswith("applied") else f"Applied {label}"
-            cols[key] = self.u[:, j]
-        for j, name in enumerate(self.output_names):
-            if name in self.input_names:
-                continue
-            cols[f"Plant {self.output_labels.get(name, name)}"] = self.y[:, j]
-        for j, name in enumerate(self.controlled):
-            cols[f"Setpoint {self.output_labels.get(name, name)}"] = self.setpoint[:, j]
-        cols["NMPC solve time [s]"] = self.solve_time
-        cols["NMPC iterations [-]"] = self.iterations
-        cols["NMPC status"] = self.status
-        cols["NMPC success"] = self.success
-        cols["Fallback input used"] = self.fallback
-        cols["Max soft-constraint slack"] = self.max_slack
-        return pd.DataFrame(cols)
-
-    def to_csv(self, path: str | Path) -> Path:
-        """Write :meth:`to_frame` to ``path`` (CSV); returns the path."""
-        return frame_to_csv(self.to_frame(), path)
+def _setup_summary(controller: NMPC, plant: Simulator, x0: np.ndarray, z0: np.ndarray,
+                   n_steps: int, u0: np.ndarray, estimator: Any, noise: Any, seed: Any,
+                   stop: Any) -> dict[str, Any]:
+    """What defines a run (compared on resume)."""
+    model = plant.model
+    return describe({
+        "controller": controller.config, "controller_type": type(controller).__name__,
+        "plant": {"model": model.name, "nx": model.nx, "nz": model.nz, "nu": model.nu,
+                  "dt": plant.dt, "substeps": plant.substeps,
+                  "integrator": plant.options},
+        "n_steps": int(n_steps), "x0": x0, "z0": z0, "u0": u0,
+        "estimator": "full state feedback" if estimator is None else
+        type(estimator).__name__, "measurement_noise": dict(noise or {}),
+        "seed": seed, "stop": stop,
+    })
 
 
 def run_closed_loop(
@@ -154,8 +177,10 @@ def run_closed_loop(
     stop: Callable[[dict[str, float]], bool] | None = None,
     progress: bool = False,
     desc: str = "NMPC",
+    record: str | Path | None = None,
+    resume: bool = False,
 ) -> ClosedLoopResult:
-    """Run the receding-horizon loop for ``n_steps`` samples.
+    """Run the receding-horizon loop for ``n_steps`` samples; never raises once started.
 
     Args:
         controller: the NMPC (its model may differ from the plant's).
@@ -166,10 +191,11 @@ def run_closed_loop(
             if finite, else 0.
         estimator: full state feedback by default (the identity). A callable
             ``(x, z) -> (x_hat, z_hat)`` maps the plant state to the controller's model
-            (e.g. :class:`~lionmpc.estimation.state_map.P2DStateMap`). An object with
-            ``observe(y, u_prev) -> (x_hat, z_hat)`` (e.g.
-            :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) gets only the measured
-            plant outputs: output feedback.
+            (e.g. :class:`~lionmpc.estimation.state_map.P2DStateMap`; it must be a pure
+            function to be resumable). An object with ``observe(y, u_prev) -> (x_hat,
+            z_hat)`` (e.g. :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) gets
+            only the measured plant outputs: output feedback; to be resumed it needs
+            ``get_state()``/``set_state(d)``.
         measurement_noise: standard deviation per output name of Gaussian noise added
             to the plant outputs the controller and estimator see (output units).
         seed: seed of the measurement-noise generator.
@@ -178,103 +204,251 @@ def run_closed_loop(
             previous interval.
         progress: show a progress bar (tqdm, on stderr).
         desc: progress-bar label.
+        record: a folder to stream the run into as it goes (see
+            :mod:`lionmpc.control.recording`); it must not hold a run unless ``resume``.
+        resume: continue the run recorded in ``record`` (same set-up required; checked
+            before any computation) to the same end state as an uninterrupted run. A
+            record whose run ended (completed, stop condition, a failure) is loaded
+            without recomputation; a missing or empty folder starts a new run.
+
+    Returns:
+        The :class:`ClosedLoopResult` with ``outcome``, ``stop_reason`` and
+        ``interrupted`` set. The setpoint function is evaluated by the loop as well as by
+        the controller (it must be a function of time only).
     """
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
-    if abs(plant.dt - controller.config.dt) > 1e-12 * controller.config.dt:
-        raise ValueError(f"plant dt = {plant.dt} s differs from the controller's dt = "
-                         f"{controller.config.dt} s")
-    model, prob = plant.model, controller.problem
-    if u0 is None:
-        u_prev = np.where(np.isfinite(prob.u_lb), prob.u_lb, 0.0)
-    else:
-        u_prev = np.broadcast_to(np.asarray(u0, dtype=float), (model.nu,)).copy()
-    rng = np.random.default_rng(seed)
-    noise_std = np.zeros(len(model.output_names))
+    x_init, z_guess, u_init = _check_args(controller, plant, x0, z0, n_steps, u0, estimator,
+                                          measurement_noise, seed, stop, record, resume)
+    n_steps = int(n_steps)
+    model, prob, cfg = plant.model, controller.problem, controller.config
+    names = tuple(model.output_names)
+    ny, nu, p = len(names), model.nu, cfg.p
+    h = model.output_function
+    noise_std = np.zeros(ny)
     for name, std in (measurement_noise or {}).items():
         noise_std[model.output_index(name)] = float(std)
     output_feedback = hasattr(estimator, "observe")
+    ctrl_model = getattr(controller, "model", model)
+    pred_names = tuple(dict.fromkeys((*prob.bounded_outputs, *cfg.controlled)))
+    info = {"output_names": list(names), "output_labels": dict(model.output_labels),
+            "input_names": list(model.u_names) or [f"u{i}" for i in range(nu)],
+            "controlled": list(cfg.controlled), "prediction_names": list(pred_names),
+            "p": p, "nu": nu, "nx_hat": ctrl_model.nx, "dt": plant.dt,
+            "n_requested": n_steps}
+    setup = _setup_summary(controller, plant, x_init, z_guess, n_steps, u_init, estimator,
+                           measurement_noise, seed, stop)
+    not_resumable = _resumability(controller, estimator)
+    folder = Path(record) if record is not None else None
+
+    def build(records: list[dict[str, Any]], x0_: Any, z0_: Any, outcome: str,
+              reason: str | None, interrupted: str | None = None, wall: float = 0.0,
+              first: int = 0) -> ClosedLoopResult:
+        return ClosedLoopResult.from_records(
+            records, x0=x0_, z0=z0_, output_names=names, output_labels=info["output_labels"],
+            input_names=info["input_names"], controlled=info["controlled"],
+            prediction_names=pred_names, p=p, nu=nu, nx_hat=info["nx_hat"], dt=plant.dt,
+            n_requested=n_steps, outcome=outcome, stop_reason=reason,
+            interrupted=interrupted, wall_time=wall, first_step=first,
+            meta={"record": str(folder)} if folder is not None else {})
+
+    # ----- a new run or the continuation of a recorded one ------------------------------
+    rng = np.random.default_rng(seed)
+    records: list[dict[str, Any]] = []
+    wall_before = 0.0
+    start_k = 0
+    recorder: Recorder | None = None
+    resumed = folder is not None and resume and (folder / CHECKPOINT).exists() \
+        and (folder / SIDECAR).exists()
+    if resumed:
+        assert folder is not None
+        side = read_sidecar(folder)
+        header, steps = read_checkpoints(folder)
+        diff = [k for k in setup if setup[k] != side.get("setup", {}).get(k)]
+        if diff:
+            k0 = diff[0]
+            raise ValueError(
+                f"resume: {folder} was recorded with a different set-up ({', '.join(diff)}"
+                f" differ; e.g. {k0}: recorded {side.get('setup', {}).get(k0)!r}, now "
+                f"{setup[k0]!r})")
+        if side.get("outcome") not in ("running", "interrupted"):
+            return result_from_record(header, steps, side)  # a finished run: no recompute
+        if not side.get("resumable", False):
+            raise ValueError(f"resume: the run in {folder} cannot be resumed: "
+                             f"{side.get('not_resumable', 'unknown reason')}")
+        if not_resumable:
+            raise ValueError(f"resume: cannot resume with these objects: {not_resumable}")
+        x0_rec, z0_rec = header["x0"], header["z0"]
+        records = [s["step"] for s in steps]
+        controller.reset()
+        if steps:
+            st = steps[-1]["state"]
+            x, z = np.asarray(st["x"], float), np.asarray(st["z"], float)
+            u_prev, y_last = np.asarray(st["u_prev"], float), np.asarray(st["y_last"], float)
+            controller.restore_warm_state(st["warm"])
+            if output_feedback:
+                estimator.set_state(st["estimator"])
+            rng.bit_generator.state = st["rng"]
+            wall_before = float(steps[-1]["wall_time"])
+        else:
+            x, z = np.asarray(x0_rec, float), np.asarray(z0_rec, float)
+            u_prev, y_last = np.asarray(header["u_prev"], float), np.asarray(header["y_last"],
+                                                                              float)
+            if output_feedback:
+                estimator.set_state(header["estimator"])
+        start_k = len(steps)
+        recorder = Recorder(folder)
+        recorder.reopen(header, steps, build(records, x0_rec, z0_rec, "completed", None), side)
+    else:
+        if resume and not_resumable:
+            raise ValueError(f"resume=True: this run could not be resumed: {not_resumable}")
+        controller.reset()
+        x, u_prev = x_init, u_init
+        z = z_guess
+        x0_rec, z0_rec = x_init, z_guess
+        y_last = None
     if estimator is None:
         def estimator(x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return x, z
-    controller.reset()
-    h = plant.model.output_function
-    names = model.output_names
 
-    x = np.ravel(np.asarray(x0, dtype=float))
-    z = model.consistent_algebraic(x, u_prev, z0)
-    rows: dict[str, list] = {k: [] for k in (
-        "t", "u", "y", "sp", "st", "it", "status", "ok", "fb", "obj", "slack", "pred")}
-    X, Z, X_hat = [x], [z], []
-    t_dense = [0.0]
-    y_dense = [np.asarray(h(x, z, u_prev)).ravel()]
-    stop_reason = None
+    # ----- the loop -------------------------------------------------------------------
+    outcome, stop_reason, interrupted = "completed", None, None
     t_start = time.perf_counter()
-    steps = range(n_steps)
-    if progress:
-        from tqdm.auto import tqdm
+    stage, t, k = "plant", 0.0, start_k
+    bar = None
+    try:
+        with InterruptGuard() as guard:
+            try:
+                if not resumed:
+                    stage = "plant"  # consistent initial algebraic state and outputs
+                    z = model.consistent_algebraic(x, u_prev, z_guess)
+                    z0_rec = z
+                    y_last = _finite_vector("plant outputs at t = 0",
+                                            np.asarray(h(x, z, u_prev)), ny)
+                    if folder is not None:
+                        stage = "record"
+                        header = {"k": -1, "format": FORMAT, "info": info, "x0": x, "z0": z,
+                                  "u_prev": u_prev, "y_last": y_last,
+                                  "estimator": estimator.get_state()
+                                  if output_feedback and not not_resumable else None}
+                        recorder = Recorder(folder)
+                        recorder.start(header, build([], x, z, "completed", None), {
+                            "format": FORMAT, "setup": setup, "versions": versions(),
+                            "n_steps_requested": n_steps, "resumable": not not_resumable,
+                            "not_resumable": not_resumable or None})
+                if progress:
+                    from tqdm.auto import tqdm
 
-        steps = tqdm(steps, desc=desc, unit="step", leave=False)
-    for k in steps:
-        t = k * plant.dt
-        if stop is not None and k > 0 and stop(dict(zip(names, y_dense[-1], strict=True))):
-            stop_reason = "stop condition met"
-            break
-        y_meas = y_dense[-1] + noise_std * rng.standard_normal(noise_std.size)
+                    bar = tqdm(total=n_steps, initial=start_k, desc=desc, unit="step",
+                               leave=False)
+                for k in range(start_k, n_steps):
+                    t = k * plant.dt
+                    t_step = time.perf_counter()
+                    stage = "stop"
+                    if stop is not None and k > 0 and stop(dict(zip(names, y_last.tolist(),
+                                                                    strict=True))):
+                        outcome = "stop condition"
+                        stop_reason = f"stop condition met at t = {t:g} s"
+                        break
+                    stage = "setpoint"
+                    sp = prob.setpoint_at(t)
+                    prob.setpoint_horizon(t)
+                    y_meas = y_last + noise_std * rng.standard_normal(ny)
+                    stage = "estimator"
+                    xh, zh = (estimator.observe(y_meas, u_prev) if output_feedback
+                              else estimator(x, z))
+                    xh = _finite_vector("the state estimate x_hat", xh, info["nx_hat"])
+                    zh = _finite_vector("the algebraic estimate z_hat", zh, None)
+                    stage = "controller"
+                    move = controller.step(t, xh, zh, u_prev, y_meas=y_meas)
+                    sol = move.solution
+                    u_ctrl = _finite_vector("the controller's input", move.u, nu)
+                    u = np.clip(u_ctrl, prob.u_lb, prob.u_ub)
+                    plan = np.asarray(sol.U, dtype=float)
+                    plan = plan.reshape(p, nu) if plan.size == p * nu else np.full((p, nu),
+                                                                                  np.nan)
+                    if np.all(np.isfinite(plan)):
+                        pv = float(max(0.0, np.max(plan - prob.u_ub), np.max(prob.u_lb - plan)))
+                    else:
+                        pv = float("nan")
+                    y_pred = np.asarray(sol.y_pred, dtype=float)
+                    y_pred = y_pred.reshape(p, ny) if y_pred.size == p * ny else np.full(
+                        (p, ny), np.nan)
+                    stage = "plant"
+                    Xs, Zs, z_start = plant.step_dense(x, z, u)
+                    t_d = np.concatenate([[t], t + np.asarray(plant.t_sub, dtype=float)])
+                    y_d = np.array([np.asarray(h(x, z_start, u)).ravel()]
+                                   + [np.asarray(h(xs, zs, u)).ravel()
+                                      for xs, zs in zip(Xs, Zs, strict=True)])
+                    bad = ~np.all(np.isfinite(y_d), axis=0)
+                    if bad.any():
+                        which = [names[i] for i in np.nonzero(bad)[0]]
+                        raise _StepFailure(f"plant output(s) {which} not finite in the interval")
+                    x_end, z_end = np.ravel(Xs[-1]).copy(), np.ravel(Zs[-1]).copy()
+                    rec = {
+                        "t": t, "u": u, "y": y_d[0], "setpoint": sp,
+                        "solve_time": float(sol.solve_time),
+                        "step_time": time.perf_counter() - t_step,
+                        "iterations": int(sol.iterations), "status": _one_line(sol.status),
+                        "success": bool(sol.success), "fallback": bool(move.fallback),
+                        "objective": float(sol.objective), "max_slack": float(sol.max_slack),
+                        "y_pred": y_pred, "x_hat": xh,
+                        "reason": _one_line(getattr(move, "reason", "")),
+                        "clipped": bool(getattr(move, "clipped", False))
+                        or bool(np.any(u != u_ctrl)),
+                        "deadline_missed": bool(getattr(sol, "deadline_missed", False)),
+                        "plan": plan, "plan_violation": pv,
+                        "prediction_error": {str(n_): float(v) for n_, v in
+                                             dict(getattr(sol, "prediction_error", {})).items()},
+                        "t_dense": t_d, "y_dense": y_d, "x_end": x_end, "z_end": z_end,
+                    }
+                    records.append(rec)
+                    x, z, u_prev, y_last = x_end, z_end, u, y_d[-1]
+                    if recorder is not None:
+                        stage = "record"
+                        state = {"x": x, "z": z, "u_prev": u_prev, "y_last": y_last,
+                                 "warm": controller.warm_state() if not not_resumable else None,
+                                 "estimator": estimator.get_state()
+                                 if output_feedback and not not_resumable else None,
+                                 "rng": rng.bit_generator.state}
+                        recorder.append(
+                            build([rec], x, z, "completed", None, first=k),
+                            {"k": k, "step": rec, "state": state,
+                             "wall_time": wall_before + time.perf_counter() - t_start})
+                    if bar is not None:
+                        bar.update(1)
+                    if guard.requested:
+                        interrupted = guard.requested
+                        outcome, stop_reason = "interrupted", f"interrupted by {interrupted}"
+                        break
+            except KeyboardInterrupt:
+                interrupted = "SIGINT"
+                outcome = "interrupted"
+                stop_reason = (f"interrupted by SIGINT (KeyboardInterrupt in the "
+                               f"{_STAGE_TEXT[stage]} at t = {t:g} s, step {k})")
+            except Exception as err:  # every failure is recorded, not raised
+                outcome = _STAGE_OUTCOME[stage]
+                if stage == "setpoint" and not callable(cfg.setpoint):
+                    outcome = "controller failed"
+                what = "" if isinstance(err, _StepFailure) else f"{type(err).__name__}: "
+                stop_reason = (f"{_STAGE_TEXT[stage]} failed at t = {t:g} s (step {k}): "
+                               f"{what}{_one_line(err)}")
+    except BaseException as err:  # SystemExit & co.: close the record, then re-raise
+        res = build(records, x0_rec, z0_rec, "interrupted",
+                    f"stopped by {type(err).__name__} at t = {t:g} s (step {k})",
+                    wall=wall_before + time.perf_counter() - t_start)
+        if recorder is not None:
+            recorder.finish(res)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    res = build(records, x0_rec, z0_rec, outcome, stop_reason, interrupted,
+                wall=wall_before + time.perf_counter() - t_start)
+    if recorder is not None:
         try:
-            if output_feedback:
-                xh, zh = estimator.observe(y_meas, u_prev)
-            else:
-                xh, zh = estimator(x, z)
-        except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
-            stop_reason = f"estimator failed at t = {t:g} s: {err}"
-            break
-        move = controller.step(t, xh, zh, u_prev, y_meas=y_meas)
-        sol = move.solution
-        try:
-            Xs, Zs, z_start = plant.step_dense(x, z, move.u)
-        except SimulationError as err:
-            stop_reason = f"plant failed at t = {t:g} s: {err}"
-            break
-        rows["t"].append(t)
-        X_hat.append(xh)
-        rows["u"].append(move.u)
-        rows["y"].append(np.asarray(h(x, z_start, move.u)).ravel())
-        rows["sp"].append(prob.setpoint_at(t))
-        rows["st"].append(sol.solve_time)
-        rows["it"].append(sol.iterations)
-        rows["status"].append(sol.status)
-        rows["ok"].append(sol.success)
-        rows["fb"].append(move.fallback)
-        rows["obj"].append(sol.objective)
-        rows["slack"].append(sol.max_slack)
-        rows["pred"].append(sol.y_pred)
-        for ts, xs, zs in zip(plant.t_sub, Xs, Zs, strict=True):
-            t_dense.append(t + ts)
-            y_dense.append(np.asarray(h(xs, zs, move.u)).ravel())
-        x, z = Xs[-1], Zs[-1]
-        X.append(x)
-        Z.append(z)
-        u_prev = move.u
-    n = len(rows["t"])
-    ny = len(names)
-    return ClosedLoopResult(
-        t=np.array(rows["t"]),
-        u=np.array(rows["u"]).reshape(n, model.nu),
-        y=np.array(rows["y"]).reshape(n, ny),
-        setpoint=np.array(rows["sp"]).reshape(n, controller.config.n_v),
-        solve_time=np.array(rows["st"], dtype=float),
-        iterations=np.array(rows["it"], dtype=int),
-        status=rows["status"],
-        success=np.array(rows["ok"], dtype=bool),
-        fallback=np.array(rows["fb"], dtype=bool),
-        objective=np.array(rows["obj"], dtype=float),
-        max_slack=np.array(rows["slack"], dtype=float),
-        y_pred=np.array(rows["pred"]).reshape(n, controller.config.p, ny),
-        x=np.array(X), z=np.array(Z), x_hat=np.array(X_hat),
-        t_dense=np.array(t_dense), y_dense=np.array(y_dense),
-        output_names=names, output_labels=dict(model.output_labels),
-        input_names=tuple(model.u_names) or tuple(f"u{i}" for i in range(model.nu)),
-        controlled=tuple(controller.config.controlled),
-        stop_reason=stop_reason, wall_time=time.perf_counter() - t_start,
-    )
+            recorder.finish(res)
+        except OSError as err:
+            res.outcome = "recording failed"
+            res.stop_reason = f"{stop_reason + '; ' if stop_reason else ''}writing " \
+                              f"{folder / SIDECAR} failed: {err}"
+    return res
+

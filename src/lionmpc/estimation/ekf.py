@@ -132,3 +132,33 @@ class ExtendedKalmanFilter:
         self.update(np.ravel(y_outputs)[self._idx], u_prev)
         self._started = True
         return self.x.copy(), self.z.copy()
+
+    # ----- checkpoints (resuming a recorded closed loop) ---------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """Everything :meth:`observe` depends on besides the model: the estimate
+        ``x, z``, its covariance ``P``, whether the first sample was seen, the innovation
+        history and the count of skipped updates (copies; JSON-storable with
+        :func:`lionmpc.control.recording.encode`)."""
+        return {"x": self.x.copy(), "z": self.z.copy(), "P": self.P.copy(),
+                "started": bool(self._started),
+                "innovations": np.array(self.innovations, dtype=float).reshape(
+                    len(self.innovations), len(self.measured)),
+                "skipped_updates": int(self.skipped_updates)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`get_state` snapshot (shapes and finiteness checked first)."""
+        nx, nz = self.model.nx, self.model.nz
+        x = np.ravel(np.asarray(state["x"], dtype=float))
+        z = np.ravel(np.asarray(state["z"], dtype=float))
+        P = np.asarray(state["P"], dtype=float)
+        if x.size != nx or z.size != nz or P.shape != (nx, nx):
+            raise ValueError(f"EKF state must have x of {nx}, z of {nz} and P of {nx}x{nx} "
+                             f"entries, got {x.size}, {z.size} and {P.shape}")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(z)) and np.all(np.isfinite(P))):
+            raise ValueError("EKF state must be finite")
+        innov = np.asarray(state.get("innovations", np.zeros((0, len(self.measured)))),
+                           dtype=float).reshape(-1, len(self.measured))
+        self.x, self.z, self.P = x.copy(), z.copy(), P.copy()
+        self._started = bool(state["started"])
+        self.innovations = [row.copy() for row in innov]
+        self.skipped_updates = int(state.get("skipped_updates", 0))
