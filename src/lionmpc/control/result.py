@@ -257,7 +257,8 @@ class ClosedLoopResult:
         s["Fallback time [s]"] = float(self.fallback.sum() * self.dt)
         s["Deadline misses"] = int(self.deadline_missed.sum())
         s["Clipped inputs"] = int(self.clipped.sum())
-        s["Steps with plan outside input bounds"] = int((self.plan_violation > 0).sum())
+        pv = self.plan_violation[np.isfinite(self.plan_violation)]
+        s["Max plan violation [input units]"] = float(pv.max(initial=0.0))
         for key, vals in (("NMPC solve time", self.solve_time), ("Step time", self.step_time)):
             v = vals[np.isfinite(vals)]
             for stat, fn in (("median", np.median), ("p95", lambda a: np.percentile(a, 95)),
