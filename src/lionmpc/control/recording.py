@@ -34,7 +34,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from lionmpc.control.result import INCOMPLETE, OUTCOMES, ClosedLoopResult
+from lionmpc.control.result import INCOMPLETE, ClosedLoopResult
 
 STEPS, DENSE, CHECKPOINT, SIDECAR = "steps.csv", "dense.csv", "checkpoint.jsonl", "run.json"
 #: format version of the record folder
@@ -307,7 +307,6 @@ class Recorder:
     def finish(self, result: ClosedLoopResult) -> None:
         """Close the files and write the final ``run.json`` (outcome, reason, summary)."""
         self.close()
-        assert result.outcome in OUTCOMES
         self.side.update(json_safe(result.sidecar()))
         write_json_atomic(self.folder / SIDECAR, self.side)
 

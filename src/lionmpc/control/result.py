@@ -339,11 +339,12 @@ class ClosedLoopResult:
         reason, summary), so a partial run never looks complete.
         """
         from lionmpc._validation import frame_to_csv
+        from lionmpc.control.recording import json_safe
 
         path = Path(path)
         frame_to_csv(self.to_frame(), path)
         frame_to_csv(self.to_dense_frame(), dense_path_for(path))
-        sidecar_path_for(path).write_text(json.dumps(self.sidecar(), indent=2) + "\n",
+        sidecar_path_for(path).write_text(json.dumps(json_safe(self.sidecar()), indent=2) + "\n",
                                           encoding="utf-8")
         return path
 
