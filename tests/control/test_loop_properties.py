@@ -4,7 +4,7 @@
 Invariants: no exception escapes; the input the *plant* received lies within the input
 bounds; ``plan_violation`` reports the optimizer's raw plan outside them; every run that
 did not complete says why. Examples: ``LIONMPC_HYPOTHESIS_EXAMPLES`` (default 25 thin
-film, 4 P2D in the slow variant).
+film, 10 P2D in the slow variant).
 """
 
 from __future__ import annotations
@@ -143,7 +143,7 @@ def test_thinfilm_closed_loop_properties(case):
 
 
 @pytest.mark.slow
-@settings(max_examples=max(2, N_EXAMPLES // 6), deadline=None,
+@settings(max_examples=max(4, (2 * N_EXAMPLES) // 5), deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(soc0=st.floats(0.0, 99.0), I_max=st.floats(5.0, 170.0), p=st.integers(2, 4),
        m_frac=st.floats(0.0, 1.0), formulation=st.sampled_from(["IV", "V"]),
@@ -165,3 +165,5 @@ def test_p2d_closed_loop_properties(soc0, I_max, p, m_frac, formulation, transcr
     res = run_closed_loop(NMPC(model_cell.dae, cfg), plant, x0, z0, 4, u0=0.0,
                           estimator=P2DStateMap(plant_cell, model_cell))
     _check_invariants(res, plant, 0.0, I_max, 4)
+    event(f"outcome: {res.outcome}")
+    event(f"fallback used: {bool(res.fallback.any())}")

@@ -168,3 +168,59 @@ def test_ekf_state_round_trip(tf):
     assert len(b.innovations) == 4
     with pytest.raises(ValueError, match="EKF state must have"):
         b.set_state({**a.get_state(), "P": np.eye(2)})
+
+
+def test_resume_starts_a_new_run_in_an_empty_or_half_created_folder(tf, tmp_path):
+    model, plant_model, (x0, z0) = tf
+    full = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT),
+                           x0, z0, 4)
+    a = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT), x0, z0,
+                        4, record=tmp_path / "new", resume=True)
+    assert a.outcome == "completed" and ClosedLoopResult.load(tmp_path / "new").n_steps == 4
+    # killed between writing run.json and the checkpoint header
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "run.json").write_text((tmp_path / "new" / "run.json").read_text())
+    (tmp_path / "half" / "checkpoint.jsonl").write_text('{"k": -1, "form')
+    b = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT), x0, z0,
+                        4, record=tmp_path / "half", resume=True)
+    np.testing.assert_array_equal(b.u, full.u)
+    np.testing.assert_array_equal(ClosedLoopResult.load(tmp_path / "half").u, full.u)
+
+
+def test_resume_of_a_run_killed_before_its_first_step(tf, tmp_path):
+    model, plant_model, (x0, z0) = tf
+    full = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT),
+                           x0, z0, 4)
+    plant = FaultyPlant(plant_model, TF_DT, fail_at=0, exc=KeyboardInterrupt())
+    part = run_closed_loop(NMPC(model, thinfilm_config()), plant, x0, z0, 4, record=tmp_path)
+    assert part.n_steps == 0 and part.outcome == "interrupted"
+    res = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT), x0, z0,
+                          4, record=tmp_path, resume=True)
+    np.testing.assert_array_equal(res.u, full.u)  # resumed from the header: a fresh start
+
+
+def test_recording_failure_keeps_the_steps_and_can_be_resumed(tf, tmp_path, monkeypatch):
+    from lionmpc.control import recording
+
+    model, plant_model, (x0, z0) = tf
+    full = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT),
+                           x0, z0, 6)
+    append, calls = recording.Recorder.append, []
+
+    def failing_append(self, *args):
+        calls.append(1)
+        if len(calls) == 4:
+            raise OSError(28, "No space left on device")
+        return append(self, *args)
+
+    monkeypatch.setattr(recording.Recorder, "append", failing_append)
+    part = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT), x0,
+                           z0, 6, record=tmp_path)
+    assert part.outcome == "recording failed" and "No space left" in part.stop_reason
+    assert part.n_steps == 4  # in memory: the step whose write failed is kept too
+    assert ClosedLoopResult.load(tmp_path).n_steps == 3
+    monkeypatch.setattr(recording.Recorder, "append", append)
+    res = run_closed_loop(NMPC(model, thinfilm_config()), Simulator(plant_model, TF_DT), x0, z0,
+                          6, record=tmp_path, resume=True)
+    assert res.outcome == "completed"
+    np.testing.assert_allclose(res.u, full.u, rtol=0, atol=3e-10)  # as the resume test above

@@ -35,7 +35,6 @@ import numpy as np
 
 from lionmpc.control.controller import NMPC
 from lionmpc.control.recording import (
-    CHECKPOINT,
     FORMAT,
     SIDECAR,
     Recorder,
@@ -57,6 +56,10 @@ _STAGE_OUTCOME = {"stop": "callback failed", "setpoint": "callback failed",
                   "plant": "plant failed", "record": "recording failed"}
 _STAGE_TEXT = {"stop": "stop callback", "setpoint": "setpoint", "estimator": "estimator",
                "controller": "controller", "plant": "plant", "record": "recording"}
+
+
+#: recorded outcomes a resume continues; any other recorded outcome is final and loaded
+_RESUMABLE = ("running", "interrupted", "recording failed")
 
 
 class _StepFailure(Exception):
@@ -207,9 +210,11 @@ def run_closed_loop(
         record: a folder to stream the run into as it goes (see
             :mod:`lionmpc.control.recording`); it must not hold a run unless ``resume``.
         resume: continue the run recorded in ``record`` (same set-up required; checked
-            before any computation) to the same end state as an uninterrupted run. A
-            record whose run ended (completed, stop condition, a failure) is loaded
-            without recomputation; a missing or empty folder starts a new run.
+            before any computation) to the same end state as an uninterrupted run: runs
+            recorded as running (killed), interrupted or "recording failed". A record
+            whose run ended otherwise (completed, stop condition, a failure of the plant,
+            estimator, controller or a callback: a deterministic rerun would end the same
+            way) is loaded without recomputation; a missing or empty folder starts anew.
 
     Returns:
         The :class:`ClosedLoopResult` with ``outcome``, ``stop_reason`` and
@@ -256,12 +261,16 @@ def run_closed_loop(
     wall_before = 0.0
     start_k = 0
     recorder: Recorder | None = None
-    resumed = folder is not None and resume and (folder / CHECKPOINT).exists() \
-        and (folder / SIDECAR).exists()
+    side: dict[str, Any] = {}
+    if folder is not None and resume and (folder / SIDECAR).exists():
+        side = read_sidecar(folder)
+        try:
+            header, steps = read_checkpoints(folder)
+        except FileNotFoundError:  # killed before the first checkpoint line: start anew
+            side = {}
+    resumed = bool(side)
     if resumed:
         assert folder is not None
-        side = read_sidecar(folder)
-        header, steps = read_checkpoints(folder)
         diff = [k for k in setup if setup[k] != side.get("setup", {}).get(k)]
         if diff:
             k0 = diff[0]
@@ -269,7 +278,7 @@ def run_closed_loop(
                 f"resume: {folder} was recorded with a different set-up ({', '.join(diff)}"
                 f" differ; e.g. {k0}: recorded {side.get('setup', {}).get(k0)!r}, now "
                 f"{setup[k0]!r})")
-        if side.get("outcome") not in ("running", "interrupted"):
+        if side.get("outcome") not in _RESUMABLE:
             return result_from_record(header, steps, side)  # a finished run: no recompute
         if not side.get("resumable", False):
             raise ValueError(f"resume: the run in {folder} cannot be resumed: "
