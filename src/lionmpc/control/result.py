@@ -317,7 +317,9 @@ class ClosedLoopResult:
 
     def to_dense_frame(self) -> Any:
         """The plant truth as a DataFrame: ``Step [-]``, ``Time [s]``, the applied input
-        and every plant output at every dense point (see the module docstring)."""
+        and every plant output at every dense point (see the module docstring). An
+        output that is an input itself (e.g. ``I_app``) appears once, as the applied
+        input."""
         import pandas as pd
 
         cols: dict[str, Any] = {"Step [-]": self.k_dense, "Time [s]": self.t_dense}
