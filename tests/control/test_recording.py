@@ -14,7 +14,8 @@ from lionmpc.control.result import INCOMPLETE
 from lionmpc.models.simulator import Simulator
 from lionmpc.models.thinfilm import thin_film_initial_state
 
-N = 12
+N = 20
+K_INT = 12
 
 
 @pytest.fixture(scope="module")
@@ -135,9 +136,10 @@ def test_resume_after_interrupt_reaches_the_uninterrupted_end_state(tf, tmp_path
                                **extra, **kw)
 
     full = run(Simulator(plant_model, TF_DT, substeps=2))
-    part = run(FaultyPlant(plant_model, TF_DT, substeps=2, fail_at=5, exc=KeyboardInterrupt()),
-               record=tmp_path)
-    assert part.outcome == "interrupted" and part.n_steps == 5
+    # interrupted at step 12, where the current leaves its bound (u varies from step 11)
+    part = run(FaultyPlant(plant_model, TF_DT, substeps=2, fail_at=K_INT,
+                           exc=KeyboardInterrupt()), record=tmp_path)
+    assert part.outcome == "interrupted" and part.n_steps == K_INT
     res = run(Simulator(plant_model, TF_DT, substeps=2), record=tmp_path, resume=True)
     assert res.outcome == "completed" and res.n_steps == N
     # the default solver (SQP, shooting) is fresh after the resume: identical arguments
@@ -146,6 +148,10 @@ def test_resume_after_interrupt_reaches_the_uninterrupted_end_state(tf, tmp_path
     # 6.5e-9 (the flat objective near the setpoint amplifies solver-tolerance noise).
     # Tolerances: about 10x those values.
     atol_u, atol_x = (2e-6, 1e-7) if ekf else (3e-10, 1e-11)
+    # the restored warm start (plan and multipliers): the first resumed solve takes the
+    # iterations of the uninterrupted one (a cold start there takes more)
+    k = K_INT
+    assert res.iterations[k] == full.iterations[k], (res.iterations, full.iterations)
     np.testing.assert_allclose(res.u, full.u, rtol=0, atol=atol_u)
     np.testing.assert_allclose(res.x, full.x, rtol=0, atol=atol_x)
     np.testing.assert_allclose(res.x_hat, full.x_hat, rtol=0, atol=atol_x)
