@@ -46,7 +46,7 @@ def test_perfect_model_closed_loop_keeps_the_bounds(I_max, form, m):
                           stop=lambda y: y["SOC"] >= 99.0)
     assert not res.fallback.any(), [s for s, f in zip(res.status, res.fallback,
                                                       strict=True) if f]
-    assert res.output("SOC")[-1] > 95.0 or res.stop_reason == "stop condition met"
+    assert res.outcome == "stop condition", res.stop_reason
     y = _dense_with_right_limits(res, plant)
     v_over = float(np.max(y[:, dae.output_index("V")]) - study.V_max)
     assert v_over <= TARGET, f"V exceeds 4.2 V by {v_over * 1e3:.3f} mV"

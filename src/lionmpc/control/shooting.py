@@ -110,7 +110,15 @@ class SingleShooting(Transcription):
     def _default_solver_options(self) -> dict[str, Any]:
         if self.config.solver == "ipopt":
             return {"ipopt.hessian_approximation": "limited-memory"}
-        return {"hessian_approximation": "limited-memory"}
+        # qpOASES, not qrqp, for the SQP's subproblems: with one slack per constraint row
+        # the QPs are degenerate (every slack at its bound with its multiplier equal to
+        # the penalty); qrqp then stalls on zero-length steps and returns steps outside
+        # the input bounds (64.5 A/m^2 for a 63 A/m^2 bound on the P2D, every step
+        # failing from SOC 0), and once reported a false success 6 A/m^2 below the
+        # optimum. qpOASES solved all 24 P2D test problems (IV/V, m = 1/4, 3C/8C,
+        # SOC 0/50/99 %) with the plan inside the bounds.
+        return {"hessian_approximation": "limited-memory", "qpsol": "qpoases",
+                "qpsol_options": {"printLevel": "none", "error_on_fail": False}}
 
     def initial_guess(self, u_prev: np.ndarray, warm: StepSolution | None) -> np.ndarray:
         """Shifted previous plan (or ``u_prev`` held), clipped to the input bounds; the
@@ -141,6 +149,16 @@ class SingleShooting(Transcription):
                                 "lbg": self._lbg, "ubg": self._ubg}
         self._dual_guess(warm, args)
         sol, stats, elapsed, err = self._run_solver(self._solver, args)
+        if sol is None and warm is not None:
+            # The warm start's plan made the model fail (IDAS, e.g. at 8C a held plan
+            # leaves the domain): retry once from the safe input, without multipliers.
+            w0 = np.concatenate([np.tile(self.problem.u_safe / self.problem.u_scale, cfg.m),
+                                 np.zeros(self._n_slack)])
+            retry = {k: v for k, v in args.items() if k not in ("lam_x0", "lam_g0")}
+            retry["x0"] = w0
+            sol, stats, extra, err2 = self._run_solver(self._solver, retry)
+            elapsed += extra
+            err = f"{err}; retry from the safe input: {err2}" if sol is None else None
         if sol is None:
             U = expand_plan(w0[self._u_slice].reshape(cfg.m, nu) * self.problem.u_scale, cfg.p)
             return StepSolution(U=U, y_pred=np.full((cfg.p, ny), np.nan),
