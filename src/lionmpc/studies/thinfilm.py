@@ -15,6 +15,8 @@ import numpy as np
 from lionmpc.control import NMPC, ClosedLoopResult, NMPCConfig, run_closed_loop
 from lionmpc.models.simulator import Simulator
 from lionmpc.models.thinfilm import ThinFilmParameters, thin_film_initial_state, thin_film_model
+from lionmpc.runtime import RunInterrupted
+from lionmpc.studies._health import closed_loop_health
 from lionmpc.studies._report import fmt_time, markdown_table, median_time, write_text
 
 #: The paper's Table III timings for the thin film (MATLAB, fmincon SQP + ode15s) [s]
@@ -102,20 +104,31 @@ def reproduce_thinfilm(out: Path, progress: bool = True) -> dict:
     sim = Simulator(thin_film_model(params.replace(W=params.W * study.W_mismatch)), study.dt)
     x0, z0 = thin_film_initial_state(sim.model, study.y0)
     t_sim = median_time(lambda: sim.step(x0, z0, [2.0]), repeats=50)
-    rows, summary = [], {"simulation_call_s": t_sim, "runs": {}}
+    rows, summary = [], {"simulation_call_s": t_sim, "runs": {}, "health": []}
     for I_max, res in results.items():
         tm = res.timing()
         t_set = time_to_setpoint(res, study.y_set)
+        health = closed_loop_health(f"thinfilm-Imax{I_max:g}", res, study.dt)
         rows.append([f"III, I_max = {I_max:g}", fmt_time(tm["median"]), fmt_time(tm["max"]),
                      f"{PAPER_OPTIMIZATION_S / tm['median']:.0f}x",
-                     f"{t_set:.0f}", f"{int(res.fallback.sum())}"])
+                     f"{t_set:.0f}", f"{health.failed_steps}", f"{health.fallback_steps}",
+                     f"{health.outcome}: {health.detail}"])
         summary["runs"][I_max] = {**tm, "time_to_setpoint_s": t_set,
-                                  "fallbacks": int(res.fallback.sum())}
+                                  "fallbacks": health.fallback_steps}
+        summary["health"].append(health)
+    interrupted = [h.signal_name for h in summary["health"] if h.signal_name]
     text = "# Thin-film NMPC: computation time per step (this machine)\n\n"
+    if interrupted:
+        text = ("# Thin-film NMPC - INTERRUPTED (incomplete)\n\n"
+                f"Stopped by {interrupted[0]}: the runs below did not all finish.\n\n")
     text += markdown_table(
         ["formulation", "median NMPC step", "max NMPC step", "speed-up vs paper ~1 s",
-         "time to within 0.01 of y_set [s]", "fallback steps"], rows)
+         "time to within 0.01 of y_set [s]", "failed NMPC steps", "fallback steps",
+         "outcome"], rows)
     text += (f"\nOne simulation call (one 100 s plant interval, IDAS): {fmt_time(t_sim)} "
              f"(paper ~0.0088 s; speed-up {PAPER_SIMULATION_S / t_sim:.0f}x).\n")
     write_text(out / "thinfilm-timing.md", text)
+    if interrupted:
+        raise RunInterrupted(interrupted[0], f"thin-film study interrupted by {interrupted[0]}",
+                             partial=summary)
     return summary

@@ -1,0 +1,302 @@
+"""``lionmpc reproduce p2d``: Formulations IV-VI (Figs. 4-6), CC-CV, the 8C stress study,
+output feedback and the NMPC-against-CC-CV comparison, written as they complete.
+
+Nothing lost, nothing silent [decisions]:
+
+* each run's CSVs are written as soon as the run completes: the per-step table
+  ``<run>.csv`` (closed loops) and the dense plant trajectory ``<run>-dense.csv`` (the
+  data every summary number is computed from; a CC-CV run's ``<run>.csv`` is its
+  dense trajectory);
+* ``p2d-summary.md`` (and ``p2d-summary.json``, full precision, for scripts) list per
+  run its failed NMPC steps, fallback steps and time, and how it ended;
+* SIGINT/SIGTERM stop the closed loop in progress at its next step; the completed runs
+  and the partial one are written, the summary is headed "INTERRUPTED (incomplete)",
+  and :class:`~lionmpc.runtime.RunInterrupted` is raised (exit code 130/143 in the
+  CLI).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lionmpc._validation import frame_to_csv
+from lionmpc.runtime import InterruptGuard, RunInterrupted
+from lionmpc.studies._health import EXIT_CONTROLLER_FAILED, MAX_FAILED_SHARE, RunHealth
+from lionmpc.studies._report import write_text
+from lionmpc.studies.p2d.comparison import (
+    CCCVSearch,
+    fastest_plating_free_cccv,
+    plot_cccv_comparison,
+    same_limit_text,
+    stress_text,
+    taper_onset,
+)
+from lionmpc.studies.p2d.config import P2DStudy
+from lionmpc.studies.p2d.report import (
+    health_table,
+    output_feedback_findings,
+    plating_findings,
+    plot_charges,
+    summary_table,
+    timing_table,
+    violation_table,
+)
+from lionmpc.studies.p2d.runs import (
+    ChargeRun,
+    Progress,
+    run_cccv,
+    run_nmpc,
+    run_nmpc_output_feedback,
+)
+
+INTERRUPTED_MARK = "INTERRUPTED (incomplete)"
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+class _Writer:
+    """Writes each run as it completes and the summary (complete or interrupted)."""
+
+    def __init__(self, out: Path, study: P2DStudy, stem: str, title: str,
+                 guard: InterruptGuard) -> None:
+        self.out, self.study, self.stem, self.title = out, study, stem, title
+        self.guard = guard
+        self.runs: dict[str, ChargeRun] = {}
+        self.current: str = ""
+
+    def add(self, run: ChargeRun) -> ChargeRun:
+        """Write the run's CSVs; raise RunInterrupted if it (or the guard) was stopped
+        by a signal."""
+        if run.closed_loop is not None:
+            frame_to_csv(run.closed_loop.to_frame(), self.out / run.per_step_csv)
+        frame_to_csv(run.frame, self.out / run.dense_csv)
+        self.runs[run.name] = run
+        sig = (run.health.signal_name if run.health is not None else None) \
+            or self.guard.requested
+        if sig:
+            raise RunInterrupted(sig, f"interrupted by {sig} during {run.name}")
+        return run
+
+    def check(self) -> None:
+        self.guard.check()
+
+    def health(self) -> list[RunHealth]:
+        return [r.health for r in self.runs.values() if r.health is not None]
+
+    def header(self) -> str:
+        s = self.study
+        return (f"Plant: Table AIII, {s.plant_solid} solid model (n_r = {s.plant_n_r}); "
+                f"controller: Table AIV, {s.model_solid} solid model (n_r = {s.model_n_r});"
+                f" {s.n_points} collocation points per region; {s.transcription} "
+                f"transcription ({s.solver}, Radau degree {s.collocation_degree}, "
+                f"{s.collocation_elements} element(s) per interval); dt = {s.dt:g} s; "
+                f"dense plant data every {s.dt / s.substeps:g} s.\n")
+
+    def runs_section(self) -> str:
+        runs = list(self.runs.values())
+        return ("\n## How each closed-loop run ended\n\n"
+                f"A study fails (`lionmpc reproduce` exit code {EXIT_CONTROLLER_FAILED}) "
+                f"when a run's controller failed on more than {MAX_FAILED_SHARE:.0%} of its "
+                "steps or a run ended by a failure.\n\n" + health_table(runs)
+                + "\n## Charging summary (plant, dense data)\n\n" + summary_table(runs)
+                + "\n## Constraint violations in the plant (dense, between samples)\n\n"
+                + violation_table(runs, self.study))
+
+    def json(self, status: str, signal_name: str | None = None,
+             extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        runs = {}
+        for name, r in self.runs.items():
+            runs[name] = {**r.summary(), "dense_csv": r.dense_csv,
+                          "per_step_csv": r.per_step_csv,
+                          "current_rule": r.current_rule,
+                          "health": r.health.as_dict() if r.health else None}
+        return _jsonable({"status": status, "signal": signal_name,
+                          "study": dataclasses.asdict(self.study), "runs": runs,
+                          **(extra or {})})
+
+    def write(self, body: str, status: str = "complete", signal_name: str | None = None,
+              extra: dict[str, Any] | None = None) -> None:
+        mark = f" - {INTERRUPTED_MARK}" if status == "interrupted" else ""
+        text = f"# {self.title}{mark}\n\n"
+        if status == "interrupted":
+            text += (f"**{INTERRUPTED_MARK}**: stopped by {signal_name} during "
+                     f"{self.current or 'the study'}; only the runs below were completed "
+                     "(the last one possibly partial, see its outcome). Rerun for the full "
+                     "study.\n\n")
+        text += self.header() + body
+        write_text(self.out / f"{self.stem}.md", text)
+        write_text(self.out / f"{self.stem}.json",
+                   json.dumps(self.json(status, signal_name, extra), indent=1) + "\n")
+
+    def write_interrupted(self, signal_name: str) -> None:
+        self.write(self.runs_section(), "interrupted", signal_name)
+
+
+def _search_json(search: CCCVSearch) -> dict[str, Any]:
+    return {"current_A_m2": search.current, "plating_current_A_m2": search.plating_current,
+            "bracket_A_m2": list(search.bracket), "tol_A_m2": search.tol,
+            "eta_min_V": search.eta_min, "status": search.status,
+            "evaluations": [{"I_A_m2": i, "eta_min_V": e} for i, e in search.evaluations],
+            "safe_run": search.safe.name if search.safe else None,
+            "plating_run": search.plating.name if search.plating else None}
+
+
+def _comparison(w: _Writer, study: P2DStudy, cells: Any, progress: Progress,
+                have: dict[str, ChargeRun]) -> tuple[str, dict[str, Any]]:
+    """Run what the comparison still needs (reusing ``have``), write its figure; return
+    the markdown section and the JSON part."""
+    stress = study.stress()
+    need = {
+        "formulation-IV": lambda: run_nmpc(study, "IV", progress=progress, cells=cells,
+                                           guard=w.guard),
+        "formulation-V": lambda: run_nmpc(study, "V", progress=progress, cells=cells,
+                                          guard=w.guard),
+        "cccv": lambda: run_cccv(study, plant_cell=cells[0]),
+        "stress-cccv": lambda: run_cccv(stress, "stress-cccv", plant_cell=cells[0]),
+        "stress-formulation-V": lambda: run_nmpc(stress, "V", "stress-formulation-V",
+                                                 progress, cells=cells, guard=w.guard),
+        "stress-formulation-V-m4": lambda: run_nmpc(
+            dataclasses.replace(stress, m_charge=4), "V", "stress-formulation-V-m4",
+            progress, cells=cells, guard=w.guard),
+    }
+    for name, make in need.items():
+        if name not in have:
+            w.current = name
+            have[name] = w.add(make())
+    w.current = "the plating-free CC-CV search"
+    search = fastest_plating_free_cccv(study, cells[0], guard=w.guard)
+    for run in (search.safe, search.plating):
+        if run is not None:
+            w.add(run)
+    iv, v, cccv = have["formulation-IV"], have["formulation-V"], have["cccv"]
+    stress_runs = [r for r in (search.safe, have["stress-cccv"],
+                               have["stress-formulation-V"], have["stress-formulation-V-m4"])
+                   if r is not None]
+    plot_cccv_comparison([cccv, iv, v], stress_runs, w.out / "cccv-comparison.png", study)
+    text = ("\n## NMPC against CC-CV at equal safety (figure: cccv-comparison.png)\n\n"
+            + same_limit_text(cccv, iv, v, study) + "\n"
+            + stress_text(search, have["stress-cccv"], have["stress-formulation-V"],
+                          have["stress-formulation-V-m4"], study))
+    onset = taper_onset(iv, study.I_max)
+    extra = {"cccv_search": _search_json(search),
+             "taper_onset_IV": dataclasses.asdict(onset) if onset else None}
+    return text, extra
+
+
+def _guarded(out: Path, study: P2DStudy, stem: str, title: str, body: Any) -> dict:
+    out = Path(out)
+    with InterruptGuard() as guard:
+        w = _Writer(out, study, stem, title, guard)
+        try:
+            return body(w)
+        except RunInterrupted as err:
+            w.write_interrupted(err.signal_name)
+            raise RunInterrupted(err.signal_name, f"{title}: interrupted by "
+                                 f"{err.signal_name} during {w.current}",
+                                 partial=w.json("interrupted", err.signal_name)) from None
+
+
+def reproduce_p2d(out: Path, progress: Progress = True, study: P2DStudy | None = None) -> dict:
+    """Figs. 4-6, the stress study, output feedback and the CC-CV comparison into ``out``:
+    CSVs per run (per step and dense), ``p2d-summary.md``/``.json``, ``p2d-timing.md``,
+    figures. Returns ``{"runs": name -> summary, "health": [RunHealth], "rms_VI_V",
+    "timing", "cccv_search"}``; raises RunInterrupted (after writing) on SIGINT/SIGTERM.
+    """
+    study = study or P2DStudy()
+    return _guarded(out, study, "p2d-summary", "P2D NMPC studies",
+                    lambda w: _reproduce_p2d(w, study, progress))
+
+
+def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
+    cells = study.cells()
+    runs: dict[str, ChargeRun] = {}
+    for form in ("IV", "V", "VI"):
+        w.current = f"formulation-{form}"
+        n = round(study.vi_duration / study.dt) if form == "VI" else None
+        runs[form] = w.add(run_nmpc(study, form, progress=progress, cells=cells, n_steps=n,
+                                    guard=w.guard))
+    w.current = "cccv"
+    cccv = w.add(run_cccv(study, plant_cell=cells[0]))
+    stress = study.stress()
+    stress_m4 = dataclasses.replace(stress, m_charge=4)
+    w.current = "stress-cccv"
+    stress_runs = [w.add(run_cccv(stress, "stress-cccv", plant_cell=cells[0]))]
+    for st, form, name in ((stress, "IV", "stress-formulation-IV"),
+                           (stress, "V", "stress-formulation-V"),
+                           (stress_m4, "IV", "stress-formulation-IV-m4"),
+                           (stress_m4, "V", "stress-formulation-V-m4")):
+        w.current = name
+        stress_runs.append(w.add(run_nmpc(st, form, name, progress, cells=cells,
+                                          guard=w.guard, time_sim_call=False)))
+    w.current = "formulation-IV-ekf"
+    ekf_run, soc_hat = run_nmpc_output_feedback(study, cells=cells, progress=progress,
+                                                guard=w.guard)
+    w.add(ekf_run)
+    have = {r.name: r for r in (runs["IV"], runs["V"], cccv, *stress_runs)}
+    comp_text, comp_json = _comparison(w, study, cells, progress, have)
+
+    plot_charges([runs["IV"], cccv], w.out / "fig4-formulation-IV-vs-cccv.png",
+                 "Formulation IV (SOC tracking, 2.8-4.2 V) vs CC-CV, 63 A/m2", study)
+    plot_charges([runs["V"], runs["IV"], cccv], w.out / "fig5-formulation-V-plating.png",
+                 "Formulation V (plus eta_plating >= 0) vs IV and CC-CV", study)
+    plot_charges([runs["VI"]], w.out / "fig6-formulation-VI-servo.png",
+                 "Formulation VI: voltage servo tracking", study)
+    plot_charges(stress_runs, w.out / "stress-168A.png",
+                 f"Stress study: I_max = {study.stress_I_max:g} A/m2 (~8C)", stress)
+    plot_charges([runs["IV"], ekf_run], w.out / "output-feedback-ekf.png",
+                 "Formulation IV: full state feedback vs EKF on the voltage (SOC guess 20 %)",
+                 study)
+    est_err = soc_hat - ekf_run.closed_loop.output("SOC")
+    vi = runs["VI"].closed_loop
+    err = vi.output("V") - vi.setpoint[:, 0]
+    rms_vi = float(np.sqrt(np.mean(err[10:] ** 2))) if len(err) > 10 else float("nan")
+    body = (w.runs_section()
+            + (f"\nFormulation VI voltage tracking RMS error (from t = 300 s): "
+               f"{rms_vi * 1e3:.1f} mV (the 3.85 V step down is below the open-circuit "
+               "voltage there and unreachable with I_app >= 0)\n" if np.isfinite(rms_vi)
+               else "")
+            + comp_text
+            + plating_findings(cccv, runs["IV"], stress_runs)
+            + output_feedback_findings(ekf_run, est_err, runs["IV"]))
+    w.current = "writing the summary"
+    w.write(body, extra={"rms_VI_V": rms_vi, **comp_json})
+    write_text(w.out / "p2d-timing.md", "# P2D NMPC timing (this machine; paper Table III)\n\n"
+               + timing_table(runs))
+    return {"runs": {r.name: r.summary() for r in w.runs.values()}, "health": w.health(),
+            "rms_VI_V": rms_vi, "timing": {k: r.closed_loop.timing() for k, r in runs.items()},
+            "cccv_search": comp_json["cccv_search"]}
+
+
+def reproduce_cccv_comparison(out: Path, progress: Progress = True,
+                              study: P2DStudy | None = None) -> dict:
+    """The NMPC-against-CC-CV comparison alone (a part of :func:`reproduce_p2d`):
+    Formulations IV and V at ``I_max``, CC-CV at ``I_max`` and ``stress_I_max``,
+    Formulation V at ``stress_I_max`` (m = 1 and m = p = 4) and the plating-free CC-CV
+    search. Writes the runs' CSVs, ``cccv-comparison.md``/``.json`` and
+    ``cccv-comparison.png``. Returns ``{"runs", "health", "cccv_search"}``."""
+    study = study or P2DStudy()
+
+    def body(w: _Writer) -> dict:
+        text, extra = _comparison(w, study, study.cells(), progress, {})
+        w.current = "writing the summary"
+        w.write(w.runs_section() + text, extra=extra)
+        return {"runs": {r.name: r.summary() for r in w.runs.values()},
+                "health": w.health(), "cccv_search": extra["cccv_search"]}
+
+    return _guarded(out, study, "cccv-comparison", "NMPC against CC-CV at equal safety", body)
