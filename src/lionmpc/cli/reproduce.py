@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from lionmpc.cli._output import check_output_dir
-from lionmpc.runtime import InterruptGuard, RunInterrupted, capture_diagnostics
+from lionmpc.runtime import InterruptGuard, RunInterrupted, capture_diagnostics, exit_code_for
 from lionmpc.studies._health import EXIT_CONTROLLER_FAILED, MAX_FAILED_SHARE
 
 DESCRIPTION = f"""\
@@ -85,13 +85,18 @@ def run(args: argparse.Namespace) -> int:
             try:
                 guard.check()
                 result = _run_study(name, out, progress, args.quick)
-                guard.check()  # a signal during a study that cannot stop early
             except RunInterrupted as err:
                 print(f"{name}: interrupted by {err.signal_name} after "
                       f"{time.perf_counter() - t0:.1f} s; completed runs kept in "
                       f"{out / name} (not all results were produced)", file=stdout,
                       flush=True)
                 code = err.exit_code
+                break
+            if guard.requested:  # the signal came after the study's last check
+                print(f"{name}: interrupted by {guard.requested} after "
+                      f"{time.perf_counter() - t0:.1f} s, as its results were complete "
+                      f"({out / name}); no further study run", file=stdout, flush=True)
+                code = exit_code_for(guard.requested)
                 break
             problems = [p for h in result.get("health", []) if (p := h.problem())]
             took = time.perf_counter() - t0

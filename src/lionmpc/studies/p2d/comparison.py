@@ -318,46 +318,63 @@ def stress_text(search: CCCVSearch, stress_cccv: ChargeRun, v1: ChargeRun, v4: C
 
 
 def plot_cccv_comparison(same: list[ChargeRun], stress: list[ChargeRun], path: Path,
-                         study: P2DStudy) -> None:
+                         study: P2DStudy, zoom_mV: tuple[float, float] = (-3.0, 12.0)) -> None:
     """``cccv-comparison.png``: current, voltage, SOC (80/95/99 % marked) and plating
-    overpotential [mV] against time, (a) left and (b) right. The plating axis is
-    limited to the band near zero, where the margin is decided, with the bound drawn."""
+    overpotential [mV] against time, (a) left and (b) right; the last row zooms the
+    plating axis to ``zoom_mV`` around the bound, where the margin is decided (bound
+    drawn; each run's minimum in the legend)."""
     from lionmpc.plotting import pyplot
 
     plt = pyplot()
-    fig, ax = plt.subplots(4, 2, figsize=(12, 10), sharex="col")
+    styles = ("-", "--", "-.", ":", (0, (5, 1, 1, 1)))
+    fig, ax = plt.subplots(5, 2, figsize=(12, 12))
+    for col in range(2):  # rows 0-3 share time; the zoom row has its own window
+        for r in range(1, 4):
+            ax[r, col].sharex(ax[0, col])
     for col, (runs, title) in enumerate(
             ((same, f"(a) current limit {study.I_max:g} A/m2"),
              (stress, f"(b) stress limit {study.stress_I_max:g} A/m2"))):
-        etas = []
-        for run in runs:
+        etas, t_mins = [], []
+        for j, run in enumerate(runs):
             t = run.t / 60.0
             s = run.summary()
+            kw = {"ls": styles[j % len(styles)], "lw": 1.3}
             label = f"{run.name} (min {s['eta_min_V'] * 1e3:+.2f} mV)"
-            line, = ax[0, col].plot(t, run.I_app, label=label, lw=1.2)
-            c = line.get_color()
-            ax[1, col].plot(t, run.V, color=c, lw=1.2)
-            ax[2, col].plot(t, run.SOC, color=c, lw=1.2)
+            line, = ax[0, col].plot(t, run.I_app, label=label, **kw)
+            kw["color"] = line.get_color()
+            ax[1, col].plot(t, run.V, **kw)
+            ax[2, col].plot(t, run.SOC, **kw)
             for lvl in (80.0, 95.0, 99.0):
                 tl = time_to_level(run.t, run.SOC, lvl)
                 if np.isfinite(tl):
-                    ax[2, col].plot(tl / 60.0, lvl, "o", color=c, ms=4)
-            ax[3, col].plot(t, run.eta_plating * 1e3, color=c, lw=1.2)
+                    ax[2, col].plot(tl / 60.0, lvl, "o", color=kw["color"], ms=4)
+            ax[3, col].plot(t, run.eta_plating * 1e3, **kw)
+            ax[4, col].plot(t, run.eta_plating * 1e3, **kw)
             etas.append(s["eta_min_V"] * 1e3)
+            t_mins.append(float(run.t[np.argmin(run.eta_plating)]) / 60.0)
         low = min(min(etas, default=0.0), study.eta_min * 1e3)
-        high = max(etas, default=0.0)
-        ax[3, col].set_ylim(low - 3.0, max(high, 0.0) + 30.0)
-        ax[3, col].axhline(study.eta_min * 1e3, ls="--", color="k", lw=0.9,
-                           label="bound eta_plating >= eta_min")
+        ax[3, col].set_ylim(low - 3.0, max(max(etas, default=0.0), 0.0) + 30.0)
+        ax[4, col].set_ylim(*zoom_mV)
+        if t_mins:  # time window around the runs' minima
+            ax[4, col].set_xlim(max(min(t_mins) - 2.0, 0.0), max(t_mins) + 2.0)
+        if etas and min(etas) > zoom_mV[1]:
+            ax[4, col].text(0.5, 0.5, f"every run stays >= {min(etas):.1f} mV (off this "
+                            "scale)", transform=ax[4, col].transAxes, ha="center")
+        for r in (3, 4):
+            ax[r, col].axhline(study.eta_min * 1e3, ls="--", color="k", lw=0.9,
+                               label=f"bound eta_plating >= {study.eta_min * 1e3:g} mV")
         ax[1, col].axhline(study.V_max, ls="--", color="k", lw=0.9)
         ax[1, col].set_ylim(3.4, study.V_max + 0.05)
         ax[0, col].set_title(title)
         ax[0, col].legend(fontsize=7)
-        ax[3, col].legend(fontsize=7, loc="upper right")
+        ax[4, col].legend(fontsize=7, loc="upper right")
         ax[3, col].set_xlabel("Time [min]")
+        ax[4, col].set_xlabel("Time [min] (window around the minima)")
     for a, lab in zip(ax[:, 0], ("Current density [A.m-2]", "Cell voltage [V]",
-                                 "State of charge [%] (dots: 80/95/99 %)",
-                                 "Plating overpotential [mV]"), strict=True):
+                                 "State of charge [%]\n(dots: 80/95/99 %)",
+                                 "Plating overpotential [mV]",
+                                 "Plating overpotential [mV]\n(zoom on the bound)"),
+                      strict=True):
         a.set_ylabel(lab)
     for a in ax.ravel():
         a.grid(alpha=0.3)
