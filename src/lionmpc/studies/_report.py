@@ -1,10 +1,12 @@
-"""Helpers shared by the studies: timing of simulation calls and markdown tables."""
+"""Helpers shared by the studies: timing of simulation calls, markdown tables and the
+dense plant trajectory of a closed loop as a table."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,3 +46,25 @@ def write_text(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
     return path
+
+
+def dense_frame(t: np.ndarray, y: np.ndarray, names: Sequence[str],
+                labels: dict[str, str]) -> Any:
+    """A dense plant trajectory as a pandas DataFrame: ``Time [s]``, the applied input
+    (the model's ``I_app`` output, evaluated with each point's own input, under its
+    label, e.g. ``Applied current density [A.m-2]``), then ``Plant <label>`` for every
+    other output."""
+    import pandas as pd
+
+    names = tuple(names)
+    cols: dict[str, Any] = {"Time [s]": np.asarray(t, dtype=float)}
+    for j, name in enumerate(names):
+        label = labels.get(name, name)
+        cols[label if name == "I_app" else f"Plant {label}"] = np.asarray(y)[:, j]
+    return pd.DataFrame(cols)
+
+
+def closed_loop_dense_frame(res: Any) -> Any:
+    """:func:`dense_frame` of a closed loop's ``t_dense`` / ``y_dense`` (the plant at
+    t_0 and ``substeps`` points per interval: the data its violations are measured on)."""
+    return dense_frame(res.t_dense, res.y_dense, res.output_names, res.output_labels)

@@ -12,12 +12,19 @@ from pathlib import Path
 
 import numpy as np
 
+from lionmpc._validation import frame_to_csv
 from lionmpc.control import NMPC, ClosedLoopResult, NMPCConfig, run_closed_loop
 from lionmpc.models.simulator import Simulator
 from lionmpc.models.thinfilm import ThinFilmParameters, thin_film_initial_state, thin_film_model
 from lionmpc.runtime import RunInterrupted
 from lionmpc.studies._health import closed_loop_health
-from lionmpc.studies._report import fmt_time, markdown_table, median_time, write_text
+from lionmpc.studies._report import (
+    closed_loop_dense_frame,
+    fmt_time,
+    markdown_table,
+    median_time,
+    write_text,
+)
 
 #: The paper's Table III timings for the thin film (MATLAB, fmincon SQP + ode15s) [s]
 PAPER_OPTIMIZATION_S = 1.0
@@ -88,7 +95,9 @@ def time_to_setpoint(result: ClosedLoopResult, y_set: float, tol: float = 0.01) 
 
 
 def reproduce_thinfilm(out: Path, progress: bool = True) -> dict:
-    """Write Fig. 3, one CSV per run and the timing table into ``out``; returns a summary."""
+    """Write Fig. 3, per run a per-step CSV and its dense plant trajectory
+    (``-dense.csv``), and the timing table into ``out``; returns a summary (with the runs'
+    :class:`~lionmpc.studies._health.RunHealth` under ``"health"``)."""
     from lionmpc.plotting import plot_closed_loop
 
     out = Path(out)
@@ -96,6 +105,7 @@ def reproduce_thinfilm(out: Path, progress: bool = True) -> dict:
     results = run_thinfilm(study, progress=progress)
     for I_max, res in results.items():
         res.to_csv(out / f"thinfilm-Imax{I_max:g}.csv")
+        frame_to_csv(closed_loop_dense_frame(res), out / f"thinfilm-Imax{I_max:g}-dense.csv")
     plot_closed_loop({f"I_max = {k:g}": r for k, r in results.items()}, ["y", "z"],
                      title="Thin-film NMPC (Formulation III), plant W + 10 %",
                      path=out / "fig3-thinfilm.png")

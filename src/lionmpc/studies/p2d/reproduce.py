@@ -9,6 +9,8 @@ Nothing lost, nothing silent [decisions]:
   dense trajectory);
 * ``p2d-summary.md`` (and ``p2d-summary.json``, full precision, for scripts) list per
   run its failed NMPC steps, fallback steps and time, and how it ended;
+* an exception inside the study (e.g. from a solver) writes the completed runs and a
+  summary headed "FAILED (incomplete)" naming it, then propagates;
 * SIGINT/SIGTERM stop the closed loop in progress at its next step; the completed runs
   and the partial one are written, the summary is headed "INTERRUPTED (incomplete)",
   and :class:`~lionmpc.runtime.RunInterrupted` is raised (exit code 130/143 in the
@@ -17,6 +19,7 @@ Nothing lost, nothing silent [decisions]:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -56,6 +59,7 @@ from lionmpc.studies.p2d.runs import (
 )
 
 INTERRUPTED_MARK = "INTERRUPTED (incomplete)"
+FAILED_MARK = "FAILED (incomplete)"
 
 
 def _jsonable(v: Any) -> Any:
@@ -132,13 +136,17 @@ class _Writer:
 
     def write(self, body: str, status: str = "complete", signal_name: str | None = None,
               extra: dict[str, Any] | None = None) -> None:
-        mark = f" - {INTERRUPTED_MARK}" if status == "interrupted" else ""
-        text = f"# {self.title}{mark}\n\n"
+        mark = {"interrupted": INTERRUPTED_MARK, "failed": FAILED_MARK}.get(status)
+        text = f"# {self.title}" + (f" - {mark}" if mark else "") + "\n\n"
         if status == "interrupted":
             text += (f"**{INTERRUPTED_MARK}**: stopped by {signal_name} during "
                      f"{self.current or 'the study'}; only the runs below were completed "
                      "(the last one possibly partial, see its outcome). Rerun for the full "
                      "study.\n\n")
+        elif status == "failed":
+            text += (f"**{FAILED_MARK}**: an error stopped the study during "
+                     f"{self.current or 'the study'}: {(extra or {}).get('error')}; only "
+                     "the runs below were completed.\n\n")
         text += self.header() + body
         write_text(self.out / f"{self.stem}.md", text)
         write_text(self.out / f"{self.stem}.json",
@@ -210,6 +218,11 @@ def _guarded(out: Path, study: P2DStudy, stem: str, title: str, body: Any) -> di
             raise RunInterrupted(err.signal_name, f"{title}: interrupted by "
                                  f"{err.signal_name} during {w.current}",
                                  partial=w.json("interrupted", err.signal_name)) from None
+        except Exception as err:  # written as failed, then raised unchanged
+            with contextlib.suppress(Exception):  # never mask the error itself
+                w.write(w.runs_section(), "failed",
+                        extra={"error": f"{type(err).__name__}: {err}"})
+            raise
 
 
 def reproduce_p2d(out: Path, progress: Progress = True, study: P2DStudy | None = None) -> dict:

@@ -27,7 +27,7 @@ from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS, P2DSolution
 from lionmpc.models.simulator import Simulator
 from lionmpc.runtime import InterruptGuard
 from lionmpc.studies._health import RunHealth, closed_loop_health
-from lionmpc.studies._report import median_time
+from lionmpc.studies._report import closed_loop_dense_frame, dense_frame, median_time
 from lionmpc.studies.p2d.config import P2DStudy
 
 #: dense-frame columns the metrics are computed from
@@ -168,27 +168,6 @@ def charge_passed(t: np.ndarray, current: np.ndarray, rule: str) -> float:
     if rule == LINEAR:
         return float(np.sum(0.5 * (current[1:] + current[:-1]) * dt) / 3600.0)
     raise ValueError(f"current rule must be {HOLD!r} or {LINEAR!r}, got {rule!r}")
-
-
-def dense_frame(t: np.ndarray, y: np.ndarray, names: tuple[str, ...],
-                labels: dict[str, str]) -> Any:
-    """The dense plant trajectory as a DataFrame: ``Time [s]``, the applied current
-    (the model's ``I_app`` output, evaluated with each point's own input), then
-    ``Plant <label>`` for every other output."""
-    import pandas as pd
-
-    cols: dict[str, Any] = {COL_T: np.asarray(t, dtype=float)}
-    iI = names.index("I_app")
-    cols[COL_I] = y[:, iI]
-    for j, name in enumerate(names):
-        if j != iI:
-            cols[f"Plant {labels.get(name, name)}"] = y[:, j]
-    return pd.DataFrame(cols)
-
-
-def closed_loop_dense_frame(res: ClosedLoopResult) -> Any:
-    """:func:`dense_frame` of a closed loop's ``t_dense``/``y_dense``."""
-    return dense_frame(res.t_dense, res.y_dense, tuple(res.output_names), res.output_labels)
 
 
 class LoopMonitor:
