@@ -122,7 +122,7 @@ def reproduce_thinfilm(out: Path, progress: bool = True) -> dict:
         rows.append([f"III, I_max = {I_max:g}", fmt_time(tm["median"]), fmt_time(tm["max"]),
                      f"{PAPER_OPTIMIZATION_S / tm['median']:.0f}x",
                      f"{t_set:.0f}", f"{health.failed_steps}", f"{health.fallback_steps}",
-                     f"{health.outcome}: {health.detail}"])
+                     f"{health.fallback_time_s:.0f}", f"{health.outcome}: {health.detail}"])
         summary["runs"][I_max] = {**tm, "time_to_setpoint_s": t_set,
                                   "fallbacks": health.fallback_steps}
         summary["health"].append(health)
@@ -134,7 +134,7 @@ def reproduce_thinfilm(out: Path, progress: bool = True) -> dict:
     text += markdown_table(
         ["formulation", "median NMPC step", "max NMPC step", "speed-up vs paper ~1 s",
          "time to within 0.01 of y_set [s]", "failed NMPC steps", "fallback steps",
-         "outcome"], rows)
+         "fallback time [s]", "outcome"], rows)
     text += (f"\nOne simulation call (one 100 s plant interval, IDAS): {fmt_time(t_sim)} "
              f"(paper ~0.0088 s; speed-up {PAPER_SIMULATION_S / t_sim:.0f}x).\n")
     write_text(out / "thinfilm-timing.md", text)

@@ -178,10 +178,12 @@ def taper_onset(run: ChargeRun, I_max: float, rel_tol: float = 1e-3) -> TaperOns
     k = int(below[0])
     iV = res.output_names.index("V")
     t_k = float(res.t[k])
-    before = np.nonzero(run.t <= t_k)[0]
+    # the first dense point at t_k is the left limit (the previous input), also when the
+    # dense data carry a right-limit point at t_k as well
+    i_before = min(int(np.searchsorted(run.t, t_k - 1e-9 * max(t_k, 1.0))), len(run.t) - 1)
     pred = res.y_pred[k, :, iV]
     p = pred.shape[0]
-    return TaperOnset(step=k, t_s=t_k, I_app=float(u[k]), V_before=float(run.V[before[-1]]),
+    return TaperOnset(step=k, t_s=t_k, I_app=float(u[k]), V_before=float(run.V[i_before]),
                       SOC=float(res.output("SOC")[k]), V_pred_end=float(pred[-1]),
                       V_pred_max=float(np.max(pred)), horizon_s=p * float(np.diff(res.t[:2])[0])
                       if res.n_steps > 1 else float("nan"))
