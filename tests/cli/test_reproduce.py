@@ -111,11 +111,14 @@ def test_run_health_equals_the_per_step_csv(p2d_quick):
     _, out, _ = p2d_quick
     summary = json.loads((out / "p2d-summary.json").read_text())
     md = (out / "p2d-summary.md").read_text()
-    table = _table(md, "## How each closed-loop run ended")
+    table = _table(md, "## How each run ended")
     n_closed = 0
     for name, r in summary["runs"].items():
-        if r["per_step_csv"] is None:
-            assert r["health"] is None and name not in table
+        if r["per_step_csv"] is None:  # CC-CV: no controller, its protocol stop reason
+            h = r["health"]
+            assert not h["controller"] and table[name][0] == "-"
+            # quick settings: a 300 s charge stops at t_max, never in a domain stop
+            assert (h["outcome"], h["detail"]) == ("completed", "t_max"), h
             continue
         n_closed += 1
         steps = pd.read_csv(out / r["per_step_csv"])

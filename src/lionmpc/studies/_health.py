@@ -44,6 +44,7 @@ class RunHealth:
         detail: the stop reason in words (the run's ``stop_reason``, or what the study's
             stop condition was).
         signal_name: ``"SIGINT"``/``"SIGTERM"`` for interrupted runs, else None.
+        controller: False for a run without a controller (a CC-CV protocol: no steps).
     """
 
     name: str
@@ -54,6 +55,7 @@ class RunHealth:
     outcome: str
     detail: str
     signal_name: str | None = None
+    controller: bool = True
 
     @property
     def failed_share(self) -> float:
@@ -75,7 +77,8 @@ class RunHealth:
         return {"n_steps": self.n_steps, "failed_steps": self.failed_steps,
                 "fallback_steps": self.fallback_steps,
                 "fallback_time_s": self.fallback_time_s, "outcome": self.outcome,
-                "detail": self.detail, "signal": self.signal_name}
+                "detail": self.detail, "signal": self.signal_name,
+                "controller": self.controller}
 
 
 def closed_loop_health(name: str, res: Any, dt: float, *, stop_met: str | None = None,
@@ -106,3 +109,12 @@ def closed_loop_health(name: str, res: Any, dt: float, *, stop_met: str | None =
                      failed_steps=int(np.count_nonzero(~np.asarray(res.success, bool))),
                      fallback_steps=n_fb, fallback_time_s=n_fb * float(dt),
                      outcome=outcome, detail=detail, signal_name=sig)
+
+
+def protocol_health(name: str, reason: str) -> RunHealth:
+    """The :class:`RunHealth` of a protocol run (CC-CV) that stopped for ``reason``
+    (e.g. ``"i_cut reached"``, ``"t_max"``); a ``"domain: ..."`` stop (the cell left the
+    model's domain) is a failure."""
+    outcome = OUTCOME_FAILED if reason.startswith("domain") else OUTCOME_COMPLETED
+    return RunHealth(name=name, n_steps=0, failed_steps=0, fallback_steps=0,
+                     fallback_time_s=0.0, outcome=outcome, detail=reason, controller=False)

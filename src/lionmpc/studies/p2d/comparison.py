@@ -24,6 +24,7 @@ tolerance, plates (both on their dense data; ``tests/studies`` re-simulates
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -138,6 +139,8 @@ def fastest_plating_free_cccv(
 
 def _renamed(run: ChargeRun, name: str) -> ChargeRun:
     run.name = name
+    if run.health is not None:
+        run.health = dataclasses.replace(run.health, name=name)
     return run
 
 

@@ -68,15 +68,19 @@ def summary_table(runs: list[ChargeRun]) -> str:
 
 
 def health_table(runs: list[ChargeRun]) -> str:
-    """Per closed-loop run: steps, failed NMPC steps, fallback steps and time, outcome."""
+    """Per run: steps, failed NMPC steps, fallback steps and time, outcome and stop
+    reason ("-" where a CC-CV run has no controller)."""
     rows = []
     for run in runs:
         h = run.health
         if h is None:
             continue
-        rows.append([run.name, f"{h.n_steps}", f"{h.failed_steps}",
-                     f"{h.failed_share * 100:.1f}", f"{h.fallback_steps}",
-                     f"{h.fallback_time_s:.0f}", h.outcome, h.detail])
+        if h.controller:
+            counts = [f"{h.n_steps}", f"{h.failed_steps}", f"{h.failed_share * 100:.1f}",
+                      f"{h.fallback_steps}", f"{h.fallback_time_s:.0f}"]
+        else:
+            counts = ["-"] * 5
+        rows.append([run.name, *counts, h.outcome, h.detail])
     return markdown_table(["run", "NMPC steps", "failed steps", "failed [%]",
                            "fallback steps", "fallback time [s]", "outcome",
                            "stop reason"], rows)

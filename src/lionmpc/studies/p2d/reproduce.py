@@ -114,7 +114,7 @@ class _Writer:
 
     def runs_section(self) -> str:
         runs = list(self.runs.values())
-        return ("\n## How each closed-loop run ended\n\n"
+        return ("\n## How each run ended\n\n"
                 f"A study fails (`lionmpc reproduce` exit code {EXIT_CONTROLLER_FAILED}) "
                 f"when a run's controller failed on more than {MAX_FAILED_SHARE:.0%} of its "
                 "steps or a run ended by a failure.\n\n" + health_table(runs)

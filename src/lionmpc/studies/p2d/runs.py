@@ -26,7 +26,7 @@ from lionmpc.models.p2d import P2DCell, simulate_cccv
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS, P2DSolution
 from lionmpc.models.simulator import Simulator
 from lionmpc.runtime import InterruptGuard
-from lionmpc.studies._health import RunHealth, closed_loop_health
+from lionmpc.studies._health import RunHealth, closed_loop_health, protocol_health
 from lionmpc.studies._report import closed_loop_dense_frame, dense_frame, median_time
 from lionmpc.studies.p2d.config import P2DStudy
 
@@ -62,7 +62,7 @@ class ChargeRun:
         setpoint: (sample times [s], setpoint) of a servo run, else None.
         closed_loop: the :class:`ClosedLoopResult` for NMPC runs, else None.
         cccv: the :class:`P2DSolution` of a CC-CV run, else None.
-        health: how the closed loop ended (None for CC-CV runs).
+        health: how the run ended (CC-CV: its protocol stop reason, no controller).
         t_sim_call: median time of one plant simulation call over dt [s] (NMPC runs).
         I_cc: CC current [A/m^2] of a CC-CV run (NaN for NMPC).
     """
@@ -324,5 +324,5 @@ def run_cccv(study: P2DStudy, name: str = "cccv", plant_cell: P2DCell | None = N
                         i_cut=study.i_cut, t_max=study.t_max,
                         dt_out=study.dt / study.substeps)
     return ChargeRun(name=name, frame=cccv_frame(sol), current_rule=LINEAR, cccv=sol,
-                     I_cc=current)
+                     health=protocol_health(name, sol.reason), I_cc=current)
 
