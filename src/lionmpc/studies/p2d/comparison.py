@@ -249,9 +249,9 @@ def same_limit_text(cccv: ChargeRun, iv: ChargeRun, v: ChargeRun, study: P2DStud
     if onset is not None:
         v_cc = float(np.interp(onset.t_s, cccv.t, cccv.V))
         lines.append(
-            f"Why NMPC tapers earlier: with m = 1 the one move is held over the whole "
-            f"{onset.horizon_s:.0f} s horizon, and the voltage bound applies at every "
-            f"horizon sample, the last one included. Formulation IV first applies less "
+            f"Why NMPC tapers earlier: with m = {study.m_charge} the move is held over "
+            f"the whole {onset.horizon_s:.0f} s horizon, and the voltage bound applies at "
+            f"every horizon sample, the last one included. Formulation IV first applies less "
             f"than {study.I_max:g} A/m2 at t = {onset.t_s:.0f} s (step {onset.step}: "
             f"{onset.I_app:.1f} A/m2, SOC {onset.SOC:.1f} %), when the plant is at "
             f"{onset.V_before:.4f} V, {(study.V_max - onset.V_before) * 1e3:.0f} mV "
@@ -266,7 +266,10 @@ def same_limit_text(cccv: ChargeRun, iv: ChargeRun, v: ChargeRun, study: P2DStud
             soc_iv = float(np.interp(t_cv, iv.t, iv.SOC))
             lines.append(f"At the CC-CV switch (t = {t_cv:.0f} s) CC-CV has charged to "
                          f"{soc_c:.1f} % SOC, Formulation IV to {soc_iv:.1f} % "
-                         f"({soc_c - soc_iv:+.1f} % for CC-CV).")
+                         f"({soc_c - soc_iv:+.1f} % for CC-CV). With only the current "
+                         "and voltage bounds, CC-CV (the largest current until the voltage "
+                         "bound, then the voltage on it) is what a faster NMPC would have "
+                         "to beat; here the move held over the horizon makes it lag.")
     else:
         lines.append("Formulation IV never applied less than I_max in this run, so there "
                      "is no taper to explain (the run is too short).")

@@ -97,9 +97,6 @@ class _Writer:
             raise RunInterrupted(sig, f"interrupted by {sig} during {run.name}")
         return run
 
-    def check(self) -> None:
-        self.guard.check()
-
     def health(self) -> list[RunHealth]:
         return [r.health for r in self.runs.values() if r.health is not None]
 
