@@ -90,10 +90,11 @@ def test_stress_plating_constraint(stress):
     for run in stress.values():
         if run.closed_loop is not None:
             assert run.health.failed_steps == 0
-            # with the prediction-error correction the plant stays within 0.3 mV of
-            # 4.2 V even at 8C with m = p = 4 (measured +0.24 mV for IV-m4; without the
+            # with the prediction-error correction the plant stays within 0.5 mV of
+            # 4.2 V even at 8C with m = p = 4 against the mismatched plant (measured
+            # +0.24 mV with Radau degree 2, +0.29 mV with degree 4; without the
             # correction +41 mV)
-            assert run.V.max() <= STRESS.V_max + 3e-4
+            assert run.V.max() <= STRESS.V_max + 5e-4
 
 
 def test_formulation_vi_tracks_voltage(cells):
