@@ -87,8 +87,12 @@ class _Writer:
     def add(self, run: ChargeRun) -> ChargeRun:
         """Write the run's CSVs; raise RunInterrupted if it (or the guard) was stopped
         by a signal."""
-        if run.closed_loop is not None:
-            frame_to_csv(run.closed_loop.to_frame(), self.out / run.per_step_csv)
+        res = run.closed_loop
+        if res is not None:
+            frame_to_csv(res.to_frame(), self.out / run.per_step_csv)
+            if hasattr(res, "sidecar"):  # outcome and stop reason stored with the data
+                write_text(self.out / f"{run.name}.json",
+                           json.dumps(_jsonable(res.sidecar()), indent=1) + "\n")
         frame_to_csv(run.frame, self.out / run.dense_csv)
         self.runs[run.name] = run
         sig = (run.health.signal_name if run.health is not None else None) \

@@ -235,7 +235,11 @@ def from_closed_loop(name: str, res: ClosedLoopResult, health: RunHealth,
                      t_sim: float = float("nan")) -> ChargeRun:
     """A :class:`ChargeRun` of a closed loop (metrics from its dense trajectory)."""
     sp = (res.t.copy(), res.setpoint[:, 0].copy()) if res.controlled == ("V",) else None
-    return ChargeRun(name=name, frame=closed_loop_dense_frame(res), current_rule=HOLD,
+    # the loop's own plant-truth table where it has one (the same column names, plus the
+    # step index), else the same table built here from t_dense / y_dense
+    frame = res.to_dense_frame() if hasattr(res, "to_dense_frame") else \
+        closed_loop_dense_frame(res)
+    return ChargeRun(name=name, frame=frame, current_rule=HOLD,
                      setpoint=sp, closed_loop=res, health=health, t_sim_call=t_sim)
 
 
