@@ -181,8 +181,11 @@ def test_bad_out_is_rejected_before_any_study(tmp_path, capsys, monkeypatch, out
 
 
 def test_quick_is_documented(capsys):
-    with pytest.raises(SystemExit):
-        main(["reproduce", "--help"])
+    try:  # argparse exits; a main() that maps SystemExit to a return code is fine too
+        code = main(["reproduce", "--help"])
+    except SystemExit as err:
+        code = err.code
+    assert code in (0, None)
     text = capsys.readouterr().out
     assert "--quick" in text and "130" in text and "exit code 3" in text
 
