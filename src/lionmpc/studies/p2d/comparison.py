@@ -319,7 +319,8 @@ def stress_text(search: CCCVSearch, stress_cccv: ChargeRun, v1: ChargeRun, v4: C
                      f"{s_c['eta_min_V'] * 1e3:+.2f} mV, Formulation V (m = 1) "
                      f"{s1['eta_min_V'] * 1e3:+.2f} mV, (m = p = 4) "
                      f"{s4['eta_min_V'] * 1e3:+.2f} mV"
-                     + (" (below the bound: the controller's model is not the plant)"
+                     + (" (below the bound in the plant: model-plant mismatch and the "
+                        "controller's prediction error)"
                         if min(s1["eta_min_V"], s4["eta_min_V"]) < study.eta_min else "")
                      + ".")
     return "\n".join(lines) + "\n"
