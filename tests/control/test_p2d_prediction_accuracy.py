@@ -58,8 +58,7 @@ def _state(cell, soc0, I_pre, t_pre):
 @pytest.mark.parametrize("m", [1, pytest.param(4, marks=pytest.mark.slow)])
 def test_default_transcription_predicts_within_half_a_millivolt(model_cell, name, soc0,
                                                                  I_pre, t_pre, I_plan, m):
-    study = dataclasses.replace(P2DStudy(), m_charge=m, collocation_degree=4,
-                                collocation_elements=1)
+    study = dataclasses.replace(P2DStudy(), m_charge=m)  # the study's defaults
     # pin the plan to I_plan (both bounds) so the prediction of a known plan is compared;
     # wide voltage bounds so that no slack bends anything
     cfg = dataclasses.replace(study.config("V"), u_bounds=(I_plan, I_plan),

@@ -68,7 +68,8 @@ class P2DStudy:
         n_points: collocation points per region (plant and model).
         plant_solid, model_solid: solid-diffusion model of plant and controller.
         plant_n_r, model_n_r: radial collocation points (``solid="full"``).
-        transcription, solver: NMPC transcription and NLP solver.
+        transcription, solver: NMPC transcription and NLP solver (None: the
+            transcription's default, IPOPT for collocation, sqpmethod for shooting).
         t_max: longest charge [s] (NMPC runs: ``round(t_max / dt)`` steps; CC-CV runs:
             the simulation length); charges also stop at ``soc_stop`` [%].
         soc_stop: stop an NMPC charge once the plant SOC reaches this [%].
@@ -81,8 +82,9 @@ class P2DStudy:
         cccv_search_tol: width [A/m^2] at which the bisection for the fastest
             plating-free CC-CV stops (the bracket is ``(I_max, stress_I_max)``).
         collocation_degree, collocation_elements, warm_start: simultaneous transcription
-            settings, passed to :class:`~lionmpc.control.problem.NMPCConfig` (set here
-            only; the prediction accuracy they give is tested with the transcriptions).
+            settings, passed to :class:`~lionmpc.control.problem.NMPCConfig`; the
+            defaults are NMPCConfig's (one degree-4 Radau element per 30 s: 0.18 mV
+            prediction error after an 8C step, tests/control/test_p2d_prediction_accuracy.py).
         max_iter: NLP iteration limit per step (None: NMPCConfig's default).
         m_charge: control horizon of Formulations IV and V (the paper: 1; the stress
             study also runs m = p = 4).
@@ -106,7 +108,7 @@ class P2DStudy:
     plant_n_r: int = 10
     model_n_r: int = 4
     transcription: str = "collocation"
-    solver: str = "ipopt"
+    solver: str | None = None
     t_max: float = 5400.0
     soc_stop: float = 99.5
     vi_duration: float = VI_DURATION_S
@@ -115,8 +117,8 @@ class P2DStudy:
     soft_penalty: float = 1e6
     i_cut: float = 1.0
     cccv_search_tol: float = 0.5
-    collocation_degree: int = 2
-    collocation_elements: int = 1
+    collocation_degree: int = NMPCConfig.collocation_degree
+    collocation_elements: int = NMPCConfig.collocation_elements
     warm_start: str = "shift"
     max_iter: int | None = None
     m_charge: int = 1
