@@ -64,7 +64,7 @@ def thinfilm_models() -> tuple[Any, Any]:
 
 def thinfilm_config(**kw: Any) -> NMPCConfig:
     base: dict[str, Any] = {"p": 3, "m": 3, "dt": TF_DT, "controlled": "y", "setpoint": 0.9,
-                            "u_bounds": (0.0, 2.0)}
+                            "u_bounds": (0.0, 2.0), "solver": "sqpmethod"}  # the study's
     base.update(kw)
     return NMPCConfig(**base)
 

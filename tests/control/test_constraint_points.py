@@ -14,9 +14,12 @@ from lionmpc.control.transcription import Transcription
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import IntegratorOptions, Simulator
 
+# deadline: these toy problems use dt = 1-2 s, shorter than a loaded CI machine may
+# take for a solve; the deadline is not what they test
 TRANSCRIPTIONS = [
-    {"transcription": "shooting"},
-    {"transcription": "collocation", "collocation_degree": 3, "collocation_elements": 4},
+    {"transcription": "shooting", "deadline": 60.0},
+    {"transcription": "collocation", "collocation_degree": 3, "collocation_elements": 4,
+     "deadline": 60.0},
 ]
 
 
@@ -107,6 +110,61 @@ def test_one_violated_point_does_not_relax_the_others(kw):
     assert sol.max_slack == pytest.approx(0.5, abs=1e-4)  # at the right limit, t = 0
 
 
+@pytest.mark.parametrize("kw", [*TRANSCRIPTIONS,
+                                {"transcription": "collocation", "warm_start": "shift"}])
+def test_hard_constraints_run_a_closed_loop(kw, tf_model, tf_x0z0):
+    # hard bounds have no slacks: the warm-start maps must not expect any
+    cfg = NMPCConfig(p=3, m=2, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 3),
+                     output_bounds={"z": (-np.inf, 0.44)}, soft_constraints=False, **kw)
+    ctrl = NMPC(tf_model, cfg)
+    sim = Simulator(tf_model, 100.0)
+    x, z, u = *tf_x0z0, np.zeros(1)
+    seen = []
+    solve = ctrl.transcription._run_solver
+
+    def spy(solver, args):
+        seen.append(args)
+        return solve(solver, args)
+
+    ctrl.transcription._run_solver = spy
+    for k in range(4):
+        mv = ctrl.step(100.0 * k, x, z, u)
+        assert mv.solution.success and not mv.fallback, mv.reason
+        x, z = sim.step(x, z, mv.u)
+        u = mv.u
+    assert "lam_g0" not in seen[0] and all("lam_g0" in a for a in seen[1:])
+
+
+def test_dual_warm_start_passes_the_multipliers_shifted_by_one_interval(tf_model, tf_x0z0):
+    cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 3),
+                     output_bounds={"z": (-np.inf, 0.44)}, solver="ipopt",
+                     transcription="collocation")
+    ctrl = NMPC(tf_model, cfg)
+    tr = ctrl.transcription
+    seen = []
+    solve = tr._run_solver
+    tr._run_solver = lambda solver, args: (seen.append(args), solve(solver, args))[1]
+    sim = Simulator(tf_model, 100.0)
+    x, z, u = *tf_x0z0, np.zeros(1)
+    sols = []
+    for k in range(6):  # until the bound is active somewhere in the horizon
+        mv = ctrl.step(100.0 * k, x, z, u)
+        sols.append(mv.solution)
+        x, z = sim.step(x, z, mv.u)
+        u = mv.u
+    prev, args = sols[-2], seen[-1]
+    # row by row: each constraint row of interval i gets the multiplier that the row of
+    # interval i + 1 had (the last interval keeps its own); computed here from the keys'
+    # meaning, independently of _shift_map, on the bound rows (key (i, j, output, side))
+    g_keys = [k for k in tr._g_keys]
+    where = {k: r for r, k in enumerate(g_keys)}
+    for r, key in enumerate(g_keys):
+        nxt = where.get((key[0] + 1, *key[1:]), r)
+        assert args["lam_g0"][r] == prev.lam_g[nxt]
+    assert np.any(prev.lam_g != args["lam_g0"])  # the shift is not the identity here
+    assert np.max(np.abs(prev.lam_g)) > 0  # and there was something to shift
+
+
 def test_shift_map_moves_each_interval_one_back():
     keys = [(0, "a"), (1, "a"), (2, "a"), (0, "b"), None]
     idx = Transcription._shift_map(keys)
@@ -137,3 +195,43 @@ def test_dual_warm_start_reaches_the_same_optimum_in_fewer_iterations(kw, tf_mod
         iters[duals], plans[duals] = sum(its[1:]), mv.solution.U
     np.testing.assert_allclose(plans[True], plans[False], atol=1e-4)
     assert iters[True] < iters[False]
+
+
+@pytest.mark.parametrize("kw", TRANSCRIPTIONS)
+def test_right_limit_of_a_later_move(kw):
+    # m = 2: the second move's right limit (at t = dt) is a constraint point too. The
+    # first move is held at 0 by the input bounds of a tracking target near the bound;
+    # after 1 s of decay x = e^-1, and z = x + U_1 <= 1.2 caps U_1 at 1.2 - e^-1.
+    cfg = NMPCConfig(p=3, m=2, dt=1.0, controlled="y", setpoint=3.0, u_bounds=(0, 5),
+                     output_bounds={"y": (-np.inf, 1.2)}, **kw)
+    sol = NMPC(_jump_model(), cfg).step(0.0, np.array([1.2]), np.array([1.2]),
+                                        np.array([0.0])).solution
+    assert sol.success
+    assert sol.U[0, 0] == pytest.approx(0.0, abs=1e-5)  # y(0+) = 1.2 + U_0 <= 1.2
+    assert sol.U[1, 0] == pytest.approx(1.2 - 1.2 * np.exp(-1.0), abs=1e-4)
+
+
+def test_prediction_check_matches_an_independent_simulation(tf_model, tf_x0z0):
+    # the reported prediction error equals |transcription - IDAS| recomputed here
+    for mode, n_int in (("first", 1), ("horizon", 3)):
+        cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 3),
+                         output_bounds={"z": (-np.inf, 0.44)}, transcription="collocation",
+                         collocation_degree=1, prediction_check=mode)
+        sol = NMPC(tf_model, cfg).step(0.0, *tf_x0z0, np.zeros(1)).solution
+        sim = Simulator(tf_model, 100.0, IntegratorOptions(abstol=1e-11, reltol=1e-11))
+        x, z = tf_x0z0
+        iy, iz = tf_model.output_index("y"), tf_model.output_index("z")
+        ez, ey = [], []
+        for i in range(n_int):
+            u = sol.U[i]
+            z = tf_model.consistent_algebraic(x, u, z)
+            ez.append(abs(sol.y_con[2 * i, iz] - tf_model.evaluate_outputs(x, z, u)["z"]))
+            x, z = sim.step(x, z, u)
+            y_ref = tf_model.evaluate_outputs(x, z, u)
+            ez.append(abs(sol.y_con[2 * i + 1, iz] - y_ref["z"]))
+            ey.append(abs(sol.y_pred[i, iy] - y_ref["y"]))
+        # degree 1 (implicit Euler) over 100 s: a visible error, so the check has
+        # something to measure; the check's own IDAS error is < 1e-8
+        assert max(ey) > 1e-6  # measured 1.75e-6 at the first interval
+        assert sol.prediction_error["z"] == pytest.approx(max(ez), rel=1e-4, abs=1e-9)
+        assert sol.prediction_error["y"] == pytest.approx(max(ey), rel=1e-4, abs=1e-9)

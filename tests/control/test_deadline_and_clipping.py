@@ -13,27 +13,42 @@ from lionmpc.control.transcription import StepSolution
 CFG = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0.5, 3))
 
 
-def test_missed_deadline_applies_the_fallback_and_is_marked(tf_model, tf_x0z0):
+@pytest.mark.parametrize("solver", ["sqpmethod", "ipopt"])
+def test_missed_deadline_applies_the_fallback_and_is_marked(tf_model, tf_x0z0, solver):
     # no solve finishes in 1 ns: every step misses; the first has no plan yet, so the
-    # safe input (the bound nearest zero current: 0.5) is applied
-    ctrl = NMPC(tf_model, dataclasses.replace(CFG, deadline=1e-9))
+    # safe input (the bound nearest zero current: 0.5) is applied. IPOPT is told the
+    # budget and stops itself; sqpmethod has no time limit and is checked after.
+    ctrl = NMPC(tf_model, dataclasses.replace(CFG, deadline=1e-9, solver=solver))
     mv = ctrl.step(0.0, *tf_x0z0, np.array([0.0]))
     assert mv.solution.deadline_missed and mv.fallback
-    assert "deadline missed" in mv.reason and "safe input" in mv.reason
+    assert mv.reason.startswith("deadline missed") and "safe input" in mv.reason
     assert mv.u[0] == 0.5
-    # the late plan itself was fine (it would have charged at I_max): not applied
-    assert mv.solution.success and mv.solution.U[0, 0] > 2.9
+    if solver == "sqpmethod":
+        # the late plan itself was fine (it would have charged at I_max): not applied
+        assert mv.solution.success and mv.solution.U[0, 0] > 2.9
+    else:
+        assert "WallTime" in mv.solution.status
 
 
 def test_deadline_fallback_uses_the_shifted_last_good_plan(tf_model, tf_x0z0):
-    ctrl = NMPC(tf_model, CFG)
+    # an interior setpoint, so that the plan's moves differ from each other and an
+    # off-by-one in the shift would apply the wrong one
+    cfg = dataclasses.replace(CFG, setpoint=0.2, solver="sqpmethod")
+    ctrl = NMPC(tf_model, cfg)
     good = ctrl.step(0.0, *tf_x0z0, np.array([0.0]))
     assert not good.fallback and not good.solution.deadline_missed
-    ctrl.config = dataclasses.replace(CFG, deadline=1e-9)  # from now on every solve is late
+    U = good.solution.U[:, 0]
+    assert abs(U[1] - U[0]) > 0.05 and abs(U[2] - U[1]) > 1e-3
+    ctrl.config = dataclasses.replace(cfg, deadline=1e-9)  # from now on every solve is late
     late = ctrl.step(100.0, *tf_x0z0, good.u)
     assert late.fallback and late.solution.deadline_missed
     np.testing.assert_array_equal(late.u, good.solution.U[1])
     assert "plan of 1 step(s) ago" in late.reason
+    later = ctrl.step(200.0, *tf_x0z0, late.u)
+    np.testing.assert_array_equal(later.u, good.solution.U[2])
+    assert "plan of 2 step(s) ago" in later.reason
+    last = ctrl.step(300.0, *tf_x0z0, later.u)  # plan used up: the safe input
+    assert last.u[0] == 0.5 and "safe input" in last.reason
 
 
 def test_default_deadline_is_the_sampling_time():

@@ -79,11 +79,12 @@ def cases(draw):
         "solver": draw(st.sampled_from(["sqpmethod", "ipopt"])),
         "max_iter": draw(st.sampled_from([2, 100])),  # 2: many failed solves -> fallbacks
     }
-    # Known CasADi 3.8.2 bug, reported to the controller's owner: sqpmethod with its
-    # limited-memory BFGS (the shooting default) on a problem with ONE decision variable
-    # (m = 1, one input, no output bounds so no slack) corrupts the heap ("free(): invalid
-    # next size") and aborts the process, which no Python code can catch. Found by this
-    # test; excluded here so the suite does not crash.
+    # Known CasADi 3.8.2 bug: sqpmethod with limited-memory BFGS and qrqp subproblems on
+    # a problem with ONE decision variable (m = 1, one input, no output bounds so no
+    # slack) corrupted the heap ("free(): invalid next size") and aborted the process,
+    # which no Python code can catch. Found by this test. Single shooting now uses
+    # qpOASES subproblems (80 such thin-film runs in a row completed, where qrqp
+    # aborted after 52); the case stays excluded until a longer run clears it.
     assume(not (cfg["solver"] == "sqpmethod" and cfg["transcription"] == "shooting"
                 and cfg["m"] == 1 and not bounds))
     return cfg, draw(st.floats(0.02, 0.98)), draw(st.integers(1, 6)), draw(

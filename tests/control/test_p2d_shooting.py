@@ -1,7 +1,8 @@
-"""The paper's single-shooting method on the P2D with its default solver (sqpmethod with
-qpOASES, limited-memory BFGS): it converges, and its plans stay inside the bounds.
+"""The paper's single-shooting method on the P2D with its default solver (IPOPT with a
+limited-memory Hessian and exact bounds): it converges, and its plans stay inside the
+bounds.
 
-With the previous default QP solver (qrqp) every step from SOC 0 failed with
+With the previous default (sqpmethod with qrqp) every step from SOC 0 failed with
 Search_Direction_Becomes_Too_Small and returned a plan of 64.5 A/m^2 above the
 63 A/m^2 bound; the fallback then applied 0 and the cell was never charged.
 """
@@ -13,13 +14,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from lionmpc.control import NMPC, run_closed_loop
+from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import Simulator
 from lionmpc.studies.p2d_nmpc import P2DStudy
 
-SHOOT = dataclasses.replace(P2DStudy(), transcription="shooting", solver=None)
+SHOOT = dataclasses.replace(P2DStudy(), transcription="shooting")
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def cells():
 def test_single_shooting_converges_from_any_soc(cells, I_max, soc0):
     study = dataclasses.replace(SHOOT, I_max=I_max)
     cfg = study.config("V")
-    assert cfg.solver == "sqpmethod"  # the default of the shooting transcription
+    assert cfg.solver == NMPCConfig.solver == "ipopt"  # the default solver
     _, model = cells
     x0, z0 = model.initial_state(soc0)
     mv = NMPC(model.dae, dataclasses.replace(cfg, deadline=600.0)).step(
@@ -41,8 +42,8 @@ def test_single_shooting_converges_from_any_soc(cells, I_max, soc0):
     sol = mv.solution
     assert sol.success, sol.status
     assert not mv.fallback and not mv.clipped
-    # the optimizer's own plan, before any clipping: inside [0, I_max] to 1e-9 relative
-    assert sol.U.min() >= -1e-9 * I_max and sol.U.max() <= I_max * (1 + 1e-9)
+    # the optimizer's own plan, before any clipping: inside [0, I_max] exactly
+    assert sol.U.min() >= 0.0 and sol.U.max() <= I_max
     if soc0 == 0.0:  # far from every bound: charge flat out
         assert sol.U[0, 0] == pytest.approx(I_max, rel=1e-6)
     if soc0 == 99.0:  # a rested cell at 99 %: the 4.2 V bound limits the current
@@ -62,4 +63,4 @@ def test_single_shooting_charges_to_99_percent_without_a_failed_step(cells):
     assert res.success.all() and not res.fallback.any(), set(res.status)
     assert res.output("SOC", dense=True).max() >= 99.0
     # the plans themselves (not the applied, clipped inputs) respect the current bound
-    assert np.all(res.plan_violation <= 1e-9 * 63.0)
+    assert np.all(res.plan_violation == 0.0)  # IPOPT with bound_relax_factor = 0

@@ -130,11 +130,13 @@ class DirectCollocation(Transcription):
         self._n_slack, self._n_points = n_s, n_points
         # shift maps: the states shift by one interval (ne * d columns); keys per entry
         k_int = ne * d
-        xkeys: list = [(i, "u", r) for i in range(m) for r in range(nu)] + bkeys
+        xkeys: list = [(i, "u", r) for i in range(m) for r in range(nu)]
+        xkeys += bkeys if n_s else []  # one slack per bound row when soft
         xkeys += [(c // k_int, "x", c % k_int, r) for c in range(n_points) for r in range(nx)]
         xkeys += [(c // k_int, "z", c % k_int, r) for c in range(n_points) for r in range(nz)]
         xkeys += [(i, "z0", r) for i in range(m) for r in range(nz)]
         self._x_shift = self._shift_map(xkeys)
+        self._g_keys = gkeys
         self._g_shift = self._shift_map(gkeys)
         self._t_con = problem.constraint_times()
         # collocation times inside the horizon, for the initial-guess simulation

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -213,21 +214,34 @@ class NMPC:
             sol.plan_violation = float(max(below, above, 0.0))
         else:
             sol.plan_violation = float("nan")
-        sol.deadline_missed = bool(sol.solve_time > cfg.deadline)
+        # IPOPT stops itself at the budget (max_wall_time); others are checked after
+        sol.deadline_missed = bool(sol.solve_time > cfg.deadline
+                                   or "WallTime" in str(sol.status))
         reason = ""
-        if not sol.success:
+        if sol.deadline_missed:
+            reason = (f"deadline missed: solve took {sol.solve_time:.3g} s > "
+                      f"{cfg.deadline:.3g} s ({sol.status})")
+        elif not sol.success:
             reason = f"solver failed: {sol.status}"
         elif not finite:
             reason = "solver returned a non-finite plan"
-        elif sol.deadline_missed:
-            reason = (f"deadline missed: solve took {sol.solve_time:.3g} s > "
-                      f"{cfg.deadline:.3g} s")
         if not reason and self._check is not None:
-            try:
-                sol.prediction_error = self._check.errors(x, z, sol)
-            except RuntimeError:  # the check's IDAS run failed: say so, keep the plan
-                sol.prediction_error = {n: float("nan") for n in
-                                        (*prob.bounded_outputs, *cfg.controlled)}
+            # the check counts against the step's budget: skipped (NaN) when the solve
+            # has left less than half of it, and a check that overruns it is a miss
+            t_check = time.perf_counter()
+            nan = {n: float("nan") for n in (*prob.bounded_outputs, *cfg.controlled)}
+            if sol.solve_time < 0.5 * cfg.deadline:
+                try:
+                    sol.prediction_error = self._check.errors(x, z, sol)
+                except RuntimeError:  # the check's IDAS run failed: say so, keep the plan
+                    sol.prediction_error = nan
+            else:
+                sol.prediction_error = nan
+            step_time = sol.solve_time + time.perf_counter() - t_check
+            if step_time > cfg.deadline:
+                sol.deadline_missed = True
+                reason = (f"deadline missed: solve and prediction check took "
+                          f"{step_time:.3g} s > {cfg.deadline:.3g} s")
         if not reason:
             self._last = self._last_good = sol
             self._steps_since_good = 0

@@ -27,10 +27,6 @@ from lionmpc.models.simulator import IntegratorOptions
 Setpoint = float | Sequence[float] | np.ndarray | Callable[[float], Any]
 
 
-#: NLP solver used when ``NMPCConfig.solver`` is None, per transcription
-DEFAULT_SOLVER = {"shooting": "sqpmethod", "collocation": "ipopt"}
-
-
 class ConfigurationError(ValueError):
     """An NMPC configuration is inconsistent or out of range."""
 
@@ -103,8 +99,14 @@ class NMPCConfig:
             relax any other point.
         transcription: ``"shooting"`` (sequential; the paper's method) or
             ``"collocation"`` (simultaneous; direct collocation, the paper's future work).
-        solver: NLP solver: ``"ipopt"`` or ``"sqpmethod"`` (CasADi SQP with qrqp);
-            ``None`` (default): the transcription's default, :data:`DEFAULT_SOLVER`.
+        solver: NLP solver: ``"ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP; with
+            qpOASES subproblems in single shooting). IPOPT is the default of both
+            transcriptions because it is the robust one on the P2D: in single shooting
+            it backs off from trial points where IDAS fails, where sqpmethod gives up
+            (11 of 43 failed steps at 8C with m = p = 4, and a few
+            ``Search_Direction_Becomes_Too_Small`` near the end of a 3C charge).
+            sqpmethod is about 2x faster on the thin film
+            (``benchmarks/bench_thinfilm.py``), whose study opts into it.
         integrator: integrator used in the prediction model of the shooting method.
         max_iter: iteration limit of the NLP solver.
         tol: NLP convergence tolerance.
@@ -163,7 +165,7 @@ class NMPCConfig:
     soft_constraints: bool = True
     soft_penalty: float = 1e4
     transcription: str = "shooting"
-    solver: str | None = None
+    solver: str = "ipopt"
     integrator: IntegratorOptions = field(default_factory=IntegratorOptions)
     max_iter: int = 100
     tol: float = 1e-8
@@ -201,8 +203,6 @@ class NMPCConfig:
         if self.transcription not in ("shooting", "collocation"):
             raise ConfigurationError("transcription must be 'shooting' or 'collocation', got "
                                      f"{self.transcription!r}")
-        if self.solver is None:
-            object.__setattr__(self, "solver", DEFAULT_SOLVER.get(self.transcription, "ipopt"))
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
                                      f"{self.solver!r}")

@@ -49,8 +49,10 @@ class SingleShooting(Transcription):
         # points, and z is a function of (x, u) anyway (index 1).
         if nz and problem.bounded_outputs:
             G = ca.Function("g", [model.z, ca.vertcat(model.x, model.u)], [model.alg])
+            # error_on_fail: a right-limit z that did not converge must fail the NLP
+            # evaluation (a failed step with its reason), not enter the constraints
             zsolve = ca.rootfinder(f"{model.name}_zstart", "newton", G,
-                                   {"abstol": 1e-12, "max_iter": 30, "error_on_fail": False})
+                                   {"abstol": 1e-10, "max_iter": 30, "error_on_fail": True})
 
         Us = ca.MX.sym("U", nu, m)  # scaled moves
         scale = ca.DM(problem.u_scale)
@@ -102,14 +104,19 @@ class SingleShooting(Transcription):
         self._lbx = np.concatenate([np.tile(problem.u_lb / us, m), np.zeros(s.numel())])
         self._ubx = np.concatenate([np.tile(problem.u_ub / us, m), np.full(s.numel(), np.inf)])
         self._n_slack = s.numel()
-        xkeys = [(i, "u", e) for i in range(m) for e in range(nu)] + gkeys
+        # one slack per bound row when soft (keys as their rows'); none when hard
+        xkeys = [(i, "u", e) for i in range(m) for e in range(nu)] + (gkeys if s.numel() else [])
         self._x_shift = self._shift_map(xkeys)
+        self._g_keys = gkeys
         self._g_shift = self._shift_map(gkeys)
         self._t_con = problem.constraint_times()
 
     def _default_solver_options(self) -> dict[str, Any]:
         if self.config.solver == "ipopt":
-            return {"ipopt.hessian_approximation": "limited-memory"}
+            # bound_relax_factor 0: IPOPT otherwise returns plans up to 1e-8 (scaled)
+            # outside the input bounds
+            return {"ipopt.hessian_approximation": "limited-memory",
+                    "ipopt.bound_relax_factor": 0.0, "ipopt.honor_original_bounds": "yes"}
         # qpOASES, not qrqp, for the SQP's subproblems: with one slack per constraint row
         # the QPs are degenerate (every slack at its bound with its multiplier equal to
         # the penalty); qrqp then stalls on zero-length steps and returns steps outside

@@ -61,7 +61,7 @@ class ThinFilmStudy:
     def config(self, I_max: float) -> NMPCConfig:
         """The NMPC configuration of Formulation III for one current bound."""
         return NMPCConfig(p=self.p, m=self.m, dt=self.dt, controlled="y", setpoint=self.y_set,
-                          Q=self.Q, R=self.R, u_bounds=(0.0, I_max))
+                          Q=self.Q, R=self.R, u_bounds=(0.0, I_max), solver="sqpmethod")
 
 
 def run_thinfilm(

@@ -68,8 +68,7 @@ class P2DStudy:
         n_points: collocation points per region (plant and model).
         plant_solid, model_solid: solid-diffusion model of plant and controller.
         plant_n_r, model_n_r: radial collocation points (``solid="full"``).
-        transcription, solver: NMPC transcription and NLP solver (None: the
-            transcription's default, IPOPT for collocation, sqpmethod for shooting).
+        transcription, solver: NMPC transcription and NLP solver.
         t_max: longest charge [s] (NMPC runs: ``round(t_max / dt)`` steps; CC-CV runs:
             the simulation length); charges also stop at ``soc_stop`` [%].
         soc_stop: stop an NMPC charge once the plant SOC reaches this [%].
@@ -108,7 +107,7 @@ class P2DStudy:
     plant_n_r: int = 10
     model_n_r: int = 4
     transcription: str = "collocation"
-    solver: str | None = None
+    solver: str = "ipopt"
     t_max: float = 5400.0
     soc_stop: float = 99.5
     vi_duration: float = VI_DURATION_S
