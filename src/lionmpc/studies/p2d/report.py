@@ -114,7 +114,9 @@ COUNT_TOL_V = 1e-6
 def violation_table(runs: list[ChargeRun], study: P2DStudy) -> str:
     """How often and by how much the *plant* violated V_max and eta_plating >= eta_min,
     on the dense trajectory (the exported ``dense data``); points are counted outside
-    when beyond the bound by more than :data:`COUNT_TOL_V`."""
+    when beyond the bound by more than :data:`COUNT_TOL_V`. Also the controller's
+    largest prediction error against IDAS on its own model over the applied intervals
+    (``NMPCConfig.prediction_check``; "-" where the output is not checked)."""
     rows = []
     for run in runs:
         above = np.maximum(run.V - study.V_max, 0.0)
@@ -122,12 +124,18 @@ def violation_table(runs: list[ChargeRun], study: P2DStudy) -> str:
         res = run.closed_loop
         slack = ("-" if res is None or not res.n_steps else
                  f"{max(float(np.nanmax(res.max_slack)), 0.0) * 1e3:.2f}")
+        pred = []
+        for out in ("V", "eta_plating"):
+            err = None if res is None else res.prediction_error.get(out)
+            ok = err is not None and np.isfinite(err).any()
+            pred.append(f"{np.nanmax(err) * 1e3:.3f}" if ok else "-")
         rows.append([run.name, f"{above.max() * 1e3:.2f}",
                      f"{np.mean(above > COUNT_TOL_V) * 100:.1f}", f"{below.max() * 1e3:.2f}",
-                     f"{np.mean(below > COUNT_TOL_V) * 100:.1f}", slack])
+                     f"{np.mean(below > COUNT_TOL_V) * 100:.1f}", slack, *pred])
     return markdown_table(["run", "max V above V_max [mV]", "dense points > 1 uV above [%]",
                            "max eta below eta_min [mV]", "dense points > 1 uV below [%]",
-                           "max slack used [mV]"], rows)
+                           "max slack used [mV]", "max V prediction error [mV]",
+                           "max eta prediction error [mV]"], rows)
 
 
 def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun]) -> str:
