@@ -145,9 +145,11 @@ def test_cc_discharge_writes_csv_json_png_and_honours_vmin(tmp_path, capsys):
 
 
 def test_discharge_from_empty_reports_a_domain_stop(tmp_path, capsys):
-    """Issue 8: "v_min reached ... V -66.09 V" for a 1C discharge from SOC 0."""
+    """Issue 8: "v_min reached ... V -66.09 V" for a 1C discharge from SOC 0 (the fast
+    solid model leaves the domain at t = 0; the full model's case is in
+    tests/models/test_p2d_protocol_faults.py: a genuine 2.5 V cut-off after 0.41 s)."""
     code = main(["simulate", "--protocol", "cc", "--current", "-21", "--soc0", "0",
-                 "--v-min", "2.5", "--out", str(tmp_path)])
+                 "--v-min", "2.5", "--solid", "fast", "--out", str(tmp_path)])
     out = capsys.readouterr().out
     meta = json.loads((tmp_path / "p2d_cc.json").read_text())
     assert code == 0

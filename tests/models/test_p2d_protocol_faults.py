@@ -162,11 +162,23 @@ def test_work_limit_stops_with_reason(cell, monkeypatch):
 
 
 # ----- domain stops before cut-offs ---------------------------------------------------------
-def test_discharge_from_empty_is_a_domain_stop_not_a_cutoff(cell):
-    """Issue 8 item 6: a 1C discharge from SOC 0 reported "v_min reached ... V -66 V"."""
-    s = simulate_cc(cell, -21.0, 0.0, v_min=2.5)
+def test_discharge_from_empty_is_a_domain_stop_not_a_cutoff():
+    """Issue 8 item 6: a 1C discharge from SOC 0 reported "v_min reached ... V -66 V".
+
+    With the fast solid model the surface stoichiometry leaves the domain at t = 0 (the
+    polynomial profile has no surface layer), a domain stop. The full radial model
+    resolves the surface layer: the voltage falls to 2.5 V in 0.41 s (measured) before
+    the surface empties, a genuine cut-off at 2.5 V, not a -66 V one.
+    """
+    fast = P2DCell(discretization=P2DDiscretization(solid="fast"))
+    s = simulate_cc(fast, -21.0, 0.0, v_min=2.5)
     assert s.reason == "domain: particle surface stoichiometry hit 0"
     assert s.metadata()["domain_stop"] is True
+    full = simulate_cc(P2DCell(discretization=P2DDiscretization(solid="full")), -21.0, 0.0,
+                       v_min=2.5)
+    assert full.reason == "v_min reached"
+    assert full.V[-1] == pytest.approx(2.5, abs=1e-6)
+    assert 0.0 < full.t[-1] < 5.0
 
 
 def test_domain_event_takes_precedence_at_the_same_point():
@@ -296,7 +308,7 @@ def _hostile_api_cases():
     cases += [
         ("rest_state nan", lambda: c().rest_state(NAN, 0.5), "theta_p must be in"),
         ("initial_state inf", lambda: c().initial_state(INF), "soc must be in"),
-        ("profiles sizes", lambda: c().profiles([1.0, 2.0], [3.0]), "nx = 21"),
+        ("profiles sizes", lambda: c().profiles([1.0, 2.0], [3.0]), "nx = 69"),
         ("profiles nan u", lambda: c().profiles(*c().initial_state(50.0), u=NAN), "finite"),
     ]
     return cases
@@ -316,7 +328,7 @@ def test_hostile_api_argument_is_named_before_any_computation(label, call, match
     assert log == []  # rejected before any integration
 
 
-PARAMETER_FIELDS = list(P2DParameters.__dataclass_fields__)
+PARAMETER_FIELDS = [n for n in P2DParameters.__dataclass_fields__ if n != "functions"]
 
 
 @pytest.mark.parametrize("name", PARAMETER_FIELDS)

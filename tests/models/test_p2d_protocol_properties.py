@@ -22,9 +22,10 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cccv
+from lionmpc.models.p2d.parameters import PARAMETER_RANGES
 
-PERTURBED = [n for n in P2DParameters.__dataclass_fields__ if n not in ("F", "R", "T",
-                                                                         "ocv_min")]
+#: the numbers of the set (its functions are not perturbed)
+PERTURBED = [n for n in PARAMETER_RANGES if n not in ("F", "R", "T", "ocv_min")]
 V_MAX = 4.2
 #: event tolerance 1e-5 V; margin for the located point's re-solved algebraic state
 V_TOL = 1e-4
@@ -118,13 +119,11 @@ def test_cccv_under_parameter_perturbations_long(factors, soc0, c_rate):
 
 
 @settings(max_examples=25, deadline=None, derandomize=True)
-@given(st.sampled_from([*P2DParameters.__dataclass_fields__]),
+@given(st.sampled_from([*PARAMETER_RANGES]),
        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**9, 10**9)))
 def test_any_parameter_value_is_accepted_or_named(name, value):
     """A random value of any field: accepted (then in its documented range) or a
     one-line ``ValueError`` naming the field."""
-    from lionmpc.models.p2d.parameters import PARAMETER_RANGES
-
     try:
         p = P2DParameters(**{name: value})
     except ValueError as err:

@@ -2,6 +2,15 @@
 
 Sign convention: ``--current`` > 0 charges, < 0 discharges [A/m^2].
 
+The cell is ``--params``: a lionmpc parameter file (JSON, :mod:`lionmpc.params`) or a
+shipped set's name (``paper``, the default: Table AIII; ``paper-controller``: Table
+AIV's controller model). A file that does not load (syntax, unit, range, a
+non-monotone OCP, ...) is a usage error: one line naming the file and the key, exit 2.
+The voltage options are checked against that cell's open-circuit range, the currents
+against its 1C rate. ``--solid full`` (radial collocation, the default) is the accurate
+model; ``--solid fast`` is 27 mV off at t = 56 s of the default CC-CV (see
+:class:`~lionmpc.models.p2d.P2DDiscretization`).
+
 Every option is checked before the run (NaN, inf and out-of-range values exit 2 with
 one line naming the option, its value and the allowed range), the output folder too.
 The run is protected by an interrupt guard: SIGINT / SIGTERM stop it at the next
@@ -68,18 +77,35 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="cap on the output points (t-max / dt-out), checked before the run")
     p.add_argument("--n-points", type=int, default=3,
                    help="interior collocation points per region (1..12)")
-    p.add_argument("--solid", choices=("fast", "full"), default="fast",
-                   help="solid diffusion model")
+    p.add_argument("--solid", choices=("full", "fast"), default="full",
+                   help="solid diffusion model: full radial collocation (accurate) or the "
+                        "fast two-parameter approximation (27 mV off early in a 3C charge)")
+    p.add_argument("--params", type=str, default="paper",
+                   help="parameter set: a lionmpc JSON file or a shipped set's name "
+                        "(paper, paper-controller)")
     p.add_argument("--out", type=str, default="out/simulate", help="output folder")
     p.set_defaults(func=run)
     return p
 
 
-def check_args(args: argparse.Namespace) -> dict[str, Any]:
+def load_cell_parameters(source: str) -> Any:
+    """The :class:`P2DParameters` of ``--params`` (file or shipped name); ``ValueError``
+    of one line naming the option, the file and the key."""
+    from lionmpc.params import ParameterFileError, load_p2d
+
+    if not isinstance(source, str) or not source.strip():
+        raise ValueError("--params must name a parameter file or a shipped set")
+    try:
+        return load_p2d(source)
+    except ParameterFileError as err:
+        raise ValueError(f"--params: {err}") from None
+
+
+def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
     """Check every option (with the option's name in the message) and return the
     protocol's keyword arguments; ``ValueError`` on the first bad one. Nothing is
-    computed before (the Table AIII cell's OCV range and 1C current are cheap)."""
-    from lionmpc.models.p2d import P2DParameters
+    computed before (the cell's OCV range and 1C current are cheap). ``params``: the
+    loaded ``--params`` set (loaded here if not given)."""
     from lionmpc.models.p2d.simulate import (
         C_RATE_LIMIT,
         DT_OUT_MIN,
@@ -94,7 +120,8 @@ def check_args(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"{opt} applies to --protocol {' or '.join(protos)}, not {proto}")
     if proto == "cv" and args.voltage is None:
         raise ValueError("--protocol cv needs --voltage V")
-    params = P2DParameters()
+    if params is None:
+        params = load_cell_parameters(args.params)
     lo, hi = params.ocv_limits
     i_max = C_RATE_LIMIT * params.one_c_current
     ocv = "V (open-circuit voltage range of the cell)"
@@ -150,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
     from lionmpc.cli._output import check_output_dir
     from lionmpc.runtime import InterruptGuard, RunInterrupted, capture_diagnostics
 
-    kw = check_args(args)
+    params = load_cell_parameters(args.params)
+    kw = check_args(args, params)
     out = check_output_dir(args.out)
     stem = f"p2d_{args.protocol}"
     with InterruptGuard() as guard:
@@ -167,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
             protocol = {"cc": simulate_cc, "cv": simulate_cv, "cccv": simulate_cccv}[
                 args.protocol]
             try:
-                cell = P2DCell(discretization=P2DDiscretization.uniform(
+                cell = P2DCell(params, P2DDiscretization.uniform(
                     args.n_points, solid=args.solid))
                 sol = protocol(cell, guard=guard, **kw)
             except RunInterrupted as err:

@@ -2,13 +2,15 @@
 
 Stages, each usable alone:
 
-* :class:`P2DParameters` -- the paper's Table AIII values (SI units), validated;
-  :meth:`P2DParameters.table_aiv_model` gives the controller model of Table AIV.
-* :mod:`~lionmpc.models.p2d.properties` -- Valoen-Reimers electrolyte properties
-  and the open-circuit potentials ``U_p``, ``U_n`` (CasADi or NumPy).
+* :class:`P2DParameters` -- a cell's numbers (SI units, validated) and its functions
+  (OCPs, electrolyte properties: :attr:`P2DParameters.functions`), by default the
+  paper's Table AIII / AII; :meth:`P2DParameters.table_aiv_model` gives the controller
+  model of Table AIV. Any cell loads from a file: :func:`lionmpc.params.load_p2d`.
+* :mod:`~lionmpc.models.p2d.properties` -- the paper set's functions as module
+  functions, for callers outside the model (the model reads the parameter set).
 * :class:`P2DDiscretization` -- orthogonal collocation per region (``n_p``, ``n_s``,
   ``n_n`` interior points) and the solid-diffusion model (``"full"`` radial
-  collocation or the ``"fast"`` two-parameter polynomial approximation).
+  collocation, the default, or the ``"fast"`` two-parameter polynomial approximation).
 * :class:`P2DCell` -- builds the :class:`~lionmpc.models.dae.DAEModel` (current
   controlled, ``u = [I_app]``; and a voltage-controlled variant), consistent rest
   states and spatial profiles.

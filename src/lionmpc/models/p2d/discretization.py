@@ -132,27 +132,32 @@ class P2DDiscretization:
     Attributes:
         n_p, n_s, n_n: interior collocation points in the positive electrode, separator
             and negative electrode (1 to 12; the paper uses 3).
-        solid: ``"full"`` (radial collocation with ``n_r`` interior points: the accuracy
-            reference) or ``"fast"`` (two-parameter volume-averaged polynomial
+        solid: ``"full"`` (the default: radial collocation with ``n_r`` interior points,
+            the accurate model) or ``"fast"`` (two-parameter volume-averaged polynomial
             approximation of Subramanian et al. 2005: average concentration and average
-            flux, two states per particle).
-        n_r: interior radial points per particle for ``solid="full"``.
+            flux, two states per particle; opt-in, for speed).
+        n_r: interior radial points per particle for ``solid="full"`` (default 10).
 
-    Accuracy (3C = 63 A/m^2 charge from SOC 0 % to 4.2 V, N = 3 per region):
+    Default [decision, issue 9]: ``"full"``, because a new user's first run must be the
+    accurate one. Accuracy (N = 3 per region, Table AIII, measured):
 
-    * ``"full"`` against PyBaMM's DFN (fine mesh): 0.20 mV RMS, 0.49 mV max voltage
-      difference from t = 30 s; ``n_r = 5`` gives the same, ``n_r = 4`` is within
-      1.5 mV of ``n_r = 10`` even at 8C.
-    * ``"fast"`` against ``"full"``: up to 27 mV around t = 60 s (the polynomial profile
-      misses the steep surface layer after the current step from rest), 7.6 mV from
-      t = 100 s, 1.5 mV from t = 200 s; 4.2 V is reached 1.2 s earlier. Against PyBaMM:
-      5.2 mV RMS, 26.9 mV max. At 8C the fast model is 22 mV off (``n_r = 3``: 3.5 mV).
+    * ``"full"`` against PyBaMM's DFN (fine mesh), 3C = 63 A/m^2 charge from SOC 0 % to
+      4.2 V: 0.20 mV RMS, 0.49 mV max voltage difference from t = 30 s; ``n_r = 5``
+      gives the same, ``n_r = 4`` is within 1.5 mV of ``n_r = 10`` even at 8C.
+    * ``"fast"`` against ``"full"`` on the CC-CV charge of ``lionmpc simulate``'s
+      defaults (63 A/m^2 from SOC 0 % to 4.2 V, CV to 1 A/m^2): 27.4 mV at t = 56 s,
+      3.90 mV RMS from t = 30 s (5.4 mV RMS from t = 1 s; at t = 0 the fast model's
+      instantaneous surface jump is 357 mV off), 7.6 mV max from t = 100 s, 1.6 mV
+      from t = 200 s; the charge ends (1 A/m^2) 11.6 s earlier. The polynomial profile
+      misses the steep surface layer after the current step from rest. Against PyBaMM
+      on the CC charge: 5.2 mV RMS, 26.9 mV max (full: 0.20 / 0.49 mV). At 8C the fast
+      model is 22 mV off (``n_r = 3``: 3.5 mV).
     """
 
     n_p: int = 3
     n_s: int = 3
     n_n: int = 3
-    solid: str = "fast"
+    solid: str = "full"
     n_r: int = 10
 
     def __post_init__(self) -> None:
@@ -170,7 +175,7 @@ class P2DDiscretization:
                              f"got {self.n_r!r}")
 
     @classmethod
-    def uniform(cls, n: int, solid: str = "fast", n_r: int = 10) -> P2DDiscretization:
+    def uniform(cls, n: int, solid: str = "full", n_r: int = 10) -> P2DDiscretization:
         """The same number ``n`` of interior points in every region."""
         return cls(n_p=n, n_s=n, n_n=n, solid=solid, n_r=n_r)
 

@@ -33,7 +33,6 @@ import numpy as np
 
 from lionmpc._validation import check_range
 from lionmpc.models.dae import DAEModel
-from lionmpc.models.p2d import properties as props
 from lionmpc.models.p2d.discretization import P2DDiscretization, RegionGrid
 from lionmpc.models.p2d.parameters import P2DParameters
 
@@ -99,9 +98,10 @@ class P2DCell:
     """An isothermal P2D cell: parameters + discretization -> DAE models.
 
     Args:
-        params: cell parameters (default: Table AIII).
-        discretization: spatial discretization (default: 3 points per region, fast
-            solid model).
+        params: cell parameters, numbers and functions (default: Table AIII with the
+            Table AII functions); every property the equations use comes from here.
+        discretization: spatial discretization (default: 3 points per region, full
+            radial solid model with 10 radial points).
         name: model name, a Python identifier.
 
     Attributes:
@@ -144,6 +144,7 @@ class P2DCell:
 
     def _build(self, voltage_controlled: bool) -> DAEModel:
         p = self.params
+        fn = p.functions  # OCPs and electrolyte properties: part of the parameter set
         g = self.grids
         lay = self.layout
         F, R, T = p.F, p.R, p.T
@@ -229,9 +230,9 @@ class P2DCell:
             ch = ca.fmax(ch, C_GUARD / c0)
             cc = ch * c0
             dc[r] = dcdxi
-            Deff = props.electrolyte_diffusivity(cc, T) * eps[r] ** brugg[r]
-            keff = props.electrolyte_conductivity(cc, T) * eps[r] ** brugg[r]
-            tdf = props.thermodynamic_factor(cc, T)
+            Deff = fn.D_e(cc, T) * eps[r] ** brugg[r]
+            keff = fn.kappa_e(cc, T) * eps[r] ** brugg[r]
+            tdf = fn.tdf(cc, T)
             flux = Deff * dcdxi / l[r]  # (c0 mol/m^3) * m/s
             div = ca.mtimes(D1, flux)[1:-1] / l[r]
             src = 0.0
@@ -270,7 +271,7 @@ class P2DCell:
         # ---- kinetics (Butler-Volmer, written as eta = 2RT/F asinh(j / (2 i0')))
         for r in ("p", "n"):
             k, csmax = getattr(p, f"k_{r}"), getattr(p, f"cs_max_{r}")
-            Ufun = props.U_p if r == "p" else props.U_n
+            Ufun = p.U_p if r == "p" else p.U_n
             ths = th_surf[r]
             cint = chat[r][1:-1]
             i0 = 2.0 * k * np.sqrt(c0) * csmax * ca.sqrt(
@@ -368,7 +369,7 @@ class P2DCell:
             x0[xs[f"sol_{r}"]] = sol
         z0 = np.zeros(lay.nz)
         z0[zs["c_bnd"]] = 1.0
-        Up, Un = float(props.U_p(theta_p)), float(props.U_n(theta_n))
+        Up, Un = float(self.params.U_p(theta_p)), float(self.params.U_n(theta_n))
         z0[zs["phi2"]] = -Un
         z0[zs["phi1_p"]] = 0.0
         z0[zs["phi1_p"].start] = Up - Un

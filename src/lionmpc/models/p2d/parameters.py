@@ -11,14 +11,14 @@ open-circuit voltage is :attr:`P2DParameters.ocv_min` (2.8 V).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
 from scipy.optimize import brentq
 
 from lionmpc._validation import check_range, replace_fields
-from lionmpc.models.p2d.properties import U_n, U_p
+from lionmpc.params.functions import P2DFunctions, paper_functions
 
 #: Allowed range of each parameter: ``name -> (lo, hi, lo_open, hi_open, unit)``.
 #: Decisions: wide physical ranges of lithium-ion cells, which hold Table AIII and
@@ -55,8 +55,12 @@ PARAMETER_RANGES: dict[str, tuple[float, float, bool, bool, str]] = {
 class P2DParameters:
     """Isothermal P2D parameters (defaults: paper Table AIII, SI units).
 
-    Every field is checked against :data:`PARAMETER_RANGES` (NaN and inf rejected),
-    with ``eps + epsf < 1`` per electrode and ``0 < cs0 < cs_max``.
+    Every number is checked against :data:`PARAMETER_RANGES` (NaN and inf rejected),
+    with ``eps + epsf < 1`` per electrode and ``0 < cs0 < cs_max``. The functions (OCPs
+    and electrolyte properties) are part of the set: :attr:`functions`, by default the
+    paper's Table AII expressions read from the shipped set ``paper``
+    (:mod:`lionmpc.params`; a file's functions are checked when it is loaded, or by
+    :func:`lionmpc.params.check_p2d_functions`).
 
     Attributes:
         l_p: Positive electrode thickness [m].
@@ -88,6 +92,7 @@ class P2DParameters:
         T: Temperature [K].
         t_plus: Cation transference number [-].
         ocv_min: Open-circuit voltage that defines SOC 0 % [V] (SPEC [choice]: 2.8 V).
+        functions: the cell's functions U_p, U_n, D_e, kappa_e, tdf (P2DFunctions).
     """
 
     l_p: float = 41.6e-6
@@ -119,9 +124,15 @@ class P2DParameters:
     T: float = 298.15
     t_plus: float = 0.38
     ocv_min: float = 2.8
+    functions: P2DFunctions = field(default_factory=paper_functions)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.functions, P2DFunctions):
+            raise TypeError(f"P2DParameters.functions must be P2DFunctions, got "
+                            f"{type(self.functions).__name__}")
         for f in dataclasses.fields(self):
+            if f.name == "functions":
+                continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise TypeError(f"P2DParameters.{f.name} must be a real number, got {value!r}")
@@ -140,7 +151,7 @@ class P2DParameters:
                         hi_open=True, unit="mol.m-3 (0 < cs0 < cs_max)")
 
     # ----- construction ------------------------------------------------------------------
-    def replace(self, **changes: float) -> P2DParameters:
+    def replace(self, **changes: Any) -> P2DParameters:
         """A copy with the named fields replaced (unknown names raise ``KeyError``)."""
         return replace_fields(self, "P2D", changes)
 
@@ -160,8 +171,18 @@ class P2DParameters:
         return cls(Ds_p=2.4e-14, k_p=7.567e-10)
 
     def as_dict(self) -> dict[str, float]:
-        """All fields as a name -> value dict."""
-        return dataclasses.asdict(self)
+        """All numbers as a name -> value dict (the functions are :attr:`functions`)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name != "functions"}
+
+    # ----- the cell's functions ------------------------------------------------------------
+    def U_p(self, theta: Any) -> Any:
+        """Positive electrode OCP at this set's temperature [V] (CasADi or NumPy)."""
+        return self.functions.U_p(theta, self.T)
+
+    def U_n(self, theta: Any) -> Any:
+        """Negative electrode OCP at this set's temperature [V] (CasADi or NumPy)."""
+        return self.functions.U_n(theta, self.T)
 
     # ----- derived quantities --------------------------------------------------------------
     def solid_fraction(self, region: str) -> float:
@@ -210,7 +231,7 @@ class P2DParameters:
         lithium inventory (about 0.0062 for Table AIII, with ``theta_p`` about 0.980).
         """
         def f(th: float) -> float:
-            return float(U_p(self.theta_p_of_theta_n(th)) - U_n(th)) - self.ocv_min
+            return float(self.U_p(self.theta_p_of_theta_n(th)) - self.U_n(th)) - self.ocv_min
 
         lo = 1e-9
         # theta_p must stay <= 1 along the search interval
@@ -249,7 +270,7 @@ class P2DParameters:
     def ocv_at_soc(self, soc: float) -> float:
         """Open-circuit voltage of a rested cell at ``soc`` [%] [V]."""
         th_p, th_n = self.stoichiometries(soc)
-        return float(U_p(th_p) - U_n(th_n))
+        return float(self.U_p(th_p) - self.U_n(th_n))
 
     @cached_property
     def ocv_limits(self) -> tuple[float, float]:
@@ -265,7 +286,7 @@ class P2DParameters:
         lo = max(d, (self.lithium_inventory - cp * (1 - d)) / cn)
         hi = min(1 - d, (self.lithium_inventory - cp * d) / cn)
         th_n = np.linspace(lo, hi, 4001)
-        v = U_p(self.theta_p_of_theta_n(th_n)) - U_n(th_n)
+        v = self.U_p(self.theta_p_of_theta_n(th_n)) - self.U_n(th_n)
         return float(np.min(v)), float(np.max(v))
 
     def parameter_units(self) -> dict[str, str]:

@@ -1,8 +1,13 @@
-"""Material properties of the P2D cell (paper Table AII), CasADi- and NumPy-compatible.
+"""The paper cell's material properties (Table AII), for callers outside the model.
 
-Every function accepts a Python float, a NumPy array or a CasADi ``SX``/``MX``/``DM``
-expression and returns the same kind. Concentrations ``c`` are in mol/m^3,
-temperatures ``T`` in K, stoichiometries ``theta`` are dimensionless.
+The P2D model does **not** use this module: it reads its functions from the parameter
+set (:attr:`P2DParameters.functions <lionmpc.models.p2d.P2DParameters.functions>`).
+These are conveniences that evaluate the shipped ``paper`` set's functions
+(:func:`lionmpc.params.paper_functions`; expressions in
+``lionmpc/params/data/paper.json``), kept so that code written against the former module
+functions keeps working. Arguments: CasADi, float or NumPy; ``c`` in mol/m^3, ``T`` in
+K, ``theta`` dimensionless. The paper's OCPs do not depend on temperature; they are
+evaluated at Table AIII's 298.15 K.
 
 The electrolyte fits are the Valoen-Reimers (2005) fits for LiPF6 in carbonate as
 printed in the paper (constants ``0.000221 c`` in ``D`` and ``(2.5236 - 0.0052 T)`` in
@@ -13,87 +18,38 @@ from __future__ import annotations
 
 from typing import Any
 
-import casadi as ca
-import numpy as np
+from lionmpc.params.functions import paper_functions
 
-_CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
-
-
-def _is_casadi(*args: Any) -> bool:
-    return any(isinstance(a, _CASADI_TYPES) for a in args)
-
-
-def _exp(v: Any) -> Any:
-    return ca.exp(v) if _is_casadi(v) else np.exp(v)
-
-
-def _sqrt(v: Any) -> Any:
-    return ca.sqrt(v) if _is_casadi(v) else np.sqrt(v)
-
-
-def _atan(v: Any) -> Any:
-    return ca.atan(v) if _is_casadi(v) else np.arctan(v)
+_T_PAPER = 298.15  # K, Table AIII
 
 
 def electrolyte_diffusivity(c: Any, T: Any) -> Any:
-    """Salt diffusivity ``D(c, T)`` [m^2/s] (Valoen-Reimers, paper Table AII).
-
-    ``D = 1e-4 * 10^(-4.43 - 54 / (T - 229 - 0.005 c) - 0.000221 c)``.
-    """
-    expo = -4.43 - 54.0 / (T - 229.0 - 0.005 * c) - 0.000221 * c
-    return 1e-4 * _exp(np.log(10.0) * expo)
+    """Salt diffusivity ``D(c, T)`` [m^2/s] of the paper set (Valoen-Reimers)."""
+    return paper_functions().D_e(c, T)
 
 
 def electrolyte_conductivity(c: Any, T: Any) -> Any:
-    """Ionic conductivity ``kappa(c, T)`` [S/m] (Valoen-Reimers, paper Table AII).
-
-    ``kappa = 1e-4 c (-10.5 + 0.0740 T - 6.96e-5 T^2 + 1e-3 c (0.668 - 0.0178 T
-    + 2.8e-5 T^2) + 1e-6 c^2 (0.494 - 8.86e-4 T))^2``.
-    """
-    poly = (
-        -10.5 + 0.0740 * T - 6.96e-5 * T**2
-        + 1e-3 * c * (0.668 - 0.0178 * T + 2.8e-5 * T**2)
-        + 1e-6 * c**2 * (0.494 - 8.86e-4 * T)
-    )
-    return 1e-4 * c * poly**2
+    """Ionic conductivity ``kappa(c, T)`` [S/m] of the paper set (Valoen-Reimers)."""
+    return paper_functions().kappa_e(c, T)
 
 
 def thermodynamic_factor(c: Any, T: Any) -> Any:
-    """The product ``(1 - t+)(1 + dln f/dln c)`` [-] (paper Table AII, its constants).
-
-    ``0.601 - 7.5894e-3 c^0.5 + 3.1053e-5 (2.5236 - 0.0052 T) c^1.5``.
-    """
-    sc = _sqrt(c)
-    return 0.601 - 7.5894e-3 * sc + 3.1053e-5 * (2.5236 - 0.0052 * T) * c * sc
+    """``(1 - t+)(1 + dln f/dln c)`` [-] of the paper set."""
+    return paper_functions().tdf(c, T)
 
 
 def U_p(theta: Any) -> Any:
-    """Open-circuit potential of the positive electrode [V] vs Li/Li+ (paper Table AII).
-
-    ``U_p = -10.72 th^4 + 23.88 th^3 - 16.77 th^2 + 2.595 th + 4.563``.
-    """
-    th = theta
-    return -10.72 * th**4 + 23.88 * th**3 - 16.77 * th**2 + 2.595 * th + 4.563
+    """Positive electrode OCP of the paper set [V] vs Li/Li+."""
+    return paper_functions().U_p(theta, _T_PAPER)
 
 
 def U_n(theta: Any) -> Any:
-    """Open-circuit potential of the negative electrode (graphite) [V] vs Li/Li+.
-
-    ``U_n = 0.1493 + 0.8493 exp(-61.79 th) + 0.3824 exp(-665.8 th)
-    - exp(39.42 th - 41.92) - 0.03131 atan(25.59 th - 4.099)
-    - 0.009434 atan(32.49 th - 15.74)`` (paper Table AII).
-    """
-    th = theta
-    return (
-        0.1493 + 0.8493 * _exp(-61.79 * th) + 0.3824 * _exp(-665.8 * th)
-        - _exp(39.42 * th - 41.92)
-        - 0.03131 * _atan(25.59 * th - 4.099)
-        - 0.009434 * _atan(32.49 * th - 15.74)
-    )
+    """Negative electrode (graphite) OCP of the paper set [V] vs Li/Li+."""
+    return paper_functions().U_n(theta, _T_PAPER)
 
 
 def ocv(theta_p: Any, theta_n: Any) -> Any:
-    """Open-circuit voltage ``U_p(theta_p) - U_n(theta_n)`` [V]."""
+    """Open-circuit voltage ``U_p(theta_p) - U_n(theta_n)`` of the paper set [V]."""
     return U_p(theta_p) - U_n(theta_n)
 
 
