@@ -103,6 +103,11 @@ def test_round_trip_of_random_values_and_expressions(nums, th_texts, c_texts) ->
 
 
 # ----- validation errors --------------------------------------------------------------------
+_TH = np.linspace(0.4, 0.9, 30)
+#: the paper's U_p tabulated on [0.4, 0.9]: short of its window [0.36, 0.98]
+_UP_TABLE = {"x": list(_TH), "y": list(P2DParameters().U_p(_TH))}
+
+
 @pytest.mark.parametrize(("change", "match"), [
     ({"Positive electrode thickness [m]": None, "Positive electrode thickness [um]": 41.6},
      r"'Positive electrode thickness \[um\]': unit \[um\] is not the expected \[m\]"),
@@ -138,6 +143,9 @@ def test_round_trip_of_random_values_and_expressions(nums, th_texts, c_texts) ->
     ({"Positive electrode OCP [V]": {"x": [0, 1, 2, 3], "z": [1, 0]}},
      "a table must have keys x, y"),
     ({"Positive electrode OCP [V]": 4.2}, "must be an expression string or a table"),
+    ({"Positive electrode OCP [V]": _UP_TABLE},
+     r"'Positive electrode OCP \[V\]': the table covers theta in \[0.4, 0.9\], not the "
+     r"whole stoichiometry window \[0.35\d+, 0.9"),
     ({"Open-circuit voltage at SOC 0 % [V]": 1.6},
      "the OCPs do not give a stoichiometry window"),
 ])

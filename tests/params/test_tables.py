@@ -97,3 +97,27 @@ def test_equality_and_hash_by_value() -> None:
     b = Table1D([0.0, 1.0, 2.0, 3.0], np.array([0.0, 1.0, 4.0, 9.0]), ("c", "T"))
     assert a == b and hash(a) == hash(b)
     assert a != Table1D((0, 1, 2, 3), (0, 1, 4, 9.5), ("c", "T"))
+
+
+def test_ipopt_with_exact_hessian_solves_through_a_table() -> None:
+    """A table inside an NLP: IPOPT (exact Hessian through the B-spline call nodes) finds
+    the stoichiometry where a tabulated OCP equals 4.0 V; the reference is the root of
+    the tabulated expression itself (scipy brentq), independent of CasADi."""
+    from scipy.optimize import brentq
+
+    from lionmpc.models.p2d import P2DParameters
+
+    p = P2DParameters()
+    th = np.linspace(0.3, 1.0, 141)
+    tab = Table1D(tuple(th), tuple(p.U_p(th)), ("theta", "T"))
+    s = ca.SX.sym("s")
+    nlp = {"x": s, "f": (tab(s, p.T) - 4.0) ** 2 * 1e2}
+    solver = ca.nlpsol("ocp_root", "ipopt", nlp, {
+        "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+        "ipopt.hessian_approximation": "exact", "ipopt.tol": 1e-12})
+    res = solver(x0=0.6, lbx=0.4, ubx=0.98)
+    assert solver.stats()["return_status"] == "Solve_Succeeded", solver.stats()["return_status"]
+    root = brentq(lambda t: float(p.U_p(t)) - 4.0, 0.4, 0.98, xtol=1e-15)
+    # measured |dtheta| 1.0e-11 (the spline interpolation error of U_p on a 0.005 grid);
+    # tolerance 1e-9
+    assert float(res["x"]) == pytest.approx(root, abs=1e-9)

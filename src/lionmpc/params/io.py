@@ -43,6 +43,7 @@ import numpy as np
 
 from lionmpc.params import schema
 from lionmpc.params.functions import P2DFunctions, make_function
+from lionmpc.params.tables import Table1D
 
 FORMAT_VERSION = 1
 KINDS = ("P2D", "thin film")
@@ -291,6 +292,8 @@ def check_p2d_functions(p: Any) -> None:
     * both OCPs finite and strictly decreasing in theta over the stoichiometry window
       (negative: ``[theta_min, theta_max]``; positive: the matching
       ``[theta_p(theta_max), theta_p(theta_min)]``), on :data:`OCP_CHECK_POINTS` points;
+      an OCP table must cover its window (its linear extrapolation is a solver
+      safeguard, not data);
     * ``D``, ``kappa`` and the thermodynamic factor finite and > 0 for ``c`` in
       :data:`ELECTROLYTE_CHECK_SPAN` times ``c0``.
 
@@ -321,6 +324,12 @@ def check_p2d_functions(p: Any) -> None:
     th_p = np.array([p.theta_p_of_theta_n(t) for t in (p.theta_max, th_min)])
     grids = {"U_n": th_n, "U_p": np.linspace(th_p[0], th_p[1], OCP_CHECK_POINTS)}
     for f, th in grids.items():
+        tab = getattr(fn, f)
+        if isinstance(tab, Table1D) and not tab.x[0] <= th[0] < th[-1] <= tab.x[-1]:
+            raise ValueError(
+                f"{names[f]!r}: the table covers theta in [{tab.x[0]:.6g}, {tab.x[-1]:.6g}], "
+                f"not the whole stoichiometry window [{th[0]:.6g}, {th[-1]:.6g}] (an OCP "
+                "is not extrapolated inside the operating window)")
         u = np.broadcast_to(np.asarray(getattr(fn, f)(th, T), dtype=float), th.shape)
         if not np.all(np.isfinite(u)):
             i = int(np.argmax(~np.isfinite(u)))
