@@ -71,15 +71,25 @@ def test_save_load_round_trip_with_tables(tmp_path: Path) -> None:
 _numbers = {f: st.floats(lo, hi, exclude_min=lo_open, exclude_max=hi_open,
                          allow_nan=False, allow_infinity=False)
             for f, (lo, hi, lo_open, hi_open, _) in PARAMETER_RANGES.items()}
-_THETA_EXPRS = ["4.2 - 0.5 * theta", "3.9 - x**3 - 0.1 * atan(theta)",
-                "0.2 * exp(-40 * theta) + 0.1 + 0 * T", "-(-theta)"]
-_C_EXPRS = ["1e-10 + 0 * T", "c * 1e-3 + T * 1e-4", "sqrt(c) / (T - 200)", "-(-x)"]
+
+
+def _expr_texts(variables: tuple[str, ...]) -> st.SearchStrategy[str]:
+    """Random grammar-valid expression texts over ``variables`` (and x)."""
+    from lionmpc.params.expressions import FUNCTIONS, format_tree
+
+    leaves = (st.floats(0.0, 1e6, allow_nan=False).map(lambda v: ("num", v))
+              | st.sampled_from((*variables, "x")).map(lambda v: ("var", v)))
+    trees = st.recursive(leaves, lambda ch: (
+        st.tuples(st.just("neg"), ch)
+        | st.tuples(st.just("bin"), st.sampled_from(("+", "-", "*", "/", "**")), ch, ch)
+        | st.tuples(st.just("call"), st.sampled_from(sorted(FUNCTIONS)), ch)), max_leaves=8)
+    return trees.map(format_tree)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.fixed_dictionaries(_numbers),
-       st.lists(st.sampled_from(_THETA_EXPRS), min_size=2, max_size=2),
-       st.lists(st.sampled_from(_C_EXPRS), min_size=3, max_size=3))
+       st.lists(_expr_texts(("theta", "T")), min_size=2, max_size=2),
+       st.lists(_expr_texts(("c", "T")), min_size=3, max_size=3))
 def test_round_trip_of_random_values_and_expressions(nums, th_texts, c_texts) -> None:
     """Any in-range numbers and grammar-valid expressions survive file -> set -> file
     exactly (the function checks are off: random functions are not physical)."""
