@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -76,6 +77,11 @@ def test_params_file_is_the_simulated_cell(tmp_path, capsys):
     meta = json.loads((tmp_path / "d" / "p2d_cc.json").read_text())
     assert meta["options"]["params"] == "paper-controller"
     assert meta["options"]["solid"] == "full"
+    rec = meta["parameter_set"]
+    assert rec["source"] == "paper-controller"
+    assert rec["sha256"] == hashlib.sha256(resolve("paper-controller").read_bytes()).hexdigest()
+    meta_thin = json.loads((tmp_path / "c" / "p2d_cc.json").read_text())
+    assert meta_thin["parameter_set"]["file"] == str(thin.resolve())
 
 
 def test_default_solid_model_is_full(tmp_path, capsys):

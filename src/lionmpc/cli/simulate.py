@@ -207,7 +207,8 @@ def run(args: argparse.Namespace) -> int:
             code = interrupted.exit_code
         options = {k: v for k, v in vars(args).items() if k != "func"}
         extra = {"command": "lionmpc simulate", "options": options, "exit_code": code,
-                 "diagnostics_lines": diag.count, "log": "log.txt"}
+                 "diagnostics_lines": diag.count, "log": "log.txt",
+                 "parameter_set": _parameter_set_record(args.params)}
         csv = sol.to_csv(out / f"{stem}.csv", extra=extra)
         png = _plot(sol, args.protocol, out / f"{stem}.png")
     state = "" if sol.complete else " (INCOMPLETE)"
@@ -220,6 +221,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"simulate: {sol.reason} at t = {sol.t[-1]:.1f} s; partial results written "
               f"to {out}", file=sys.stderr)
     return code
+
+
+def _parameter_set_record(source: str) -> dict[str, str]:
+    """Which cell was simulated: the ``--params`` value, the file and its SHA-256."""
+    import hashlib
+
+    from lionmpc.params import resolve
+
+    path = resolve(source)
+    return {"source": source, "file": str(path.resolve()),
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def _plot(sol: Any, protocol: str, png: Path) -> Path:
