@@ -188,6 +188,13 @@ def test_malformed_files(text, match) -> None:
         parse_parameter_set(text, "f.json")
 
 
+def test_many_missing_keys_are_counted_not_all_listed() -> None:
+    doc = {"Header": {"lionmpc": 1, "Kind": "P2D"}, "Parameters": {"Separator porosity": 0.4}}
+    with pytest.raises(ParameterFileError, match=r"missing parameter\(s\): 'Positive "
+                       r"electrode thickness \[m\]', .* and 29 more \(every parameter"):
+        _load(doc)
+
+
 def test_missing_file_names_the_shipped_sets(tmp_path: Path) -> None:
     with pytest.raises(ParameterFileError, match=r"nope.json: cannot read .*paper, "
                                                  "paper-controller, thinfilm"):

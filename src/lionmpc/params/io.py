@@ -216,7 +216,10 @@ def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
         out[f] = v
     missing = [schema.key(*expected[f]) for f in expected if f not in out]
     if missing:
-        raise ParameterFileError(f"missing parameter(s): {', '.join(repr(m) for m in missing)}")
+        shown = ", ".join(repr(m) for m in missing[:4])
+        more = f" and {len(missing) - 4} more" if len(missing) > 4 else ""
+        raise ParameterFileError(f"missing parameter(s): {shown}{more} (every parameter of "
+                                 "the kind is required)")
     return out
 
 

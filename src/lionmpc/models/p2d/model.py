@@ -20,6 +20,12 @@ Scaled unknowns (all O(1)):
   equals the C-rate. The voltage-controlled variant appends ``I_app / I_ref``.
 
 The electrolyte balance is written semi-explicitly, ``dc/dt = (...) / eps``.
+
+Every property comes from the parameter set: the numbers from :class:`P2DParameters`,
+the OCPs ``U_p``, ``U_n`` and the electrolyte ``D(c, T)``, ``kappa(c, T)`` and
+thermodynamic factor from :attr:`P2DParameters.functions` (expressions or B-spline
+tables, :mod:`lionmpc.params`), evaluated on the CasADi symbols. For the paper set the
+graph is the former hand-written one, and simulations are bit-identical to it.
 """
 
 from __future__ import annotations
