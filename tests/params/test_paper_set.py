@@ -40,6 +40,14 @@ def test_shipped_sets_equal_the_dataclass_tables() -> None:
     assert P2DParameters().functions is paper_functions()
 
 
+def test_parameters_save_and_from_file(tmp_path: Path) -> None:
+    p = P2DParameters.table_aiv_model().replace(T=310.0)
+    path = p.save(tmp_path / "warm.json", title="warm controller model")
+    assert P2DParameters.from_file(path) == p
+    assert load_parameter_set(path).title == "warm controller model"
+    assert P2DParameters.from_file("paper-controller") == P2DParameters.table_aiv_model()
+
+
 def test_shipped_files_are_package_data() -> None:
     for name in ("paper", "paper-controller", "thinfilm"):
         path = resolve(name)

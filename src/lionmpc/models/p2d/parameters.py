@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 from typing import Any
 
 from scipy.optimize import brentq
@@ -156,8 +157,24 @@ class P2DParameters:
         return replace_fields(self, "P2D", changes)
 
     @classmethod
+    def from_file(cls, source: str | Path) -> P2DParameters:
+        """Load a P2D parameter file (a path, or a shipped set's name such as
+        ``"paper"``), validated: see :func:`lionmpc.params.load_p2d`."""
+        from lionmpc.params.io import load_p2d
+
+        return load_p2d(source)
+
+    def save(self, path: str | Path, **header: str) -> Path:
+        """Write this set as a parameter file (``title=``, ``description=``,
+        ``references=`` go to its header); returns the path."""
+        from lionmpc.params.io import save_parameter_set
+
+        return save_parameter_set(self, path, **header)
+
+    @classmethod
     def table_aiii(cls) -> P2DParameters:
-        """The paper's Table AIII parameters (the *plant* of the P2D control studies)."""
+        """The paper's Table AIII parameters (the *plant* of the P2D control studies);
+        equal to the shipped set ``"paper"`` (tested)."""
         return cls()
 
     @classmethod
@@ -167,7 +184,8 @@ class P2DParameters:
 
     @classmethod
     def table_aiv_model(cls) -> P2DParameters:
-        """Controller model of Table AIV: ``Ds_p = 2.4e-14`` m2/s, ``k_p = 7.567e-10``."""
+        """Controller model of Table AIV: ``Ds_p = 2.4e-14`` m2/s, ``k_p = 7.567e-10``;
+        equal to the shipped set ``"paper-controller"`` (tested)."""
         return cls(Ds_p=2.4e-14, k_p=7.567e-10)
 
     def as_dict(self) -> dict[str, float]:
