@@ -130,7 +130,10 @@ _UP_TABLE = {"x": list(_TH), "y": list(P2DParameters().U_p(_TH))}
     ({"Separator porosity": 1.2}, r"'Separator porosity' must be in \(0, 1\), got 1.2"),
     ({"Temperature [K]": 400}, r"'Temperature \[K\]' must be in \[233.15, 353.15\] K"),
     ({"Positive electrode filler volume fraction": 0.75},
-     "eps_p \\+ epsf_p must be < 1"),
+     r"'Positive electrode porosity' \+ 'Positive electrode filler volume fraction' must be "
+     r"< 1 \(no room left for active material\), got 1.05"),
+    ({"Separator porosity [-]": 0.5}, r"'Separator porosity \[-\]' gives 'Separator "
+                                      "porosity' a second time"),
     ({"Charged-state concentration in positive electrode [mol.m-3]": 6e4},
      r"'Charged-state concentration in positive electrode \[mol.m-3\]' must be in \(0, "
      "51830\\)"),

@@ -208,6 +208,8 @@ def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
                 close) else ""
             raise ParameterFileError(f"unknown parameter {k!r}{hint}")
         f, want = by_name[name]
+        if f in out:
+            raise ParameterFileError(f"{k!r} gives {schema.key(name, want)!r} a second time")
         if unit != want:
             raise ParameterFileError(
                 f"{k!r}: unit [{unit}] is not the expected "
@@ -258,6 +260,11 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
         except ValueError as err:
             raise ParameterFileError(str(err)) from None
         nums[f] = v
+    for r in "pn":
+        if not nums[f"eps_{r}"] + nums[f"epsf_{r}"] < 1:
+            a, b = (schema.key(*table[f]) for f in (f"eps_{r}", f"epsf_{r}"))
+            raise ParameterFileError(f"{a!r} + {b!r} must be < 1 (no room left for active "
+                                     f"material), got {nums[f'eps_{r}'] + nums[f'epsf_{r}']:g}")
     funs: dict[str, Any] = {}
     for f in schema.P2D_FUNCTIONS:
         k = schema.key(*table[f])
