@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cc
+from lionmpc.models.p2d import (
+    P2DCell,
+    P2DDiscretization,
+    P2DParameters,
+    simulate_cc,
+    simulate_cccv,
+)
 from lionmpc.models.p2d.properties import U_n, U_p
 from lionmpc.studies.p2d_model import convergence_study
 
@@ -130,3 +136,23 @@ def test_bad_construction() -> None:
     with pytest.raises(ValueError, match="soc"):
         P2DCell().initial_state(120.0)
     assert P2DParameters().ocv_limits[0] < 2.8 < 4.2 < P2DParameters().ocv_limits[1]
+
+
+def test_fast_model_error_on_the_default_cccv_is_the_documented_one() -> None:
+    """The numbers in P2DDiscretization's docstring (the reason "full" is the default):
+    ``lionmpc simulate``'s default CC-CV (63 A/m^2 from SOC 0 %, 4.2 V, CV to 1 A/m^2),
+    fast against full (n_r = 10, itself 0.5 mV from PyBaMM's DFN). Measured: 27.4 mV
+    max at t = 56 s and 3.90 mV RMS from t = 30 s; the charge ends 11.6 s earlier.
+    Margins +-15 % (deterministic discretization error; IDAS tolerances move it by
+    ~0.1 mV)."""
+    runs = {s: simulate_cccv(P2DCell(discretization=P2DDiscretization(solid=s)), 63.0, 4.2,
+                             0.0, i_cut=1.0, dt_out=1.0) for s in ("fast", "full")}
+    fast, full = runs["fast"], runs["full"]
+    assert fast.reason == full.reason == "i_cut reached"
+    t = np.arange(30.0, min(fast.t[-1], full.t[-1]), 1.0)
+    dv = np.interp(t, fast.t, fast.V) - np.interp(t, full.t, full.V)
+    k = int(np.argmax(np.abs(dv)))
+    assert 0.0233 < abs(dv[k]) < 0.0315
+    assert 46.0 <= t[k] <= 66.0
+    assert 3.3e-3 < float(np.sqrt(np.mean(dv**2))) < 4.5e-3
+    assert -13.5 < fast.t[-1] - full.t[-1] < -9.5
