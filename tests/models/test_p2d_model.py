@@ -87,10 +87,10 @@ def test_discharge_lowers_soc(cell: P2DCell) -> None:
 def test_convergence_in_collocation_points() -> None:
     res = convergence_study((1, 2, 3, 4, 5))
     dv = res["dV_max"]
-    # voltage error vs N = 5 (t >= 30 s) falls as N grows; N >= 3 within 10 mV (paper)
+    # voltage error vs N = 5 (t >= 30 s, full solid model, the default) falls as N
+    # grows; measured 7.38 / 1.52 / 0.55 / 0.31 mV for N = 1..4: bounds at 1.3x
     assert dv[1] > dv[2] > dv[3] > dv[4]
-    assert dv[3] < 0.010 and dv[4] < 0.010
-    assert dv[3] < 0.002  # measured 0.75 mV
+    assert dv[3] < 0.55e-3 * 1.3 and dv[4] < 0.31e-3 * 1.3
 
 
 def test_fast_vs_full_solid_model() -> None:

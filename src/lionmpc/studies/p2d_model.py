@@ -31,7 +31,7 @@ def _common_grid(sols: list[Any], dt: float = 5.0) -> np.ndarray:
 
 
 def convergence_study(
-    n_values: tuple[int, ...] = (1, 2, 3, 4, 5), solid: str = "fast", n_r: int = 10,
+    n_values: tuple[int, ...] = (1, 2, 3, 4, 5), solid: str = "full", n_r: int = 10,
     params: P2DParameters | None = None,
 ) -> dict[str, Any]:
     """Run the 3C charge for each number of collocation points ``N`` (all regions).
@@ -53,7 +53,7 @@ def convergence_study(
     return {"solutions": sols, "cells": cells, "t": t, "dV_max": dV, "deta_max": de}
 
 
-def run_convergence(out_dir: str | Path, solid: str = "fast") -> dict[str, Any]:
+def run_convergence(out_dir: str | Path, solid: str = "full") -> dict[str, Any]:
     """Paper Fig. A1: voltage, plating overpotential and end-of-charge electrolyte profile
     for N = 1..5 collocation points per region. Writes ``p2d_convergence.png`` and
     ``p2d_convergence.csv`` (time series) and ``p2d_convergence_profiles.csv``."""
