@@ -29,6 +29,12 @@ on stderr; the other studies still run); 130 / 143 interrupted by SIGINT / SIGTE
 
 Solver and integrator diagnostics go to <out>/log.txt; one line at the end says how
 many there were. Progress bars stay on the terminal.
+
+Nothing lost: p2d and cccv stream every completed NMPC step of every closed-loop run
+into <out>/<study>/records/<run>/ (steps.csv, dense.csv, checkpoint.jsonl, run.json),
+so even a SIGKILL keeps every completed step. --resume continues from there: finished
+runs are loaded (not recomputed), the killed or interrupted run continues from its
+last completed step, the remaining runs (and the cheap CC-CV runs) run normally.
 """
 
 #: the studies of ``reproduce all`` (``cccv`` is part of ``p2d``; alone it is extra)
@@ -50,10 +56,37 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="short settings for smoke tests: p2d and cccv charge for 5 min "
                         "(10 NMPC steps) instead of to 99.5 %% SOC; the numbers are not the "
                         "paper's (thinfilm and p2d-model are unchanged)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the p2d/cccv run records in --out (after a kill or an "
+                        "interrupt) with the same options; finished runs are loaded, not "
+                        "recomputed (thinfilm and p2d-model have no records and run "
+                        "again). Without --resume, an --out that already holds run "
+                        "records is refused (exit 2) before anything runs: nothing is "
+                        "overwritten or mixed; resume it or choose another --out")
     p.set_defaults(func=run)
 
 
-def _run_study(name: str, out: Path, progress: Any, quick: bool) -> dict:
+def _p2d_study(quick: bool) -> Any:
+    from lionmpc.studies.p2d import P2DStudy
+
+    return P2DStudy.quick() if quick else P2DStudy()
+
+
+def _check_records(studies: tuple[str, ...], out: Path, quick: bool, resume: bool) -> None:
+    """Refuse (ValueError, exit 2) existing records without --resume, or records of other
+    settings with it, for every recording study, before any study runs."""
+    from lionmpc.studies.p2d import check_records
+
+    for name in studies:
+        if name in ("p2d", "cccv"):
+            try:
+                check_records(out / name, _p2d_study(quick), resume)
+            except FileExistsError as err:
+                raise ValueError(str(err)) from None
+
+
+def _run_study(name: str, out: Path, progress: Any, quick: bool,
+               resume: bool = False) -> dict:
     """Run one study into ``out / name``; returns its summary dict (with ``"health"``)."""
     if name == "thinfilm":
         from lionmpc.studies.thinfilm import reproduce_thinfilm
@@ -63,17 +96,17 @@ def _run_study(name: str, out: Path, progress: Any, quick: bool) -> dict:
         from lionmpc.studies.p2d_model import reproduce_p2d_model
 
         return reproduce_p2d_model(out / name)
-    from lionmpc.studies.p2d import P2DStudy, reproduce_cccv_comparison, reproduce_p2d
+    from lionmpc.studies.p2d import reproduce_cccv_comparison, reproduce_p2d
 
-    study = P2DStudy.quick() if quick else P2DStudy()
     fn = reproduce_p2d if name == "p2d" else reproduce_cccv_comparison
-    return fn(out / name, progress=progress, study=study)
+    return fn(out / name, progress=progress, study=_p2d_study(quick), resume=resume)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the chosen studies; returns the exit code (see the module doc)."""
     out = check_output_dir(args.out)
     studies = STUDIES if args.study == "all" else (args.study,)
+    _check_records(studies, out, args.quick, args.resume)
     stdout, code = sys.stdout, 0
     with InterruptGuard() as guard, capture_diagnostics(out / "log.txt") as log:
         terminal = log.terminal
@@ -84,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             try:
                 guard.check()
-                result = _run_study(name, out, progress, args.quick)
+                result = _run_study(name, out, progress, args.quick, args.resume)
             except RunInterrupted as err:
                 print(f"{name}: interrupted by {err.signal_name} after "
                       f"{time.perf_counter() - t0:.1f} s; completed runs kept in "

@@ -19,12 +19,27 @@ from lionmpc.studies.p2d.comparison import (
 from lionmpc.studies.p2d.config import PAPER_TIMES_S, VI_DURATION_S, P2DStudy, voltage_setpoint
 from lionmpc.studies.p2d.reproduce import (
     INTERRUPTED_MARK,
+    check_records,
     reproduce_cccv_comparison,
     reproduce_p2d,
 )
 from lionmpc.studies.p2d.runs import ChargeRun, run_cccv, run_nmpc, run_nmpc_output_feedback
 
-__all__ = ["INTERRUPTED_MARK", "PAPER_TIMES_S", "VI_DURATION_S", "CCCVSearch", "ChargeRun",
-           "P2DStudy", "TaperOnset", "fastest_plating_free_cccv", "reproduce_cccv_comparison",
-           "reproduce_p2d", "run_cccv", "run_nmpc", "run_nmpc_output_feedback",
-           "taper_onset", "voltage_setpoint"]
+__all__ = [
+    "INTERRUPTED_MARK",
+    "PAPER_TIMES_S",
+    "VI_DURATION_S",
+    "CCCVSearch",
+    "ChargeRun",
+    "P2DStudy",
+    "TaperOnset",
+    "check_records",
+    "fastest_plating_free_cccv",
+    "reproduce_cccv_comparison",
+    "reproduce_p2d",
+    "run_cccv",
+    "run_nmpc",
+    "run_nmpc_output_feedback",
+    "taper_onset",
+    "voltage_setpoint",
+]

@@ -14,7 +14,20 @@ Nothing lost, nothing silent [decisions]:
 * SIGINT/SIGTERM stop the closed loop in progress at its next step; the completed runs
   and the partial one are written, the summary is headed "INTERRUPTED (incomplete)",
   and :class:`~lionmpc.runtime.RunInterrupted` is raised (exit code 130/143 in the
-  CLI).
+  CLI);
+* every closed loop streams each completed step into ``<out>/records/<run>/``
+  (:mod:`lionmpc.control.recording`), so a SIGKILL leaves every completed step on disk;
+  ``resume=True`` (``lionmpc reproduce p2d --resume``) continues from there: a finished
+  run (completed, SOC stop, or ended by a controller/plant failure) is loaded, not
+  recomputed; a killed or interrupted one continues from its last completed step; the
+  runs not yet started run normally. CC-CV runs and the CC-CV search have no record:
+  they are cheap (< 1 s each) and deterministic, so they simply run again. The figures,
+  CSVs and summaries are then written from the runs as usual;
+* the study's settings are stored in ``<out>/records/study.json``: resuming with other
+  settings (e.g. without ``--quick``) is refused before any computation, naming the
+  first setting that differs; without ``resume``, an existing record folder is refused
+  (``FileExistsError``) rather than overwritten or mixed with a new run [decision: the
+  user moves it away or resumes it; nothing is deleted for them].
 """
 
 from __future__ import annotations
@@ -29,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from lionmpc._validation import frame_to_csv
+from lionmpc.control.recording import write_json_atomic
 from lionmpc.runtime import InterruptGuard, RunInterrupted
 from lionmpc.studies._health import EXIT_CONTROLLER_FAILED, MAX_FAILED_SHARE, RunHealth
 from lionmpc.studies._report import write_text
@@ -59,6 +73,9 @@ from lionmpc.studies.p2d.runs import (
 )
 
 INTERRUPTED_MARK = "INTERRUPTED (incomplete)"
+#: sub-folder of a study's output folder that holds one run record per closed loop
+RECORDS = "records"
+STUDY_JSON = "study.json"
 FAILED_MARK = "FAILED (incomplete)"
 
 
@@ -74,15 +91,55 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def check_records(out: str | Path, study: P2DStudy, resume: bool) -> Path:
+    """Check the run records of a study's output folder ``out`` before any computation;
+    returns the records folder ``out/records``.
+
+    Raises:
+        FileExistsError: ``out/records`` holds records and ``resume`` is False.
+        ValueError: ``resume`` and the records were made with other study settings
+            (names the first differing setting, recorded and now).
+    """
+    records = Path(out) / RECORDS
+    held = records.is_dir() and any(records.iterdir())
+    if held and not resume:
+        raise FileExistsError(
+            f"{records} holds the run records of an earlier run; pass --resume "
+            "(resume=True) to continue it, or choose another output folder")
+    now = json.loads(json.dumps(_jsonable(dataclasses.asdict(study))))
+    path = records / STUDY_JSON
+    if held and path.exists():
+        before = json.loads(path.read_text(encoding="utf-8"))
+        diff = [k for k in sorted(set(now) | set(before)) if now.get(k) != before.get(k)]
+        if diff:
+            k = diff[0]
+            raise ValueError(
+                f"resume: {records} was recorded with other study settings "
+                f"({', '.join(diff)}; e.g. {k}: recorded {before.get(k)!r}, now "
+                f"{now.get(k)!r}); resume with the same options (e.g. --quick) or "
+                "choose another output folder")
+    return records
+
+
 class _Writer:
     """Writes each run as it completes and the summary (complete or interrupted)."""
 
     def __init__(self, out: Path, study: P2DStudy, stem: str, title: str,
-                 guard: InterruptGuard) -> None:
+                 guard: InterruptGuard, resume: bool = False) -> None:
         self.out, self.study, self.stem, self.title = out, study, stem, title
         self.guard = guard
+        self.resume = resume
+        self.records = check_records(out, study, resume)
+        self.records.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.records / STUDY_JSON,
+                          _jsonable(dataclasses.asdict(study)))
         self.runs: dict[str, ChargeRun] = {}
         self.current: str = ""
+
+    def loop(self, name: str) -> dict[str, Any]:
+        """Keyword arguments of a closed-loop run named ``name``: the guard, its record
+        folder and whether to resume it."""
+        return {"guard": self.guard, "record": self.records / name, "resume": self.resume}
 
     def add(self, run: ChargeRun) -> ChargeRun:
         """Write the run's CSVs; raise RunInterrupted if it (or the guard) was stopped
@@ -173,16 +230,17 @@ def _comparison(w: _Writer, study: P2DStudy, cells: Any, progress: Progress,
     stress = study.stress()
     need = {
         "formulation-IV": lambda: run_nmpc(study, "IV", progress=progress, cells=cells,
-                                           guard=w.guard),
+                                           **w.loop("formulation-IV")),
         "formulation-V": lambda: run_nmpc(study, "V", progress=progress, cells=cells,
-                                          guard=w.guard),
+                                          **w.loop("formulation-V")),
         "cccv": lambda: run_cccv(study, plant_cell=cells[0]),
         "stress-cccv": lambda: run_cccv(stress, "stress-cccv", plant_cell=cells[0]),
         "stress-formulation-V": lambda: run_nmpc(stress, "V", "stress-formulation-V",
-                                                 progress, cells=cells, guard=w.guard),
+                                                 progress, cells=cells,
+                                                 **w.loop("stress-formulation-V")),
         "stress-formulation-V-m4": lambda: run_nmpc(
             dataclasses.replace(stress, m_charge=4), "V", "stress-formulation-V-m4",
-            progress, cells=cells, guard=w.guard),
+            progress, cells=cells, **w.loop("stress-formulation-V-m4")),
     }
     for name, make in need.items():
         if name not in have:
@@ -208,10 +266,11 @@ def _comparison(w: _Writer, study: P2DStudy, cells: Any, progress: Progress,
     return text, extra
 
 
-def _guarded(out: Path, study: P2DStudy, stem: str, title: str, body: Any) -> dict:
+def _guarded(out: Path, study: P2DStudy, stem: str, title: str, body: Any,
+             resume: bool = False) -> dict:
     out = Path(out)
     with InterruptGuard() as guard:
-        w = _Writer(out, study, stem, title, guard)
+        w = _Writer(out, study, stem, title, guard, resume)
         try:
             return body(w)
         except RunInterrupted as err:
@@ -226,15 +285,18 @@ def _guarded(out: Path, study: P2DStudy, stem: str, title: str, body: Any) -> di
             raise
 
 
-def reproduce_p2d(out: Path, progress: Progress = True, study: P2DStudy | None = None) -> dict:
+def reproduce_p2d(out: Path, progress: Progress = True, study: P2DStudy | None = None,
+                  resume: bool = False) -> dict:
     """Figs. 4-6, the stress study, output feedback and the CC-CV comparison into ``out``:
     CSVs per run (per step and dense), ``p2d-summary.md``/``.json``, ``p2d-timing.md``,
-    figures. Returns ``{"runs": name -> summary, "health": [RunHealth], "rms_VI_V",
-    "timing", "cccv_search"}``; raises RunInterrupted (after writing) on SIGINT/SIGTERM.
+    figures, and the run records ``out/records/<run>/`` (``resume``: continue them, see
+    the module docstring). Returns ``{"runs": name -> summary, "health": [RunHealth],
+    "rms_VI_V", "timing", "cccv_search"}``; raises RunInterrupted (after writing) on
+    SIGINT/SIGTERM.
     """
     study = study or P2DStudy()
     return _guarded(out, study, "p2d-summary", "P2D NMPC studies",
-                    lambda w: _reproduce_p2d(w, study, progress))
+                    lambda w: _reproduce_p2d(w, study, progress), resume)
 
 
 def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
@@ -244,7 +306,7 @@ def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
         w.current = f"formulation-{form}"
         n = round(study.vi_duration / study.dt) if form == "VI" else None
         runs[form] = w.add(run_nmpc(study, form, progress=progress, cells=cells, n_steps=n,
-                                    guard=w.guard))
+                                    **w.loop(w.current)))
     w.current = "cccv"
     cccv = w.add(run_cccv(study, plant_cell=cells[0]))
     stress = study.stress()
@@ -257,10 +319,10 @@ def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
                            (stress_m4, "V", "stress-formulation-V-m4")):
         w.current = name
         stress_runs.append(w.add(run_nmpc(st, form, name, progress, cells=cells,
-                                          guard=w.guard, time_sim_call=False)))
+                                          time_sim_call=False, **w.loop(name))))
     w.current = "formulation-IV-ekf"
     ekf_run, soc_hat = run_nmpc_output_feedback(study, cells=cells, progress=progress,
-                                                guard=w.guard)
+                                                **w.loop(w.current))
     w.add(ekf_run)
     have = {r.name: r for r in (runs["IV"], runs["V"], cccv, *stress_runs)}
     comp_text, comp_json = _comparison(w, study, cells, progress, have)
@@ -298,12 +360,13 @@ def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
 
 
 def reproduce_cccv_comparison(out: Path, progress: Progress = True,
-                              study: P2DStudy | None = None) -> dict:
+                              study: P2DStudy | None = None, resume: bool = False) -> dict:
     """The NMPC-against-CC-CV comparison alone (a part of :func:`reproduce_p2d`):
     Formulations IV and V at ``I_max``, CC-CV at ``I_max`` and ``stress_I_max``,
     Formulation V at ``stress_I_max`` (m = 1 and m = p = 4) and the plating-free CC-CV
     search. Writes the runs' CSVs, ``cccv-comparison.md``/``.json`` and
-    ``cccv-comparison.png``. Returns ``{"runs", "health", "cccv_search"}``."""
+    ``cccv-comparison.png``, and the run records (``resume`` as in
+    :func:`reproduce_p2d`). Returns ``{"runs", "health", "cccv_search"}``."""
     study = study or P2DStudy()
 
     def body(w: _Writer) -> dict:
@@ -313,4 +376,5 @@ def reproduce_cccv_comparison(out: Path, progress: Progress = True,
         return {"runs": {r.name: r.summary() for r in w.runs.values()},
                 "health": w.health(), "cccv_search": extra["cccv_search"]}
 
-    return _guarded(out, study, "cccv-comparison", "NMPC against CC-CV at equal safety", body)
+    return _guarded(out, study, "cccv-comparison", "NMPC against CC-CV at equal safety",
+                    body, resume)

@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
 from lionmpc.control import NMPC, ClosedLoopResult, run_closed_loop
+from lionmpc.control.recording import SIDECAR, read_sidecar, write_json_atomic
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d import P2DCell, simulate_cccv
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS, P2DSolution
@@ -181,20 +183,21 @@ class LoopMonitor:
         progress: False/None for no bar, True for a bar on ``sys.stderr``, or a text
             stream for the bar (e.g. the real terminal while diagnostics are captured).
         desc: bar label.
+        initial: steps already done (a resumed run's recorded steps; bar start).
     """
 
     def __init__(self, n_steps: int, soc_stop: float | None, guard: InterruptGuard | None,
-                 progress: Progress, desc: str) -> None:
+                 progress: Progress, desc: str, initial: int = 0) -> None:
         self.soc_stop = soc_stop
         self.guard = guard
         self.interrupted: str | None = None
-        self.soc_reached = False
         self._bar = None
         if progress:
             from tqdm.auto import tqdm
 
             stream = sys.stderr if progress is True else progress
-            self._bar = tqdm(total=n_steps, desc=desc, unit="step", leave=False, file=stream)
+            self._bar = tqdm(total=n_steps, initial=initial, desc=desc, unit="step",
+                             leave=False, file=stream)
 
     def __call__(self, y: dict[str, float]) -> bool:
         if self._bar is not None:
@@ -202,33 +205,65 @@ class LoopMonitor:
         if self.guard is not None and self.guard.requested:
             self.interrupted = self.guard.requested
             return True
-        if self.soc_stop is not None and y["SOC"] >= self.soc_stop:
-            self.soc_reached = True
-            return True
-        return False
+        return self.soc_stop is not None and y["SOC"] >= self.soc_stop
 
     def close(self) -> None:
         """Close the progress bar."""
         if self._bar is not None:
             self._bar.close()
 
+    def settle(self, res: ClosedLoopResult, record: Path | None) -> None:
+        """Correct a loop the monitor stopped on a signal: the loop saw only a "stop
+        condition"; the result and its record (``run.json``) are marked interrupted, so
+        that ``resume`` continues the run instead of loading it as finished."""
+        if self.interrupted is None or res.outcome != "stop condition":
+            return
+        res.outcome = "interrupted"
+        res.interrupted = self.interrupted
+        res.stop_reason = f"interrupted by {self.interrupted} (between steps)"
+        if record is not None and (record / SIDECAR).exists():
+            side = read_sidecar(record)
+            side.update(outcome=res.outcome, interrupted=res.interrupted,
+                        stop_reason=res.stop_reason)
+            write_json_atomic(record / SIDECAR, side)
+
     def health(self, name: str, res: ClosedLoopResult, dt: float) -> RunHealth:
         """The run's :class:`RunHealth`; a signal caught during the last step (after the
-        final stop check) also marks the run interrupted."""
+        final stop check) also marks the run interrupted. The SOC stop is read from the
+        data (a "stop condition" outcome with the last plant SOC at or above
+        ``soc_stop``), so a run loaded from its record gets the same health."""
         sig = self.interrupted
         if sig is None and self.guard is not None and self.guard.requested:
             sig = self.guard.requested
-        stop_met = f"SOC >= {self.soc_stop:g} %" if self.soc_reached else None
+        soc_reached = (self.soc_stop is not None and res.outcome == "stop condition"
+                       and res.n_steps > 0
+                       and float(res.output("SOC", dense=True)[-1]) >= self.soc_stop)
+        stop_met = f"SOC >= {self.soc_stop:g} %" if soc_reached else None
         return closed_loop_health(name, res, dt, stop_met=stop_met, interrupted=sig)
 
 
-def _closed_loop(ctrl: NMPC, plant: Simulator, x0: np.ndarray, z0: np.ndarray, steps: int,
-                 monitor: LoopMonitor, **kwargs: Any) -> ClosedLoopResult:
+def _recorded_steps(record: Path | None, resume: bool) -> int:
+    """Steps already in ``record`` when resuming (0 otherwise or without a record)."""
+    if record is None or not resume or not (record / SIDECAR).exists():
+        return 0
     try:
-        return run_closed_loop(ctrl, plant, x0, z0, steps, u0=0.0, stop=monitor,
-                               progress=False, **kwargs)
+        return int(read_sidecar(record).get("n_steps_done", 0))
+    except (OSError, ValueError):
+        return 0
+
+
+def _closed_loop(ctrl: NMPC, plant: Simulator, x0: np.ndarray, z0: np.ndarray, steps: int,
+                 monitor: LoopMonitor, record: Path | None = None, resume: bool = False,
+                 **kwargs: Any) -> ClosedLoopResult:
+    if monitor.guard is not None:  # a signal during the set-up: stop before the loop
+        monitor.guard.check()
+    try:
+        res = run_closed_loop(ctrl, plant, x0, z0, steps, u0=0.0, stop=monitor,
+                              progress=False, record=record, resume=resume, **kwargs)
     finally:
         monitor.close()
+    monitor.settle(res, record)
+    return res
 
 
 def from_closed_loop(name: str, res: ClosedLoopResult, health: RunHealth,
@@ -247,13 +282,17 @@ def run_nmpc(
     study: P2DStudy, formulation: str, name: str | None = None, progress: Progress = False,
     n_steps: int | None = None, cells: tuple[P2DCell, P2DCell] | None = None,
     guard: InterruptGuard | None = None, time_sim_call: bool = True,
+    record: str | Path | None = None, resume: bool = False,
 ) -> ChargeRun:
     """Closed-loop charge with Formulation IV, V or VI (full state feedback).
 
     IV and V stop at ``study.soc_stop``; ``n_steps`` defaults to ``t_max / dt``. With a
     ``guard`` the run stops at the next step after SIGINT/SIGTERM and is marked
     interrupted (its completed steps kept). ``time_sim_call`` also measures one plant
-    simulation call over dt (10 repeats, for the timing table).
+    simulation call over dt (10 repeats, for the timing table; measured again when a
+    finished record is loaded: it is a property of this machine, not of the run).
+    ``record``/``resume``: stream the run into that folder / continue or load the run
+    recorded there (:func:`~lionmpc.control.run_closed_loop`).
     """
     plant_cell, model_cell = cells or study.cells()
     ctrl = NMPC(model_cell.dae, study.config(formulation))
@@ -262,8 +301,10 @@ def run_nmpc(
     steps = n_steps or round(study.t_max / study.dt)
     name = name or f"formulation-{formulation}"
     soc_stop = study.soc_stop if formulation in ("IV", "V") else None
-    monitor = LoopMonitor(steps, soc_stop, guard, progress, f"{name}")
-    res = _closed_loop(ctrl, plant, x0, z0, steps, monitor,
+    record = Path(record) if record is not None else None
+    monitor = LoopMonitor(steps, soc_stop, guard, progress, f"{name}",
+                          initial=_recorded_steps(record, resume))
+    res = _closed_loop(ctrl, plant, x0, z0, steps, monitor, record, resume,
                        estimator=P2DStateMap(plant_cell, model_cell))
     health = monitor.health(name, res, study.dt)
     t_sim = float("nan")
@@ -278,12 +319,14 @@ def run_nmpc_output_feedback(
     study: P2DStudy, soc_guess: float = 20.0, v_noise: float = 1e-3, Q_w: float = 1e-6,
     name: str = "formulation-IV-ekf", cells: tuple[P2DCell, P2DCell] | None = None,
     n_steps: int | None = None, seed: int = 0, progress: Progress = False,
-    guard: InterruptGuard | None = None,
+    guard: InterruptGuard | None = None, record: str | Path | None = None,
+    resume: bool = False,
 ) -> tuple[ChargeRun, np.ndarray]:
     """Formulation IV with *output feedback*: an EKF on the controller's model estimates
     the state from the measured voltage only (noise ``v_noise`` [V] std), starting from
     a wrong initial SOC ``soc_guess`` [%] (the plant starts at ``study.soc0``).
-    ``n_steps`` defaults to ``study.ekf_steps``.
+    ``n_steps`` defaults to ``study.ekf_steps``. ``record``/``resume`` as in
+    :func:`run_nmpc` (the EKF's state is checkpointed with each step).
 
     Returns the run and the estimated SOC at each step [%].
     """
@@ -301,8 +344,11 @@ def run_nmpc_output_feedback(
     x0, z0 = plant_cell.initial_state(study.soc0)
     plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
     steps = n_steps or study.ekf_steps
-    monitor = LoopMonitor(steps, study.soc_stop, guard, progress, name)
+    record = Path(record) if record is not None else None
+    monitor = LoopMonitor(steps, study.soc_stop, guard, progress, name,
+                          initial=_recorded_steps(record, resume))
     res = _closed_loop(NMPC(dae, study.config("IV")), plant, x0, z0, steps, monitor,
+                       record, resume,
                        estimator=ekf, measurement_noise={"V": v_noise}, seed=seed)
     u_prev = np.vstack([[0.0], res.u[:-1]])
     soc_hat = np.array([dae.evaluate_outputs(xh, dae.consistent_algebraic(xh, u, zg), u)["SOC"]
