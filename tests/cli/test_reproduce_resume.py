@@ -31,9 +31,13 @@ from lionmpc.studies.p2d import P2DStudy
 CMD = "import sys; from lionmpc.cli import main; sys.exit(main(sys.argv[1:]))"
 ARGS = ["reproduce", "p2d", "--quick", "--no-progress"]
 
-#: per-step columns that are wall-clock measurements (never equal between two runs);
-#: "Deadline missed" compares a solve time against dt, so it is a timing too
-TIMING_COLUMNS = ("NMPC solve time [s]", "Step time [s]", "Deadline missed")
+#: per-step columns not compared: wall-clock measurements (never equal between two
+#: runs; "Deadline missed" compares a solve time against dt) and IPOPT's iteration
+#: count, which is not reproducible either (Formulation VI's first step, a fresh solve
+#: in every run, never a resumed one, took 11, 14 and 15 iterations in three
+#: uninterrupted runs): a solver diagnostic, not a result
+TIMING_COLUMNS = ("NMPC solve time [s]", "Step time [s]", "Deadline missed",
+                  "NMPC iterations [-]")
 
 #: Tolerances of the resumed study against the uninterrupted one. Two *uninterrupted*
 #: --quick studies already differ (IPOPT with MUMPS is not bit-reproducible from run to
@@ -43,16 +47,15 @@ TIMING_COLUMNS = ("NMPC solve time [s]", "Step time [s]", "Deadline missed")
 #: <= 1e-11 relative in the plant data; up to 2.4e-8 V in the "NMPC prediction error"
 #: diagnostics (values of 1e-7..4e-5 V computed from the optimizer's prediction). A
 #: resume restarts from the checkpointed state (shortest round-trip floats) and the
-#: restored warm start, so it differs by the same solver-level noise (measured: see
-#: the test's printout). Tolerances: 1e-7 relative (30x the measured 3.1e-9; 6 uA/m^2
-#: on 63 A/m^2) + 1e-9 absolute for every number, 2e-7 V absolute for the
+#: restored warm start, so it differs by the same solver-level noise at most
+#: (measured: the killed-and-resumed run, Formulation V killed after 2 of 10 steps,
+#: equal to the last bit; the largest differences per file are printed).
+#: Tolerances: 1e-7 relative (30x the measured 3.1e-9; 6 uA/m^2 on 63 A/m^2) + 1e-9
+#: absolute for every number, 2e-7 V absolute for the
 #: prediction-error diagnostics (8x the measured noise). A resume that lost, repeated
 #: or re-ran steps differs by far more (percent of SOC) or in the row count.
 RTOL, ATOL = 1e-7, 1e-9
 PRED_ATOL = 2e-7
-#: IPOPT's iteration count of a step differs by one between two uninterrupted runs
-#: (measured: 14 vs 15 at Formulation VI's first step), the same noise; allowed: 2
-ITER_COLUMN, ITER_ATOL = "NMPC iterations [-]", 2
 
 
 def _cli(out: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -111,8 +114,7 @@ def _same_csv(path_a: Path, path_b: Path) -> float:
             continue
         if pd.api.types.is_numeric_dtype(a[col]) and a[col].dtype != bool:
             x, y = a[col].to_numpy(float), b[col].to_numpy(float)
-            atol = (PRED_ATOL if col.startswith("NMPC prediction error")
-                    else ITER_ATOL if col == ITER_COLUMN else ATOL)
+            atol = PRED_ATOL if col.startswith("NMPC prediction error") else ATOL
             np.testing.assert_allclose(x, y, rtol=RTOL, atol=atol, equal_nan=True,
                                        err_msg=f"{path_a.name}: {col}")
             d = np.abs(x - y) / np.maximum(np.abs(y), 1e-300)

@@ -121,8 +121,8 @@ def run(args: argparse.Namespace) -> int:
             except RunInterrupted as err:
                 print(f"{name}: interrupted by {err.signal_name} after "
                       f"{time.perf_counter() - t0:.1f} s; completed runs kept in "
-                      f"{out / name} (not all results were produced)", file=stdout,
-                      flush=True)
+                      f"{out / name} (not all results were produced; continue with "
+                      "--resume)", file=stdout, flush=True)
                 code = err.exit_code
                 break
             if guard.requested:  # the signal came after the study's last check

@@ -199,8 +199,10 @@ class _Writer:
         if status == "interrupted":
             text += (f"**{INTERRUPTED_MARK}**: stopped by {signal_name} during "
                      f"{self.current or 'the study'}; only the runs below were completed "
-                     "(the last one possibly partial, see its outcome). Rerun for the full "
-                     "study.\n\n")
+                     "(the last one possibly partial, see its outcome). Resume with "
+                     "`lionmpc reproduce ... --resume` (same options) for the full study: "
+                     f"the runs recorded in {RECORDS}/ continue where they stopped."
+                     "\n\n")
         elif status == "failed":
             text += (f"**{FAILED_MARK}**: an error stopped the study during "
                      f"{self.current or 'the study'}: {(extra or {}).get('error')}; only "
