@@ -374,10 +374,7 @@ def run_closed_loop(
                     plan = np.asarray(sol.U, dtype=float)
                     plan = plan.reshape(p, nu) if plan.size == p * nu else np.full((p, nu),
                                                                                   np.nan)
-                    if np.all(np.isfinite(plan)):
-                        pv = float(max(0.0, np.max(plan - prob.u_ub), np.max(prob.u_lb - plan)))
-                    else:
-                        pv = float("nan")
+                    pv = float(sol.plan_violation)  # computed by NMPC.step from this plan
                     y_pred = np.asarray(sol.y_pred, dtype=float)
                     y_pred = y_pred.reshape(p, ny) if y_pred.size == p * ny else np.full(
                         (p, ny), np.nan)
