@@ -112,3 +112,30 @@ def test_discretization_validation() -> None:
         P2DDiscretization(n_p=0)
     with pytest.raises(ValueError, match="solid must be one of"):
         P2DDiscretization(solid="spm")
+
+
+# ----- cell-level data: electrode Bruggeman exponent, cut-offs, area ------------------------
+def test_electrode_bruggeman_exponent_changes_only_the_solid_conductivity():
+    """``sigma_eff = sigma (1 - eps - eps_f)^b``: b = 1 is the paper's product exactly
+    (bit-identical default), b = 1.5 the independent power."""
+    p = P2DParameters()
+    frac = 1.0 - p.eps_p - p.epsf_p
+    assert p.sigma_eff("p") == p.sigma_p * frac  # exact: the default graph is unchanged
+    q = p.replace(brugg_solid_p=1.5, brugg_solid_n=0.0)
+    assert q.sigma_eff("p") == pytest.approx(p.sigma_p * frac**1.5, rel=1e-15)
+    assert q.sigma_eff("n") == p.sigma_n  # b = 0: no correction at all
+    assert q.specific_area("p") == p.specific_area("p")
+
+
+def test_current_density_needs_an_electrode_area():
+    p = P2DParameters()
+    with pytest.raises(ValueError, match="no electrode area"):
+        p.current_density(1.0)
+    q = p.replace(electrode_area=0.1, n_electrode_pairs=4)
+    assert q.total_electrode_area == pytest.approx(0.4)
+    assert q.current_density(2.0) == pytest.approx(5.0)  # 2 A over 0.4 m^2
+
+
+def test_voltage_cutoffs_must_be_ordered():
+    with pytest.raises(ValueError, match=r"v_min must be < v_max, got v_min = 4.3 V"):
+        P2DParameters(v_min=4.3, v_max=4.2)

@@ -333,14 +333,22 @@ PARAMETER_FIELDS = [n for n in P2DParameters.__dataclass_fields__ if n != "funct
 
 @pytest.mark.parametrize("name", PARAMETER_FIELDS)
 def test_every_parameter_rejects_nan_inf_and_out_of_range(name):
-    from lionmpc.models.p2d.parameters import PARAMETER_RANGES
+    from lionmpc.models.p2d.parameters import INTEGER_FIELDS, OPTIONAL_FIELDS, PARAMETER_RANGES
 
     lo, hi, _, _, _ = PARAMETER_RANGES[name]
-    for bad in (NAN, INF, -INF, lo - abs(lo) - 1.0, hi * 10 + 1.0):
+    if name in INTEGER_FIELDS:  # a count: any non-integer is a type error
+        for bad in (NAN, INF, 1.5, 2.0, True):
+            with pytest.raises(TypeError, match=rf"P2DParameters\.{name} must be an integer"):
+                P2DParameters(**{name: bad})
+        bads: tuple[float, ...] = (int(lo) - 1, int(hi) * 10 + 1)
+    else:
+        bads = (NAN, INF, -INF, lo - abs(lo) - 1.0, hi * 10 + 1.0)
+        with pytest.raises(TypeError, match=rf"P2DParameters\.{name} must be a real number"):
+            P2DParameters(**{name: "1"})
+    for bad in bads:
         with pytest.raises(ValueError, match=rf"P2DParameters\.{name} must be in .*got") as info:
             P2DParameters(**{name: bad})
         assert "\n" not in str(info.value)
-    with pytest.raises(TypeError, match=rf"P2DParameters\.{name} must be a real number"):
-        P2DParameters(**{name: "1"})
-    # Table AIII lies inside every range
-    assert lo <= getattr(P2DParameters(), name) <= hi
+    # Table AIII lies inside every range (an optional quantity it does not give is None)
+    value = getattr(P2DParameters(), name)
+    assert (value is None and name in OPTIONAL_FIELDS) or lo <= value <= hi

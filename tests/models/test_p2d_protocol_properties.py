@@ -25,7 +25,10 @@ from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cccv
 from lionmpc.models.p2d.parameters import PARAMETER_RANGES
 
 #: the numbers of the set (its functions are not perturbed)
-PERTURBED = [n for n in PARAMETER_RANGES if n not in ("F", "R", "T", "ocv_min")]
+#: (not the cell-level data: cut-offs, area, pairs and capacity do not enter the equations)
+PERTURBED = [n for n in PARAMETER_RANGES if n not in (
+    "F", "R", "T", "ocv_min", "v_min", "v_max", "electrode_area", "n_electrode_pairs",
+    "nominal_capacity")]
 V_MAX = 4.2
 #: event tolerance 1e-5 V; margin for the located point's re-solved algebraic state
 V_TOL = 1e-4
@@ -124,9 +127,13 @@ def test_cccv_under_parameter_perturbations_long(factors, soc0, c_rate):
 def test_any_parameter_value_is_accepted_or_named(name, value):
     """A random value of any field: accepted (then in its documented range) or a
     one-line ``ValueError`` naming the field."""
+    from lionmpc.models.p2d.parameters import INTEGER_FIELDS
+
+    # a non-integer count is a TypeError; anything else out of range a ValueError
+    errors = (ValueError, TypeError) if name in INTEGER_FIELDS else ValueError
     try:
         p = P2DParameters(**{name: value})
-    except ValueError as err:
+    except errors as err:
         assert str(err).startswith("P2DParameters") and name in str(err)
         return
     lo, hi, _, _, _ = PARAMETER_RANGES[name]

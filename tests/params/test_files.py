@@ -71,6 +71,9 @@ def test_save_load_round_trip_with_tables(tmp_path: Path) -> None:
 _numbers = {f: st.floats(lo, hi, exclude_min=lo_open, exclude_max=hi_open,
                          allow_nan=False, allow_infinity=False)
             for f, (lo, hi, lo_open, hi_open, _) in PARAMETER_RANGES.items()}
+_numbers["n_electrode_pairs"] = st.integers(1, 10_000)
+for _f in ("electrode_area", "nominal_capacity"):  # optional: absent (None) or a number
+    _numbers[_f] = st.none() | _numbers[_f]
 
 
 def _expr_texts(variables: tuple[str, ...]) -> st.SearchStrategy[str]:
@@ -97,6 +100,8 @@ def test_round_trip_of_random_values_and_expressions(nums, th_texts, c_texts) ->
     for r in "pn":  # keep the cross-checks satisfied
         nums[f"epsf_{r}"] = nums[f"epsf_{r}"] * (1 - nums[f"eps_{r}"]) * 0.99
         nums[f"cs0_{r}"] = nums[f"cs_max_{r}"] * min(max(nums[f"cs0_{r}"] / 5e5, 1e-6), 0.999)
+    nums["v_min"], nums["v_max"] = sorted((nums["v_min"], nums["v_max"]))
+    assume(nums["v_min"] < nums["v_max"])
     funs = {n: Expression(t, ("theta", "T")) for n, t in zip(("U_p", "U_n"), th_texts,
                                                                strict=True)}
     funs.update({n: Expression(t, ("c", "T")) for n, t in zip(("D_e", "kappa_e", "tdf"),
@@ -194,7 +199,7 @@ def test_malformed_files(text, match) -> None:
 def test_many_missing_keys_are_counted_not_all_listed() -> None:
     doc = {"Header": {"lionmpc": 1, "Kind": "P2D"}, "Parameters": {"Separator porosity": 0.4}}
     with pytest.raises(ParameterFileError, match=r"missing parameter\(s\): 'Positive "
-                       r"electrode thickness \[m\]', .* and 29 more \(every parameter"):
+                       r"electrode thickness \[m\]', .* and 31 more \(every parameter"):
         _load(doc)
 
 
@@ -252,5 +257,6 @@ def test_mutated_files_load_or_fail_with_one_clear_error(data) -> None:
 def test_number_keys_cover_every_field() -> None:
     fields = {f.name for f in dataclasses.fields(P2DParameters)} - {"functions"}
     assert set(P2D_NUMBERS) == fields == set(PARAMETER_RANGES)
-    assert {key(*v) for v in P2D_NUMBERS.values()} | {key(*v) for v in P2D_FUNCTIONS.values()} \
-        == set(_doc()["Parameters"])
+    # the shipped paper set writes every key but the optional ones it does not give
+    given = {key(*v) for f, v in P2D_NUMBERS.items() if getattr(P2DParameters(), f) is not None}
+    assert given | {key(*v) for v in P2D_FUNCTIONS.values()} == set(_doc()["Parameters"])

@@ -12,7 +12,8 @@ A file is a JSON object with two members::
 
 ``Header.lionmpc`` is the format version (1) and recognises our files; ``Kind`` is
 ``"P2D"`` or ``"thin film"``. ``Parameters`` must hold every key of the kind
-(:mod:`lionmpc.params.schema`) and nothing else: numbers as JSON numbers, functions as
+(:mod:`lionmpc.params.schema`; the few listed in ``schema.P2D_OPTIONAL`` may be left out
+and then take their documented default) and nothing else: numbers as JSON numbers, functions as
 expression strings (:mod:`lionmpc.params.expressions`) or tables
 (:mod:`lionmpc.params.tables`).
 
@@ -192,7 +193,7 @@ def _from_document(doc: Any, check: bool) -> ParameterSet:
 
 
 def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
-                ) -> dict[str, Any]:
+                optional: tuple[str, ...] = ()) -> dict[str, Any]:
     """``field -> value`` from the file's keys; unknown, missing or mis-united keys raise."""
     by_name = {name: (f, unit) for f, (name, unit) in expected.items()}
     out: dict[str, Any] = {}
@@ -216,7 +217,8 @@ def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
                 f"{'[' + want + ']' if want else 'none (dimensionless)'} (write the value in "
                 f"{want or 'no unit'} as {schema.key(name, want)!r}; no unit conversion)")
         out[f] = v
-    missing = [schema.key(*expected[f]) for f in expected if f not in out]
+    missing = [schema.key(*expected[f]) for f in expected
+               if f not in out and f not in optional]
     if missing:
         shown = ", ".join(repr(m) for m in missing[:4])
         more = f" and {len(missing) - 4} more" if len(missing) > 4 else ""
@@ -249,11 +251,16 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
     from lionmpc.models.p2d.parameters import PARAMETER_RANGES, P2DParameters
 
     table = {**schema.P2D_NUMBERS, **schema.P2D_FUNCTIONS}
-    values = _match_keys(d, table)
+    values = _match_keys(d, table, tuple(schema.P2D_OPTIONAL))
     nums: dict[str, Any] = {}
     for f in schema.P2D_NUMBERS:
         k = schema.key(*table[f])
+        if f not in values:  # an optional key left out: its documented default
+            nums[f] = schema.P2D_OPTIONAL[f]
+            continue
         v = _check_number(k, values[f])
+        if f == "n_electrode_pairs" and not isinstance(v, int):
+            raise ParameterFileError(f"{k!r} must be an integer, got {v!r}")
         lo, hi, lo_open, hi_open, unit = PARAMETER_RANGES[f]
         try:
             check_range(repr(k), v, lo, hi, lo_open=lo_open, hi_open=hi_open, unit=unit)
@@ -364,7 +371,8 @@ def to_document(pset: ParameterSet) -> dict[str, Any]:
     params: dict[str, Any] = {}
     if pset.kind == "P2D":
         for f, (name, unit) in schema.P2D_NUMBERS.items():
-            params[schema.key(name, unit)] = getattr(p, f)
+            if getattr(p, f) is not None:  # None: an optional quantity not given
+                params[schema.key(name, unit)] = getattr(p, f)
         for f, (name, unit) in schema.P2D_FUNCTIONS.items():
             params[schema.key(name, unit)] = getattr(p.functions, f).to_json()
     elif pset.kind == "thin film":

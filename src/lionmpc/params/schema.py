@@ -53,6 +53,25 @@ _P2D_NAMES: dict[str, str] = {
     "T": "Temperature",
     "t_plus": "Cation transference number",
     "ocv_min": "Open-circuit voltage at SOC 0 %",
+    "v_min": "Lower voltage cut-off",
+    "v_max": "Upper voltage cut-off",
+    "brugg_solid_p": "Positive electrode Bruggeman coefficient (electrode)",
+    "brugg_solid_n": "Negative electrode Bruggeman coefficient (electrode)",
+    "electrode_area": "Electrode area",
+    "n_electrode_pairs": "Number of electrodes connected in parallel to make a cell",
+    "nominal_capacity": "Nominal cell capacity",
+}
+
+#: P2D keys that a file may leave out, with the value they then take [decision]: the
+#: solid-conductivity exponent of the paper (1), one electrode pair, and a cell described
+#: per m^2 (no area, no nominal capacity). Every other key is required (the voltage
+#: cut-offs too: a silently assumed 4.2 V is wrong for an LFP cell).
+P2D_OPTIONAL: dict[str, float | int | None] = {
+    "brugg_solid_p": 1.0,
+    "brugg_solid_n": 1.0,
+    "electrode_area": None,
+    "n_electrode_pairs": 1,
+    "nominal_capacity": None,
 }
 
 #: P2D number fields: field -> (file name, unit); units from ``PARAMETER_RANGES``.

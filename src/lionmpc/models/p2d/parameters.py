@@ -31,7 +31,11 @@ from lionmpc.params.functions import P2DFunctions, paper_functions
 #: 1e-18..1e-10 m^2/s; rate constants 1e-14..1e-6 m^2.5/(mol^0.5 s); solid
 #: conductivities 1e-3..1e8 S/m; Bruggeman exponents 1..5; temperatures -40..80 degC
 #: (233.15..353.15 K, the operating range of a lithium-ion cell); the Faraday and gas
-#: constants within 0.5 % of CODATA (the paper uses F = 96487); ``ocv_min`` 1.5..4 V.
+#: constants within 0.5 % of CODATA (the paper uses F = 96487); ``ocv_min`` 1.5..4 V;
+#: electrode Bruggeman exponents 0..5 (PyBaMM sets use 0 to 1.5); voltage cut-offs
+#: 1..5 V (sodium-ion and LTO cells go below 1.5 V); electrode areas 1 mm^2..100 m^2
+#: (coin cells to large-format stacks); 1..10000 electrode pairs; capacities
+#: 1 uAh..100 kAh.
 PARAMETER_RANGES: dict[str, tuple[float, float, bool, bool, str]] = {
     **{f"l_{r}": (1e-7, 1e-3, False, False, "m") for r in "psn"},
     **{f"eps_{r}": (0.0, 1.0, True, True, "") for r in "psn"},
@@ -49,7 +53,17 @@ PARAMETER_RANGES: dict[str, tuple[float, float, bool, bool, str]] = {
     "T": (233.15, 353.15, False, False, "K"),
     "t_plus": (0.0, 1.0, False, True, ""),
     "ocv_min": (1.5, 4.0, False, False, "V"),
+    **{f"brugg_solid_{r}": (0.0, 5.0, False, False, "") for r in "pn"},
+    "v_min": (1.0, 5.0, False, False, "V"),
+    "v_max": (1.0, 5.0, False, False, "V"),
+    "electrode_area": (1e-6, 100.0, False, False, "m2"),
+    "n_electrode_pairs": (1, 10_000, False, False, ""),
+    "nominal_capacity": (1e-6, 1e5, False, False, "A.h"),
 }
+#: Fields that may be ``None`` (not given): the cell is described per m^2 of electrode.
+OPTIONAL_FIELDS = ("electrode_area", "nominal_capacity")
+#: Fields that must be integers.
+INTEGER_FIELDS = ("n_electrode_pairs",)
 
 
 @dataclass(frozen=True)
@@ -93,6 +107,22 @@ class P2DParameters:
         T: Temperature [K].
         t_plus: Cation transference number [-].
         ocv_min: Open-circuit voltage that defines SOC 0 % [V] (SPEC [choice]: 2.8 V).
+            A cell given by a stoichiometry window (BPX) gets the OCV at the window's
+            lower end here, so that :attr:`theta_min` is the window's value.
+        brugg_solid_p: Positive electrode Bruggeman exponent of the solid conductivity
+            [-]: ``sigma_eff = sigma (1 - eps - eps_f)^b`` (PyBaMM's "Bruggeman
+            coefficient (electrode)"); 1 is the paper's ``sigma (1 - eps - eps_f)``.
+        brugg_solid_n: Negative electrode Bruggeman exponent of the solid conductivity [-].
+        v_min: Lower voltage cut-off of the cell [V] (the paper's cell: 2.8).
+        v_max: Upper voltage cut-off of the cell [V] (the paper's cell: 4.2); the
+            voltage window of the studies and of ``lionmpc simulate``.
+        electrode_area: Electrode area of one electrode pair [m2]; ``None``: the cell is
+            described per m^2 (as the paper's), and currents in A are not defined.
+        n_electrode_pairs: Number of electrode pairs connected in parallel [-]
+            (PyBaMM's "Number of electrodes connected in parallel to make a cell").
+        nominal_capacity: Nominal cell capacity [A.h] as the data source states it
+            (reference only; the model's capacity is :attr:`capacity_Ah_per_m2` times
+            the total electrode area); ``None``: not given.
         functions: the cell's functions U_p, U_n, D_e, kappa_e, tdf (P2DFunctions).
     """
 
@@ -125,6 +155,13 @@ class P2DParameters:
     T: float = 298.15
     t_plus: float = 0.38
     ocv_min: float = 2.8
+    brugg_solid_p: float = 1.0
+    brugg_solid_n: float = 1.0
+    v_min: float = 2.8
+    v_max: float = 4.2
+    electrode_area: float | None = None
+    n_electrode_pairs: int = 1
+    nominal_capacity: float | None = None
     functions: P2DFunctions = field(default_factory=paper_functions)
 
     def __post_init__(self) -> None:
@@ -135,7 +172,13 @@ class P2DParameters:
             if f.name == "functions":
                 continue
             value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            if value is None and f.name in OPTIONAL_FIELDS:
+                continue
+            if f.name in INTEGER_FIELDS:
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise TypeError(f"P2DParameters.{f.name} must be an integer, got "
+                                    f"{value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int | float):
                 raise TypeError(f"P2DParameters.{f.name} must be a real number, got {value!r}")
             lo, hi, lo_open, hi_open, unit = PARAMETER_RANGES[f.name]
             check_range(f"P2DParameters.{f.name}", value, lo, hi, lo_open=lo_open,
@@ -150,6 +193,9 @@ class P2DParameters:
             cs0, csmax = getattr(self, f"cs0_{r}"), getattr(self, f"cs_max_{r}")
             check_range(f"P2DParameters.cs0_{r}", cs0, 0, csmax, lo_open=True,
                         hi_open=True, unit="mol.m-3 (0 < cs0 < cs_max)")
+        if not self.v_min < self.v_max:
+            raise ValueError(f"P2DParameters: v_min must be < v_max, got v_min = "
+                             f"{self.v_min:g} V, v_max = {self.v_max:g} V")
 
     # ----- construction ------------------------------------------------------------------
     def replace(self, **changes: Any) -> P2DParameters:
@@ -188,7 +234,7 @@ class P2DParameters:
         equal to the shipped set ``"paper-controller"`` (tested)."""
         return cls(Ds_p=2.4e-14, k_p=7.567e-10)
 
-    def as_dict(self) -> dict[str, float]:
+    def as_dict(self) -> dict[str, float | int | None]:
         """All numbers as a name -> value dict (the functions are :attr:`functions`)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if f.name != "functions"}
@@ -212,8 +258,28 @@ class P2DParameters:
         return 3.0 * self.solid_fraction(region) / getattr(self, f"Rp_{region}")
 
     def sigma_eff(self, region: str) -> float:
-        """Effective solid conductivity ``sigma (1 - eps - eps_f)`` [S.m-1]."""
-        return getattr(self, f"sigma_{region}") * self.solid_fraction(region)
+        """Effective solid conductivity ``sigma (1 - eps - eps_f)^b`` [S.m-1]
+        (``b = brugg_solid``; 1 for the paper's cells, and then exactly the product)."""
+        b = getattr(self, f"brugg_solid_{region}")
+        frac = self.solid_fraction(region)
+        return getattr(self, f"sigma_{region}") * (frac if b == 1.0 else frac**b)
+
+    # ----- cell level ----------------------------------------------------------------------
+    @property
+    def total_electrode_area(self) -> float | None:
+        """``electrode_area * n_electrode_pairs`` [m2] (``None`` for a per-m^2 cell)."""
+        if self.electrode_area is None:
+            return None
+        return self.electrode_area * self.n_electrode_pairs
+
+    def current_density(self, current_A: float) -> float:
+        """Current density [A.m-2] of a cell current [A] (``ValueError`` for a cell
+        without an :attr:`electrode_area`)."""
+        area = self.total_electrode_area
+        if area is None:
+            raise ValueError("this cell has no electrode area (it is described per m^2): "
+                             "give currents as a density [A/m2] or a C-rate")
+        return float(current_A) / area
 
     @property
     def L(self) -> float:
