@@ -29,8 +29,8 @@ class SingleShooting(Transcription):
     reports the state at ``j dt / n`` (j = 1..n) of each interval, and the right limit
     after each input change (interval start, i < m) comes from a Newton solve of
     ``g(x, z, U_i) = 0`` inside the NLP (CasADi ``rootfinder``, derivatives by the
-    implicit function theorem); the interior points take their algebraic states from
-    the same Newton solve.
+    implicit function theorem); every other output point (interior and interval end)
+    takes its algebraic state from the same Newton solve, started from the integrator's.
     """
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem) -> None:
@@ -43,11 +43,14 @@ class SingleShooting(Transcription):
                             name=f"{model.name}_pred")
         h = model.output_function
         zsolve = None
-        # The algebraic states at interior output times come from a Newton solve of
-        # g(X_j, z, u) = 0, not from the integrator's zf: CasADi's IDAS adjoint fails
-        # (IDA_ERR_FAIL in the backward problem) for seeds on zf at interior grid
-        # points, and z is a function of (x, u) anyway (index 1).
-        if nz and problem.bounded_outputs:
+        # The algebraic states at every output time come from a Newton solve of
+        # g(X_j, z, u) = 0 (z is a function of (x, u): index 1), never from the
+        # integrator's zf: CasADi's IDAS adjoint fails (IDA_ERR_FAIL in the backward
+        # problem) for seeds on zf at interior grid points, and in CasADi 3.8.1 (the
+        # version PyBaMM pins) the reverse-mode derivative of zf with respect to p is
+        # silently zero at the final time too (measured: d zf/d p = 1 forward, 1.4e-19
+        # reverse, on z = x + u), which made IPOPT stop at a wrong optimum.
+        if nz:
             G = ca.Function("g", [model.z, ca.vertcat(model.x, model.u)], [model.alg])
             # error_on_fail: a right-limit z that did not converge must fail the NLP
             # evaluation (a failed step with its reason), not enter the constraints
@@ -76,14 +79,13 @@ class SingleShooting(Transcription):
                 zk = z_start
             res = F(x0=xk, z0=zk, p=ui)
             X, Z = res["xf"], res["zf"]
+            Zs = [zsolve(Z[:, j], ca.vertcat(X[:, j], ui)) if zsolve is not None else Z[:, j]
+                  for j in range(ns)]
             for j in range(ns):
-                zj = Z[:, j]
-                if j < ns - 1 and zsolve is not None:
-                    zj = zsolve(zj, ca.vertcat(X[:, j], ui))
-                yj = h(X[:, j], zj, ui)
+                yj = h(X[:, j], Zs[j], ui)
                 items += self._bound_items(yj, bias, (i, j + 1))
                 y_con.append(yj.T)
-            xk, zk = X[:, -1], Z[:, -1]
+            xk, zk = X[:, -1], Zs[-1]
             y = h(xk, zk, ui)
             y_pred.append(y.T)
             J += self._tracking_cost(y, v_set[:, i])
