@@ -49,8 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``lionmpc`` argument parser with its subcommands."""
     parser = argparse.ArgumentParser(prog="lionmpc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    from lionmpc.cli import reproduce, simulate
+    from lionmpc.cli import charge, reproduce, simulate
 
+    charge.add_parser(sub)
     reproduce.add_parser(sub)
     simulate.add_parser(sub)
     return parser
