@@ -40,7 +40,7 @@ def test_python_blocks_run(path: Path, tmp_path: Path) -> None:
         for line, code in blocks(path):
             try:
                 exec(compile(code, f"{path.name}:{line}", "exec"), namespace)
-            except Exception as err:  # noqa: BLE001 - reported with the block's place
+            except Exception as err:
                 pytest.fail(f"{path.name}, block at line {line}: {type(err).__name__}: {err}")
     finally:
         os.chdir(cwd)
