@@ -20,6 +20,10 @@ The second line inverts the two-parameter surface relation
 ``theta_surf = theta_avg + (8/35) q_avg - Rp j / (35 Ds cs_max)``, so the reduced model
 starts from the plant's *surface* stoichiometry (which sets voltage and plating
 overpotential) and its lithium inventory. ``Ds`` is the controller model's own.
+
+The algebraic states are shared, except the surface stoichiometries that a cell with a
+particle diffusivity factor carries as unknowns (last in ``z``): the model gets the
+plant's surface stoichiometries there (a model without them drops them).
 """
 
 from __future__ import annotations
@@ -49,7 +53,8 @@ class P2DStateMap:
             raise ValueError("a plant with solid='fast' can only feed a model with "
                              "solid='fast'")
         self.plant, self.model = plant, model
-        self._identity = dp.solid == dm.solid and (dp.solid == "fast" or dp.n_r == dm.n_r)
+        self._identity = (dp.solid == dm.solid and (dp.solid == "fast" or dp.n_r == dm.n_r)
+                          and plant.layout == model.layout)
 
     def __call__(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._identity:
@@ -80,4 +85,20 @@ class P2DStateMap:
                     BarycentricInterpolator(nodes, np.append(th_k, ths_k))(model.radial.u[:-1])
                     for th_k, ths_k in zip(th, th_surf, strict=True)])
             x_new[xs_m[f"sol_{r}"]] = block
-        return x_new, np.asarray(z)
+        return x_new, self._map_z(prof, np.asarray(z))
+
+    def _map_z(self, prof: dict[str, np.ndarray], z: np.ndarray) -> np.ndarray:
+        """The model's ``z``: the shared part of the plant's, then the model's surface
+        stoichiometry unknowns (if any) from the plant's surface profile."""
+        lay_m = self.model.layout
+        zs_m = lay_m.z_slices()
+        z = np.ravel(z)
+        z_new = np.empty(lay_m.nz)
+        shared = zs_m["ths_p"].start  # the surface unknowns come last
+        z_new[:shared] = z[:shared]
+        n_p = lay_m.np_
+        par = self.model.params
+        for r, sl in (("p", slice(0, n_p)), ("n", slice(n_p, None))):
+            if zs_m[f"ths_{r}"].stop > zs_m[f"ths_{r}"].start:
+                z_new[zs_m[f"ths_{r}"]] = prof["cs_surf"][sl] / getattr(par, f"cs_max_{r}")
+        return z_new

@@ -12,7 +12,8 @@ A file is a JSON object with two members::
 
 ``Header.lionmpc`` is the format version (1) and recognises our files; ``Kind`` is
 ``"P2D"`` or ``"thin film"``. ``Parameters`` must hold every key of the kind
-(:mod:`lionmpc.params.schema`) and nothing else: numbers as JSON numbers, functions as
+(:mod:`lionmpc.params.schema`; the optional ones of ``P2D_OPTIONAL_FUNCTIONS`` may be
+absent) and nothing else: numbers as JSON numbers, functions as
 expression strings (:mod:`lionmpc.params.expressions`) or tables
 (:mod:`lionmpc.params.tables`).
 
@@ -225,6 +226,33 @@ def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
     return out
 
 
+def _take_optional(given: dict[str, Any], optional: dict[str, tuple[str, str]],
+                   ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split the optional keys off a file's parameters: ``(rest, field -> value)``.
+
+    A key is optional if its name is one of ``optional``'s; its unit must be the listed
+    one and it may appear once. The rest goes to :func:`_match_keys` (all required).
+    """
+    by_name = {name: (f, unit) for f, (name, unit) in optional.items()}
+    rest: dict[str, Any] = {}
+    out: dict[str, Any] = {}
+    for k, v in given.items():
+        name, unit = schema.split_key(k) if isinstance(k, str) else (None, "")
+        if name not in by_name:
+            rest[k] = v
+            continue
+        f, want = by_name[name]
+        if f in out:
+            raise ParameterFileError(f"{k!r} gives {schema.key(name, want)!r} a second time")
+        if unit != want:
+            raise ParameterFileError(
+                f"{k!r}: unit [{unit}] is not the expected "
+                f"{'[' + want + ']' if want else 'none (dimensionless)'} (write it as "
+                f"{schema.key(name, want)!r}; no unit conversion)")
+        out[f] = v
+    return rest, out
+
+
 def _check_number(key: str, v: Any) -> float | int:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise ParameterFileError(f"{key!r} must be a number, got {json.dumps(v)[:60]}")
@@ -249,6 +277,7 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
     from lionmpc.models.p2d.parameters import PARAMETER_RANGES, P2DParameters
 
     table = {**schema.P2D_NUMBERS, **schema.P2D_FUNCTIONS}
+    d, optional = _take_optional(d, schema.P2D_OPTIONAL_FUNCTIONS)
     values = _match_keys(d, table)
     nums: dict[str, Any] = {}
     for f in schema.P2D_NUMBERS:
@@ -272,10 +301,17 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
             funs[f] = make_function(f, values[f])
         except ValueError as err:
             raise ParameterFileError(f"{k!r}: {err}") from None
+    for f, v in optional.items():
+        k = schema.key(*schema.P2D_OPTIONAL_FUNCTIONS[f])
+        try:
+            funs[f] = make_function(f, v)
+        except ValueError as err:
+            raise ParameterFileError(f"{k!r}: {err}") from None
     try:
         p = P2DParameters(**nums, functions=P2DFunctions(**funs))
     except (ValueError, TypeError) as err:
-        raise ParameterFileError(_rename(err, "P2DParameters", table)) from None
+        raise ParameterFileError(_rename(err, "P2DParameters",
+                                         {**table, **schema.P2D_OPTIONAL_FUNCTIONS})) from None
     if check:
         try:
             check_p2d_functions(p)
@@ -305,13 +341,17 @@ def check_p2d_functions(p: Any) -> None:
       an OCP table must cover its window (its linear extrapolation is a solver
       safeguard, not data);
     * ``D``, ``kappa`` and the thermodynamic factor finite and > 0 for ``c`` in
-      :data:`ELECTROLYTE_CHECK_SPAN` times ``c0``.
+      :data:`ELECTROLYTE_CHECK_SPAN` times ``c0``;
+    * the optional diffusivity and rate-constant factors that are set finite and > 0
+      for theta in [0, 1] (:meth:`P2DFunctions.check_factors`).
 
     ``ValueError`` naming the function's file key and where it fails.
     """
     names = {f: schema.key(*v) for f, v in schema.P2D_FUNCTIONS.items()}
     fn = p.functions
     T = p.T
+    fn.check_factors(T, {f: schema.key(*v) for f, v in
+                         schema.P2D_OPTIONAL_FUNCTIONS.items()})
     c = np.linspace(ELECTROLYTE_CHECK_SPAN[0] * p.c0, ELECTROLYTE_CHECK_SPAN[1] * p.c0, 501)
     for f in ("D_e", "kappa_e", "tdf"):
         v = np.broadcast_to(np.asarray(getattr(fn, f)(c, T), dtype=float), c.shape)
@@ -367,6 +407,9 @@ def to_document(pset: ParameterSet) -> dict[str, Any]:
             params[schema.key(name, unit)] = getattr(p, f)
         for f, (name, unit) in schema.P2D_FUNCTIONS.items():
             params[schema.key(name, unit)] = getattr(p.functions, f).to_json()
+        for f, (name, unit) in schema.P2D_OPTIONAL_FUNCTIONS.items():
+            if getattr(p.functions, f) is not None:  # saved only when set
+                params[schema.key(name, unit)] = getattr(p.functions, f).to_json()
     elif pset.kind == "thin film":
         for f, (name, unit) in schema.THINFILM_NUMBERS.items():
             params[schema.key(name, unit)] = getattr(p, f)

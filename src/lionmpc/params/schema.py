@@ -69,6 +69,16 @@ P2D_FUNCTIONS: dict[str, tuple[str, str]] = {
     "tdf": ("Electrolyte thermodynamic factor times (1 - t+)", ""),
 }
 
+#: Optional P2D function fields (absent from a file: ``None``, a constant property;
+#: saved only when set): field -> (file name, unit). Dimensionless factors on the
+#: numbers ``Ds_p``, ``Ds_n``, ``k_p``, ``k_n`` (see :mod:`lionmpc.params.functions`).
+P2D_OPTIONAL_FUNCTIONS: dict[str, tuple[str, str]] = {
+    "Ds_p_factor": ("Positive particle diffusivity factor", ""),
+    "Ds_n_factor": ("Negative particle diffusivity factor", ""),
+    "k_p_factor": ("Positive electrode reaction rate constant factor", ""),
+    "k_n_factor": ("Negative electrode reaction rate constant factor", ""),
+}
+
 #: Thin-film fields (paper Table II, its units): field -> (file name, unit).
 THINFILM_NUMBERS: dict[str, tuple[str, str]] = {
     "F": ("Faraday constant", "C.mol-1"),

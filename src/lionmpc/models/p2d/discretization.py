@@ -16,13 +16,21 @@ Particles (r): with spherical symmetry the concentration is a polynomial in
 ``u = (r / Rp)^2`` (Villadsen-Michelsen). Interior nodes are the Gauss-Jacobi points of
 weight ``u^(1/2)`` (``roots_jacobi(M, 0, 0.5)``), plus the surface ``u = 1``. The same
 argument makes the quadrature of the volume average exact for the collocated equations.
+
+With a stoichiometry-dependent diffusivity ``D = Ds f(c)`` the radial operator is taken
+in conservative form, ``(1/r^2) d/dr(r^2 f dc/dr) = 6 N + 4 u dN/du`` with the flux
+``N = f(c) dc/du`` at all nodes (:meth:`RadialGrid.variable_divergence`); the Gauss-Jacobi
+average of it is exactly ``6 N(1)`` (the surface flux), so the lithium balance stays
+exact.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
+import casadi as ca
 import numpy as np
 from scipy.special import roots_jacobi
 
@@ -123,6 +131,38 @@ class RadialGrid:
         """
         gs = self.grad_surf
         return -gs[:-1] / gs[-1], 1.0 / gs[-1]
+
+    @cached_property
+    def d_du(self) -> np.ndarray:
+        """First-derivative matrix with respect to ``u`` on all nodes ``[interior...,
+        1]`` (``grad_surf`` is ``2 * d_du[-1]``)."""
+        return lagrange_differentiation_matrices(self.u)[0]
+
+    def variable_divergence(self, c: Any, f: Any) -> Any:
+        """Conservative radial operator ``(1/r^2) d/dr(r^2 f dc/dr)`` (r in units of Rp)
+        at the interior nodes, for a diffusivity factor ``f`` known at the nodes.
+
+        Args:
+            c: values at all nodes, ``(m + 1) x n`` (one particle per column; CasADi or
+                NumPy).
+            f: the factor at the same nodes, same shape.
+
+        Returns ``(6 N + 4 u dN/du)[:m]`` with ``N = f * (d_du @ c)`` interpolated by the
+        Lagrange polynomial through the nodes. Its average with :attr:`w_avg` is exactly
+        ``6 N(1) = 3 f(1) (dc/dr)(1)`` (degree ``m``: exact for the ``m``-point rule), the
+        discrete counterpart of the divergence theorem. For ``f = 1`` it is :attr:`lap`
+        up to round-off (``lap`` uses ``D2`` with exact row sums, this ``D1 D1``).
+        """
+        D1 = self.d_du
+        if isinstance(c, ca.SX | ca.MX | ca.DM) or isinstance(f, ca.SX | ca.MX | ca.DM):
+            D = ca.DM(D1)
+            N = f * ca.mtimes(D, c)
+            out = 6.0 * N + 4.0 * ca.repmat(ca.DM(self.u), 1, c.shape[1]) * ca.mtimes(D, N)
+            return out[: self.m, :]
+        c = np.asarray(c, dtype=float)
+        N = np.asarray(f, dtype=float) * (D1 @ c)
+        u = self.u.reshape((-1,) + (1,) * (c.ndim - 1))
+        return (6.0 * N + 4.0 * u * (D1 @ N))[: self.m]
 
 
 @dataclass(frozen=True)

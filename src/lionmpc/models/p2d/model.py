@@ -17,7 +17,9 @@ Scaled unknowns (all O(1)):
   sigma_eff``, so all entries are O(1)); the scaled flux
   ``j / j_ref`` at the interior electrode nodes, ``j_ref = I_ref / (a F l)`` with
   ``I_ref`` the 1C current density, so that the electrode-averaged scaled flux
-  equals the C-rate. The voltage-controlled variant appends ``I_app / I_ref``.
+  equals the C-rate; with a particle diffusivity factor (``solid="full"``), last, the
+  surface stoichiometry ``cs_surf / cs_max`` of each particle of that electrode (p then
+  n; see below). The voltage-controlled variant appends ``I_app / I_ref``.
 
 The electrolyte balance is written semi-explicitly, ``dc/dt = (...) / eps``.
 
@@ -26,6 +28,23 @@ the OCPs ``U_p``, ``U_n`` and the electrolyte ``D(c, T)``, ``kappa(c, T)`` and
 thermodynamic factor from :attr:`P2DParameters.functions` (expressions or B-spline
 tables, :mod:`lionmpc.params`), evaluated on the CasADi symbols. For the paper set the
 graph is the former hand-written one, and simulations are bit-identical to it.
+
+Stoichiometry-dependent particle properties (optional factors of
+:class:`~lionmpc.params.P2DFunctions`, ``None`` = constant, the graph unchanged):
+
+* ``k_r_factor`` ``g``: ``i0 = F k_r g(theta_surf, T) sqrt(c cs_surf (cs_max - cs_surf))``.
+* ``Ds_r_factor`` ``f`` (``solid="full"`` only; the two-parameter fast model assumes a
+  constant diffusivity and refuses a factor): ``Ds = Ds_r f(theta, T)`` and the radial
+  equation in conservative form, ``u = (r/Rp)^2``,
+  ``dtheta/dt = Ds_r/Rp^2 (6 N + 4 u dN/du)``, ``N = f(theta) dtheta/du``, with ``N``
+  the Lagrange interpolant of its nodal values on ``[interior..., surface]``
+  (:meth:`~lionmpc.models.p2d.discretization.RadialGrid.variable_divergence`). The flux
+  condition ``f(theta_s) dtheta/dr(Rp) = -j Rp / (Ds_r cs_max)`` is no longer linear in
+  the interior values, so the surface stoichiometry is an algebraic unknown of its own
+  per particle with that condition as its equation. The Gauss-Jacobi average of
+  ``6 N + 4 u N'`` is exactly ``6 N(1)`` (degree m), so the solid lithium balance stays
+  exact (round-off) as in the constant case. ``theta`` is clipped to [0, 1] where a factor
+  is evaluated (outside, the model is not valid; the factor is checked there).
 """
 
 from __future__ import annotations
@@ -70,6 +89,8 @@ class _Layout:
     nsol: int  # states per particle
     np_: int
     nn: int
+    ns_p: int = 0  # surface-stoichiometry unknowns in p (np_ with a Ds factor, else 0)
+    ns_n: int = 0  # the same in n
 
     @property
     def nx(self) -> int:
@@ -81,13 +102,15 @@ class _Layout:
 
     @property
     def nz(self) -> int:
-        return 4 + self.n_phi2 + (self.np_ + 2) + (self.nn + 2) + self.np_ + self.nn
+        return (4 + self.n_phi2 + (self.np_ + 2) + (self.nn + 2) + self.np_ + self.nn
+                + self.ns_p + self.ns_n)
 
     def z_slices(self) -> dict[str, slice]:
         out: dict[str, slice] = {}
         i = 0
         for name, n in (("c_bnd", 4), ("phi2", self.n_phi2), ("phi1_p", self.np_ + 2),
-                        ("phi1_n", self.nn + 2), ("j_p", self.np_), ("j_n", self.nn)):
+                        ("phi1_n", self.nn + 2), ("j_p", self.np_), ("j_n", self.nn),
+                        ("ths_p", self.ns_p), ("ths_n", self.ns_n)):
             out[name] = slice(i, i + n)
             i += n
         return out
@@ -98,6 +121,11 @@ class _Layout:
         return {"c_p": slice(0, a), "c_s": slice(a, a + b), "c_n": slice(a + b, i),
                 "sol_p": slice(i, i + self.nsol * self.np_),
                 "sol_n": slice(i + self.nsol * self.np_, self.nx)}
+
+
+def _clip01(v: ca.SX) -> ca.SX:
+    """``v`` clipped to [0, 1] (where a stoichiometry factor is evaluated)."""
+    return ca.fmin(ca.fmax(v, 0.0), 1.0)
 
 
 class P2DCell:
@@ -134,10 +162,23 @@ class P2DCell:
                              f"function names derive from it), got {name!r}")
         self.name = name
         d = self.discretization
+        fn = self.params.functions
+        if fn.factors:
+            fn.check_factors(self.params.T)
+        if d.solid == "fast":
+            for f in ("Ds_p_factor", "Ds_n_factor"):
+                if getattr(fn, f) is not None:
+                    raise ValueError(
+                        f"the parameter set has a particle diffusivity factor ({f}): the "
+                        "two-parameter solid model (solid='fast') assumes a constant "
+                        "diffusivity and cannot represent it; use solid='full'")
         self.grids: dict[str, RegionGrid] = {r: d.region(r) for r in ("p", "s", "n")}
         self.radial = d.radial() if d.solid == "full" else None
         nsol = 2 if d.solid == "fast" else d.n_r
-        self.layout = _Layout(nc=(d.n_p, d.n_s, d.n_n), nsol=nsol, np_=d.n_p, nn=d.n_n)
+        self.layout = _Layout(
+            nc=(d.n_p, d.n_s, d.n_n), nsol=nsol, np_=d.n_p, nn=d.n_n,
+            ns_p=d.n_p if fn.Ds_p_factor is not None else 0,
+            ns_n=d.n_n if fn.Ds_n_factor is not None else 0)
         self.I_ref = self.params.one_c_current
         self._cache: dict[Any, Any] = {}  # integrators built by the simulate module
         self.dae = self._build(voltage_controlled=False)
@@ -192,12 +233,29 @@ class P2DCell:
         th_surf: dict[str, ca.SX] = {}
         th_avg: dict[str, ca.SX] = {}
         sol_rhs: dict[str, ca.SX] = {}
+        surf_alg: dict[str, ca.SX] = {}  # flux conditions of variable-diffusivity particles
         for r, n in (("p", lay.np_), ("n", lay.nn)):
             Ds, Rp, csmax = getattr(p, f"Ds_{r}"), getattr(p, f"Rp_{r}"), getattr(
                 p, f"cs_max_{r}")
             s = x[xs[f"sol_{r}"]]
             j = jt[r] * jref[r]  # mol/m^2/s
-            if self.radial is None:
+            fD = getattr(fn, f"Ds_{r}_factor")
+            if fD is not None:
+                # variable diffusivity Ds * f(theta, T): conservative form, the surface
+                # stoichiometry an algebraic unknown with the flux condition as equation
+                rg = self.radial
+                m = rg.m
+                th = ca.reshape(s, m, n)
+                ths = z[zs[f"ths_{r}"]]
+                th_all = ca.vertcat(th, ths.T)  # (m + 1) x n: interior nodes, surface
+                fac = fD(_clip01(th_all), T) * ca.DM.ones(m + 1, n)
+                div = rg.variable_divergence(th_all, fac)
+                sol_rhs[r] = ca.reshape(Ds / Rp**2 * div, m * n, 1)
+                grad = -j * Rp / (Ds * csmax)  # f * d theta / d(r/Rp) at the surface
+                surf_alg[r] = (fac[m, :] * ca.mtimes(ca.DM(rg.grad_surf).T, th_all)).T - grad
+                th_surf[r] = ths
+                th_avg[r] = (ca.mtimes(ca.DM(rg.w_avg).T, th)).T
+            elif self.radial is None:
                 tav, qt = s[0::2], s[1::2]
                 th_avg[r] = tav
                 th_surf[r] = tav + 8.0 / 35.0 * qt - Rp * j / (35.0 * Ds * csmax)
@@ -282,9 +340,13 @@ class P2DCell:
             cint = chat[r][1:-1]
             i0 = 2.0 * k * np.sqrt(c0) * csmax * ca.sqrt(
                 ca.fmax(ca.fmax(cint, C_GUARD / c0) * ths * (1.0 - ths), THETA_GUARD))
+            gk = getattr(fn, f"k_{r}_factor")
+            if gk is not None:  # stoichiometry-dependent rate constant k g(theta_surf, T)
+                i0 = i0 * gk(_clip01(ths), T)
             eta = phi1[r][1:-1] - phi2[r][1:-1] - Ufun(ths)
             alg.append(eta * F / (R * T) - 2.0 * ca.asinh(jt[r] * jref[r] / i0))
 
+        alg += [surf_alg[r] for r in ("p", "n") if r in surf_alg]
         V = phi1["p"][0] - phi1["n"][-1]
         if voltage_controlled:
             alg.append(V - u[0])
@@ -357,6 +419,8 @@ class P2DCell:
         names += [f"Phi1_n[{i}]/s_n" for i in range(lay.nn + 2)]
         names += [f"j_p[{i}]/j_ref" for i in range(lay.np_)]
         names += [f"j_n[{i}]/j_ref" for i in range(lay.nn)]
+        names += [f"theta_surf_p[{i}]" for i in range(lay.ns_p)]
+        names += [f"theta_surf_n[{i}]" for i in range(lay.ns_n)]
         return names
 
     # ----- states ------------------------------------------------------------------------
@@ -380,6 +444,8 @@ class P2DCell:
         z0[zs["phi1_p"]] = 0.0
         z0[zs["phi1_p"].start] = Up - Un
         z0[zs["phi1_n"]] = 0.0
+        z0[zs["ths_p"]] = float(theta_p)
+        z0[zs["ths_n"]] = float(theta_n)
         return x0, z0
 
     def initial_state(self, soc: float) -> tuple[np.ndarray, np.ndarray]:
