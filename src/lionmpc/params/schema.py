@@ -13,7 +13,11 @@ the name is PyBaMM's; where our quantity differs from PyBaMM's, the name says so
 * ``... filler volume fraction``: inactive volume; PyBaMM gives the *active* material
   fraction ``1 - porosity - filler``.
 * ``... reaction rate constant [m2.5.mol-0.5.s-1]``: ``k`` of ``i0 = F k c^0.5
-  (cs_max - cs)^0.5 cs^0.5``; PyBaMM gives the exchange-current density as a function.
+  (cs_max - cs)^0.5 cs^0.5`` (times the optional ``... reaction rate constant factor``
+  g(theta_surf, T)); PyBaMM gives the exchange-current density as a function.
+* ``... particle diffusivity factor``, ``... reaction rate constant factor``: optional
+  dimensionless functions of (theta, T) multiplying the numbers ``Ds`` and ``k`` (which
+  stay the reference values); PyBaMM gives the diffusivity itself as a function.
 * ``Electrolyte thermodynamic factor times (1 - t+)``: the product
   ``(1 - t+)(1 + dln f/dln c)`` of the paper; PyBaMM's "Thermodynamic factor" is the
   second factor alone.
