@@ -12,8 +12,10 @@ A file is a JSON object with two members::
 
 ``Header.lionmpc`` is the format version (1) and recognises our files; ``Kind`` is
 ``"P2D"`` or ``"thin film"``. ``Parameters`` must hold every key of the kind
-(:mod:`lionmpc.params.schema`; the optional ones of ``P2D_OPTIONAL_FUNCTIONS`` may be
-absent) and nothing else: numbers as JSON numbers, functions as
+(:mod:`lionmpc.params.schema`; the few listed in ``schema.P2D_OPTIONAL`` may be left out
+and then take their documented default, and the functions of
+``schema.P2D_OPTIONAL_FUNCTIONS`` may be absent: ``None``) and nothing else: numbers as
+JSON numbers, functions as
 expression strings (:mod:`lionmpc.params.expressions`) or tables
 (:mod:`lionmpc.params.tables`).
 
@@ -193,7 +195,7 @@ def _from_document(doc: Any, check: bool) -> ParameterSet:
 
 
 def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
-                ) -> dict[str, Any]:
+                optional: tuple[str, ...] = ()) -> dict[str, Any]:
     """``field -> value`` from the file's keys; unknown, missing or mis-united keys raise."""
     by_name = {name: (f, unit) for f, (name, unit) in expected.items()}
     out: dict[str, Any] = {}
@@ -217,40 +219,14 @@ def _match_keys(given: dict[str, Any], expected: dict[str, tuple[str, str]],
                 f"{'[' + want + ']' if want else 'none (dimensionless)'} (write the value in "
                 f"{want or 'no unit'} as {schema.key(name, want)!r}; no unit conversion)")
         out[f] = v
-    missing = [schema.key(*expected[f]) for f in expected if f not in out]
+    missing = [schema.key(*expected[f]) for f in expected
+               if f not in out and f not in optional]
     if missing:
         shown = ", ".join(repr(m) for m in missing[:4])
         more = f" and {len(missing) - 4} more" if len(missing) > 4 else ""
         raise ParameterFileError(f"missing parameter(s): {shown}{more} (every parameter of "
                                  "the kind is required)")
     return out
-
-
-def _take_optional(given: dict[str, Any], optional: dict[str, tuple[str, str]],
-                   ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Split the optional keys off a file's parameters: ``(rest, field -> value)``.
-
-    A key is optional if its name is one of ``optional``'s; its unit must be the listed
-    one and it may appear once. The rest goes to :func:`_match_keys` (all required).
-    """
-    by_name = {name: (f, unit) for f, (name, unit) in optional.items()}
-    rest: dict[str, Any] = {}
-    out: dict[str, Any] = {}
-    for k, v in given.items():
-        name, unit = schema.split_key(k) if isinstance(k, str) else (None, "")
-        if name not in by_name:
-            rest[k] = v
-            continue
-        f, want = by_name[name]
-        if f in out:
-            raise ParameterFileError(f"{k!r} gives {schema.key(name, want)!r} a second time")
-        if unit != want:
-            raise ParameterFileError(
-                f"{k!r}: unit [{unit}] is not the expected "
-                f"{'[' + want + ']' if want else 'none (dimensionless)'} (write it as "
-                f"{schema.key(name, want)!r}; no unit conversion)")
-        out[f] = v
-    return rest, out
 
 
 def _check_number(key: str, v: Any) -> float | int:
@@ -277,12 +253,17 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
     from lionmpc.models.p2d.parameters import PARAMETER_RANGES, P2DParameters
 
     table = {**schema.P2D_NUMBERS, **schema.P2D_FUNCTIONS}
-    d, optional = _take_optional(d, schema.P2D_OPTIONAL_FUNCTIONS)
-    values = _match_keys(d, table)
+    values = _match_keys(d, {**table, **schema.P2D_OPTIONAL_FUNCTIONS},
+                         (*schema.P2D_OPTIONAL, *schema.P2D_OPTIONAL_FUNCTIONS))
     nums: dict[str, Any] = {}
     for f in schema.P2D_NUMBERS:
         k = schema.key(*table[f])
+        if f not in values:  # an optional key left out: its documented default
+            nums[f] = schema.P2D_OPTIONAL[f]
+            continue
         v = _check_number(k, values[f])
+        if f == "n_electrode_pairs" and not isinstance(v, int):
+            raise ParameterFileError(f"{k!r} must be an integer, got {v!r}")
         lo, hi, lo_open, hi_open, unit = PARAMETER_RANGES[f]
         try:
             check_range(repr(k), v, lo, hi, lo_open=lo_open, hi_open=hi_open, unit=unit)
@@ -301,10 +282,12 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
             funs[f] = make_function(f, values[f])
         except ValueError as err:
             raise ParameterFileError(f"{k!r}: {err}") from None
-    for f, v in optional.items():
+    for f in schema.P2D_OPTIONAL_FUNCTIONS:  # absent: None (a constant property)
+        if f not in values:
+            continue
         k = schema.key(*schema.P2D_OPTIONAL_FUNCTIONS[f])
         try:
-            funs[f] = make_function(f, v)
+            funs[f] = make_function(f, values[f])
         except ValueError as err:
             raise ParameterFileError(f"{k!r}: {err}") from None
     try:
@@ -404,7 +387,8 @@ def to_document(pset: ParameterSet) -> dict[str, Any]:
     params: dict[str, Any] = {}
     if pset.kind == "P2D":
         for f, (name, unit) in schema.P2D_NUMBERS.items():
-            params[schema.key(name, unit)] = getattr(p, f)
+            if getattr(p, f) is not None:  # None: an optional quantity not given
+                params[schema.key(name, unit)] = getattr(p, f)
         for f, (name, unit) in schema.P2D_FUNCTIONS.items():
             params[schema.key(name, unit)] = getattr(p.functions, f).to_json()
         for f, (name, unit) in schema.P2D_OPTIONAL_FUNCTIONS.items():
