@@ -60,7 +60,7 @@ def test_no_factor_keeps_the_layout_and_factor_one_gives_the_same_curve() -> Non
     assert a.reason == b.reason == "v_max reached"
     # factor 1 is the same discretization written differently (conservative form D1 D1
     # instead of the Laplacian's D2, the surface value solved instead of eliminated):
-    # measured 6.6e-12 V and 1.8e-10 s at tolerances 1e-11 (2.6e-6 V at the default
+    # measured 7.2e-12 V and 3.7e-10 s at tolerances 1e-11 (2.6e-6 V at the default
     # 1e-8, the integrators' error): 1e-9 V is the integration error, with margin
     assert len(a.t) == len(b.t)
     assert np.max(np.abs(a.outputs["V"] - b.outputs["V"])) < 1e-9
@@ -75,7 +75,7 @@ def test_lithium_conservation_and_the_factor_matters(varying) -> None:
     li, salt = s.outputs["n_Li_solid"], s.outputs["n_salt"]
     # the Gauss-Jacobi average of 6 N + 4 u N' is exactly 6 N(1) (degree m), so the
     # discrete solid lithium is a linear invariant as in the constant case: measured
-    # 5.4e-16 relative on a CC charge (round-off); 1e-12 allows other BLAS and the CV phase
+    # 7.2e-16 relative on a CC charge (round-off); 1e-12 allows other BLAS and the CV phase
     assert np.max(np.abs(li - li[0])) / li[0] < 1e-12
     assert np.max(np.abs(salt - salt[0])) / salt[0] < 1e-9  # as for the constant cell
     # the factor is felt: the constant cell reaches 4.2 V at 965 s, this one at 635 s

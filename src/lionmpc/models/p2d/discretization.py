@@ -175,7 +175,9 @@ class P2DDiscretization:
         solid: ``"full"`` (the default: radial collocation with ``n_r`` interior points,
             the accurate model) or ``"fast"`` (two-parameter volume-averaged polynomial
             approximation of Subramanian et al. 2005: average concentration and average
-            flux, two states per particle; opt-in, for speed).
+            flux, two states per particle; opt-in, for speed). It assumes a constant
+            particle diffusivity: a parameter set with a diffusivity factor
+            (:class:`~lionmpc.params.P2DFunctions`) needs ``"full"``.
         n_r: interior radial points per particle for ``solid="full"`` (default 10).
 
     Default [decision, issue 9]: ``"full"``, because a new user's first run must be the

@@ -252,7 +252,12 @@ class P2DCell:
                 div = rg.variable_divergence(th_all, fac)
                 sol_rhs[r] = ca.reshape(Ds / Rp**2 * div, m * n, 1)
                 grad = -j * Rp / (Ds * csmax)  # f * d theta / d(r/Rp) at the surface
-                surf_alg[r] = (fac[m, :] * ca.mtimes(ca.DM(rg.grad_surf).T, th_all)).T - grad
+                # flux condition, scaled by 1 / grad_surf[-1] so that the surface value's
+                # coefficient is f (O(1)); with f = 1 it reads ths = a @ th + b * grad,
+                # the constant model's elimination (surface_elimination)
+                b_s = rg.surface_elimination[1]
+                surf_alg[r] = b_s * ((fac[m, :] * ca.mtimes(ca.DM(rg.grad_surf).T, th_all)).T
+                                     - grad)
                 th_surf[r] = ths
                 th_avg[r] = (ca.mtimes(ca.DM(rg.w_avg).T, th)).T
             elif self.radial is None:
