@@ -13,7 +13,9 @@ A file is a JSON object with two members::
 ``Header.lionmpc`` is the format version (1) and recognises our files; ``Kind`` is
 ``"P2D"`` or ``"thin film"``. ``Parameters`` must hold every key of the kind
 (:mod:`lionmpc.params.schema`; the few listed in ``schema.P2D_OPTIONAL`` may be left out
-and then take their documented default) and nothing else: numbers as JSON numbers, functions as
+and then take their documented default, and the functions of
+``schema.P2D_OPTIONAL_FUNCTIONS`` may be absent: ``None``) and nothing else: numbers as
+JSON numbers, functions as
 expression strings (:mod:`lionmpc.params.expressions`) or tables
 (:mod:`lionmpc.params.tables`).
 
@@ -251,7 +253,8 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
     from lionmpc.models.p2d.parameters import PARAMETER_RANGES, P2DParameters
 
     table = {**schema.P2D_NUMBERS, **schema.P2D_FUNCTIONS}
-    values = _match_keys(d, table, tuple(schema.P2D_OPTIONAL))
+    values = _match_keys(d, {**table, **schema.P2D_OPTIONAL_FUNCTIONS},
+                         (*schema.P2D_OPTIONAL, *schema.P2D_OPTIONAL_FUNCTIONS))
     nums: dict[str, Any] = {}
     for f in schema.P2D_NUMBERS:
         k = schema.key(*table[f])
@@ -279,10 +282,19 @@ def _p2d_from_dict(d: dict[str, Any], check: bool) -> Any:
             funs[f] = make_function(f, values[f])
         except ValueError as err:
             raise ParameterFileError(f"{k!r}: {err}") from None
+    for f in schema.P2D_OPTIONAL_FUNCTIONS:  # absent: None (a constant property)
+        if f not in values:
+            continue
+        k = schema.key(*schema.P2D_OPTIONAL_FUNCTIONS[f])
+        try:
+            funs[f] = make_function(f, values[f])
+        except ValueError as err:
+            raise ParameterFileError(f"{k!r}: {err}") from None
     try:
         p = P2DParameters(**nums, functions=P2DFunctions(**funs))
     except (ValueError, TypeError) as err:
-        raise ParameterFileError(_rename(err, "P2DParameters", table)) from None
+        raise ParameterFileError(_rename(err, "P2DParameters",
+                                         {**table, **schema.P2D_OPTIONAL_FUNCTIONS})) from None
     if check:
         try:
             check_p2d_functions(p)
@@ -312,13 +324,17 @@ def check_p2d_functions(p: Any) -> None:
       an OCP table must cover its window (its linear extrapolation is a solver
       safeguard, not data);
     * ``D``, ``kappa`` and the thermodynamic factor finite and > 0 for ``c`` in
-      :data:`ELECTROLYTE_CHECK_SPAN` times ``c0``.
+      :data:`ELECTROLYTE_CHECK_SPAN` times ``c0``;
+    * the optional diffusivity and rate-constant factors that are set finite and > 0
+      for theta in [0, 1] (:meth:`P2DFunctions.check_factors`).
 
     ``ValueError`` naming the function's file key and where it fails.
     """
     names = {f: schema.key(*v) for f, v in schema.P2D_FUNCTIONS.items()}
     fn = p.functions
     T = p.T
+    fn.check_factors(T, {f: schema.key(*v) for f, v in
+                         schema.P2D_OPTIONAL_FUNCTIONS.items()})
     c = np.linspace(ELECTROLYTE_CHECK_SPAN[0] * p.c0, ELECTROLYTE_CHECK_SPAN[1] * p.c0, 501)
     for f in ("D_e", "kappa_e", "tdf"):
         v = np.broadcast_to(np.asarray(getattr(fn, f)(c, T), dtype=float), c.shape)
@@ -375,6 +391,9 @@ def to_document(pset: ParameterSet) -> dict[str, Any]:
                 params[schema.key(name, unit)] = getattr(p, f)
         for f, (name, unit) in schema.P2D_FUNCTIONS.items():
             params[schema.key(name, unit)] = getattr(p.functions, f).to_json()
+        for f, (name, unit) in schema.P2D_OPTIONAL_FUNCTIONS.items():
+            if getattr(p.functions, f) is not None:  # saved only when set
+                params[schema.key(name, unit)] = getattr(p.functions, f).to_json()
     elif pset.kind == "thin film":
         for f, (name, unit) in schema.THINFILM_NUMBERS.items():
             params[schema.key(name, unit)] = getattr(p, f)
