@@ -1,4 +1,12 @@
-"""Figures of closed-loop and open-loop runs (Matplotlib, imported lazily, Agg backend)."""
+"""Figures of closed-loop and open-loop runs (Matplotlib, imported lazily, Agg backend).
+
+Margin axes [decision]: a quantity that matters by its distance to a bound close to the
+data's minimum (the lithium plating overpotential against ``eta >= 0``) is drawn on an
+axis from just below ``min(data minimum, bound)`` to a few tens of mV above
+``max(data minimum, bound)`` (:func:`margin_axis_range`), with the bound as a line, not
+on the 0-800 mV autoscaled axis of a whole charge, on which the last few mV of margin
+cannot be seen. The HTML report (:mod:`lionmpc.report`) uses the same range.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +25,45 @@ def pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+#: how far above ``max(data minimum, bound)`` a margin axis reaches [V]
+MARGIN_HEADROOM_V = 0.03
+#: smallest padding below ``min(data minimum, bound)`` of a margin axis [V]
+MARGIN_PAD_V = 0.002
+#: output names (and labels) drawn on a margin axis by :func:`plot_closed_loop`
+MARGIN_OUTPUTS = ("eta_plating", "Lithium plating overpotential [V]")
+
+
+def margin_axis_range(values: Any, bound: float, headroom: float = MARGIN_HEADROOM_V,
+                      pad: float = MARGIN_PAD_V) -> tuple[float, float]:
+    """Axis limits that show the margin of ``values`` to a lower ``bound``.
+
+    From ``min(min(values), bound) - max(pad, 10 % of the span)`` to
+    ``max(min(values), bound) + headroom`` (values' units; defaults in V: 2 mV and 30
+    mV). Both the bound and the data minimum are inside; data far above the bound lie
+    above the axis (zoom out or autoscale to see them). Non-finite values are ignored;
+    without finite values the range is around the bound.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    vmin = float(v.min()) if v.size else float(bound)
+    b = float(bound) if np.isfinite(bound) else vmin
+    lo, hi = min(vmin, b), max(vmin, b) + headroom
+    return lo - max(pad, 0.1 * (hi - lo)), hi
+
+
+def margin_axis(ax: Any, values: Any, bound: float, scale: float = 1.0,
+                headroom: float = MARGIN_HEADROOM_V, pad: float = MARGIN_PAD_V,
+                label: str | None = "bound") -> tuple[float, float]:
+    """Set a Matplotlib axis to :func:`margin_axis_range` and draw the bound as a dashed
+    line. ``values``, ``bound``, ``headroom`` and ``pad`` in the data's units (V);
+    ``scale`` converts them to the plotted units (1e3 for an axis in mV). Returns the
+    limits set (plotted units)."""
+    lo, hi = margin_axis_range(values, bound, headroom, pad)
+    ax.set_ylim(lo * scale, hi * scale)
+    ax.axhline(bound * scale, ls="--", color="k", lw=0.9, label=label)
+    return lo * scale, hi * scale
 
 
 def plot_closed_loop(
@@ -38,7 +85,9 @@ def plot_closed_loop(
             ``setpoint``, ``output_labels``, ``input_names``).
         outputs: output names to plot (dense plant trajectories).
         inputs: input names to plot as steps (default: all inputs of the first run).
-        bounds: output name -> (lower, upper) drawn as dashed lines.
+        bounds: output name -> (lower, upper) drawn as dashed lines. An output in
+            :data:`MARGIN_OUTPUTS` with a finite lower bound (the plating overpotential)
+            gets a margin axis (:func:`margin_axis`; see the module docstring).
         time_unit: ``"s"``, ``"min"`` or ``"h"``.
         path: save the figure there (PNG) when given.
         axes: existing axes to draw into (one per panel), else a new figure.
@@ -70,8 +119,13 @@ def plot_closed_loop(
             a.set_ylabel(labels.get(name, name), fontsize=8)
     for a, name in zip(axes[len(inputs):], outputs, strict=True):
         lo, hi = (bounds or {}).get(name, (None, None))
+        margin = (name in MARGIN_OUTPUTS or labels.get(name) in MARGIN_OUTPUTS) and \
+            lo is not None and np.isfinite(lo)
+        if margin:
+            data = np.concatenate([np.ravel(r.output(name, dense=True)) for r in runs.values()])
+            margin_axis(a, data, float(lo), label=None)
         for b in (lo, hi):
-            if b is not None and np.isfinite(b):
+            if b is not None and np.isfinite(b) and not (margin and b == lo):
                 a.axhline(b, ls="--", color="k", lw=0.8)
     for a in axes:
         a.grid(alpha=0.3)
