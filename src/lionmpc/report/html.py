@@ -149,7 +149,7 @@ class Page:
     def figure(self, fig: Any, name: str) -> None:
         """Append a plotly figure (its JSON in a script element, drawn on load)."""
         self.n_figures += 1
-        fid = f"fig-{self.n_figures}"
+        fid = f"plotly-figure-{self.n_figures}"
         js = fig.to_json(validate=False).replace("</", "<\\/")
         self.parts.append(
             f"<div class='figure' id='{fid}' data-name='{esc(name)}'></div>"
