@@ -49,10 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``lionmpc`` argument parser with its subcommands."""
     parser = argparse.ArgumentParser(prog="lionmpc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    from lionmpc.cli import reproduce, simulate
+    from lionmpc.cli import report, reproduce, simulate
 
     reproduce.add_parser(sub)
     simulate.add_parser(sub)
+    report.add_parser(sub)
     return parser
 
 
