@@ -220,11 +220,16 @@ def run_from_result(result: Any, name: str = "run",
                     config: dict[str, Any] | None = None) -> RunData:
     """A :class:`RunData` of an in-memory :class:`ClosedLoopResult`: the same tables
     :meth:`ClosedLoopResult.to_csv` writes, plus its predicted outputs. ``config``: the
-    run's configuration for the configuration table (e.g. the ``setup`` of a run record);
-    else ``result.meta["setup"]`` when present."""
+    run's configuration (bounds checked, deadline, configuration table); else
+    ``result.meta["setup"]``, else the ``run.json`` of the run's record folder
+    (``result.meta["record"]``, set by ``record=DIR``). Without any, the report says the
+    configuration is unknown and checks only the plating overpotential against 0 V."""
     from lionmpc.control.recording import json_safe, versions
 
     setup = dict(config or result.meta.get("setup") or {})
+    recorded = result.meta.get("record")
+    if not setup and recorded:  # a run with record=DIR: its run.json holds the set-up
+        setup = _read_json(Path(recorded) / RECORD_SIDECAR).get("setup") or {}
     return RunData(name=name, dense=result.to_dense_frame(), steps=result.to_frame(),
                    sidecar=json_safe(result.sidecar()), setup=json_safe(setup),
                    versions=versions(), prediction=_prediction_from_result(result),
