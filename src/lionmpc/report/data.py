@@ -149,7 +149,8 @@ def _finite(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v))
 
 
-def _read_csv(path: Path) -> Any:
+def read_csv_table(path: Path) -> Any:
+    """A CSV table as a pandas DataFrame (a torn last line, from a killed run, dropped)."""
     from lionmpc.control.recording import read_table
 
     return read_table(path)  # drops a torn last line (a record of a killed run)
@@ -242,8 +243,8 @@ def run_from_record(folder: str | Path) -> RunData:
     folder = Path(folder)
     side = _read_json(folder / RECORD_SIDECAR)
     pred, labels = _record_extras(folder)
-    return RunData(name=folder.name, dense=_read_csv(folder / RECORD_DENSE),
-                   steps=_read_csv(folder / RECORD_STEPS), sidecar=side,
+    return RunData(name=folder.name, dense=read_csv_table(folder / RECORD_DENSE),
+                   steps=read_csv_table(folder / RECORD_STEPS), sidecar=side,
                    setup=side.get("setup") or {}, versions=side.get("versions") or {},
                    prediction=pred, output_labels=labels, source=str(folder))
 
@@ -266,12 +267,12 @@ def run_from_csv(path: str | Path) -> RunData:
             raise FileNotFoundError(f"{path}: its dense plant table {dense_path.name} is "
                                     "missing")
         pred, labels = _record_extras(record) if record.is_dir() else (None, {})
-        return RunData(name=name, dense=_read_csv(dense_path), steps=_read_csv(path),
+        return RunData(name=name, dense=read_csv_table(dense_path), steps=read_csv_table(path),
                        sidecar=side or rec_side, setup=rec_side.get("setup") or {},
                        versions=rec_side.get("versions") or {}, prediction=pred,
                        output_labels=labels, source=str(path))
     if is_protocol_csv(path):
-        return RunData(name=name, dense=_read_csv(path), sidecar=side, source=str(path))
+        return RunData(name=name, dense=read_csv_table(path), sidecar=side, source=str(path))
     raise ValueError(f"{path}: not a run table (a per-sample table needs the columns "
                      f"{STEP_COL!r}, {T_COL!r}, {SOLVE_COL!r}; a protocol run {T_COL!r} "
                      "and 'Plant ...' outputs)")

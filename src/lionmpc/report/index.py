@@ -23,12 +23,11 @@ import numpy as np
 
 from lionmpc.report.data import (
     ETA_LABEL,
-    SOC_LABEL,
     T_COL,
     V_LABEL,
     RunData,
-    _read_csv,
     find_runs,
+    read_csv_table,
 )
 from lionmpc.report.figures import trace_figure, xy_figure
 from lionmpc.report.html import Page, esc, table, versions_section
@@ -246,7 +245,7 @@ def _fig_a1_a2(page: Page, folder: Path) -> None:
         _section(page, "fig-a1", "Fig. A1: discretization convergence", PAPER["Fig. A1"],
                  ["not run (p2d-model/p2d_convergence.csv missing)."], [])
     else:
-        d = _read_csv(conv)
+        d = read_csv_table(conv)
         ns = sorted(int(n) for n in d["N"].unique())
         ref = d[d["N"] == ns[-1]]
         tr = ref[T_COL].to_numpy(dtype=float)
@@ -284,7 +283,7 @@ def _fig_a1_a2(page: Page, folder: Path) -> None:
         _section(page, "fig-a2", "Fig. A2: model vs plant", PAPER["Fig. A2"],
                  ["not run (p2d-model/p2d_model_plant.csv missing)."], [])
         return
-    d = _read_csv(mp)
+    d = read_csv_table(mp)
     cases = list(dict.fromkeys(d["Case"]))
     series, meta, ours = [], [], []
     for c in cases:

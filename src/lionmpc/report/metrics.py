@@ -145,7 +145,7 @@ def run_summary(run: RunData, bounds: Mapping[str, tuple[float, float]] | None =
     s["Dense points"] = int(t.size)
     if run.closed_loop:
         st = run.steps
-        s["NMPC steps"] = int(len(st))
+        s["NMPC steps"] = len(st)
         s["Failed steps"] = int((~_flags(st, "NMPC success")).sum())
         s["Fallback steps"] = int(_flags(st, "Fallback input used").sum())
         s["Deadline misses"] = int(_flags(st, "Deadline missed").sum())

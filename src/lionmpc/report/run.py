@@ -89,7 +89,7 @@ def prediction_labels(run: RunData) -> list[str]:
     labels = []
     if run.steps is not None:
         labels += [c[len("Setpoint "):] for c in run.steps.columns if c.startswith("Setpoint ")]
-    labels += list(run.output_bounds()) + [V_LABEL, SOC_LABEL, ETA_LABEL]
+    labels += [*list(run.output_bounds()), V_LABEL, SOC_LABEL, ETA_LABEL]
     have = set(run.plant_labels())
     return [lab for lab in dict.fromkeys(labels) if lab in have] or panel_labels([run])
 
