@@ -117,3 +117,54 @@ def test_cli_report_bad_input_is_one_line_exit_2(p2d_loop, tmp_path, capsys, arg
     assert main(["report", *[a.format(**sub) for a in args]]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and msg in err[0], err
+
+
+def _write(path, header, rows):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [",".join(header)] + [",".join(repr(float(v)) if not isinstance(v, str) else v
+                                           for v in r) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_index_fig3_a1_a2_from_synthetic_tables(tmp_path):
+    """Known answers: thin-film runs crossing y = 0.89 at 450 s (I_max = 3) and 700 s
+    (I_max = 2); convergence curves offset from N = 5 by 4 mV (N = 1), 12 mV (N = 2),
+    0.5 mV (N = 3), and model/plant voltages 25 mV apart. Would fail if the index read the
+    wrong column, compared the wrong N, or stated a verdict the data do not support."""
+    out = tmp_path / "all"
+    t = np.arange(0.0, 1001.0, 50.0)
+    for name, t_cross in (("thinfilm-Imax2", 700.0), ("thinfilm-Imax3", 450.0)):
+        y = 0.05 + (0.89 - 0.05) * np.minimum(t / t_cross, 1.0)
+        _write(out / "thinfilm" / f"{name}-dense.csv",
+               ["Time [s]", "Applied current density [1e-5 A.cm-2]",
+                "Plant Mole fraction of Ni(OH)2 [-]"],
+               [[a, 2.0, b] for a, b in zip(t, y, strict=True)])
+        _write(out / "thinfilm" / f"{name}.csv",
+               ["Step [-]", "Time [s]", "Applied current density [1e-5 A.cm-2]",
+                "Plant Mole fraction of Ni(OH)2 [-]", "NMPC solve time [s]", "NMPC success",
+                "Fallback input used"],
+               [[str(k), a, 2.0, b, 0.01 * (k + 1), "True", "False"]
+                for k, (a, b) in enumerate(zip(t[:-1], y[:-1], strict=True))])
+    tc = np.arange(0.0, 901.0, 5.0)
+    base = 3.5 + 0.7 * tc / 900.0
+    rows = []
+    for n, off in ((1, 0.004), (2, -0.012), (3, 0.0005), (5, 0.0)):
+        rows += [[str(n), a, v + off, 0.3 - a / 3000.0]
+                 for a, v in zip(tc, base, strict=True)]
+    _write(out / "p2d-model" / "p2d_convergence.csv",
+           ["N", "Time [s]", "Cell voltage [V]", "Lithium plating overpotential [V]"], rows)
+    rows = [["plant", a, v] for a, v in zip(tc, base, strict=True)]
+    rows += [["model", a, v - 0.025] for a, v in zip(tc, base, strict=True)]
+    _write(out / "p2d-model" / "p2d_model_plant.csv", ["Case", "Time [s]", "Cell voltage [V]"],
+           rows)
+    html = write_index_report(out, tmp_path / "i.html").read_text()
+    assert "I_max = 2 at 700 s, I_max = 3 at 450 s" in html
+    assert "Agrees: the larger bound is faster." in html
+    assert "N = 1: 4.00 mV, N = 2: 12.00 mV, N = 3: 0.50 mV, N = 5: 0.00 mV" in html
+    assert "N = 3 within 10 mV of N = 5 (0.50 mV): agrees." in html
+    assert "from t = 30 s: 25.0 mV" in html and "yes, agrees." in html
+    t3 = next(tb for tb in tables(html) if tb and tb[0][0] == "formulation")
+    row = next(r for r in t3 if r[0] == "III")
+    solve = np.concatenate([0.01 * (np.arange(20) + 1)] * 2)
+    assert row[3].startswith(f"{np.median(solve) * 1e3:.1f} ms")
+    assert "not run (formulation-IV / cccv missing)" in html

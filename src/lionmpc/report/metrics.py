@@ -102,7 +102,7 @@ def run_summary(run: RunData, bounds: Mapping[str, tuple[float, float]] | None =
     d = run.dense
     t = _col(d, T_COL)
     s: dict[str, Any] = {"Outcome": run.sidecar.get("outcome") or
-                         ("completed" if not run.closed_loop else "unknown"),
+                         ("protocol run (no sidecar)" if not run.closed_loop else "unknown"),
                          "Stop reason": run.sidecar.get("stop_reason") or "",
                          "Duration [s]": float(t[-1] - t[0]) if t.size else float("nan")}
     soc = run.plant_column(SOC_LABEL)
