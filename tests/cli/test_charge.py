@@ -30,7 +30,7 @@ def test_charge_writes_a_folder_whose_summary_matches_its_csvs(tmp_path, capsys)
     code, text, _ = _run(["--out", str(out), "--soc0", "20", *SHORT], capsys)
     assert code == 0
     for name in ("charge.csv", "charge-dense.csv", "charge.json", "config.toml",
-                 "summary.json", "log.txt"):
+                 "summary.json", "log.txt", "report.html"):
         assert (out / name).is_file(), name
     assert (out / "record").is_dir()
     summary = json.loads((out / "summary.json").read_text())

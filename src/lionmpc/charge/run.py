@@ -13,6 +13,9 @@ A run folder holds:
 * ``summary.json``: times to 80/95/99 % SOC, charge passed, bound violations in the plant
   (dense trajectory), failed and fallback steps, NMPC step times, all computed from the
   data written beside it;
+* ``report.html``: the self-contained report (interactive figures of current, voltage,
+  SOC and plating margin with the plant between samples, predictions, step times, the
+  summary and the configuration; opens offline);
 * ``log.txt``: solver and integrator diagnostics.
 """
 
@@ -269,8 +272,21 @@ def run_charge(cfg: ChargeConfig, out: str | Path, progress: bool | IO[str] = Fa
     summary["Problem"] = problem
     (folder / "summary.json").write_text(json.dumps(_json_ready(summary), indent=2) + "\n",
                                          encoding="utf-8")
+    if res.n_steps:
+        _write_report(res, folder, cfg, res_set)
     return ChargeResult(folder=folder, summary=summary, result=res, health=health,
                         resolved=res_set)
+
+
+def _write_report(res: Any, folder: Path, cfg: ChargeConfig, res_set: dict[str, Any]
+                  ) -> None:
+    """``report.html`` of the run, with the resolved configuration as its table."""
+    from lionmpc.charge.config import OPTIONS
+    from lionmpc.report import write_run_report
+
+    config = {o.key: getattr(cfg, o.key) for o in OPTIONS}
+    config.update({k: v for k, v in res_set.items()})
+    write_run_report(res, folder / "report.html", name=RUN_NAME, config=config)
 
 
 def _json_ready(d: dict[str, Any]) -> dict[str, Any]:
