@@ -9,7 +9,6 @@ resume ~20 s and a resume of a finished folder ~15 s (NMPC set-up, CC-CV runs, p
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -217,7 +216,7 @@ def test_existing_records_are_refused_without_resume(tmp_path, capsys):
     rec = tmp_path / "p2d" / "records" / "formulation-IV"
     rec.mkdir(parents=True)
     (rec / "run.json").write_text('{"outcome": "running"}')
-    full = dataclasses.asdict(P2DStudy())  # recorded without --quick
+    full = P2DStudy().settings()  # recorded without --quick
     (tmp_path / "p2d" / "records" / "study.json").write_text(json.dumps(full))
     assert main([*ARGS, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err

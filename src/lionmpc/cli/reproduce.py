@@ -20,6 +20,14 @@ from lionmpc.studies._health import EXIT_CONTROLLER_FAILED, MAX_FAILED_SHARE
 DESCRIPTION = f"""\
 Run the paper's studies and write figures, CSV files and summaries into --out.
 
+The cell: the paper's by default. --params FILE|NAME runs p2d, cccv and p2d-model on
+another P2D parameter set (a lionmpc JSON file or a shipped set's name), --model-params
+gives the controller's model (default: Table AIV for the paper's cell, else the plant's
+own set). The voltage window is the set's cut-offs, the SOC window the set's, the
+current limit 3C of its 1C current (stress study 8C, CC-CV cut-off C/20); the paper's
+cell keeps the paper's 63 / 168 / 1 A/m2. Each summary's header names the cells (source,
+title, content SHA-256). The thin-film study has its own cell and refuses --params.
+
 Exit codes: 0 all studies done; 2 usage error (e.g. a bad --out, checked before any
 study runs); exit code {EXIT_CONTROLLER_FAILED} when a study's controller failed on more
 than {MAX_FAILED_SHARE:.0%} of a run's steps or a run ended by a failure (the run is named
@@ -63,50 +71,95 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "again). Without --resume, an --out that already holds run "
                         "records is refused (exit 2) before anything runs: nothing is "
                         "overwritten or mixed; resume it or choose another --out")
+    p.add_argument("--params", default=None, metavar="FILE|NAME",
+                   help="the plant's P2D parameter set: a parameter file or a shipped set's "
+                        "name (default: paper, Table AIII) for p2d, cccv and p2d-model; "
+                        "voltage window, SOC window and current limits follow the set "
+                        "(3C limit, 8C stress, C/20 CC-CV cut-off; the paper's cell keeps "
+                        "the paper's 63/168/1 A/m2)")
+    p.add_argument("--model-params", default=None, metavar="FILE|NAME",
+                   help="the controller model's parameter set (p2d, cccv; p2d-model: the "
+                        "model of Fig. A2); default Table AIV (paper-controller) for the "
+                        "paper's cell, else the plant's own set")
     p.set_defaults(func=run)
 
 
-def _p2d_study(quick: bool) -> Any:
+#: the studies that take --params / --model-params
+CELL_STUDIES = ("p2d", "cccv", "p2d-model")
+
+
+def _cells(args: argparse.Namespace, studies: tuple[str, ...]) -> dict[str, Any]:
+    """The loaded ``--params``/``--model-params`` sets as P2DStudy keywords ({} when
+    neither is given); ValueError (exit 2, one line) for a set that does not load or a
+    study that has no use for it, before any study runs."""
+    given = [o for o, v in (("--params", args.params), ("--model-params", args.model_params))
+             if v is not None]
+    if not given:
+        return {}
+    other = [s for s in studies if s not in CELL_STUDIES]
+    if other:
+        which = "'all' includes " if args.study == "all" else ""
+        raise ValueError(f"{given[0]}: {which}the {other[0]} study, which runs its own cell "
+                         f"(the paper's thin film, Table II) and takes no P2D parameter set; "
+                         f"{given[0]} applies to {', '.join(CELL_STUDIES)} (run them one "
+                         "by one)")
+    from lionmpc.studies.p2d import CellSet
+
+    cells: dict[str, Any] = {}
+    if args.params is not None:
+        cells["plant_params"] = CellSet.load(args.params, "--params")
+    if args.model_params is not None:
+        cells["model_params"] = CellSet.load(args.model_params, "--model-params")
+    return cells
+
+
+def _p2d_study(quick: bool, cells: dict[str, Any] | None = None) -> Any:
     from lionmpc.studies.p2d import P2DStudy
 
-    return P2DStudy.quick() if quick else P2DStudy()
+    cells = cells or {}
+    return P2DStudy.quick(**cells) if quick else P2DStudy(**cells)
 
 
-def _check_records(studies: tuple[str, ...], out: Path, quick: bool, resume: bool) -> None:
+def _check_records(studies: tuple[str, ...], out: Path, quick: bool, resume: bool,
+                   cells: dict[str, Any] | None = None) -> None:
     """Refuse (ValueError, exit 2) existing records without --resume, or records of other
-    settings with it, for every recording study, before any study runs."""
+    settings (or another cell) with it, for every recording study, before any study
+    runs."""
     from lionmpc.studies.p2d import check_records
 
     for name in studies:
         if name in ("p2d", "cccv"):
             try:
-                check_records(out / name, _p2d_study(quick), resume)
+                check_records(out / name, _p2d_study(quick, cells), resume)
             except FileExistsError as err:
                 raise ValueError(str(err)) from None
 
 
 def _run_study(name: str, out: Path, progress: Any, quick: bool,
-               resume: bool = False) -> dict:
+               resume: bool = False, cells: dict[str, Any] | None = None) -> dict:
     """Run one study into ``out / name``; returns its summary dict (with ``"health"``)."""
     if name == "thinfilm":
         from lionmpc.studies.thinfilm import reproduce_thinfilm
 
         return reproduce_thinfilm(out / name, progress=False)
+    cells = cells or {}
     if name == "p2d-model":
         from lionmpc.studies.p2d_model import reproduce_p2d_model
 
-        return reproduce_p2d_model(out / name)
+        return reproduce_p2d_model(out / name, plant=cells.get("plant_params", "paper"),
+                                   model=cells.get("model_params"))
     from lionmpc.studies.p2d import reproduce_cccv_comparison, reproduce_p2d
 
     fn = reproduce_p2d if name == "p2d" else reproduce_cccv_comparison
-    return fn(out / name, progress=progress, study=_p2d_study(quick), resume=resume)
+    return fn(out / name, progress=progress, study=_p2d_study(quick, cells), resume=resume)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the chosen studies; returns the exit code (see the module doc)."""
-    out = check_output_dir(args.out)
     studies = STUDIES if args.study == "all" else (args.study,)
-    _check_records(studies, out, args.quick, args.resume)
+    cells = _cells(args, studies)
+    out = check_output_dir(args.out)
+    _check_records(studies, out, args.quick, args.resume, cells)
     stdout, code = sys.stdout, 0
     with InterruptGuard() as guard, capture_diagnostics(out / "log.txt") as log:
         terminal = log.terminal
@@ -117,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             try:
                 guard.check()
-                result = _run_study(name, out, progress, args.quick, args.resume)
+                result = _run_study(name, out, progress, args.quick, args.resume, cells)
             except RunInterrupted as err:
                 print(f"{name}: interrupted by {err.signal_name} after "
                       f"{time.perf_counter() - t0:.1f} s; completed runs kept in "

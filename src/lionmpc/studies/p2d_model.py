@@ -1,10 +1,17 @@
 """P2D model studies of the paper's appendix: convergence (Fig. A1) and model vs plant (Fig. A2).
 
 Each function writes a PNG and a CSV into ``out_dir`` and returns a small summary dict.
-Both use a 3C charge (63 A/m^2) of a rested cell from SOC 0 % to 4.2 V. Voltages are
-compared from t >= 30 s: the first seconds after the current step from SOC 0 % are
-very stiff (U_n is steep at theta_n = 0.006) and depend on the radial resolution
-(SPEC section 3, numerical notes).
+Both use a 3C charge of a rested cell from SOC 0 % to its upper cut-off ``v_max``
+(the paper's cell: 63 A/m^2 to 4.2 V; the current rule of
+:mod:`lionmpc.studies.p2d.cells`: the paper's number for its cell, 3C of the set's 1C
+current for any other). Voltages are compared from t >= 30 s: the first seconds after
+the current step from SOC 0 % are very stiff (U_n is steep at theta_n = 0.006 for the
+paper's cell) and depend on the radial resolution (SPEC section 3, numerical notes).
+
+Any P2D parameter set can be studied (``lionmpc reproduce p2d-model --params``): the
+convergence study on the plant's set; the model-plant comparison between the plant's
+and the controller model's sets (the paper's cell: Table AIII against Table AIV), not
+run when the controller model is the plant's own set (nothing to compare).
 """
 
 from __future__ import annotations
@@ -15,14 +22,20 @@ from typing import Any
 import numpy as np
 
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, P2DParameters, simulate_cc
+from lionmpc.studies.p2d.cells import PAPER_CONTROLLER, CellSet, CellSource, derived_setting
 
-I_3C = 63.0  # A/m^2
-V_MAX = 4.2  # V
 T_COMPARE = 30.0  # s: compare curves from here on
 
 
+def charge_current(params: P2DParameters) -> float:
+    """The study's charge current [A/m^2]: 63 for the paper's cell, else 3C."""
+    return float(derived_setting(CellSet.load(params), "I_max"))
+
+
 def _charge(cell: P2DCell, dt_out: float = 5.0) -> Any:
-    return simulate_cc(cell, I_3C, 0.0, v_max=V_MAX, t_max=3600.0, dt_out=dt_out)
+    p = cell.params
+    return simulate_cc(cell, charge_current(p), 0.0, v_max=p.v_max, t_max=3600.0,
+                       dt_out=dt_out)
 
 
 def _common_grid(sols: list[Any], dt: float = 5.0) -> np.ndarray:
@@ -53,7 +66,8 @@ def convergence_study(
     return {"solutions": sols, "cells": cells, "t": t, "dV_max": dV, "deta_max": de}
 
 
-def run_convergence(out_dir: str | Path, solid: str = "full") -> dict[str, Any]:
+def run_convergence(out_dir: str | Path, solid: str = "full",
+                    params: P2DParameters | None = None) -> dict[str, Any]:
     """Paper Fig. A1: voltage, plating overpotential and end-of-charge electrolyte profile
     for N = 1..5 collocation points per region. Writes ``p2d_convergence.png`` and
     ``p2d_convergence.csv`` (time series) and ``p2d_convergence_profiles.csv``."""
@@ -64,7 +78,8 @@ def run_convergence(out_dir: str | Path, solid: str = "full") -> dict[str, Any]:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    res = convergence_study(solid=solid)
+    params = params or P2DParameters()
+    res = convergence_study(solid=solid, params=params)
     sols, cells = res["solutions"], res["cells"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     frames = []
@@ -85,7 +100,8 @@ def run_convergence(out_dir: str | Path, solid: str = "full") -> dict[str, Any]:
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"P2D convergence, 3C charge from SOC 0 % ({solid} solid model)")
+    fig.suptitle(f"P2D convergence, {charge_current(params):.4g} A/m2 charge from SOC 0 % "
+                 f"({solid} solid model)")
     fig.tight_layout()
     png = out / "p2d_convergence.png"
     fig.savefig(png, dpi=120)
@@ -100,8 +116,11 @@ def run_convergence(out_dir: str | Path, solid: str = "full") -> dict[str, Any]:
     }
 
 
-def run_model_plant(out_dir: str | Path, n: int = 3) -> dict[str, Any]:
-    """Paper Fig. A2: plant (Table AIII) vs controller model (Table AIV) at 3C.
+def run_model_plant(out_dir: str | Path, n: int = 3, plant: CellSource = "paper",
+                    model: CellSource | None = None) -> dict[str, Any]:
+    """Paper Fig. A2: plant against controller model (default Table AIII against Table
+    AIV; ``model=None``: Table AIV for the paper's plant, else an error, since a cell
+    compared with itself shows nothing) at the study's charge current.
 
     Writes ``p2d_model_plant.png`` and ``p2d_model_plant.csv``.
     """
@@ -110,13 +129,26 @@ def run_model_plant(out_dir: str | Path, n: int = 3) -> dict[str, Any]:
     plt = pyplot()
     import pandas as pd
 
+    plant_set = CellSet.load(plant, "plant")
+    if model is None:
+        if not plant_set.is_paper:
+            raise ValueError("run_model_plant: give the controller model's set (model=) "
+                             "for a plant that is not the paper's cell")
+        model = PAPER_CONTROLLER
+    model_set = CellSet.load(model, "model")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     disc = P2DDiscretization.uniform(n)
-    runs = {
-        "plant (Table AIII)": _charge(P2DCell(P2DParameters.table_aiv_plant(), disc)),
-        "model (Table AIV)": _charge(P2DCell(P2DParameters.table_aiv_model(), disc)),
-    }
+    if plant_set.is_paper and model_set.source == PAPER_CONTROLLER:
+        names = ("plant (Table AIII)", "model (Table AIV)")
+    else:
+        names = (f"plant ({plant_set.label})", f"model ({model_set.label})")
+    # both charged at the plant's current to the plant's cut-off (the controller's
+    # model is used inside the plant's window)
+    current, v_max = charge_current(plant_set.params), plant_set.params.v_max
+    runs = {name: simulate_cc(P2DCell(s.params, disc), current, 0.0, v_max=v_max,
+                              t_max=3600.0, dt_out=5.0)
+            for name, s in zip(names, (plant_set, model_set), strict=True)}
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     frames = []
     for name, s in runs.items():
@@ -130,7 +162,7 @@ def run_model_plant(out_dir: str | Path, n: int = 3) -> dict[str, Any]:
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend()
-    fig.suptitle("Model-plant mismatch, 3C charge from SOC 0 %")
+    fig.suptitle(f"Model-plant mismatch, {current:.4g} A/m2 charge from SOC 0 %")
     fig.tight_layout()
     png = out / "p2d_model_plant.png"
     fig.savefig(png, dpi=120)
@@ -150,21 +182,44 @@ def run_model_plant(out_dir: str | Path, n: int = 3) -> dict[str, Any]:
 __all__ = ["convergence_study", "run_convergence", "run_model_plant"]
 
 
-def reproduce_p2d_model(out_dir: str | Path) -> dict[str, Any]:
+def reproduce_p2d_model(out_dir: str | Path, plant: CellSource = "paper",
+                        model: CellSource | None = None) -> dict[str, Any]:
     """Figs. A1 (convergence, full radial solid model) and A2 (model vs plant) with a
-    markdown summary ``p2d-model-summary.md`` in ``out_dir``."""
+    markdown summary ``p2d-model-summary.md`` in ``out_dir``; its header names the
+    cells. ``plant``/``model``: the parameter sets (default the paper's; ``model=None``
+    is Table AIV for the paper's plant; for another plant Fig. A2 is then not run and
+    the summary says so)."""
     from lionmpc.studies._report import markdown_table, write_text
 
     out = Path(out_dir)
-    conv = run_convergence(out, solid="full")
-    mp = run_model_plant(out)
+    plant_set = CellSet.load(plant, "plant")
+    if model is None and plant_set.is_paper:
+        model = PAPER_CONTROLLER
+    model_set = None if model is None else CellSet.load(model, "model")
+    p = plant_set.params
+    current = charge_current(p)
+    conv = run_convergence(out, solid="full", params=p)
+    mp = (run_model_plant(out, plant=plant_set, model=model_set)
+          if model_set is not None else None)
     rows = [[n, f"{conv['dV_max_vs_N5 [V]'][n] * 1e3:.2f}",
              f"{conv['deta_max_vs_N5 [V]'][n] * 1e3:.2f}", f"{conv['t_end [s]'][n]:.1f}"]
             for n in sorted(conv["dV_max_vs_N5 [V]"])]
+    cells = f"Plant cell: {plant_set.describe()}.\n"
+    if model_set is None:
+        cells += ("Controller model: none given (--model-params): the model-plant "
+                  "comparison (Fig. A2) was not run.\n")
+    else:
+        cells += (f"Controller model: {model_set.describe()}.\n"
+                  f"Fig. A2: max |V_model - V_plant| = "
+                  f"{mp['max |V_model - V_plant| [V]'] * 1e3:.1f} mV (from t = "
+                  f"{T_COMPARE:g} s).\n")
     text = ("# P2D model: convergence (Fig. A1) and model-plant mismatch (Fig. A2)\n\n"
-            "3C (63 A/m2) charge from SOC 0 % to 4.2 V, full radial solid model; "
-            "differences against N = 5, from t >= 30 s.\n\n"
+            + cells + "\n"
+            f"{current:.4g} A/m2 ({current / p.one_c_current:.3g}C) charge from SOC 0 % to "
+            f"{p.v_max:g} V, full radial solid model; differences against N = 5, from "
+            f"t >= {T_COMPARE:g} s.\n\n"
             + markdown_table(["N per region", "max |dV| [mV]", "max |d eta_plating| [mV]",
-                              "time to 4.2 V [s]"], rows))
+                              f"time to {p.v_max:g} V [s]"], rows))
     write_text(out / "p2d-model-summary.md", text)
-    return {"convergence": conv, "model_plant": mp}
+    return {"convergence": conv, "model_plant": mp, "plant": plant_set.record(),
+            "model": model_set.record() if model_set is not None else None}

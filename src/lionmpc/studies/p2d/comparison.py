@@ -373,7 +373,8 @@ def plot_cccv_comparison(same: list[ChargeRun], stress: list[ChargeRun], path: P
             ax[r, col].axhline(study.eta_min * 1e3, ls="--", color="k", lw=0.9,
                                label=f"bound eta_plating >= {study.eta_min * 1e3:g} mV")
         ax[1, col].axhline(study.V_max, ls="--", color="k", lw=0.9)
-        ax[1, col].set_ylim(3.4, study.V_max + 0.05)
+        # the upper 0.8 V of the window (the paper's cell: 3.4-4.25 V), where the runs differ
+        ax[1, col].set_ylim(max(study.V_min, study.V_max - 0.8), study.V_max + 0.05)
         ax[0, col].set_title(title)
         ax[0, col].legend(fontsize=7)
         ax[4, col].legend(fontsize=7, loc="upper right")

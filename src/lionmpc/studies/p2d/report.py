@@ -138,8 +138,10 @@ def violation_table(runs: list[ChargeRun], study: P2DStudy) -> str:
                            "max eta prediction error [mV]"], rows)
 
 
-def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun]) -> str:
-    """A paragraph comparing our plating results with the paper's claim (from the data)."""
+def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun],
+                     study: P2DStudy) -> str:
+    """A paragraph on where the plating constraint binds (from the data); for the
+    paper's cell, compared with the paper's claim."""
     def neg(run: ChargeRun) -> str:
         s = run.summary()
         if s["eta_min_V"] < 0:
@@ -147,19 +149,28 @@ def plating_findings(cccv: ChargeRun, form_iv: ChargeRun, stress: list[ChargeRun
                     f"{s['t_eta_negative_s']:.0f} s below zero)")
         return f"stays positive (min {s['eta_min_V'] * 1e3:.2f} mV)"
 
-    lines = ["\n## Where the plating constraint binds\n",
-             "The paper reports eta_plating < 0 under CC-CV and Formulation IV at 63 A/m2. "
-             "With the Table AIII parameters as printed (and validated against PyBaMM's DFN) "
-             f"we find: CC-CV at 63 A/m2 {neg(cccv)}; Formulation IV {neg(form_iv)}.",
-             "Stress study: " + "; ".join(f"{r.name} {neg(r)}" for r in stress) + ".",
-             "The stress runs use the one-step prediction-error output correction "
-             "(output_correction='prediction'): without it the mismatched model "
-             "under-predicts the 8C voltage within an interval and the plant exceeds "
-             "4.2 V (by 41 mV with m = p = 4 when this was measured)."]
+    i_max = f"{float(study.I_max):.4g} A/m2"
+    lines = ["\n## Where the plating constraint binds\n"]
+    if study.plant.is_paper:
+        lines.append("The paper reports eta_plating < 0 under CC-CV and Formulation IV at "
+                     "63 A/m2. With the Table AIII parameters as printed (and validated "
+                     f"against PyBaMM's DFN) we find: CC-CV at {i_max} {neg(cccv)}; "
+                     f"Formulation IV {neg(form_iv)}.")
+    else:
+        lines.append(f"Plant cell {study.plant.label}: CC-CV at {i_max} {neg(cccv)}; "
+                     f"Formulation IV {neg(form_iv)}.")
+    lines += ["Stress study: " + "; ".join(f"{r.name} {neg(r)}" for r in stress) + ".",
+              "The stress runs use the one-step prediction-error output correction "
+              "(output_correction='prediction'): without it a mismatched model "
+              "under-predicts the voltage within an interval at the stress current and "
+              "the plant can exceed V_max"
+              + (" (by 41 mV with m = p = 4 on the paper's cell when this was measured)."
+                 if study.plant.is_paper else ".")]
     return "\n".join(lines) + "\n"
 
 
-def output_feedback_findings(run: ChargeRun, est_err: np.ndarray, full: ChargeRun) -> str:
+def output_feedback_findings(run: ChargeRun, est_err: np.ndarray, full: ChargeRun,
+                             study: P2DStudy) -> str:
     """A paragraph on the EKF run: SOC estimation error [%] and the final plant SOC."""
     if not est_err.size:
         return ""
@@ -167,10 +178,13 @@ def output_feedback_findings(run: ChargeRun, est_err: np.ndarray, full: ChargeRu
     return ("\n## Output feedback (the paper's future work)\n\n"
             "Formulation IV with an extended Kalman filter on the controller's model, "
             "measuring only the cell voltage (1 mV noise), from an initial SOC guess of 20 % "
-            f"(true 0 %): SOC estimation error {abs(est_err[0]):.1f} % at t = 0, at most "
+            f"(true {study.soc0:g} %): SOC estimation error {abs(est_err[0]):.1f} % at "
+            "t = 0, at most "
             f"{np.max(np.abs(est_err[k:])):.1f} % from t = {run.closed_loop.t[k]:.0f} s, "
             f"{est_err[-1]:+.1f} % at the end; final plant SOC {run.SOC[-1]:.1f} % (full "
-            f"state feedback: {full.SOC[-1]:.1f} %). The remaining bias comes from the "
-            "model-plant mismatch (Table AIV kinetics and diffusion): with the voltage as the "
-            "only measurement the filter reads the model's lower overpotential as a higher "
-            "SOC.\n")
+            f"state feedback: {full.SOC[-1]:.1f} %)."
+            + (" The remaining bias comes from the model-plant mismatch (Table AIV "
+               "kinetics and diffusion): with the voltage as the only measurement the "
+               "filter reads the model's lower overpotential as a higher SOC."
+               if study.plant.is_paper and study.model.digest != study.plant.digest
+               else "") + "\n")

@@ -46,6 +46,7 @@ from lionmpc.control.recording import write_json_atomic
 from lionmpc.runtime import InterruptGuard, RunInterrupted
 from lionmpc.studies._health import EXIT_CONTROLLER_FAILED, MAX_FAILED_SHARE, RunHealth
 from lionmpc.studies._report import write_text
+from lionmpc.studies.p2d.cells import C_RATES, FromCell
 from lionmpc.studies.p2d.comparison import (
     CCCVSearch,
     fastest_plating_free_cccv,
@@ -91,6 +92,16 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _identity(settings: dict[str, Any]) -> dict[str, Any]:
+    """Settings as compared on resume: the cells by their content digest only (the same
+    cell from a moved or renamed file is the same cell)."""
+    out = dict(settings)
+    for key in ("plant", "model"):
+        if isinstance(out.get(key), dict):
+            out[key] = out[key].get("content_sha256")
+    return out
+
+
 def check_records(out: str | Path, study: P2DStudy, resume: bool) -> Path:
     """Check the run records of a study's output folder ``out`` before any computation;
     returns the records folder ``out/records``.
@@ -106,10 +117,10 @@ def check_records(out: str | Path, study: P2DStudy, resume: bool) -> Path:
         raise FileExistsError(
             f"{records} holds the run records of an earlier run; pass --resume "
             "(resume=True) to continue it, or choose another output folder")
-    now = json.loads(json.dumps(_jsonable(dataclasses.asdict(study))))
+    now = _identity(json.loads(json.dumps(_jsonable(study.settings()))))
     path = records / STUDY_JSON
     if held and path.exists():
-        before = json.loads(path.read_text(encoding="utf-8"))
+        before = _identity(json.loads(path.read_text(encoding="utf-8")))
         diff = [k for k in sorted(set(now) | set(before)) if now.get(k) != before.get(k)]
         if diff:
             k = diff[0]
@@ -119,6 +130,43 @@ def check_records(out: str | Path, study: P2DStudy, resume: bool) -> Path:
                 f"{now.get(k)!r}); resume with the same options (e.g. --quick) or "
                 "choose another output folder")
     return records
+
+
+def _source(study: P2DStudy, key: str, name: str) -> str:
+    """How a current setting was chosen: the paper's, a C-rate of the plant, or given."""
+    if isinstance(getattr(study, key), FromCell):
+        return ("the paper's value" if study.plant.is_paper
+                else f"default: {C_RATES[key]:g}C of the plant")
+    return f"given as {name}"
+
+
+def study_header(study: P2DStudy) -> str:
+    """The summary header: which cells (plant and controller model, with their
+    sources and digests), the windows and current settings with how each was chosen,
+    and the numerical settings."""
+    s = study
+    one_c = s.plant.params.one_c_current
+
+    def amps(key: str) -> str:
+        v = float(getattr(s, key))
+        return f"{v:.4g} A/m2 ({v / one_c:.3g}C; {_source(s, key, key)})"
+
+    window = ("the plant set's cut-offs" if isinstance(s.V_min, FromCell)
+              and isinstance(s.V_max, FromCell) else "given as V_min, V_max")
+    model = ("the plant's own set" if s.model.digest == s.plant.digest
+             else s.model.describe())
+    return (f"Plant cell: {s.plant.describe()}.\n"
+            f"Controller model: {model}.\n"
+            f"Voltage window {float(s.V_min):g}-{float(s.V_max):g} V "
+            f"({window}); current limit {amps('I_max')}; "
+            f"stress limit {amps('stress_I_max')}; CC-CV cut-off {amps('i_cut')}; "
+            f"SOC 0-100 % from each set's window, charges from SOC {s.soc0:g} %.\n\n"
+            f"Plant: {s.plant_solid} solid model (n_r = {s.plant_n_r}); "
+            f"controller: {s.model_solid} solid model (n_r = {s.model_n_r});"
+            f" {s.n_points} collocation points per region; {s.transcription} "
+            f"transcription ({s.solver}, Radau degree {s.collocation_degree}, "
+            f"{s.collocation_elements} element(s) per interval); dt = {s.dt:g} s; "
+            f"dense plant data every {s.dt / s.substeps:g} s.\n")
 
 
 class _Writer:
@@ -131,8 +179,7 @@ class _Writer:
         self.resume = resume
         self.records = check_records(out, study, resume)
         self.records.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.records / STUDY_JSON,
-                          _jsonable(dataclasses.asdict(study)))
+        write_json_atomic(self.records / STUDY_JSON, _jsonable(study.settings()))
         self.runs: dict[str, ChargeRun] = {}
         self.current: str = ""
 
@@ -162,13 +209,7 @@ class _Writer:
         return [r.health for r in self.runs.values() if r.health is not None]
 
     def header(self) -> str:
-        s = self.study
-        return (f"Plant: Table AIII, {s.plant_solid} solid model (n_r = {s.plant_n_r}); "
-                f"controller: Table AIV, {s.model_solid} solid model (n_r = {s.model_n_r});"
-                f" {s.n_points} collocation points per region; {s.transcription} "
-                f"transcription ({s.solver}, Radau degree {s.collocation_degree}, "
-                f"{s.collocation_elements} element(s) per interval); dt = {s.dt:g} s; "
-                f"dense plant data every {s.dt / s.substeps:g} s.\n")
+        return study_header(self.study)
 
     def runs_section(self) -> str:
         runs = list(self.runs.values())
@@ -189,7 +230,7 @@ class _Writer:
                           "current_rule": r.current_rule,
                           "health": r.health.as_dict() if r.health else None}
         return _jsonable({"status": status, "signal": signal_name,
-                          "study": dataclasses.asdict(self.study), "runs": runs,
+                          "study": self.study.settings(), "runs": runs,
                           **(extra or {})})
 
     def write(self, body: str, status: str = "complete", signal_name: str | None = None,
@@ -287,6 +328,37 @@ def _guarded(out: Path, study: P2DStudy, stem: str, title: str, body: Any,
             raise
 
 
+def stress_figure(study: P2DStudy) -> str:
+    """File name of the stress study's figure (``stress-168A.png`` for the paper)."""
+    return f"stress-{float(study.stress_I_max):.0f}A.png"
+
+
+#: the setpoint's step down of Formulation VI (:func:`voltage_setpoint`) [s]
+STEP_DOWN_S = (1800.0, 2400.0)
+
+
+def unreachable_step_note(run: ChargeRun, study: P2DStudy) -> str:
+    """A note when the data show the setpoint's step down (1800-2400 s) was unreachable:
+    the applied current at its lower bound 0 and the plant voltage still above the
+    setpoint on at least half of the steps there ("" otherwise, or for a short run)."""
+    res = run.closed_loop
+    if res is None or not res.n_steps:
+        return ""
+    t, u = res.t, res.u[:, 0]
+    v, sp = res.output("V"), res.setpoint[:, 0]
+    seg = (t >= STEP_DOWN_S[0]) & (t < STEP_DOWN_S[1])
+    if not seg.any():
+        return ""
+    idle = seg & (u <= 1e-3 * float(study.I_max)) & (v > sp)
+    if idle.sum() < 0.5 * seg.sum():
+        return ""
+    return (f" (the step down to {sp[seg][0]:.3f} V at {STEP_DOWN_S[0]:.0f} s is "
+            f"unreachable with I_app >= 0: on {int(idle.sum())} of {int(seg.sum())} steps "
+            f"until {STEP_DOWN_S[1]:.0f} s the current is 0 and the plant voltage "
+            f"relaxes from above, min {float(np.min(v[seg] - sp[seg])) * 1e3:+.1f} mV "
+            "from the setpoint)")
+
+
 def reproduce_p2d(out: Path, progress: Progress = True, study: P2DStudy | None = None,
                   resume: bool = False) -> dict:
     """Figs. 4-6, the stress study, output feedback and the CC-CV comparison into ``out``:
@@ -329,14 +401,18 @@ def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
     have = {r.name: r for r in (runs["IV"], runs["V"], cccv, *stress_runs)}
     comp_text, comp_json = _comparison(w, study, cells, progress, have)
 
+    one_c = study.plant.params.one_c_current
     plot_charges([runs["IV"], cccv], w.out / "fig4-formulation-IV-vs-cccv.png",
-                 "Formulation IV (SOC tracking, 2.8-4.2 V) vs CC-CV, 63 A/m2", study)
+                 f"Formulation IV (SOC tracking, {study.V_min:g}-{study.V_max:g} V) vs "
+                 f"CC-CV, {study.I_max:.4g} A/m2", study)
     plot_charges([runs["V"], runs["IV"], cccv], w.out / "fig5-formulation-V-plating.png",
-                 "Formulation V (plus eta_plating >= 0) vs IV and CC-CV", study)
+                 f"Formulation V (plus eta_plating >= {study.eta_min * 1e3:g} mV) vs IV "
+                 "and CC-CV", study)
     plot_charges([runs["VI"]], w.out / "fig6-formulation-VI-servo.png",
                  "Formulation VI: voltage servo tracking", study)
-    plot_charges(stress_runs, w.out / "stress-168A.png",
-                 f"Stress study: I_max = {study.stress_I_max:g} A/m2 (~8C)", stress)
+    plot_charges(stress_runs, w.out / stress_figure(study),
+                 f"Stress study: I_max = {study.stress_I_max:.4g} A/m2 "
+                 f"({study.stress_I_max / one_c:.3g}C)", stress)
     plot_charges([runs["IV"], ekf_run], w.out / "output-feedback-ekf.png",
                  "Formulation IV: full state feedback vs EKF on the voltage (SOC guess 20 %)",
                  study)
@@ -346,12 +422,11 @@ def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
     rms_vi = float(np.sqrt(np.mean(err[10:] ** 2))) if len(err) > 10 else float("nan")
     body = (w.runs_section()
             + (f"\nFormulation VI voltage tracking RMS error (from t = 300 s): "
-               f"{rms_vi * 1e3:.1f} mV (the 3.85 V step down is below the open-circuit "
-               "voltage there and unreachable with I_app >= 0)\n" if np.isfinite(rms_vi)
-               else "")
+               f"{rms_vi * 1e3:.1f} mV{unreachable_step_note(runs['VI'], study)}\n"
+               if np.isfinite(rms_vi) else "")
             + comp_text
-            + plating_findings(cccv, runs["IV"], stress_runs)
-            + output_feedback_findings(ekf_run, est_err, runs["IV"]))
+            + plating_findings(cccv, runs["IV"], stress_runs, study)
+            + output_feedback_findings(ekf_run, est_err, runs["IV"], study))
     w.current = "writing the summary"
     w.write(body, extra={"rms_VI_V": rms_vi, **comp_json})
     write_text(w.out / "p2d-timing.md", "# P2D NMPC timing (this machine; paper Table III)\n\n"
