@@ -29,7 +29,7 @@ region, the paper's OC = 3), fed through
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -113,7 +113,7 @@ class P2DStudy:
         model_params: the controller model's set (same forms); ``None``: Table AIV
             (``"paper-controller"``) for the paper's plant, else the plant's own set.
         plant, model: the loaded sets (:class:`~lionmpc.studies.p2d.cells.CellSet`,
-            with source, title and digest; not init arguments).
+            with source, title and digest; properties, not fields).
         I_max: upper current bound [A/m^2]; default 3C of the plant (the paper's cell:
             63 = 3.03C).
         stress_I_max: current bound of the stress study [A/m^2], default 8C (the
@@ -186,8 +186,6 @@ class P2DStudy:
     max_iter: int | None = None
     m_charge: int = 1
     output_correction: str = "off"
-    plant: CellSet = field(init=False, repr=False, compare=False)
-    model: CellSet = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         plant = CellSet.load(self.plant_params, "P2DStudy.plant_params")
@@ -195,8 +193,9 @@ class P2DStudy:
             model = CellSet.load(PAPER_CONTROLLER) if plant.is_paper else plant
         else:
             model = CellSet.load(self.model_params, "P2DStudy.model_params")
-        object.__setattr__(self, "plant", plant)
-        object.__setattr__(self, "model", model)
+        # not dataclass fields: built from plant_params/model_params by every construction
+        object.__setattr__(self, "_plant", plant)
+        object.__setattr__(self, "_model", model)
         for name in (*C_RATES, "V_min", "V_max"):
             v = getattr(self, name)
             if v is None or (isinstance(v, FromCell) and v.cell != plant.digest):
@@ -226,13 +225,23 @@ class P2DStudy:
                 f"plant cell's cut-offs v_min = {p.v_min:g} V, v_max = {p.v_max:g} V "
                 f"({plant.label})")
 
+    @property
+    def plant(self) -> CellSet:
+        """The plant's loaded parameter set (with source, title and digest)."""
+        return self._plant  # type: ignore[attr-defined]
+
+    @property
+    def model(self) -> CellSet:
+        """The controller model's loaded parameter set."""
+        return self._model  # type: ignore[attr-defined]
+
     def settings(self) -> dict[str, Any]:
         """The study's settings as plain data (for ``study.json`` and the summaries):
-        every init field with its resolved number, the cells as their records
+        every field with its resolved number, the cells as their records
         (:meth:`~lionmpc.studies.p2d.cells.CellSet.record`) under ``plant``/``model``."""
         out: dict[str, Any] = {"plant": self.plant.record(), "model": self.model.record()}
         for f in dataclasses.fields(self):
-            if f.init and f.name not in ("plant_params", "model_params"):
+            if f.name not in ("plant_params", "model_params"):
                 v = getattr(self, f.name)
                 out[f.name] = float(v) if isinstance(v, FromCell) else v
         return out
