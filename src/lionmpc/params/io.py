@@ -53,6 +53,8 @@ SHIPPED: dict[str, str] = {
     "paper": "paper.json",
     "paper-controller": "paper-controller.json",
     "thinfilm": "thinfilm.json",
+    "chen2020": "chen2020.json",
+    "marquis2019": "marquis2019.json",
 }
 MAX_FILE_BYTES = 20_000_000
 _HEADER_TEXT = ("Title", "Description", "References")
