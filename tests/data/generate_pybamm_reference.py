@@ -7,7 +7,8 @@ script writes (``pybamm_charge_63.csv``, ``pybamm_discharge_21.csv`` and the
 header ``pybamm_reference.json``) and never need PyBaMM themselves.
 
 The DFN is set up from scratch (no named parameter set) to reproduce SPEC section 3
-(paper Tables AII-AIII) term by term:
+(paper Tables AII-AIII) term by term, by :func:`lionmpc.params.pybamm.to_pybamm` of
+lionmpc's paper set:
 
 * isothermal at 298.15 K, no SEI, no plating, no lumped contact or current-collector
   resistance; electrode height x width = 1 m^2, so PyBaMM's current [A] is our current
@@ -16,10 +17,11 @@ The DFN is set up from scratch (no named parameter set) to reproduce SPEC sectio
 * PyBaMM's x runs from the negative collector; ours from the positive one. The
   negative-electrode/separator interface (our x = lp + ls) is PyBaMM's x = L_n.
 * electrolyte transport efficiency eps^1.5 in all regions (Bruggeman 1.5).
-* solid conductivity: PyBaMM uses sigma * (1 - eps)^b_s, where 1 - eps includes the
-  filler. We set b_s = 0 and pass the *effective* conductivity
-  sigma * (1 - eps - eps_f) as "... electrode conductivity [S.m-1]", which is exactly
-  SPEC's sigma_eff.
+* solid conductivity: PyBaMM uses sigma_pb * (1 - eps)^b_s, where 1 - eps includes the
+  filler; SPEC's sigma_eff = sigma * (1 - eps - eps_f) (b_s = 1), so PyBaMM gets
+  b_s = 1 and sigma_pb = sigma * (1 - eps - eps_f) / (1 - eps). (Until the mapping
+  moved into :func:`lionmpc.params.pybamm.to_pybamm` this script passed b_s = 0 and
+  sigma_eff; the two agree to round-off, and the committed curves are unchanged.)
 * active material volume fraction 1 - eps - eps_f, so PyBaMM's a = 3 eps_s / Rp is
   SPEC's a_i.
 * Butler-Volmer with alpha = 0.5: PyBaMM's j = 2 j0 sinh(F eta / 2RT) [A/m^2] equals
@@ -49,10 +51,8 @@ Comparisons with lionmpc are made for t >= 30 s (SPEC numerical note).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -143,136 +143,36 @@ def nominal_capacity() -> float:
 
 
 # ----- PyBaMM set-up -------------------------------------------------------------------
-@contextlib.contextmanager
-def paper_constants() -> Iterator[None]:
-    """Use the paper's F and R while a PyBaMM model is being built.
+def paper_params():
+    """lionmpc's paper cell (Table AIII with the Table AII functions)."""
+    from lionmpc.models.p2d import P2DParameters
 
-    ``pybamm.LithiumIonParameters`` copies ``pybamm.constants.F`` and ``.R`` when a model
-    is constructed, so replacing them for the duration of the construction makes every
-    F and R in the model's expression tree the paper's values.
-    """
-    import pybamm
+    return P2DParameters()
 
-    old_f, old_r = pybamm.constants.F, pybamm.constants.R
-    pybamm.constants.F = pybamm.Constant(F, "F")
-    pybamm.constants.R = pybamm.Constant(R_GAS, "R")
-    try:
-        yield
-    finally:
-        pybamm.constants.F, pybamm.constants.R = old_f, old_r
+
+def paper_constants():
+    """Use the paper's F and R while a PyBaMM model is being built
+    (:func:`lionmpc.params.pybamm.pybamm_constants`)."""
+    from lionmpc.params.pybamm import pybamm_constants
+
+    return pybamm_constants(F, R_GAS)
 
 
 def parameter_values(soc0: float, current: float):
     """``pybamm.ParameterValues`` for SPEC section 3 at initial SOC ``soc0`` [%].
 
-    ``current`` is our current density [A/m^2], positive charging.
+    ``current`` is our current density [A/m^2], positive charging. The mapping is
+    :func:`lionmpc.params.pybamm.to_pybamm` of lionmpc's paper set (this module's
+    docstring lists it term by term); the solid conductivity is passed as
+    ``sigma (1 - eps - eps_f) / (1 - eps)`` with PyBaMM's electrode Bruggeman
+    coefficient 1, so that PyBaMM's ``sigma_pb (1 - eps)`` is SPEC's sigma_eff.
     """
-    import pybamm
+    from lionmpc.params.pybamm import to_pybamm
 
-    def d_e(c_e, T):
-        return 1e-4 * 10 ** (-4.43 - 54.0 / (T - 229.0 - 0.005 * c_e) - 0.000221 * c_e)
-
-    def kappa_e(c_e, T):
-        return (
-            1e-4
-            * c_e
-            * (
-                -10.5
-                + 0.0740 * T
-                - 6.96e-5 * T**2
-                + 1e-3 * c_e * (0.668 - 0.0178 * T + 2.8e-5 * T**2)
-                + 1e-6 * c_e**2 * (0.494 - 8.86e-4 * T)
-            )
-            ** 2
-        )
-
-    def thermodynamic_factor(c_e, T):
-        # PyBaMM: chi = 2 (1 - t+) TDF; SPEC gives (1 - t+)(1 + dln f/dln c) directly.
-        one_minus_tplus_tdf = (
-            0.601 - 7.5894e-3 * c_e**0.5 + 3.1053e-5 * (2.5236 - 0.0052 * T) * c_e**1.5
-        )
-        return one_minus_tplus_tdf / (1.0 - T_PLUS)
-
-    def j0_n(c_e, c_s_surf, c_s_max, T):
-        return F * K_N * c_e**0.5 * c_s_surf**0.5 * (c_s_max - c_s_surf) ** 0.5
-
-    def j0_p(c_e, c_s_surf, c_s_max, T):
-        return F * K_P * c_e**0.5 * c_s_surf**0.5 * (c_s_max - c_s_surf) ** 0.5
-
-    def ocp_n(sto):
-        return u_n(sto, exp=pybamm.exp, arctan=pybamm.arctan)
-
-    def ocp_p(sto):
-        return u_p(sto)  # a polynomial: the same expression works on PyBaMM symbols
-
-    theta_n0, theta_p0 = stoichiometries(soc0)
-    values = {
-        # geometry: 1 m^2 of electrode, so [A] = [A/m^2]
-        "Electrode height [m]": 1.0,
-        "Electrode width [m]": 1.0,
-        "Number of electrodes connected in parallel to make a cell": 1.0,
-        "Number of cells connected in series to make a battery": 1.0,
-        "Negative electrode thickness [m]": L_N,
-        "Separator thickness [m]": L_S,
-        "Positive electrode thickness [m]": L_P,
-        "Negative current collector thickness [m]": 1e-5,  # unused (uniform collectors)
-        "Positive current collector thickness [m]": 1e-5,
-        "Negative current collector conductivity [S.m-1]": 1e8,
-        "Positive current collector conductivity [S.m-1]": 1e8,
-        "Contact resistance [Ohm]": 0.0,
-        # volume fractions and transport efficiency
-        "Negative electrode porosity": EPS_N,
-        "Separator porosity": EPS_S,
-        "Positive electrode porosity": EPS_P,
-        "Negative electrode active material volume fraction": EPS_SOLID_N,
-        "Positive electrode active material volume fraction": EPS_SOLID_P,
-        "Negative electrode Bruggeman coefficient (electrolyte)": BRUGG,
-        "Separator Bruggeman coefficient (electrolyte)": BRUGG,
-        "Positive electrode Bruggeman coefficient (electrolyte)": BRUGG,
-        # PyBaMM: sigma_eff = sigma (1 - eps)^b_s; SPEC: sigma (1 - eps - eps_f)
-        "Negative electrode Bruggeman coefficient (electrode)": 0.0,
-        "Positive electrode Bruggeman coefficient (electrode)": 0.0,
-        "Negative electrode conductivity [S.m-1]": SIGMA_N * EPS_SOLID_N,
-        "Positive electrode conductivity [S.m-1]": SIGMA_P * EPS_SOLID_P,
-        # particles
-        "Negative particle radius [m]": RP_N,
-        "Positive particle radius [m]": RP_P,
-        "Negative particle diffusivity [m2.s-1]": DS_N,
-        "Positive particle diffusivity [m2.s-1]": DS_P,
-        "Maximum concentration in negative electrode [mol.m-3]": CS_MAX_N,
-        "Maximum concentration in positive electrode [mol.m-3]": CS_MAX_P,
-        "Negative electrode OCP [V]": ocp_n,
-        "Positive electrode OCP [V]": ocp_p,
-        "Negative electrode OCP entropic change [V.K-1]": 0.0,
-        "Positive electrode OCP entropic change [V.K-1]": 0.0,
-        "Negative electrode exchange-current density [A.m-2]": j0_n,
-        "Positive electrode exchange-current density [A.m-2]": j0_p,
-        "Negative electrode charge transfer coefficient": 0.5,
-        "Positive electrode charge transfer coefficient": 0.5,
-        "Negative electrode double-layer capacity [F.m-2]": 0.2,  # unused (no DL option)
-        "Positive electrode double-layer capacity [F.m-2]": 0.2,
-        # electrolyte
-        "Initial concentration in electrolyte [mol.m-3]": C_E0,
-        "Cation transference number": T_PLUS,
-        "Thermodynamic factor": thermodynamic_factor,
-        "Electrolyte diffusivity [m2.s-1]": d_e,
-        "Electrolyte conductivity [S.m-1]": kappa_e,
-        # temperature (isothermal)
-        "Reference temperature [K]": T_REF,
-        "Ambient temperature [K]": T_REF,
-        "Initial temperature [K]": T_REF,
-        "Total heat transfer coefficient [W.m-2.K-1]": 10.0,
-        # initial state and operation
-        "Initial concentration in negative electrode [mol.m-3]": theta_n0 * CS_MAX_N,
-        "Initial concentration in positive electrode [mol.m-3]": theta_p0 * CS_MAX_P,
-        "Nominal cell capacity [A.h]": nominal_capacity(),
-        "Current function [A]": -current,  # PyBaMM: positive discharges
-        "Lower voltage cut-off [V]": V_MIN,
-        "Upper voltage cut-off [V]": V_MAX,
-        "Open-circuit voltage at 0% SOC [V]": V_MIN,
-        "Open-circuit voltage at 100% SOC [V]": u_p(THETA_P_AT_MAX) - u_n(THETA_N_MAX),
-    }
-    return pybamm.ParameterValues(values)
+    params = paper_params()
+    if params.F != F or params.R != R_GAS or params.T != T_REF:
+        raise AssertionError("lionmpc's paper set no longer has the paper's F, R and T")
+    return to_pybamm(params, soc=soc0, current_density=current)
 
 
 def build_model():

@@ -31,8 +31,10 @@ lionmpc                                    PyBaMM
 ``F``, ``R``                               ``pybamm.constants`` (see
                                            :func:`pybamm_constants` for the reverse)
 ``T``                                      "Ambient temperature [K]"
-``cs0 = theta_100 cs_max``                 PyBaMM's electrode-SOH window at the cut-offs
-``ocv_min``, ``v_min``, ``v_max``          the lower/upper voltage cut-offs
+``cs0 = theta_100 cs_max``                 PyBaMM's electrode-SOH window (x_100, y_100)
+                                           at its "Open-circuit voltage at 0% / 100% SOC"
+``ocv_min``                                "Open-circuit voltage at 0% SOC [V]"
+``v_min``, ``v_max``                       the lower/upper voltage cut-offs
 ``electrode_area``                         electrode height x width
 ``n_electrode_pairs``                      "Number of electrodes connected in parallel"
 =========================================  ==============================================
@@ -244,12 +246,28 @@ def _num(pv: Any, name: str) -> float:
     return float(v)
 
 
+#: PyBaMM's keys of the OCVs that define its SOC window (its electrode-SOH solver's).
+OCV_SOC_KEYS = ("Open-circuit voltage at 0% SOC [V]", "Open-circuit voltage at 100% SOC [V]")
+
+
+def soc_window_ocvs(pv: Any) -> tuple[float, float]:
+    """The OCVs [V] of PyBaMM's SOC 0 % and 100 %: the set's "Open-circuit voltage at
+    0% / 100% SOC [V]" (what PyBaMM's electrode-SOH solver uses), else its voltage
+    cut-offs [decision: in Chen2020 and Marquis2019 the two are equal]."""
+    lo = _num(pv, OCV_SOC_KEYS[0]) if OCV_SOC_KEYS[0] in pv else _num(
+        pv, "Lower voltage cut-off [V]")
+    hi = _num(pv, OCV_SOC_KEYS[1]) if OCV_SOC_KEYS[1] in pv else _num(
+        pv, "Upper voltage cut-off [V]")
+    return lo, hi
+
+
 def _soc_window(pv: Any) -> tuple[float, float, float, float]:
-    """PyBaMM's electrode-SOH window at the set's voltage cut-offs."""
+    """PyBaMM's electrode-SOH window ``(x_0, x_100, y_100, y_0)`` of the set's SOC OCVs
+    and the lithium inventory of its initial concentrations."""
     pybamm = _pybamm()
     q = pv.copy()
-    q.update({"Open-circuit voltage at 0% SOC [V]": _num(pv, "Lower voltage cut-off [V]"),
-              "Open-circuit voltage at 100% SOC [V]": _num(pv, "Upper voltage cut-off [V]")})
+    lo, hi = soc_window_ocvs(pv)
+    q.update({OCV_SOC_KEYS[0]: lo, OCV_SOC_KEYS[1]: hi}, check_already_exists=False)
     x0, x100, y100, y0 = pybamm.lithium_ion.get_min_max_stoichiometries(q)
     return float(x0), float(x100), float(y100), float(y0)
 
@@ -299,7 +317,7 @@ def convert_pybamm(parameter_values: Any, *, temperature: float | None = None,
             (checked on :data:`MONOTONE_CHECK_POINTS` points; lionmpc's loader rejects
             it) raises ``ValueError`` naming where it rises, unless this is True: then
             the OCP is tabulated (:data:`TABLE_POINTS` points) with each rising stretch
-            (widened by :data:`REPAIR_MARGIN` on both sides) replaced by the straight
+            (widened by the first of :data:`REPAIR_MARGINS` that works) replaced by the straight
             line between its ends, and the deviation from PyBaMM's OCP is reported in
             the notes [decision: PyBaMM's Marquis2019 graphite OCP rises by 43 uV over
             theta 0.3136..0.3333].
@@ -324,6 +342,7 @@ def convert_pybamm(parameter_values: Any, *, temperature: float | None = None,
     R = float(pybamm.constants.R.value)
     v_min = _num(pv, "Lower voltage cut-off [V]")
     v_max = _num(pv, "Upper voltage cut-off [V]")
+    ocv_0, ocv_100 = soc_window_ocvs(pv)
     x0, x100, y100, y0 = _soc_window(pv)
 
     D = {"p": "Positive", "n": "Negative"}
@@ -387,7 +406,7 @@ def convert_pybamm(parameter_values: Any, *, temperature: float | None = None,
         l_s=_num(pv, "Separator thickness [m]"), eps_s=eps_s,
         brugg_s=_num(pv, "Separator Bruggeman coefficient (electrolyte)"),
         cs0_p=y100 * nums["cs_max_p"], cs0_n=x100 * nums["cs_max_n"], c0=c0,
-        F=F, R=R, T=T, t_plus=t_plus, ocv_min=v_min, v_min=v_min, v_max=v_max,
+        F=F, R=R, T=T, t_plus=t_plus, ocv_min=ocv_0, v_min=v_min, v_max=v_max,
         electrode_area=area, n_electrode_pairs=round(n_par),
         nominal_capacity=_num(pv, "Nominal cell capacity [A.h]"),
     )
@@ -450,7 +469,8 @@ def convert_pybamm(parameter_values: Any, *, temperature: float | None = None,
             notes.append(note)
             params = P2DParameters(**nums, functions=P2DFunctions(**funcs))
     diff = params.theta_min - x0
-    notes.append(f"SOC window: PyBaMM's electrode-SOH solver at {v_min:g}..{v_max:g} V gives "
+    notes.append(f"SOC window: PyBaMM's electrode-SOH solver at OCV {ocv_0:g}..{ocv_100:g} V "
+                 "gives "
                  f"x_0 = {x0:.10f}, x_100 = {x100:.10f}, y_100 = {y100:.10f}, y_0 = "
                  f"{y0:.10f}; lionmpc's theta_min = {params.theta_min:.10f} (difference "
                  f"{diff:.2e})")
@@ -460,9 +480,10 @@ def convert_pybamm(parameter_values: Any, *, temperature: float | None = None,
         + (f" (citations: {', '.join(map(str, cites))})" if cites else ""))
     desc = (f"Converted from PyBaMM {pybamm.__version__} set {name!r} by "
             "lionmpc.params.pybamm.from_pybamm at T = "
-            f"{T:g} K (isothermal). SOC 100 % / 0 % = PyBaMM's electrode-SOH window at the "
-            f"cut-offs {v_min:g} / {v_max:g} V. Not mapped: PyBaMM's OCP asymptote term and "
-            "j0 regularisation near empty/full particles. " + "; ".join(notes) + ".")
+            f"{T:g} K (isothermal). SOC 0 % / 100 % = PyBaMM's electrode-SOH window at "
+            f"OCV {ocv_0:g} / {ocv_100:g} V (cut-offs {v_min:g} / {v_max:g} V). Not mapped: "
+            "PyBaMM's OCP asymptote term and j0 regularisation near empty/full particles. "
+            + "; ".join(notes) + ".")
     pset = ParameterSet(kind="P2D", params=params,
                         title=title if title is not None else f"PyBaMM {name}",
                         description=desc, references=refs)
@@ -473,8 +494,9 @@ def convert_pybamm(parameter_values: Any, *, temperature: float | None = None,
 #: Points of the stoichiometry grid of the OCP monotonicity check (finer than the
 #: loader's 2001, so that a repaired OCP passes it).
 MONOTONE_CHECK_POINTS = 20001
-#: Stoichiometry added on both sides of a rising stretch that is replaced by a line.
-REPAIR_MARGIN = 0.005
+#: Stoichiometry added on both sides of a rising stretch that is replaced by a line
+#: (tried in turn until the table's B-spline decreases strictly on the check grid).
+REPAIR_MARGINS = (0.005, 0.01, 0.02, 0.04)
 
 
 def _monotone(fld: str, fun: CellFunction, lo: float, hi: float, T: float, repair: bool
@@ -495,27 +517,31 @@ def _monotone(fld: str, fun: CellFunction, lo: float, hi: float, T: float, repai
                          f"stoichiometry window [{lo:.6g}, {hi:.6g}]: {where}; pass "
                          "repair_ocp=True to bridge it with a straight line (tabulated)")
     x = np.linspace(*OCP_TABLE_SPAN, TABLE_POINTS)
-    y = np.asarray(fun(x, T), dtype=float)
-    for s in stretches:
-        a = th[s[0]] - REPAIR_MARGIN
-        # the end: where the OCP is back below its value at the stretch's start
-        after = np.flatnonzero((th > th[s[-1] + 1]) & (u < u[s[0]]))
-        if after.size == 0:
-            raise ValueError(f"{fld}: cannot repair the rising stretch at the end of the "
-                             f"window ({where})")
-        b = th[after[0]] + REPAIR_MARGIN
-        ua, ub = float(fun(a, T)), float(fun(b, T))
-        inside = (x > a) & (x < b)
-        y[inside] = ua + (ub - ua) * (x[inside] - a) / (b - a)
-    table = Table1D(tuple(x), tuple(y), FUNCTION_VARIABLES[fld])
+    y_exact = np.asarray(fun(x, T), dtype=float)
+    for margin in REPAIR_MARGINS:  # the narrowest bridge whose B-spline decreases
+        y = y_exact.copy()
+        for s in stretches:
+            a = th[s[0]] - margin
+            # the end: where the OCP is back below its value at the stretch's start
+            after = np.flatnonzero((th > th[s[-1] + 1]) & (u < u[s[0]]))
+            if after.size == 0:
+                raise ValueError(f"{fld}: cannot repair the rising stretch at the end of "
+                                 f"the window ({where})")
+            b = th[after[0]] + margin
+            ua, ub = float(fun(a, T)), float(fun(b, T))
+            inside = (x > a) & (x < b)
+            y[inside] = ua + (ub - ua) * (x[inside] - a) / (b - a)
+        table = Table1D(tuple(x), tuple(y), FUNCTION_VARIABLES[fld])
+        if np.all(np.diff(np.asarray(table(th), dtype=float)) < 0):
+            break
+    else:
+        raise ValueError(f"{fld}: the OCP could not be repaired to decrease strictly "
+                         f"({where})")
     fine = np.linspace(*OCP_TABLE_SPAN, 20 * TABLE_POINTS)
     dev = float(np.max(np.abs(table(fine) - np.asarray(fun(fine, T), dtype=float))))
-    check = np.asarray(table(th), dtype=float)
-    if not np.all(np.diff(check) < 0):
-        raise AssertionError(f"{fld}: the repaired OCP table is still not decreasing")
     note = (f"{fld}: PyBaMM's OCP is not strictly decreasing over the window ({where}); "
             f"stored as a {TABLE_POINTS}-point table of theta in [{OCP_TABLE_SPAN[0]:g}, "
-            f"{OCP_TABLE_SPAN[1]:g}] with that stretch (+-{REPAIR_MARGIN:g}) bridged by a "
+            f"{OCP_TABLE_SPAN[1]:g}] with that stretch (+-{margin:g}) bridged by a "
             f"straight line: max deviation from PyBaMM's OCP {1e6 * dev:.3g} uV")
     return table, note, dev
 
@@ -565,10 +591,12 @@ def _rate_constant(pv: Any, dom: str, sto: np.ndarray, cs_max: float, T: float, 
     return k
 
 
-def from_pybamm(parameter_values: Any, *, temperature: float | None = None) -> Any:
+def from_pybamm(parameter_values: Any, *, temperature: float | None = None,
+                repair_ocp: bool = False) -> Any:
     """The :class:`~lionmpc.models.p2d.P2DParameters` of a PyBaMM set (see
     :func:`convert_pybamm`, which also returns the notes and a saveable set)."""
-    return convert_pybamm(parameter_values, temperature=temperature).params
+    return convert_pybamm(parameter_values, temperature=temperature,
+                          repair_ocp=repair_ocp).params
 
 
 # ----- lionmpc -> PyBaMM --------------------------------------------------------------------
