@@ -20,6 +20,7 @@ import pytest
 
 from lionmpc.control import NMPC
 from lionmpc.models.p2d import P2DParameters
+from lionmpc.params import resolve
 from lionmpc.studies.p2d import (
     C_RATES,
     P2DStudy,
@@ -138,6 +139,63 @@ def test_formulations_iv_and_v_on_another_cell(stress_runs, file_keys):
     assert v.eta_plating.min() >= -5e-4
 
 
+@pytest.fixture(scope="module")
+def chen_runs():
+    # Chen2020 (LG M50, shipped from PyBaMM) at 2C (3C depletes its electrolyte, see
+    # test_a_plant_outside_the_domain_fails_the_run), 15 min from SOC 0 %
+    study = P2DStudy.quick(plant_params="chen2020", c_rate=2.0, t_max=900.0)
+    return study, {f: run_nmpc(study, f, time_sim_call=False) for f in ("IV", "V")}
+
+
+def test_formulations_iv_and_v_on_chen2020(chen_runs):
+    study, runs = chen_runs
+    keys = json.loads(resolve("chen2020").read_text())["Parameters"]
+    v_min, v_max = keys["Lower voltage cut-off [V]"], keys["Upper voltage cut-off [V]"]
+    assert (v_min, v_max) == (2.5, 4.2)
+    _, model = study.cells()
+    assert study.model.source == "chen2020"  # its own set, not the paper's Table AIV
+    for form, run in runs.items():
+        prob = NMPC(model.dae, study.config(form)).problem
+        iv = prob.bounded_outputs.index("V")
+        assert (prob.y_lb[iv], prob.y_ub[iv]) == (v_min, v_max)
+        assert run.health.outcome == "completed" and run.health.failed_steps == 0
+        # the current bound is 2C of this cell's capacity measured on the plant's
+        # trajectory (charge passed / SOC gained: 50.2 A/m2 per C; measured 0.1 % apart)
+        s = run.summary()
+        cap = s["charge_Ah_m2"] / ((s["final_SOC"] - study.soc0) / 100.0)
+        assert prob.u_ub[0] == pytest.approx(2 * cap, rel=5e-3)
+        assert run.I_app[1] == pytest.approx(prob.u_ub[0], rel=1e-6)
+        assert run.I_app.max() <= prob.u_ub[0] * (1 + 1e-9)
+        # plant voltage inside the window on the dense trajectory (measured max 4.170 V
+        # for IV, 3.976 V for V; 0.1 mV allowed above the bound)
+        assert v_min <= run.V.min() and run.V.max() <= v_max + 1e-4
+        # the electrolyte stays in the model's domain (measured min 63 mol/m3)
+        assert run.frame["Plant Minimum electrolyte concentration [mol.m-3]"].min() > 1.0
+    # the plating bound of Formulation V binds: IV plates at 2C (measured -78.5 mV), V
+    # keeps the plant's eta_plating >= 0 (measured +2.7 mV; 0.1 mV allowed below)
+    assert runs["IV"].eta_plating.min() < -0.02
+    assert runs["V"].eta_plating.min() >= -1e-4
+    assert runs["V"].summary()["final_SOC"] < runs["IV"].summary()["final_SOC"] - 5.0
+
+
+def test_a_plant_outside_the_domain_fails_the_run():
+    # Chen2020 at the default 3C: its electrolyte is depleted within ~40 s (CC-CV stops
+    # there on the domain event); the closed loop's plant goes on to c < 0, and the
+    # study must say so instead of reporting a completed charge
+    study = P2DStudy.quick(plant_params="chen2020", t_max=90.0)
+    assert study.I_max == pytest.approx(3 * study.plant.params.one_c_current)
+    run = run_nmpc(study, "IV", time_sim_call=False)
+    c = run.frame["Plant Minimum electrolyte concentration [mol.m-3]"].to_numpy()
+    assert c.min() < 1.0  # the premise, measured -9 mol/m3
+    assert run.health.outcome == "failed"
+    assert "left the model's domain" in run.health.detail
+    assert "electrolyte" in run.health.detail
+    assert run.health.problem() is not None  # the study's exit code 3
+    cccv = run_cccv(study)
+    assert cccv.cccv.reason.startswith("domain: electrolyte")
+    assert cccv.health.outcome == "failed"
+
+
 def test_cccv_baseline_on_another_cell(cell_file, file_keys):
     # CC at 3C to the file's 4.1 V, CV there until C/20 of this cell
     study = P2DStudy(plant_params=str(cell_file), soc0=60.0, t_max=3000.0)
@@ -189,3 +247,18 @@ def test_resume_refuses_another_cell(cell_file, tmp_path):
     with pytest.raises(ValueError, match=r"other study settings \(model;"):
         check_records(tmp_path, dataclasses.replace(on_cell, model_params="paper"),
                       resume=True)
+
+
+def test_the_cccv_search_rejects_a_charge_outside_the_domain():
+    # Chen2020's 3C CC-CV stops on electrolyte depletion at 43 s with a positive plating
+    # margin up to there (measured +54 mV): not a safe charge, so the search must not
+    # take it (nor the 8C one) as "plating-free"
+    from lionmpc.studies.p2d import fastest_plating_free_cccv
+    from lionmpc.studies.p2d.comparison import SEARCH_LOWER_PLATES
+
+    study = P2DStudy.quick(plant_params="chen2020")
+    search = fastest_plating_free_cccv(study)
+    low = search.plating
+    assert low.cccv.reason.startswith("domain: electrolyte")
+    assert search.status == SEARCH_LOWER_PLATES and np.isnan(search.current)
+    assert search.iterations == 1

@@ -8,6 +8,7 @@ Exit codes and diagnostics: see :data:`DESCRIPTION` (the command's ``--help``);
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -24,9 +25,12 @@ The cell: the paper's by default. --params FILE|NAME runs p2d, cccv and p2d-mode
 another P2D parameter set (a lionmpc JSON file or a shipped set's name), --model-params
 gives the controller's model (default: Table AIV for the paper's cell, else the plant's
 own set). The voltage window is the set's cut-offs, the SOC window the set's, the
-current limit 3C of its 1C current (stress study 8C, CC-CV cut-off C/20); the paper's
-cell keeps the paper's 63 / 168 / 1 A/m2. Each summary's header names the cells (source,
-title, content SHA-256). The thin-film study has its own cell and refuses --params.
+current limit 3C of its 1C current (stress study 8C, CC-CV cut-off C/20; --c-rate and
+--stress-c-rate choose others); the paper's cell keeps the paper's 63 / 168 / 1 A/m2.
+A closed loop whose plant leaves the model's domain (e.g. the electrolyte depleted at
+a current the cell cannot take) is reported as failed (exit code 3). Each summary's
+header names the cells (source, title, content SHA-256). The thin-film study has its
+own cell and refuses --params.
 
 Exit codes: 0 all studies done; 2 usage error (e.g. a bad --out, checked before any
 study runs); exit code {EXIT_CONTROLLER_FAILED} when a study's controller failed on more
@@ -81,10 +85,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the controller model's parameter set (p2d, cccv; p2d-model: the "
                         "model of Fig. A2); default Table AIV (paper-controller) for the "
                         "paper's cell, else the plant's own set")
+    p.add_argument("--c-rate", type=float, default=None, metavar="C",
+                   help="current limit as a C-rate of the plant's 1C current [1/h] (p2d, "
+                        "cccv; p2d-model: its charge current); default 3, the paper's "
+                        "cell 63 A/m2")
+    p.add_argument("--stress-c-rate", type=float, default=None, metavar="C",
+                   help="stress-study current limit as a C-rate [1/h] (p2d, cccv); "
+                        "default 8, the paper's cell 168 A/m2")
     p.set_defaults(func=run)
 
 
-#: the studies that take --params / --model-params
+#: the studies that take --params / --model-params / --c-rate
 CELL_STUDIES = ("p2d", "cccv", "p2d-model")
 
 
@@ -92,8 +103,9 @@ def _cells(args: argparse.Namespace, studies: tuple[str, ...]) -> dict[str, Any]
     """The loaded ``--params``/``--model-params`` sets as P2DStudy keywords ({} when
     neither is given); ValueError (exit 2, one line) for a set that does not load or a
     study that has no use for it, before any study runs."""
-    given = [o for o, v in (("--params", args.params), ("--model-params", args.model_params))
-             if v is not None]
+    opts = (("--params", args.params), ("--model-params", args.model_params),
+            ("--c-rate", args.c_rate), ("--stress-c-rate", args.stress_c_rate))
+    given = [o for o, v in opts if v is not None]
     if not given:
         return {}
     other = [s for s in studies if s not in CELL_STUDIES]
@@ -110,6 +122,18 @@ def _cells(args: argparse.Namespace, studies: tuple[str, ...]) -> dict[str, Any]
         cells["plant_params"] = CellSet.load(args.params, "--params")
     if args.model_params is not None:
         cells["model_params"] = CellSet.load(args.model_params, "--model-params")
+    from lionmpc.models.p2d.simulate import C_RATE_LIMIT
+
+    for opt, key, v in (("--c-rate", "c_rate", args.c_rate),
+                        ("--stress-c-rate", "stress_c_rate", args.stress_c_rate)):
+        if v is not None:
+            if not (math.isfinite(v) and 0 < v <= C_RATE_LIMIT):
+                raise ValueError(f"{opt} must be a C-rate in (0, {C_RATE_LIMIT:g}] [1/h], "
+                                 f"got {v:g}")
+            if args.study == "p2d-model" and key == "stress_c_rate":
+                raise ValueError(f"{opt} applies to p2d and cccv (p2d-model has no "
+                                 "stress study)")
+            cells[key] = v
     return cells
 
 
@@ -147,7 +171,8 @@ def _run_study(name: str, out: Path, progress: Any, quick: bool,
         from lionmpc.studies.p2d_model import reproduce_p2d_model
 
         return reproduce_p2d_model(out / name, plant=cells.get("plant_params", "paper"),
-                                   model=cells.get("model_params"))
+                                   model=cells.get("model_params"),
+                                   c_rate=cells.get("c_rate"))
     from lionmpc.studies.p2d import reproduce_cccv_comparison, reproduce_p2d
 
     fn = reproduce_p2d if name == "p2d" else reproduce_cccv_comparison

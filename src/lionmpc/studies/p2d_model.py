@@ -27,14 +27,22 @@ from lionmpc.studies.p2d.cells import PAPER_CONTROLLER, CellSet, CellSource, der
 T_COMPARE = 30.0  # s: compare curves from here on
 
 
-def charge_current(params: P2DParameters) -> float:
-    """The study's charge current [A/m^2]: 63 for the paper's cell, else 3C."""
-    return float(derived_setting(CellSet.load(params), "I_max"))
+def charge_current(params: P2DParameters, c_rate: float | None = None) -> float:
+    """The study's charge current [A/m^2]: ``c_rate`` times the cell's 1C current; by
+    default 63 for the paper's cell, else 3C."""
+    return float(derived_setting(CellSet.load(params), "I_max", c_rate))
 
 
-def _charge(cell: P2DCell, dt_out: float = 5.0) -> Any:
+def _t_max(params: P2DParameters, current: float) -> float:
+    """Time limit of a charge [s]: 1.5 times the time to pass the capacity, at least
+    1 h (the charges stop at ``v_max`` well before)."""
+    return max(3600.0, 1.5 * 3600.0 * params.one_c_current / current)
+
+
+def _charge(cell: P2DCell, dt_out: float = 5.0, c_rate: float | None = None) -> Any:
     p = cell.params
-    return simulate_cc(cell, charge_current(p), 0.0, v_max=p.v_max, t_max=3600.0,
+    current = charge_current(p, c_rate)
+    return simulate_cc(cell, current, 0.0, v_max=p.v_max, t_max=_t_max(p, current),
                        dt_out=dt_out)
 
 
@@ -45,7 +53,7 @@ def _common_grid(sols: list[Any], dt: float = 5.0) -> np.ndarray:
 
 def convergence_study(
     n_values: tuple[int, ...] = (1, 2, 3, 4, 5), solid: str = "full", n_r: int = 10,
-    params: P2DParameters | None = None,
+    params: P2DParameters | None = None, c_rate: float | None = None,
 ) -> dict[str, Any]:
     """Run the 3C charge for each number of collocation points ``N`` (all regions).
 
@@ -55,7 +63,7 @@ def convergence_study(
     params = params or P2DParameters()
     cells = {n: P2DCell(params, P2DDiscretization.uniform(n, solid=solid, n_r=n_r))
              for n in n_values}
-    sols = {n: _charge(c) for n, c in cells.items()}
+    sols = {n: _charge(c, c_rate=c_rate) for n, c in cells.items()}
     t = _common_grid(list(sols.values()))
     ref = sols[max(n_values)]
     v_ref = np.interp(t, ref.t, ref.V)
@@ -67,7 +75,8 @@ def convergence_study(
 
 
 def run_convergence(out_dir: str | Path, solid: str = "full",
-                    params: P2DParameters | None = None) -> dict[str, Any]:
+                    params: P2DParameters | None = None,
+                    c_rate: float | None = None) -> dict[str, Any]:
     """Paper Fig. A1: voltage, plating overpotential and end-of-charge electrolyte profile
     for N = 1..5 collocation points per region. Writes ``p2d_convergence.png`` and
     ``p2d_convergence.csv`` (time series) and ``p2d_convergence_profiles.csv``."""
@@ -79,7 +88,7 @@ def run_convergence(out_dir: str | Path, solid: str = "full",
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     params = params or P2DParameters()
-    res = convergence_study(solid=solid, params=params)
+    res = convergence_study(solid=solid, params=params, c_rate=c_rate)
     sols, cells = res["solutions"], res["cells"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     frames = []
@@ -100,7 +109,7 @@ def run_convergence(out_dir: str | Path, solid: str = "full",
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"P2D convergence, {charge_current(params):.4g} A/m2 charge from SOC 0 % "
+    fig.suptitle(f"P2D convergence, {charge_current(params, c_rate):.4g} A/m2 charge from SOC 0 % "
                  f"({solid} solid model)")
     fig.tight_layout()
     png = out / "p2d_convergence.png"
@@ -117,7 +126,8 @@ def run_convergence(out_dir: str | Path, solid: str = "full",
 
 
 def run_model_plant(out_dir: str | Path, n: int = 3, plant: CellSource = "paper",
-                    model: CellSource | None = None) -> dict[str, Any]:
+                    model: CellSource | None = None,
+                    c_rate: float | None = None) -> dict[str, Any]:
     """Paper Fig. A2: plant against controller model (default Table AIII against Table
     AIV; ``model=None``: Table AIV for the paper's plant, else an error, since a cell
     compared with itself shows nothing) at the study's charge current.
@@ -145,9 +155,10 @@ def run_model_plant(out_dir: str | Path, n: int = 3, plant: CellSource = "paper"
         names = (f"plant ({plant_set.label})", f"model ({model_set.label})")
     # both charged at the plant's current to the plant's cut-off (the controller's
     # model is used inside the plant's window)
-    current, v_max = charge_current(plant_set.params), plant_set.params.v_max
+    current, v_max = charge_current(plant_set.params, c_rate), plant_set.params.v_max
+    t_max = _t_max(plant_set.params, current)
     runs = {name: simulate_cc(P2DCell(s.params, disc), current, 0.0, v_max=v_max,
-                              t_max=3600.0, dt_out=5.0)
+                              t_max=t_max, dt_out=5.0)
             for name, s in zip(names, (plant_set, model_set), strict=True)}
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     frames = []
@@ -183,12 +194,14 @@ __all__ = ["convergence_study", "run_convergence", "run_model_plant"]
 
 
 def reproduce_p2d_model(out_dir: str | Path, plant: CellSource = "paper",
-                        model: CellSource | None = None) -> dict[str, Any]:
+                        model: CellSource | None = None,
+                        c_rate: float | None = None) -> dict[str, Any]:
     """Figs. A1 (convergence, full radial solid model) and A2 (model vs plant) with a
     markdown summary ``p2d-model-summary.md`` in ``out_dir``; its header names the
     cells. ``plant``/``model``: the parameter sets (default the paper's; ``model=None``
     is Table AIV for the paper's plant; for another plant Fig. A2 is then not run and
-    the summary says so)."""
+    the summary says so). ``c_rate``: the charge current as a C-rate of the plant
+    (default: 63 A/m^2 for the paper's cell, else 3C)."""
     from lionmpc.studies._report import markdown_table, write_text
 
     out = Path(out_dir)
@@ -197,9 +210,9 @@ def reproduce_p2d_model(out_dir: str | Path, plant: CellSource = "paper",
         model = PAPER_CONTROLLER
     model_set = None if model is None else CellSet.load(model, "model")
     p = plant_set.params
-    current = charge_current(p)
-    conv = run_convergence(out, solid="full", params=p)
-    mp = (run_model_plant(out, plant=plant_set, model=model_set)
+    current = charge_current(p, c_rate)
+    conv = run_convergence(out, solid="full", params=p, c_rate=c_rate)
+    mp = (run_model_plant(out, plant=plant_set, model=model_set, c_rate=c_rate)
           if model_set is not None else None)
     rows = [[n, f"{conv['dV_max_vs_N5 [V]'][n] * 1e3:.2f}",
              f"{conv['deta_max_vs_N5 [V]'][n] * 1e3:.2f}", f"{conv['t_end [s]'][n]:.1f}"]

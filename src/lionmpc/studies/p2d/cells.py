@@ -19,7 +19,8 @@ Limits from the cell [decisions]:
   cell (the plant set equal to Table AIII, by content): it keeps the paper's numbers,
   63, 168, 1 and 0.5 A/m^2 (3.03C, 8.09C, C/20.8 and C/41.5 of its 20.77 A/m^2), so
   that the paper's study is reproduced to the last digit (:data:`PAPER_CURRENTS`).
-  Any of them given explicitly (in A/m^2) wins.
+  A C-rate given for the limit or the stress limit applies to any cell, the paper's
+  included; a current given explicitly (in A/m^2) wins.
 """
 
 from __future__ import annotations
@@ -165,34 +166,38 @@ def _load(path: str, source: str, mtime_ns: int, size: int) -> tuple[P2DParamete
 
 class FromCell(float):
     """A study setting derived from a cell (not given by the user): a ``float`` that
-    remembers the cell's digest and which setting it was derived as, so that a study
-    rebuilt for another cell (``dataclasses.replace(study, plant_params=...)``) derives
-    it again instead of keeping the old cell's value."""
+    remembers what it was derived from (``basis``: the cell's digest and the C-rate
+    asked for) and as which setting (``key``), so that a study rebuilt for another cell
+    or C-rate (``dataclasses.replace(study, plant_params=...)``) derives it again
+    instead of keeping the old value."""
 
-    cell: str
+    basis: tuple[str, float | None]
     key: str
 
-    def __new__(cls, value: float, cell: str, key: str) -> FromCell:
+    def __new__(cls, value: float, basis: tuple[str, float | None], key: str) -> FromCell:
         obj = super().__new__(cls, value)
-        obj.cell, obj.key = cell, key
+        obj.basis, obj.key = basis, key
         return obj
 
     def __reduce__(self) -> tuple[Any, ...]:
-        return (FromCell, (float(self), self.cell, self.key))
+        return (FromCell, (float(self), self.basis, self.key))
 
     def __repr__(self) -> str:
         return float.__repr__(self)
 
 
-def derived_setting(cell: CellSet, key: str) -> FromCell:
-    """The setting ``key`` of a study on ``cell``: a current (a key of :data:`C_RATES`,
-    [A/m^2]; the paper's number for its cell, else the C-rate times the cell's 1C
-    current) or the voltage window ``"V_min"``/``"V_max"`` (the cell's cut-offs [V])."""
+def derived_setting(cell: CellSet, key: str, c_rate: float | None = None) -> FromCell:
+    """The setting ``key`` of a study on ``cell``: the voltage window ``"V_min"`` /
+    ``"V_max"`` (the cell's cut-offs [V]) or a current (a key of :data:`C_RATES`)
+    [A/m^2]: ``c_rate`` times the cell's 1C current when a C-rate is given, else the
+    paper's number for the paper's cell and the :data:`C_RATES` default for any other."""
     p = cell.params
+    basis = (cell.digest, c_rate)
     if key == "V_min":
-        return FromCell(p.v_min, cell.digest, key)
+        return FromCell(p.v_min, basis, key)
     if key == "V_max":
-        return FromCell(p.v_max, cell.digest, key)
-    if cell.is_paper:
-        return FromCell(PAPER_CURRENTS[key], cell.digest, key)
-    return FromCell(C_RATES[key] * p.one_c_current, cell.digest, key)
+        return FromCell(p.v_max, basis, key)
+    if c_rate is None and cell.is_paper:
+        return FromCell(PAPER_CURRENTS[key], basis, key)
+    rate = C_RATES[key] if c_rate is None else float(c_rate)
+    return FromCell(rate * p.one_c_current, basis, key)

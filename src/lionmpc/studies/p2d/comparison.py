@@ -14,6 +14,10 @@ Two comparisons, all metrics from the plant's dense trajectories (:class:`Charge
     (:func:`fastest_plating_free_cccv`), against Formulation V with ``I_max = 168
     A/m^2`` (m = 1 and m = p = 4).
 
+A CC-CV charge counts as plating-free only if it also stays in the model's domain
+(a run stopped by a ``"domain: ..."`` event, e.g. the electrolyte depleted at a
+current the cell cannot take, is not safe, whatever its margin up to the stop).
+
 Assumption of the bisection [stated]: the minimum plating overpotential of a CC-CV
 charge decreases with its CC current (more current, more anode overpotential at the
 CC->CV switch, where the minimum lies). The result is checked, not assumed: the
@@ -32,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from lionmpc.models.p2d import P2DCell
+from lionmpc.models.p2d.simulate.events import is_domain
 from lionmpc.runtime import InterruptGuard
 from lionmpc.studies._report import markdown_table
 from lionmpc.studies.p2d.config import P2DStudy
@@ -112,7 +117,9 @@ def fastest_plating_free_cccv(
         evaluations.append((current, eta))
         if guard is not None:
             guard.check(partial=dict(kept))
-        return run, eta >= study.eta_min
+        # a charge that left the model's domain (e.g. electrolyte depleted) is no safe
+        # charge, whatever its plating margin up to there
+        return run, eta >= study.eta_min and not is_domain(run.cccv.reason)
 
     low_run, ok = charge(lo)
     if not ok:
@@ -299,7 +306,12 @@ def stress_text(search: CCCVSearch, stress_cccv: ChargeRun, v1: ChargeRun, v4: C
     elif search.status == SEARCH_UPPER_FREE:
         found = f"CC-CV at the upper end {hi:g} A/m2 is already plating-free"
     else:
-        found = f"even the lower end {lo:g} A/m2 plates: no plating-free CC-CV in the bracket"
+        low = search.plating
+        why = (f"leaves the model's domain ({low.cccv.reason})"
+               if low is not None and low.cccv is not None and is_domain(low.cccv.reason)
+               else "plates")
+        found = (f"even the lower end {lo:.4g} A/m2 {why}: no plating-free CC-CV in the "
+                 "bracket")
     lines = [f"### (b) At the stress limit: fastest plating-free CC-CV against Formulation V "
              f"with I_max = {study.stress_I_max:g} A/m2\n",
              f"Bisection on the CC current in [{lo:g}, {hi:g}] A/m2 to a width of "

@@ -114,11 +114,15 @@ class P2DStudy:
             (``"paper-controller"``) for the paper's plant, else the plant's own set.
         plant, model: the loaded sets (:class:`~lionmpc.studies.p2d.cells.CellSet`,
             with source, title and digest; properties, not fields).
-        I_max: upper current bound [A/m^2]; default 3C of the plant (the paper's cell:
-            63 = 3.03C).
-        stress_I_max: current bound of the stress study [A/m^2], default 8C (the
-            paper's cell: 168 = 8.09C); also the upper end of the bracket searched for
-            the fastest plating-free CC-CV.
+        I_max: upper current bound [A/m^2]; default ``c_rate`` times the plant's 1C
+            current.
+        stress_I_max: current bound of the stress study [A/m^2], default
+            ``stress_c_rate`` times the plant's 1C current; also the upper end of the
+            bracket searched for the fastest plating-free CC-CV.
+        c_rate, stress_c_rate: the current limits as C-rates of the plant [1/h] when
+            ``I_max``/``stress_I_max`` are not given; ``None``: 3C and 8C, except for
+            the paper's cell, which keeps the paper's 63 and 168 A/m^2 (3.03C, 8.09C).
+            Giving both a C-rate and its current is an error.
         V_min, V_max: voltage bounds [V]; default the plant set's cut-offs (the paper's
             cell: 2.8, 4.2). A window outside the cut-offs is refused.
         eta_min: plating margin: ``eta_plating >= eta_min`` [V] in Formulations V, VI
@@ -162,6 +166,8 @@ class P2DStudy:
     stress_I_max: float | None = None
     V_min: float | None = None
     V_max: float | None = None
+    c_rate: float | None = None
+    stress_c_rate: float | None = None
     eta_min: float = 0.0
     soc0: float = 0.0
     dt: float = 30.0
@@ -196,11 +202,24 @@ class P2DStudy:
         # not dataclass fields: built from plant_params/model_params by every construction
         object.__setattr__(self, "_plant", plant)
         object.__setattr__(self, "_model", model)
+        rates = {"I_max": self.c_rate, "stress_I_max": self.stress_c_rate}
+        for name, rate in rates.items():
+            if rate is not None and (isinstance(rate, bool) or not isinstance(
+                    rate, int | float) or not (np.isfinite(rate) and rate > 0)):
+                field = "c_rate" if name == "I_max" else "stress_c_rate"
+                raise ValueError(f"P2DStudy.{field} must be a finite C-rate > 0 [1/h], "
+                                 f"got {rate!r}")
+            v = getattr(self, name)
+            if rate is not None and v is not None and not isinstance(v, FromCell):
+                field = "c_rate" if name == "I_max" else "stress_c_rate"
+                raise ValueError(f"P2DStudy: give {name} [A/m2] or {field} [C-rate], not "
+                                 f"both (got {v!r} and {rate!r})")
         for name in (*C_RATES, "V_min", "V_max"):
             v = getattr(self, name)
-            if v is None or (isinstance(v, FromCell) and v.cell != plant.digest):
-                key = v.key if isinstance(v, FromCell) else name
-                object.__setattr__(self, name, derived_setting(plant, key))
+            key = v.key if isinstance(v, FromCell) else name
+            rate = rates.get(key)
+            if v is None or (isinstance(v, FromCell) and v.basis != (plant.digest, rate)):
+                object.__setattr__(self, name, derived_setting(plant, key, rate))
         for name in ("I_max", "stress_I_max", "dt", "t_max", "vi_duration", "i_cut",
                      "cccv_search_tol"):
             v = getattr(self, name)

@@ -134,7 +134,10 @@ def check_records(out: str | Path, study: P2DStudy, resume: bool) -> Path:
 
 def _source(study: P2DStudy, key: str, name: str) -> str:
     """How a current setting was chosen: the paper's, a C-rate of the plant, or given."""
-    if isinstance(getattr(study, key), FromCell):
+    v = getattr(study, key)
+    if isinstance(v, FromCell):
+        if v.basis[1] is not None:
+            return f"given as {v.basis[1]:g}C"
         return ("the paper's value" if study.plant.is_paper
                 else f"default: {C_RATES[key]:g}C of the plant")
     return f"given as {name}"

@@ -14,6 +14,7 @@ diagnostics are captured), and carries a :class:`~lionmpc.studies._health.RunHea
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +29,14 @@ from lionmpc.models.p2d import P2DCell, simulate_cccv
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS, P2DSolution
 from lionmpc.models.simulator import Simulator
 from lionmpc.runtime import InterruptGuard
-from lionmpc.studies._health import RunHealth, closed_loop_health, protocol_health
+from lionmpc.studies._health import (
+    OUTCOME_COMPLETED,
+    OUTCOME_FAILED,
+    OUTCOME_STOPPED,
+    RunHealth,
+    closed_loop_health,
+    protocol_health,
+)
 from lionmpc.studies._report import closed_loop_dense_frame, dense_frame, median_time
 from lionmpc.studies.p2d.config import P2DStudy
 
@@ -266,14 +274,70 @@ def _closed_loop(ctrl: NMPC, plant: Simulator, x0: np.ndarray, z0: np.ndarray, s
     return res
 
 
+#: dense-frame columns of the model's domain limits (see :func:`domain_exit`)
+COL_C_MIN = "Plant Minimum electrolyte concentration [mol.m-3]"
+COL_THETA_MIN = "Plant Minimum particle surface stoichiometry [-]"
+COL_THETA_MAX = "Plant Maximum particle surface stoichiometry [-]"
+
+
+def domain_exit(frame: Any) -> str | None:
+    """Where the plant's dense trajectory first leaves the model's domain (the limits
+    the P2D protocols stop on: electrolyte concentration below ``C_MIN_DOMAIN``, a
+    particle surface stoichiometry within ``THETA_DOMAIN`` of 0 or 1, the voltage
+    outside ``V_DOMAIN``), in words; None if it never does.
+
+    A closed loop's plant does not stop there by itself [decision: the study checks it
+    and reports the run as failed, data kept]: beyond the limit the model has no
+    physical meaning (e.g. a 3C charge of Chen2020 drives its electrolyte to -9
+    mol/m^3 while the loop goes on), so its numbers must not be read as a charge."""
+    from lionmpc.models.p2d.simulate.events import C_MIN_DOMAIN, THETA_DOMAIN, V_DOMAIN
+
+    t = frame[COL_T].to_numpy(dtype=float)
+    checks = []
+    if COL_C_MIN in frame:
+        c = frame[COL_C_MIN].to_numpy(dtype=float)
+        checks.append((c < C_MIN_DOMAIN, c, "electrolyte concentration below "
+                       f"{C_MIN_DOMAIN:g} mol/m3", "min", "mol/m3", np.min))
+    if COL_THETA_MIN in frame:
+        th = frame[COL_THETA_MIN].to_numpy(dtype=float)
+        checks.append((th < THETA_DOMAIN, th, "particle surface stoichiometry at 0",
+                       "min", "", np.min))
+    if COL_THETA_MAX in frame:
+        th = frame[COL_THETA_MAX].to_numpy(dtype=float)
+        checks.append((th > 1.0 - THETA_DOMAIN, th, "particle surface stoichiometry at 1",
+                       "max", "", np.max))
+    v = frame[COL_V].to_numpy(dtype=float)
+    checks.append(((v < V_DOMAIN[0]) | (v > V_DOMAIN[1]), v, "cell voltage outside "
+                   f"[{V_DOMAIN[0]:g}, {V_DOMAIN[1]:g}] V", "extreme", "V",
+                   lambda y: y[np.argmax(np.abs(y - np.mean(V_DOMAIN)))]))
+    first = None
+    for bad, y, what, word, unit, agg in checks:
+        bad = bad | ~np.isfinite(y)
+        if bad.any():
+            i = int(np.argmax(bad))
+            if first is None or t[i] < first[0]:
+                first = (float(t[i]), what, word, float(agg(y[np.isfinite(y)])), unit)
+    if first is None:
+        return None
+    t0, what, word, val, unit = first
+    return (f"the plant left the model's domain at t = {t0:.0f} s ({what}; {word} "
+            f"{val:.4g}{' ' + unit if unit else ''}); its data from there are not physical")
+
+
 def from_closed_loop(name: str, res: ClosedLoopResult, health: RunHealth,
                      t_sim: float = float("nan")) -> ChargeRun:
-    """A :class:`ChargeRun` of a closed loop (metrics from its dense trajectory)."""
+    """A :class:`ChargeRun` of a closed loop (metrics from its dense trajectory); a
+    plant that left the model's domain (:func:`domain_exit`) makes a completed or
+    stopped run failed, with
+    the place in its stop reason (every step kept)."""
     sp = (res.t.copy(), res.setpoint[:, 0].copy()) if res.controlled == ("V",) else None
     # the loop's own plant-truth table where it has one (the same column names, plus the
     # step index), else the same table built here from t_dense / y_dense
     frame = res.to_dense_frame() if hasattr(res, "to_dense_frame") else \
         closed_loop_dense_frame(res)
+    exit_ = domain_exit(frame) if res.n_steps else None
+    if exit_ is not None and health.outcome in (OUTCOME_COMPLETED, OUTCOME_STOPPED):
+        health = dataclasses.replace(health, outcome=OUTCOME_FAILED, detail=exit_)
     return ChargeRun(name=name, frame=frame, current_rule=HOLD,
                      setpoint=sp, closed_loop=res, health=health, t_sim_call=t_sim)
 
