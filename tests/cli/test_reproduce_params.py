@@ -100,3 +100,41 @@ def test_bad_json_is_named(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert err[0].startswith("lionmpc reproduce: error: --params: ") and "broken.json" in err[0]
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["p2d", "--c-rate", "0"], "--c-rate must be a C-rate in (0, 100]"),
+    (["cccv", "--stress-c-rate", "nan"], "--stress-c-rate must be a C-rate"),
+    (["p2d-model", "--stress-c-rate", "4"], "p2d-model has no stress study"),
+    (["thinfilm", "--c-rate", "1"], "the thinfilm study"),
+])
+def test_bad_c_rates_are_one_line_and_exit_2(tmp_path, capsys, args, match):
+    out = tmp_path / "out"
+    code = main(["reproduce", *args, "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and match in err[0], err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_p2d_model_on_the_cell(cell_file, tmp_path):
+    # Figs. A1/A2 on the perturbed cell against the paper's controller model: both
+    # charged at 3C of the plant to the plant's 4.1 V cut-off (~40 s on 2 busy cores)
+    code = main(["reproduce", "p2d-model", "--params", str(cell_file), "--model-params",
+                 "paper-controller", "--out", str(tmp_path), "--no-progress"])
+    assert code == 0
+    out = tmp_path / "p2d-model"
+    md = (out / "p2d-model-summary.md").read_text()
+    assert "Plant cell: perturbed.json (perturbed paper cell)" in md
+    assert "Controller model: paper-controller" in md and "Fig. A2: max" in md
+    keys = json.loads(cell_file.read_text())["Parameters"]
+    v_max = keys["Upper voltage cut-off [V]"]
+    conv = pd.read_csv(out / "p2d_convergence.csv")
+    for _, run in conv.groupby("N"):  # each N stops on the cell's cut-off (event, 1e-5 V)
+        assert run["Cell voltage [V]"].iloc[-1] == pytest.approx(v_max, abs=1e-4)
+    mp = pd.read_csv(out / "p2d_model_plant.csv")
+    assert set(mp["Case"]) == {"plant (perturbed.json)", "model (paper-controller)"}
+    one_c = P2DStudy(plant_params=str(cell_file)).plant.params.one_c_current
+    for _, run in mp.groupby("Case"):
+        assert run["Applied current density [A.m-2]"].iloc[-1] == pytest.approx(3 * one_c)
+        assert run["Cell voltage [V]"].iloc[-1] == pytest.approx(v_max, abs=1e-4)

@@ -262,3 +262,17 @@ def test_the_cccv_search_rejects_a_charge_outside_the_domain():
     assert low.cccv.reason.startswith("domain: electrolyte")
     assert search.status == SEARCH_LOWER_PLATES and np.isnan(search.current)
     assert search.iterations == 1
+
+
+def test_c_rates(cell_file):
+    cell = P2DStudy(plant_params=str(cell_file), c_rate=1.5, stress_c_rate=4.0)
+    one_c = cell.plant.params.one_c_current
+    assert cell.I_max == pytest.approx(1.5 * one_c)
+    assert cell.stress().I_max == pytest.approx(4.0 * one_c)
+    # a C-rate given for the paper's cell applies to it too (its 1C: 20.77 A/m2)
+    assert P2DStudy(c_rate=2.0).I_max == pytest.approx(2.0 * 20.767, rel=1e-4)
+    assert dataclasses.replace(cell, c_rate=None).I_max == pytest.approx(3 * one_c)
+    with pytest.raises(ValueError, match=r"give I_max .* or c_rate"):
+        P2DStudy(I_max=50.0, c_rate=2.0)
+    with pytest.raises(ValueError, match="stress_c_rate must be a finite C-rate"):
+        P2DStudy(stress_c_rate=float("nan"))

@@ -2,17 +2,18 @@
 
 Two comparisons, all metrics from the plant's dense trajectories (:class:`ChargeRun`):
 
-(a) **Same current limit (63 A/m^2, ~3C)**: CC-CV at ``I_max`` against Formulations IV
-    and V. With p = 4, m = 1 the single move is held over the whole 120 s horizon and
-    must keep the *predicted* voltage <= 4.2 V at every horizon sample, the last one
-    included; so the current leaves ``I_max`` while the cell is still below 4.2 V,
-    earlier than CC-CV switches to CV. :func:`taper_onset` finds the first step below
-    ``I_max`` and the voltage the controller predicted at the end of its horizon there.
+(a) **Same current limit** (``I_max``; the paper's cell: 63 A/m^2, ~3C): CC-CV at
+    ``I_max`` against Formulations IV and V. With p = 4, m = 1 the single move is held
+    over the whole 120 s horizon and must keep the *predicted* voltage <= ``V_max`` at
+    every horizon sample, the last one included; so the current leaves ``I_max``
+    while the cell is still below ``V_max``, earlier than CC-CV switches to CV.
+    :func:`taper_onset` finds the first step below ``I_max`` and the voltage the
+    controller predicted at the end of its horizon there.
 (b) **At the stress limit**: the fastest plating-free CC-CV, the largest constant
     current whose CC-CV (CV at ``V_max``, same ``i_cut``) keeps ``eta_plating >=
     eta_min`` on the plant's dense trajectory, found by bisection
-    (:func:`fastest_plating_free_cccv`), against Formulation V with ``I_max = 168
-    A/m^2`` (m = 1 and m = p = 4).
+    (:func:`fastest_plating_free_cccv`), against Formulation V with ``I_max =
+    stress_I_max`` (the paper's cell: 168 A/m^2; m = 1 and m = p = 4).
 
 A CC-CV charge counts as plating-free only if it also stays in the model's domain
 (a run stopped by a ``"domain: ..."`` event, e.g. the electrolyte depleted at a

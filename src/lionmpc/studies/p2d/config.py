@@ -112,6 +112,10 @@ class P2DStudy:
             AIII).
         model_params: the controller model's set (same forms); ``None``: Table AIV
             (``"paper-controller"``) for the paper's plant, else the plant's own set.
+            The controller gets the plant's state through
+            :class:`~lionmpc.estimation.state_map.P2DStateMap` in scaled variables
+            (stoichiometries, ``c / c0``): exact for the same geometry, a mapping by
+            relative position for a model of another cell.
         plant, model: the loaded sets (:class:`~lionmpc.studies.p2d.cells.CellSet`,
             with source, title and digest; properties, not fields).
         I_max: upper current bound [A/m^2]; default ``c_rate`` times the plant's 1C
