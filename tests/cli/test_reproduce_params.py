@@ -58,6 +58,7 @@ def test_p2d_runs_on_the_cell_and_says_which(p2d_on_cell, cell_file):
     assert plant["content_sha256"][:12] in header
     assert "Controller model: the plant's own set" in header
     assert "Voltage window 3-4.1 V (the plant set's cut-offs)" in header
+    assert "Plant cell: perturbed.json" in (out / "p2d-timing.md").read_text()
     # the cell's limits: the file's cut-offs, 3C / 8C of its capacity
     keys = json.loads(cell_file.read_text())["Parameters"]
     study = summary["study"]

@@ -213,11 +213,15 @@ def run(args: argparse.Namespace) -> int:
             took = time.perf_counter() - t0
             if problems:
                 code = code or EXIT_CONTROLLER_FAILED
-                print(f"{name}: FAILED (controller failures) in {took:.1f} s -> {out / name}",
+                print(f"{name}: FAILED (run failures) in {took:.1f} s -> {out / name}",
                       file=stdout, flush=True)
                 for p in problems:
-                    print(f"lionmpc reproduce: {name}: {p} (limit: {MAX_FAILED_SHARE:.0%} "
-                          "of the steps)", file=terminal, flush=True)
+                    # the share limit applies to failed controller steps; a run that
+                    # ended by a failure (plant, domain) fails whatever the share
+                    limit = (f" (limit: {MAX_FAILED_SHARE:.0%} of the steps)"
+                             if "the controller failed on" in p else "")
+                    print(f"lionmpc reproduce: {name}: {p}{limit}", file=terminal,
+                          flush=True)
             else:
                 print(f"{name}: done in {took:.1f} s -> {out / name}", file=stdout, flush=True)
     if log.count:

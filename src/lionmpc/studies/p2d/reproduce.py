@@ -433,7 +433,7 @@ def _reproduce_p2d(w: _Writer, study: P2DStudy, progress: Progress) -> dict:
     w.current = "writing the summary"
     w.write(body, extra={"rms_VI_V": rms_vi, **comp_json})
     write_text(w.out / "p2d-timing.md", "# P2D NMPC timing (this machine; paper Table III)\n\n"
-               + timing_table(runs))
+               + f"Plant cell: {study.plant.describe()}.\n\n" + timing_table(runs))
     return {"runs": {r.name: r.summary() for r in w.runs.values()}, "health": w.health(),
             "rms_VI_V": rms_vi, "timing": {k: r.closed_loop.timing() for k, r in runs.items()},
             "cccv_search": comp_json["cccv_search"]}
