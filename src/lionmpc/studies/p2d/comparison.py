@@ -2,17 +2,22 @@
 
 Two comparisons, all metrics from the plant's dense trajectories (:class:`ChargeRun`):
 
-(a) **Same current limit (63 A/m^2, ~3C)**: CC-CV at ``I_max`` against Formulations IV
-    and V. With p = 4, m = 1 the single move is held over the whole 120 s horizon and
-    must keep the *predicted* voltage <= 4.2 V at every horizon sample, the last one
-    included; so the current leaves ``I_max`` while the cell is still below 4.2 V,
-    earlier than CC-CV switches to CV. :func:`taper_onset` finds the first step below
-    ``I_max`` and the voltage the controller predicted at the end of its horizon there.
+(a) **Same current limit** (``I_max``; the paper's cell: 63 A/m^2, ~3C): CC-CV at
+    ``I_max`` against Formulations IV and V. With p = 4, m = 1 the single move is held
+    over the whole 120 s horizon and must keep the *predicted* voltage <= ``V_max`` at
+    every horizon sample, the last one included; so the current leaves ``I_max``
+    while the cell is still below ``V_max``, earlier than CC-CV switches to CV.
+    :func:`taper_onset` finds the first step below ``I_max`` and the voltage the
+    controller predicted at the end of its horizon there.
 (b) **At the stress limit**: the fastest plating-free CC-CV, the largest constant
     current whose CC-CV (CV at ``V_max``, same ``i_cut``) keeps ``eta_plating >=
     eta_min`` on the plant's dense trajectory, found by bisection
-    (:func:`fastest_plating_free_cccv`), against Formulation V with ``I_max = 168
-    A/m^2`` (m = 1 and m = p = 4).
+    (:func:`fastest_plating_free_cccv`), against Formulation V with ``I_max =
+    stress_I_max`` (the paper's cell: 168 A/m^2; m = 1 and m = p = 4).
+
+A CC-CV charge counts as plating-free only if it also stays in the model's domain
+(a run stopped by a ``"domain: ..."`` event, e.g. the electrolyte depleted at a
+current the cell cannot take, is not safe, whatever its margin up to the stop).
 
 Assumption of the bisection [stated]: the minimum plating overpotential of a CC-CV
 charge decreases with its CC current (more current, more anode overpotential at the
@@ -32,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from lionmpc.models.p2d import P2DCell
+from lionmpc.models.p2d.simulate.events import is_domain
 from lionmpc.runtime import InterruptGuard
 from lionmpc.studies._report import markdown_table
 from lionmpc.studies.p2d.config import P2DStudy
@@ -112,7 +118,9 @@ def fastest_plating_free_cccv(
         evaluations.append((current, eta))
         if guard is not None:
             guard.check(partial=dict(kept))
-        return run, eta >= study.eta_min
+        # a charge that left the model's domain (e.g. electrolyte depleted) is no safe
+        # charge, whatever its plating margin up to there
+        return run, eta >= study.eta_min and not is_domain(run.cccv.reason)
 
     low_run, ok = charge(lo)
     if not ok:
@@ -299,7 +307,12 @@ def stress_text(search: CCCVSearch, stress_cccv: ChargeRun, v1: ChargeRun, v4: C
     elif search.status == SEARCH_UPPER_FREE:
         found = f"CC-CV at the upper end {hi:g} A/m2 is already plating-free"
     else:
-        found = f"even the lower end {lo:g} A/m2 plates: no plating-free CC-CV in the bracket"
+        low = search.plating
+        why = (f"leaves the model's domain ({low.cccv.reason})"
+               if low is not None and low.cccv is not None and is_domain(low.cccv.reason)
+               else "plates")
+        found = (f"even the lower end {lo:.4g} A/m2 {why}: no plating-free CC-CV in the "
+                 "bracket")
     lines = [f"### (b) At the stress limit: fastest plating-free CC-CV against Formulation V "
              f"with I_max = {study.stress_I_max:g} A/m2\n",
              f"Bisection on the CC current in [{lo:g}, {hi:g}] A/m2 to a width of "
@@ -373,7 +386,8 @@ def plot_cccv_comparison(same: list[ChargeRun], stress: list[ChargeRun], path: P
             ax[r, col].axhline(study.eta_min * 1e3, ls="--", color="k", lw=0.9,
                                label=f"bound eta_plating >= {study.eta_min * 1e3:g} mV")
         ax[1, col].axhline(study.V_max, ls="--", color="k", lw=0.9)
-        ax[1, col].set_ylim(3.4, study.V_max + 0.05)
+        # the upper 0.8 V of the window (the paper's cell: 3.4-4.25 V), where the runs differ
+        ax[1, col].set_ylim(max(study.V_min, study.V_max - 0.8), study.V_max + 0.05)
         ax[0, col].set_title(title)
         ax[0, col].legend(fontsize=7)
         ax[4, col].legend(fontsize=7, loc="upper right")
