@@ -171,3 +171,19 @@ def test_shipped_example_reproduces_the_papers_formulation_v(tmp_path, capsys) -
     dense = pd.read_csv(out / "charge-dense.csv")
     assert dense["Plant Cell voltage [V]"].max() <= 4.2 + 1e-3
     assert dense["Plant Lithium plating overpotential [V]"].min() >= -1e-3
+
+
+def test_a_plant_that_leaves_the_models_domain_fails_the_run(tmp_path, capsys) -> None:
+    """Chen2020 at its default 3C limit depletes the electrolyte within a minute (the
+    CC-CV protocol stops on it at 43 s): the charge stops at the first sample outside
+    the domain, exits 1 and says where; the steps up to there are kept."""
+    out = tmp_path / "chen"
+    code, _, err = _run(["--out", str(out), "--params", "chen2020", "--t-max", "300",
+                         "--no-progress"], capsys)
+    assert code == 1
+    assert "left the model's domain" in err and "electrolyte concentration" in err
+    dense = pd.read_csv(out / "charge-dense.csv")
+    assert dense["Time [s]"].iloc[-1] < 300.0  # stopped, not run to t_max
+    assert dense["Plant Minimum electrolyte concentration [mol.m-3]"].min() < 1.0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["Health"] == "failed" and "domain" in s["Problem"]

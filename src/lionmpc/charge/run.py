@@ -261,8 +261,9 @@ def run_charge(cfg: ChargeConfig, out: str | Path, progress: bool | IO[str] = Fa
     finally:
         monitor.close()
     monitor.settle(res, folder / RECORD)
-    health = monitor.health(RUN_NAME, res, cfg.dt)
-    run = from_closed_loop(RUN_NAME, res, health)
+    # a plant that left the model's domain makes the run failed (data kept)
+    run = from_closed_loop(RUN_NAME, res, monitor.health(RUN_NAME, res, cfg.dt))
+    health = run.health
     res.to_csv(folder / f"{RUN_NAME}.csv")
     _write_parquet(res.to_frame(), folder / f"{RUN_NAME}.parquet")
     _write_parquet(res.to_dense_frame(), folder / f"{RUN_NAME}-dense.parquet")

@@ -180,9 +180,23 @@ def charge_passed(t: np.ndarray, current: np.ndarray, rule: str) -> float:
     raise ValueError(f"current rule must be {HOLD!r} or {LINEAR!r}, got {rule!r}")
 
 
+def outside_domain(y: dict[str, float]) -> bool:
+    """True when the plant outputs of a sample lie outside the P2D model's domain (the
+    limits of :func:`domain_exit`; outputs the plant does not have are not checked)."""
+    from lionmpc.models.p2d.simulate.events import C_MIN_DOMAIN, THETA_DOMAIN, V_DOMAIN
+
+    checks = (("c_min", lambda v: v < C_MIN_DOMAIN),
+              ("theta_surf_min", lambda v: v < THETA_DOMAIN),
+              ("theta_surf_max", lambda v: v > 1.0 - THETA_DOMAIN),
+              ("V", lambda v: not V_DOMAIN[0] <= v <= V_DOMAIN[1]))
+    return any(name in y and (not np.isfinite(y[name]) or bad(float(y[name])))
+               for name, bad in checks)
+
+
 class LoopMonitor:
-    """The ``stop`` callback of the study's closed loops: progress bar, interrupt check
-    and the SOC stop, all between steps.
+    """The ``stop`` callback of the study's closed loops: progress bar, interrupt check,
+    the model's domain (a plant sample outside it stops the run, which
+    :func:`from_closed_loop` then reports as failed) and the SOC stop, all between steps.
 
     Args:
         n_steps: requested steps (progress-bar length).
@@ -199,6 +213,7 @@ class LoopMonitor:
         self.soc_stop = soc_stop
         self.guard = guard
         self.interrupted: str | None = None
+        self.left_domain = False
         self._bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -212,6 +227,9 @@ class LoopMonitor:
             self._bar.update(1)
         if self.guard is not None and self.guard.requested:
             self.interrupted = self.guard.requested
+            return True
+        if outside_domain(y):  # no point in charging on: the model is not valid there
+            self.left_domain = True
             return True
         return self.soc_stop is not None and y["SOC"] >= self.soc_stop
 
@@ -336,7 +354,10 @@ def from_closed_loop(name: str, res: ClosedLoopResult, health: RunHealth,
     frame = res.to_dense_frame() if hasattr(res, "to_dense_frame") else \
         closed_loop_dense_frame(res)
     exit_ = domain_exit(frame) if res.n_steps else None
-    if exit_ is not None and health.outcome in (OUTCOME_COMPLETED, OUTCOME_STOPPED):
+    # (a run the monitor stopped on leaving the domain ends as "stop condition" with no
+    # study stop met: failed by its stop reason, named here by where it left)
+    if exit_ is not None and (health.outcome in (OUTCOME_COMPLETED, OUTCOME_STOPPED) or (
+            health.outcome == OUTCOME_FAILED and res.outcome == "stop condition")):
         health = dataclasses.replace(health, outcome=OUTCOME_FAILED, detail=exit_)
     return ChargeRun(name=name, frame=frame, current_rule=HOLD,
                      setpoint=sp, closed_loop=res, health=health, t_sim_call=t_sim)
