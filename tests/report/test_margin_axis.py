@@ -51,3 +51,18 @@ def test_closed_loop_png_has_a_margin_axis(p2d_loop, tmp_path):
     assert any(y == pytest.approx(0.05) for y in ys)
     plt.close(fig)
     assert (tmp_path / "f.png").stat().st_size > 0
+
+
+def test_simulation_png_shows_the_plating_margin(tmp_path):
+    """A P2DSolution's plot: the plating axis around 0 V and the data minimum, not the
+    0-0.8 V of the whole trace (which starts near 0.1 V at rest)."""
+    from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cc
+
+    sol = simulate_cc(P2DCell(P2DParameters()), 63.0, soc0=50.0, t_max=120.0, dt_out=10.0)
+    fig = sol.plot()
+    lo, hi = fig.axes[3].get_ylim()
+    eta_min = float(sol.outputs["eta_plating"].min())
+    assert lo < min(eta_min, 0.0) and hi >= max(eta_min, 0.0)
+    assert hi - lo < 0.2  # narrow: the margin is visible
+    assert any(np.allclose(line.get_ydata(), 0.0) for line in fig.axes[3].get_lines())
+    pyplot().close(fig)

@@ -180,7 +180,11 @@ def _run_study(name: str, out: Path, progress: Any, quick: bool,
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the chosen studies; returns the exit code (see the module doc)."""
+    """Run the chosen studies; returns the exit code (see the module doc). Each of
+    thinfilm, p2d and cccv gets ``report.html`` in its folder, ``reproduce all`` one index
+    ``report.html`` in ``--out`` (paper values beside ours)."""
+    from lionmpc.report import write_index_report, write_study_report
+
     studies = STUDIES if args.study == "all" else (args.study,)
     cells = _cells(args, studies)
     out = check_output_dir(args.out)
@@ -224,6 +228,29 @@ def run(args: argparse.Namespace) -> int:
                           flush=True)
             else:
                 print(f"{name}: done in {took:.1f} s -> {out / name}", file=stdout, flush=True)
+            if name in REPORTED:
+                code = _report(write_study_report, out / name, code, terminal) or code
+        else:  # every study ran (no interrupt): the index of reproduce all
+            if args.study == "all":
+                code = _report(write_index_report, out, code, terminal) or code
     if log.count:
         print(log.summary(), file=sys.stderr)
+    return code
+
+
+#: studies whose folder gets its own report.html (p2d-model has no runs: it is in the
+#: index of ``reproduce all``)
+REPORTED = ("thinfilm", "p2d", "cccv")
+
+
+def _report(writer: Any, folder: Path, code: int, terminal: Any) -> int:
+    """Write ``folder/report.html``; a report that cannot be written is said on the
+    terminal and makes the exit code 1 (the study's results are kept)."""
+    try:
+        path = writer(folder, folder / "report.html")
+    except Exception as err:  # the results are on disk: say why, exit 1
+        print(f"lionmpc reproduce: report of {folder} not written: "
+              f"{type(err).__name__}: {err}", file=terminal, flush=True)
+        return code or 1
+    print(f"report: {path}", file=sys.stdout, flush=True)
     return code

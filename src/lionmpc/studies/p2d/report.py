@@ -17,7 +17,7 @@ from lionmpc.studies.p2d.runs import ChargeRun
 
 def plot_charges(runs: list[ChargeRun], path: Path, title: str, study: P2DStudy) -> None:
     """Current, voltage, SOC and plating overpotential vs time, runs overlaid."""
-    from lionmpc.plotting import pyplot
+    from lionmpc.plotting import margin_axis, pyplot
 
     plt = pyplot()
     fig, ax = plt.subplots(4, 1, figsize=(7, 9), sharex=True)
@@ -32,7 +32,9 @@ def plot_charges(runs: list[ChargeRun], path: Path, title: str, study: P2DStudy)
         ax[2].plot(t, run.SOC, label=run.name)
         ax[3].plot(t, run.eta_plating * 1e3, label=run.name)
     ax[1].axhline(study.V_max, ls="--", color="k", lw=0.8)
-    ax[3].axhline(study.eta_min * 1e3, ls="--", color="k", lw=0.8)
+    # the plating margin near its bound, not a 0-800 mV axis that hides it
+    margin_axis(ax[3], np.concatenate([r.eta_plating for r in runs]), study.eta_min,
+                scale=1e3)
     ax[0].set_ylabel("Current density [A.m-2]")
     ax[1].set_ylabel("Cell voltage [V]")
     ax[2].set_ylabel("State of charge [%]")

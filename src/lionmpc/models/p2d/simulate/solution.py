@@ -144,10 +144,14 @@ class P2DSolution:
             fig, axes = plt.subplots(4, 1, sharex=True, figsize=(6, 8))
         else:
             fig = axes[0].figure
+        from lionmpc.plotting import margin_axis
+
         for ax, key in zip(axes, ("I_app", "V", "SOC", "eta_plating"), strict=True):
             ax.plot(self.t, self.outputs[key])
             ax.set_ylabel(self.labels[key].replace(" [", "\n["))
             ax.grid(True, alpha=0.3)
+        # the plating overpotential near 0 V (lithium plates below it), not its full range
+        margin_axis(axes[3], self.outputs["eta_plating"], 0.0)
         axes[-1].set_xlabel("Time [s]")
         return fig
 
