@@ -11,6 +11,11 @@ Leaving the model's domain (electrolyte concentration or particle surface stoich
 at their limits, a voltage outside [0, 6] V, or a persistent integrator failure) is not
 an exception: the solution up to that point is returned with a ``"domain: ..."`` reason.
 
+Experiments as PyBaMM users write them ("Charge at 3C until 4.2 V", ...) are parsed by
+:mod:`~lionmpc.models.p2d.simulate.experiment` and run by
+:func:`~lionmpc.models.p2d.simulate.experiment_runner.simulate_experiment`; a current
+profile from a CSV file is read by :func:`~lionmpc.models.p2d.simulate.profile_csv.read_profile`.
+
 Sign convention: ``I_app > 0`` [A/m^2] **charges** the cell.
 """
 
@@ -28,6 +33,18 @@ from lionmpc.models.p2d.simulate.events import (
     REASON_V_MIN,
     REASON_WORK,
 )
+from lionmpc.models.p2d.simulate.experiment import (
+    ExperimentStep,
+    ExperimentSyntaxError,
+    Termination,
+    parse_experiment,
+    parse_step,
+)
+from lionmpc.models.p2d.simulate.experiment_runner import (
+    ExperimentSolution,
+    simulate_experiment,
+)
+from lionmpc.models.p2d.simulate.profile_csv import read_profile
 from lionmpc.models.p2d.simulate.protocols import (
     C_RATE_LIMIT,
     DEFAULT_OPTIONS,
@@ -59,9 +76,17 @@ __all__ = [
     "REASON_V_MIN",
     "REASON_WORK",
     "T_MAX_LIMIT",
+    "ExperimentSolution",
+    "ExperimentStep",
+    "ExperimentSyntaxError",
     "P2DSolution",
+    "Termination",
+    "parse_experiment",
+    "parse_step",
+    "read_profile",
     "simulate_cc",
     "simulate_cccv",
     "simulate_cv",
+    "simulate_experiment",
     "simulate_profile",
 ]
