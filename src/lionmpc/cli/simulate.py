@@ -1,5 +1,27 @@
 """``lionmpc simulate``: run one P2D protocol and write a CSV, a JSON sidecar and a PNG.
 
+The run is one of (mutually exclusive):
+
+* ``--protocol cc|cv|cccv`` (the default: cccv) with ``--current``, ``--v-max``, ...;
+* ``--experiment STEP [STEP ...]``: steps as PyBaMM users write them, e.g.
+  ``--experiment "Charge at 3C until 4.2 V" "Hold at 4.2 V until C/50" "Rest for 10
+  minutes" "Discharge at 1C until 2.8 V"`` (grammar and semantics:
+  :mod:`lionmpc.models.p2d.simulate.experiment` and
+  :mod:`~lionmpc.models.p2d.simulate.experiment_runner`); a current in A needs the
+  cell's electrode area;
+* ``--profile FILE``: a CSV with a header row, then rows ``time [s], current density
+  [A/m^2]``; each current holds until the next row's time, the last row's time ends
+  the profile (:mod:`lionmpc.models.p2d.simulate.profile_csv`).
+
+The steps set the currents, voltages and durations, so ``--current``, ``--v-max``,
+``--v-min``, ``--voltage``, ``--i-cut`` and ``--t-max`` apply to ``--protocol`` only.
+Experiments and profiles write ``p2d_experiment.csv`` / ``p2d_profile.csv`` with the
+protocols' columns plus ``Step index`` (0-based position of the step in the list, or
+the profile's interval; -1 marks the initial state when no step ran), at ``--dt-out``
+within each step plus every step's first and last point (two rows at one time at each
+step boundary). A malformed step is a usage error naming the word, e.g. ``at word 4
+'untill'``; a malformed profile names the file, the line and the column.
+
 Sign convention: ``--current`` > 0 charges, < 0 discharges [A/m^2].
 
 The cell is ``--params``: a lionmpc parameter file (JSON, :mod:`lionmpc.params`) or a
@@ -19,7 +41,9 @@ the reason in the JSON sidecar, the PNG title), and the exit code is 130 / 143.
 CasADi/IDAS diagnostics go to ``OUT/log.txt`` (a one-line count on the terminal).
 
 Exit codes: 0 the protocol ended by one of its own stops (a cut-off, ``--t-max``, or
-leaving the model's domain, which is reported as such); 1 the run did not complete
+leaving the model's domain, which is reported as such; an experiment also when it stopped
+early because a step reached its default duration or could not start, which the
+terminal line and the JSON sidecar's ``experiment.stopped_at_step`` say); 1 the run did not complete
 (integrator failure inside the domain, work limit); 2 bad usage; 130 / 143 interrupted.
 """
 
@@ -45,6 +69,18 @@ APPLIES: dict[str, tuple[str, ...]] = {
 DEFAULT_CURRENT = 63.0  # A/m^2, 3C of the Table AIII cell
 DEFAULT_V_MAX_CCCV = 4.2  # V
 DEFAULT_I_CUT_CCCV = 1.0  # A/m^2
+DEFAULT_T_MAX = 7200.0  # s
+#: options of the protocols only (the steps of an experiment or profile set these)
+PROTOCOL_ONLY = ("current", "v_max", "v_min", "voltage", "i_cut", "t_max")
+
+
+def run_mode(args: argparse.Namespace) -> str:
+    """``"experiment"``, ``"profile"`` or the protocol's name (default ``"cccv"``)."""
+    if getattr(args, "experiment", None) is not None:
+        return "experiment"
+    if getattr(args, "profile", None) is not None:
+        return "profile"
+    return args.protocol or "cccv"
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -55,7 +91,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "simulate", help="simulate the P2D cell (CC, CV or CC-CV)",
         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--protocol", choices=PROTOCOLS, default="cccv")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--protocol", choices=PROTOCOLS, default=None,
+                      help="a fixed protocol (default cccv)")
+    mode.add_argument("--experiment", nargs="+", metavar="STEP", default=None,
+                      help="experiment steps in PyBaMM's grammar, e.g. 'Charge at 3C until "
+                           "4.2 V' 'Hold at 4.2 V until C/50' 'Rest for 10 minutes'")
+    mode.add_argument("--profile", type=str, metavar="FILE", default=None,
+                      help="current profile CSV: header row, then 'time [s], current "
+                           "density [A/m^2]' rows (positive charges)")
     p.add_argument("--current", type=float, default=None,
                    help=f"applied current density [A/m^2], positive charges, |I| <= 100C "
                         f"(cc, cccv; default {DEFAULT_CURRENT:g})")
@@ -69,8 +113,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="end of CV when |I_app| falls below this [A/m^2] (cv, cccv; "
                         f"cccv default {DEFAULT_I_CUT_CCCV:g})")
     p.add_argument("--voltage", type=float, default=None, help="CV voltage [V] (cv)")
-    p.add_argument("--t-max", type=float, default=7200.0,
-                   help=f"time limit [s], at most {T_MAX_LIMIT:g}")
+    p.add_argument("--t-max", type=float, default=None,
+                   help=f"time limit [s], at most {T_MAX_LIMIT:g} (protocols; default "
+                        f"{DEFAULT_T_MAX:g})")
     p.add_argument("--dt-out", type=float, default=10.0,
                    help=f"output interval [s], at least {DT_OUT_MIN:g}")
     p.add_argument("--max-points", type=int, default=MAX_POINTS,
@@ -108,12 +153,13 @@ def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
     loaded ``--params`` set (loaded here if not given)."""
     from lionmpc.models.p2d.simulate import (
         C_RATE_LIMIT,
-        DT_OUT_MIN,
         T_MAX_LIMIT,
     )
-    from lionmpc.models.p2d.simulate.protocols import MAX_POINTS_RANGE
 
-    proto = args.protocol
+    mode = run_mode(args)
+    if mode in ("experiment", "profile"):
+        return _check_step_args(args, mode, params)
+    proto = mode
     for key, protos in APPLIES.items():
         if getattr(args, key) is not None and proto not in protos:
             opt = "--" + key.replace("_", "-")
@@ -132,20 +178,15 @@ def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
 
     kw: dict[str, Any] = {}
     kw["soc0"] = check_range("--soc0", args.soc0, 0.0, 100.0, unit="%")
-    kw["t_max"] = check_range("--t-max", args.t_max, 0.0, T_MAX_LIMIT, lo_open=True, unit="s")
-    kw["dt_out"] = check_range("--dt-out", args.dt_out, DT_OUT_MIN, T_MAX_LIMIT, unit="s")
-    mp_lo, mp_hi = MAX_POINTS_RANGE
-    if not mp_lo <= args.max_points <= mp_hi:
-        raise ValueError(f"--max-points must be in [{mp_lo}, {mp_hi}], got {args.max_points}")
-    kw["max_points"] = args.max_points
+    t_max = DEFAULT_T_MAX if args.t_max is None else args.t_max
+    kw["t_max"] = check_range("--t-max", t_max, 0.0, T_MAX_LIMIT, lo_open=True, unit="s")
+    kw.update(_check_output_args(args))
     points = math.ceil(kw["t_max"] / kw["dt_out"] - 1e-9) + 3
     if points > args.max_points:
         raise ValueError(
             f"--t-max / --dt-out = {kw['t_max']:g} s / {kw['dt_out']:g} s would write "
             f"{points:.3g} output points, more than --max-points {args.max_points}: raise "
             "--dt-out or --max-points, or shorten --t-max")
-    if not 1 <= args.n_points <= 12:
-        raise ValueError(f"--n-points must be in [1, 12], got {args.n_points}")
     v_max = volt("--v-max", args.v_max)
     v_min = volt("--v-min", args.v_min)
     if v_max is not None and v_min is not None and not v_min < v_max:
@@ -172,6 +213,55 @@ def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
     return kw
 
 
+def _check_output_args(args: argparse.Namespace) -> dict[str, Any]:
+    """``--soc0``, ``--dt-out``, ``--max-points`` and ``--n-points`` (all modes)."""
+    from lionmpc.models.p2d.simulate import DT_OUT_MIN, T_MAX_LIMIT
+    from lionmpc.models.p2d.simulate.protocols import MAX_POINTS_RANGE
+
+    kw: dict[str, Any] = {}
+    kw["dt_out"] = check_range("--dt-out", args.dt_out, DT_OUT_MIN, T_MAX_LIMIT, unit="s")
+    mp_lo, mp_hi = MAX_POINTS_RANGE
+    if not mp_lo <= args.max_points <= mp_hi:
+        raise ValueError(f"--max-points must be in [{mp_lo}, {mp_hi}], got {args.max_points}")
+    kw["max_points"] = args.max_points
+    if not 1 <= args.n_points <= 12:
+        raise ValueError(f"--n-points must be in [1, 12], got {args.n_points}")
+    return kw
+
+
+def _check_step_args(args: argparse.Namespace, mode: str, params: Any) -> dict[str, Any]:
+    """The keyword arguments of :func:`simulate_experiment` for ``--experiment`` /
+    ``--profile``: every step parsed and range-checked before anything runs."""
+    from lionmpc.models.p2d.simulate.experiment import parse_experiment
+    from lionmpc.models.p2d.simulate.experiment_runner import check_steps, output_points
+    from lionmpc.models.p2d.simulate.profile_csv import read_profile
+
+    for key in PROTOCOL_ONLY:
+        if getattr(args, key) is not None:
+            opt = "--" + key.replace("_", "-")
+            raise ValueError(f"{opt} applies to --protocol, not --{mode} (its steps set the "
+                             f"currents, voltages and durations)")
+    if params is None:
+        params = load_cell_parameters(args.params)
+    kw: dict[str, Any] = {}
+    kw["soc0"] = check_range("--soc0", args.soc0, 0.0, 100.0, unit="%")
+    kw.update(_check_output_args(args))
+    if mode == "experiment":
+        steps = parse_experiment(args.experiment)
+    else:
+        steps = read_profile(args.profile, params)
+    _, limits = check_steps(params, steps)
+    points = output_points(limits, kw["dt_out"])
+    if points > args.max_points:
+        raise ValueError(
+            f"the {mode} would write up to {points} output points (its step durations / "
+            f"--dt-out {kw['dt_out']:g} s), more than --max-points {args.max_points}: raise "
+            f"--dt-out or --max-points, or give the steps durations ('for ...')")
+    kw["steps"] = steps
+    kw["protocol"] = mode
+    return kw
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the protocol described by ``args``; prints the files written."""
     from lionmpc.cli._output import check_output_dir
@@ -180,7 +270,8 @@ def run(args: argparse.Namespace) -> int:
     params = load_cell_parameters(args.params)
     kw = check_args(args, params)
     out = check_output_dir(args.out)
-    stem = f"p2d_{args.protocol}"
+    mode = run_mode(args)
+    stem = f"p2d_{mode}"
     with InterruptGuard() as guard:
         interrupted: RunInterrupted | None = None
         with capture_diagnostics(out / "log.txt") as diag:
@@ -191,9 +282,11 @@ def run(args: argparse.Namespace) -> int:
                 simulate_cccv,
                 simulate_cv,
             )
+            from lionmpc.models.p2d.simulate import simulate_experiment
 
-            protocol = {"cc": simulate_cc, "cv": simulate_cv, "cccv": simulate_cccv}[
-                args.protocol]
+            protocol = {"cc": simulate_cc, "cv": simulate_cv, "cccv": simulate_cccv,
+                        "experiment": simulate_experiment,
+                        "profile": simulate_experiment}[mode]
             try:
                 cell = P2DCell(params, P2DDiscretization.uniform(
                     args.n_points, solid=args.solid))
@@ -209,11 +302,15 @@ def run(args: argparse.Namespace) -> int:
         extra = {"command": "lionmpc simulate", "options": options, "exit_code": code,
                  "diagnostics_lines": diag.count, "log": "log.txt",
                  "parameter_set": _parameter_set_record(args.params)}
+        if mode == "profile":
+            extra["profile_file"] = _file_record(Path(args.profile))
         csv = sol.to_csv(out / f"{stem}.csv", extra=extra)
-        png = _plot(sol, args.protocol, out / f"{stem}.png")
+        png = _plot(sol, mode, out / f"{stem}.png")
     state = "" if sol.complete else " (INCOMPLETE)"
-    print(f"{args.protocol}: {sol.reason} at t = {sol.t[-1]:.1f} s{state}, SOC "
+    print(f"{mode}: {sol.reason} at t = {sol.t[-1]:.1f} s{state}, SOC "
           f"{sol.SOC[-1]:.2f} %, V {sol.V[-1]:.4f} V")
+    if mode in ("experiment", "profile"):
+        print(_steps_summary(sol))
     print(f"wrote {csv}\nwrote {csv.with_suffix('.json')}\nwrote {png}")
     if diag.count:
         print(f"simulate: {diag.summary()}", file=sys.stderr)
@@ -221,6 +318,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"simulate: {sol.reason} at t = {sol.t[-1]:.1f} s; partial results written "
               f"to {out}", file=sys.stderr)
     return code
+
+
+def _steps_summary(sol: Any) -> str:
+    """One line: how many steps ran, were skipped, and where the run stopped."""
+    outcomes = [r["outcome"] for r in sol.steps]
+    ran = sum(1 for o in outcomes if o != "not run" and not o.startswith(("skipped",
+                                                                          "could not")))
+    skipped = [r["index"] for r in sol.steps if r["outcome"].startswith("skipped")]
+    line = f"steps: {ran} of {len(outcomes)} ran"
+    if skipped:
+        line += f", skipped (termination met at the start): {skipped}"
+    if sol.stopped_at_step is not None:
+        r = sol.steps[sol.stopped_at_step]
+        line += f"; STOPPED in step {r['index']} {r['text']!r}: {r['outcome']}"
+    return line
+
+
+def _file_record(path: Path) -> dict[str, str]:
+    import hashlib
+
+    return {"file": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def _parameter_set_record(source: str) -> dict[str, str]:
