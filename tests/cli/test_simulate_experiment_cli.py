@@ -41,6 +41,7 @@ def test_experiment_writes_the_protocols_columns_plus_the_step_index(tmp_path, c
     meta = json.loads((out / "p2d_experiment.json").read_text())
     assert meta["complete"] and meta["experiment"]["finished"]
     assert meta["options"]["experiment"] == ["Charge at 1C for 2 minutes", "Rest for 1 minute"]
+    assert meta["options"]["protocol"] is None  # --protocol's default did not apply
     assert (out / "p2d_experiment.png").stat().st_size > 0
 
 

@@ -80,7 +80,7 @@ def run_mode(args: argparse.Namespace) -> str:
         return "experiment"
     if getattr(args, "profile", None) is not None:
         return "profile"
-    return args.protocol or "cccv"
+    return str(args.protocol or "cccv")
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -92,8 +92,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--protocol", choices=PROTOCOLS, default=None,
-                      help="a fixed protocol (default cccv)")
+    mode.add_argument("--protocol", choices=PROTOCOLS, default="cccv",
+                      help="a fixed protocol (unless --experiment or --profile is given)")
     mode.add_argument("--experiment", nargs="+", metavar="STEP", default=None,
                       help="experiment steps in PyBaMM's grammar, e.g. 'Charge at 3C until "
                            "4.2 V' 'Hold at 4.2 V until C/50' 'Rest for 10 minutes'")
@@ -299,6 +299,8 @@ def run(args: argparse.Namespace) -> int:
         if interrupted is not None:
             code = interrupted.exit_code
         options = {k: v for k, v in vars(args).items() if k != "func"}
+        if mode in ("experiment", "profile"):
+            options["protocol"] = None  # the default of --protocol did not apply
         extra = {"command": "lionmpc simulate", "options": options, "exit_code": code,
                  "diagnostics_lines": diag.count, "log": "log.txt",
                  "parameter_set": _parameter_set_record(args.params)}
