@@ -113,3 +113,16 @@ def test_a_stopped_experiment_says_where(tmp_path, capsys):
     meta = json.loads((tmp_path / "p2d_experiment.json").read_text())
     assert meta["experiment"]["stopped_at_step"] == 0
     assert not meta["experiment"]["finished"] and meta["domain_stop"]
+
+
+def test_a_current_in_amperes_with_a_cell_that_has_an_area(tmp_path, capsys):
+    from lionmpc.models.p2d import P2DParameters
+    from lionmpc.params import save_parameter_set
+
+    cell = save_parameter_set(P2DParameters().replace(electrode_area=0.1), tmp_path / "c.json")
+    out = tmp_path / "o"
+    code, _, err = _run(capsys, "--params", str(cell), "--experiment",
+                             "Charge at 2 A for 20 s", "--soc0", "50", "--out", str(out))
+    assert code == 0, err
+    df = pd.read_csv(out / "p2d_experiment.csv")
+    assert df["Applied current density [A.m-2]"].tolist() == pytest.approx([20.0] * 3)

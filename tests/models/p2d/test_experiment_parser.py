@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from lionmpc.models.p2d import P2DParameters
 from lionmpc.models.p2d.simulate.experiment import (
     ExperimentStep,
     ExperimentSyntaxError,
@@ -161,12 +162,13 @@ def test_resolve_to_the_cells_units():
     h = parse_step("Hold at 4.2 V until C/50").resolve(per_area)
     assert (h.value, h.terminations[0].value, h.terminations[0].unit) == (4.2, 0.4, "A/m2")
     # a current in A: divided by area x electrode pairs (0.05 m2 x 4 = 0.2 m2)
-    cell = SimpleNamespace(one_c_current=20.0, electrode_area=0.05, n_electrode_pairs=4)
+    paper = P2DParameters()
+    cell = paper.replace(electrode_area=0.05, n_electrode_pairs=4)
     assert parse_step("Charge at 3 A for 1 s").resolve(cell).value == pytest.approx(15.0)
     assert parse_step("Hold at 4 V until 100 mA").resolve(cell).terminations[0].value \
         == pytest.approx(0.5)
-    no_area = SimpleNamespace(one_c_current=20.0, electrode_area=None, n_electrode_pairs=1)
-    for params in (per_area, no_area):
+    assert parse_step("Charge at 1C for 1 s").resolve(cell).value == paper.one_c_current
+    for params in (per_area, paper):  # the paper's cell is described per m^2
         with pytest.raises(ValueError, match=r"'Charge at 3 A for 1 s'.*A/m2 or as a C-rate"):
             parse_step("Charge at 3 A for 1 s").resolve(params)
     # default durations (PyBaMM's rules): twice the capacity time for a current step

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from lionmpc.models.p2d import P2DCell, simulate_cc, simulate_cccv
+from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cc, simulate_cccv
 from lionmpc.models.p2d.simulate import (
     ExperimentSolution,
     parse_step,
@@ -129,6 +129,19 @@ def test_an_until_step_that_reaches_its_default_duration_stops(cell):
     assert "'Rest until < 2.5 V'" in s.reason and "for ..." in s.reason
     assert s.t[-1] == pytest.approx(24 * 3600.0)
     assert s.stopped_at_step == 0 and not s.finished
+
+
+def test_a_current_in_amperes_is_divided_by_the_electrode_area():
+    # 0.02 m2 per pair, 3 pairs: 1.2 A is 20 A/m2
+    big = P2DCell(P2DParameters().replace(electrode_area=0.02, n_electrode_pairs=3))
+    a = simulate_experiment(big, ["Charge at 1.2 A for 60 s", "Discharge at 600 mA until "
+                                  "3.5 V"], 50.0)
+    d = simulate_experiment(big, ["Charge at 20 A/m2 for 60 s", "Discharge at 10 A/m2 "
+                                  "until 3.5 V"], 50.0)
+    assert a.steps[0]["value"] == pytest.approx(20.0) and a.steps[1]["value"] == \
+        pytest.approx(-10.0)
+    np.testing.assert_allclose(a.t, d.t, atol=1e-9)
+    np.testing.assert_allclose(a.V, d.V, atol=1e-9)
 
 
 def test_bad_steps_fail_before_the_run_naming_the_step(cell):

@@ -280,14 +280,14 @@ def _to_density(step: ExperimentStep, value: float, unit: str | None, params: An
     if unit == "C":
         return float(value) * float(params.one_c_current)
     if unit == "A":
-        area = getattr(params, "electrode_area", None)
-        pairs = getattr(params, "n_electrode_pairs", 1) or 1
+        # electrode_area x n_electrode_pairs [m2]; None for a per-m^2 cell
+        area = getattr(params, "total_electrode_area", None)
         if area is None:
             raise ValueError(
                 f"experiment step {step.text or step.kind!r}: a current in A needs the "
                 f"cell's electrode area, and this parameter set is a per-area cell "
                 f"(no electrode area): give the current in A/m2 or as a C-rate")
-        return float(value) / (float(area) * float(pairs))
+        return float(value) / float(area)
     raise ValueError(f"not a current unit: {unit!r}")
 
 
