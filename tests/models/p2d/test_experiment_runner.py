@@ -4,13 +4,17 @@ protocol, the physics of a rest, and the skip / stop semantics."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from lionmpc.models.p2d import P2DCell, P2DParameters, simulate_cc, simulate_cccv
 from lionmpc.models.p2d.simulate import (
     ExperimentSolution,
+    ExperimentStep,
     parse_step,
     simulate_experiment,
 )
@@ -184,3 +188,37 @@ def test_csv_has_the_step_index_and_the_sidecar_the_steps(cell, tmp_path):
     assert meta["protocol"] == "experiment" and meta["experiment"]["finished"]
     assert [st["text"] for st in meta["experiment"]["steps"]] == ["Charge at 1C for 30 s",
                                                                   "Rest for 20 s"]
+
+
+_segments = st.lists(
+    st.tuples(st.sampled_from(["current", "rest"]),
+              st.floats(-2.0, 2.0, allow_nan=False),  # C-rate of a current step
+              st.floats(1.0, 120.0, allow_nan=False)),  # duration [s]
+    min_size=1, max_size=4)
+
+
+@settings(max_examples=12, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(_segments, st.floats(30.0, 70.0), st.sampled_from([3.0, 7.0, 50.0]))
+def test_charge_balance_and_rows_of_random_step_sequences(cell, segs, soc0, dt_out):
+    """Physical invariant and bookkeeping: the SOC moves by exactly the charge the rows
+    carry (piecewise-constant current with a start and an end row per step: the
+    trapezoid is exact), each row carries its own step's current, every step ends at its
+    duration."""
+    one_c = cell.params.one_c_current
+    steps = [ExperimentStep("current", c * one_c, "A/m2", d) if kind == "current" else
+             ExperimentStep("rest", 0.0, None, d) for kind, c, d in segs]
+    s = simulate_experiment(cell, steps, soc0, dt_out=dt_out)
+    assert s.finished and s.reason == REASON_EXPERIMENT_END
+    assert s.t[-1] == pytest.approx(sum(d for _, _, d in segs), rel=1e-12)
+    assert np.all(np.diff(s.step_index) >= 0) and np.all(np.diff(s.t) >= 0)
+    for i, (st_, (_, _, d)) in enumerate(zip(steps, segs, strict=True)):
+        rows = s.step_rows(i)
+        assert rows.sum() == math.ceil(d / dt_out - 1e-9) + 1
+        assert np.all(s.I_app[rows] == st_.value)
+        assert s.steps[i]["outcome"] == "duration"
+    # lithium conservation: dSOC = 100 * int I dt / capacity. BDF keeps this linear
+    # invariant to its Newton tolerance; measured 1.5e-14 %, tolerance 1e-8 %
+    q = np.trapezoid(s.I_app, s.t)
+    assert s.SOC[-1] - s.SOC[0] == pytest.approx(100.0 * q / cell.params.capacity_C_per_m2,
+                                                 abs=1e-8)

@@ -300,6 +300,9 @@ class _Run:
             x, zs, t, reason = run_segment(ctx, dae, u, x, zs, t, dur, self.dt_out,
                                            dom + terms)
             self.index.extend([i] * (len(self.rec.t) - n0))
+            # the next step starts at the time of this step's last row (the engine's
+            # t0 + duration may differ from it by an ulp: times stay non-decreasing)
+            t = float(self.rec.t[-1])
             i_now = float(self.rec.y[-1][i_col])
             zcc = np.asarray(zs)[:nz]
             rec["t_end_s"] = t

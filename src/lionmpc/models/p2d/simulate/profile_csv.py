@@ -22,7 +22,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from lionmpc.models.p2d.simulate.experiment import ExperimentStep
+from lionmpc.models.p2d.simulate.experiment_steps import ExperimentStep
 
 #: Largest profile accepted [rows]: 1 Hz for 11.6 days.
 MAX_ROWS = 1_000_000
