@@ -319,3 +319,46 @@ def test_parse_equals_pybamms(text):
     refs = [(names[type(t).__name__], float(t.value)) for t in ref.termination]
     assert [((t.kind, t.unit), t.value) for t in ours.terminations] == [
         (k, pytest.approx(v, rel=1e-12)) for k, v in refs]
+
+
+def _plain(x: float) -> str:
+    """A number PyBaMM's unit splitter reads (no exponent: it strips only digits,
+    '.', '-', 'e', 'E' and spaces before the unit)."""
+    return f"{x:.6f}".rstrip("0").rstrip(".")
+
+
+@st.composite
+def pybamm_strings(draw):
+    """Steps inside the grammar both parsers share (PyBaMM: 'for' before 'until', one
+    'until', capitalized keywords, its units)."""
+    glue = draw(st.sampled_from(["", " "]))
+    num = st.floats(0.01, 1000.0).map(_plain).filter(lambda s: float(s) > 0)
+    kind = draw(st.sampled_from(["Charge", "Discharge", "Hold", "Rest"]))
+    if kind == "Rest":
+        text = "Rest"
+    elif kind == "Hold":
+        text = f"Hold at {draw(num)}{glue}{draw(st.sampled_from(['V', 'mV']))}"
+    elif draw(st.booleans()):
+        text = f"{kind} at C/{draw(num)}"
+    else:
+        text = f"{kind} at {draw(num)}{glue}{draw(st.sampled_from(['C', 'A', 'mA']))}"
+    parts = []
+    if kind == "Rest" or draw(st.booleans()):
+        unit = draw(st.sampled_from(["s", "seconds", "minutes", "min", "hours", "hour", "h"]))
+        parts.append(f"for {draw(num)}{glue}{unit}")
+    if kind in ("Charge", "Discharge") and (not parts or draw(st.booleans())):
+        parts.append(f"until {draw(num)}{glue}{draw(st.sampled_from(['V', 'mV']))}")
+    elif kind == "Hold" and (not parts or draw(st.booleans())):
+        if draw(st.booleans()):
+            parts.append(f"until C/{draw(num)}")
+        else:
+            parts.append(f"until {draw(num)}{glue}{draw(st.sampled_from(['A', 'mA']))}")
+    return f"{text} {' or '.join(parts)}"
+
+
+@pytest.mark.pybamm
+@settings(max_examples=300, deadline=None)
+@given(pybamm_strings())
+def test_generated_steps_parse_as_pybamm_parses_them(text):
+    pytest.importorskip("pybamm")
+    test_parse_equals_pybamms(text)
