@@ -222,3 +222,29 @@ def test_charge_balance_and_rows_of_random_step_sequences(cell, segs, soc0, dt_o
     q = np.trapezoid(s.I_app, s.t)
     assert s.SOC[-1] - s.SOC[0] == pytest.approx(100.0 * q / cell.params.capacity_C_per_m2,
                                                  abs=1e-8)
+
+
+@pytest.mark.parametrize(("name", "text"), [
+    ("charge_63", "Charge at 63 A/m2 until 4.2 V"),
+    ("discharge_21", "Discharge at 21 A/m2 until 2.8 V"),
+])
+def test_experiment_matches_the_stored_pybamm_dfn_curves(cell, name, text):
+    """External reference: PyBaMM's DFN with the same parameters (tests/data, written by
+    tests/data/generate_pybamm_reference.py; PyBaMM is not needed to read it), compared
+    from t = 30 s as tests/models/test_p2d_pybamm.py does, with its tolerance for this
+    discretization (N = 3, full solid): max |dV| 0.74 mV (measured here 0.49 mV charge,
+    0.45 mV discharge); the cut-off time to 0.1 % (measured 3e-5, 1.4e-5)."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    data = Path(__file__).resolve().parents[2] / "data"
+    header = json.loads((data / "pybamm_reference.json").read_text())["experiments"][name]
+    ref = pd.read_csv(data / header["csv"])
+    s = simulate_experiment(cell, [text], header["initial_soc_percent"], dt_out=1.0)
+    assert s.reason == REASON_EXPERIMENT_END and s.steps[0]["outcome"].startswith("until V")
+    assert s.t[-1] == pytest.approx(header["time_to_cutoff_s"], rel=1e-3)
+    t_ref = ref["Time [s]"].to_numpy()
+    t = t_ref[(t_ref >= 30.0) & (t_ref <= min(t_ref[-1], s.t[-1]))]
+    dv = np.interp(t, s.t, s.V) - np.interp(t, t_ref, ref["Cell voltage [V]"])
+    assert 1e3 * np.max(np.abs(dv)) < 0.74
