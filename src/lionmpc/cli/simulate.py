@@ -214,7 +214,7 @@ def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
 
 
 def _check_output_args(args: argparse.Namespace) -> dict[str, Any]:
-    """``--soc0``, ``--dt-out``, ``--max-points`` and ``--n-points`` (all modes)."""
+    """``--dt-out``, ``--max-points`` and ``--n-points`` (every mode)."""
     from lionmpc.models.p2d.simulate import DT_OUT_MIN, T_MAX_LIMIT
     from lionmpc.models.p2d.simulate.protocols import MAX_POINTS_RANGE
 
