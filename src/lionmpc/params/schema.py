@@ -13,7 +13,11 @@ the name is PyBaMM's; where our quantity differs from PyBaMM's, the name says so
 * ``... filler volume fraction``: inactive volume; PyBaMM gives the *active* material
   fraction ``1 - porosity - filler``.
 * ``... reaction rate constant [m2.5.mol-0.5.s-1]``: ``k`` of ``i0 = F k c^0.5
-  (cs_max - cs)^0.5 cs^0.5``; PyBaMM gives the exchange-current density as a function.
+  (cs_max - cs)^0.5 cs^0.5`` (times the optional ``... reaction rate constant factor``
+  g(theta_surf, T)); PyBaMM gives the exchange-current density as a function.
+* ``... particle diffusivity factor``, ``... reaction rate constant factor``: optional
+  dimensionless functions of (theta, T) multiplying the numbers ``Ds`` and ``k`` (which
+  stay the reference values); PyBaMM gives the diffusivity itself as a function.
 * ``Electrolyte thermodynamic factor times (1 - t+)``: the product
   ``(1 - t+)(1 + dln f/dln c)`` of the paper; PyBaMM's "Thermodynamic factor" is the
   second factor alone.
@@ -86,6 +90,16 @@ P2D_FUNCTIONS: dict[str, tuple[str, str]] = {
     "D_e": ("Electrolyte diffusivity", "m2.s-1"),
     "kappa_e": ("Electrolyte conductivity", "S.m-1"),
     "tdf": ("Electrolyte thermodynamic factor times (1 - t+)", ""),
+}
+
+#: Optional P2D function fields (absent from a file: ``None``, a constant property;
+#: saved only when set): field -> (file name, unit). Dimensionless factors on the
+#: numbers ``Ds_p``, ``Ds_n``, ``k_p``, ``k_n`` (see :mod:`lionmpc.params.functions`).
+P2D_OPTIONAL_FUNCTIONS: dict[str, tuple[str, str]] = {
+    "Ds_p_factor": ("Positive particle diffusivity factor", ""),
+    "Ds_n_factor": ("Negative particle diffusivity factor", ""),
+    "k_p_factor": ("Positive electrode reaction rate constant factor", ""),
+    "k_n_factor": ("Negative electrode reaction rate constant factor", ""),
 }
 
 #: Thin-film fields (paper Table II, its units): field -> (file name, unit).
