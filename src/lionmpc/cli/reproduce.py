@@ -229,10 +229,10 @@ def run(args: argparse.Namespace) -> int:
             else:
                 print(f"{name}: done in {took:.1f} s -> {out / name}", file=stdout, flush=True)
             if name in REPORTED:
-                code = _report(write_study_report, out / name, code, terminal) or code
+                code = _report(write_study_report, out / name, code, stdout, terminal)
         else:  # every study ran (no interrupt): the index of reproduce all
             if args.study == "all":
-                code = _report(write_index_report, out, code, terminal) or code
+                code = _report(write_index_report, out, code, stdout, terminal)
     if log.count:
         print(log.summary(), file=sys.stderr)
     return code
@@ -243,14 +243,15 @@ def run(args: argparse.Namespace) -> int:
 REPORTED = ("thinfilm", "p2d", "cccv")
 
 
-def _report(writer: Any, folder: Path, code: int, terminal: Any) -> int:
+def _report(writer: Any, folder: Path, code: int, stdout: Any, terminal: Any) -> int:
     """Write ``folder/report.html``; a report that cannot be written is said on the
-    terminal and makes the exit code 1 (the study's results are kept)."""
+    terminal and makes the exit code 1 (the study's results are kept). ``stdout``,
+    ``terminal``: the real streams (sys.stdout/stderr go to the log meanwhile)."""
     try:
         path = writer(folder, folder / "report.html")
     except Exception as err:  # the results are on disk: say why, exit 1
         print(f"lionmpc reproduce: report of {folder} not written: "
               f"{type(err).__name__}: {err}", file=terminal, flush=True)
         return code or 1
-    print(f"report: {path}", file=sys.stdout, flush=True)
+    print(f"report: {path}", file=stdout, flush=True)
     return code
