@@ -160,8 +160,11 @@ def _from_document(doc: Any, check: bool) -> ParameterSet:
         raise ParameterFileError(f"the file must hold a JSON object, got "
                                  f"{type(doc).__name__}")
     if "Header" in doc and isinstance(doc["Header"], dict) and "BPX" in doc["Header"]:
-        raise ParameterFileError("this is a BPX file; BPX import is not implemented yet "
-                                 "(give a lionmpc parameter set)")
+        # a BPX file, as it is: read by the bpx package (lionmpc[bpx]) and mapped onto
+        # a P2D set (lionmpc.params.bpx); its errors name the BPX field
+        from lionmpc.params.bpx import parse_bpx
+
+        return parse_bpx(doc, where=None)
     extra = sorted(set(doc) - {"Header", "Parameters"})
     if extra or "Header" not in doc or "Parameters" not in doc:
         raise ParameterFileError(f"the file must have exactly the members Header and "

@@ -1,0 +1,766 @@
+"""BPX (Battery Parameter eXchange) files <-> lionmpc P2D parameter sets.
+
+:func:`from_bpx` reads a BPX file (or its parsed JSON object) with the maintained
+``bpx`` package (``pip install 'lionmpc[bpx]'``; ``bpx.parse_bpx_obj`` validates it
+against the BPX schema) and maps it onto a :class:`~lionmpc.models.p2d.P2DParameters`
+inside a :class:`~lionmpc.params.io.ParameterSet`; :func:`to_bpx` / :func:`save_bpx`
+export a set where BPX has the fields. Every error is a one-line
+:class:`~lionmpc.params.io.ParameterFileError` naming the BPX field
+(``Parameterisation > Negative electrode > Porosity``).
+
+Mapping (``r`` = ``p``/``n`` for the electrodes, ``s`` the separator; the same table,
+with the numbers of the test cell, is in ``docs/bpx.md``):
+
+============================================================  =====================================
+BPX field                                                     lionmpc
+============================================================  =====================================
+Header BPX, Model                                             checked (a DFN/SPMe/Partial set with
+                                                              every P2D section; SPM: error)
+Header Title, Description, References                         the set's header texts
+Cell > Electrode area [m2]                                    ``electrode_area``
+Cell > Number of electrode pairs connected in parallel ...    ``n_electrode_pairs``
+Cell > Lower / Upper voltage cut-off [V]                      ``v_min`` / ``v_max``
+Cell > Nominal cell capacity [A.h]                            ``nominal_capacity`` (reference only)
+Cell > Reference temperature [K]                              ``T_ref`` of the Arrhenius factors and
+                                                              of the entropic term (default: ``T``)
+Cell > External surface area, Volume, Density,                not used (isothermal model, no
+Specific heat capacity                                        thermal submodel)
+State > Thermal environment > Ambient temperature [K]         ``T`` (isothermal; as PyBaMM's
+                                                              isothermal DFN, which runs at T_amb);
+                                                              else Initial temperature, else T_ref
+State > Initial conditions > Initial temperature [K]          ``T`` if no ambient temperature
+State > Initial conditions > Initial electrolyte conc.        ``c0`` (default 1000 mol.m-3, the BPX
+                                                              reference; a warning, as PyBaMM)
+State > Initial conditions > Initial state-of-charge          not used (a set describes the cell;
+                                                              the initial SOC is a run's ``soc0``)
+State > Thermal environment > Heat transfer coefficient       not used (isothermal)
+State > Degradation (LLI, LAM), initial hysteresis state      error if given (not modelled)
+Electrolyte > Cation transference number                      ``t_plus``
+Electrolyte > Diffusivity [m2.s-1] (number/function/table)    ``D_e(c, T)`` x Arrhenius factor at T
+Electrolyte > Conductivity [S.m-1]                            ``kappa_e(c, T)`` x Arrhenius factor
+Electrolyte > ... activation energy [J.mol-1]                 Arrhenius factor
+                                                              ``exp(Ea/R (1/T_ref - 1/T))`` (1 at
+                                                              T = T_ref)
+(no BPX field: thermodynamic factor; BPX's is 1)              ``tdf = 1 - t+``, or User-defined
+                                                              "Electrolyte thermodynamic factor
+                                                              times (1 - t+)" (written by to_bpx)
+r/s > Thickness [m]                                           ``l_r``
+r/s > Porosity                                                ``eps_r``
+r/s > Transport efficiency (B = eps^b)                        ``brugg_r = ln(B) / ln(eps)``
+r > Surface area per unit volume [m-1] (a)                    ``epsf_r = 1 - eps_r - a Rp / 3`` (our
+                                                              ``a = 3 (1 - eps - eps_f) / Rp``)
+r > Particle radius [m]                                       ``Rp_r``
+r > Maximum concentration [mol.m-3]                           ``cs_max_r``
+r > Minimum / Maximum stoichiometry                           SOC window (below)
+r > Diffusivity [m2.s-1] (number) and activation energy       ``Ds_r`` x Arrhenius factor; a
+                                                              function of theta: error (constant)
+r > Reaction rate constant [mol.m-2.s-1] (K) and act. en.     ``k_r = K / (cs_max sqrt(c0))`` x
+                                                              Arrhenius factor (below)
+r > Conductivity [S.m-1] (effective, BPX's definition)        ``sigma_r``, ``brugg_solid_r = 0`` so
+                                                              ``sigma_eff = sigma`` (as PyBaMM)
+r > OCP [V] (number/function of x/table)                      ``U_r(theta, T)``; + (T - T_ref) dU/dT
+                                                              if T != T_ref
+r > Entropic change coefficient [V.K-1]                       that term; unused at T = T_ref (the
+                                                              model is isothermal)
+r > OCP (lithiation) / (delithiation), hysteresis decay       not used (no hysteresis model; the
+                                                              OCP [V] branch is used)
+r > Particle (blended electrode)                              error (one material per electrode)
+User-defined > Faraday constant, Ideal gas constant           ``F``, ``R`` (written by to_bpx);
+                                                              else CODATA values (as PyBaMM)
+other User-defined fields, Validation                         not used
+============================================================  =====================================
+
+Conventions, with how they were fixed:
+
+* **Reaction rate.** BPX's normalised rate constant ``K`` defines the exchange-current
+  density ``i0 = F K sqrt((c/c0) (cs/cs_max) (1 - cs/cs_max))`` with Butler-Volmer
+  ``j = 2 i0 sinh(F eta / (2 R T))`` (the definition PyBaMM's reader states and
+  implements, ``k = K F / (cs_max sqrt(c0))`` in ``j0 = k sqrt(c cs (cs_max - cs))``;
+  ``c0`` is the initial electrolyte concentration of BPX's State, BPX issue 133).
+  Ours is ``i0 = F k sqrt(c) sqrt(cs_max - cs) sqrt(cs)`` with the same Butler-Volmer
+  form (our model solves ``eta = 2RT/F asinh(j / (2 i0'))``), so
+  ``k = K / (cs_max sqrt(c0))``; the test checks ``i0`` both ways on numbers.
+* **Electrode conductivity.** BPX gives the *effective* conductivity of the porous
+  electrode ("Effective electronic conductivity of the porous electrode matrix"),
+  PyBaMM's reader sets its Bruggeman coefficient (electrode) to 0; we do the same
+  (``brugg_solid = 0``, ``sigma_eff = sigma``); :func:`to_bpx` writes ``sigma_eff``.
+* **SOC window.** BPX: SOC 100 % has the negative electrode at its maximum and the
+  positive at its minimum stoichiometry, SOC 0 % the reverse. Our charged state is
+  ``cs0_n = theta_n,max cs_max_n``, ``cs0_p = theta_p,min cs_max_p``; our SOC 0 % is
+  the state of the same lithium inventory at ``ocv_min``, so ``ocv_min`` is set to the
+  OCV at ``theta_n,min`` on that inventory: :attr:`P2DParameters.theta_min` is then the
+  file's minimum negative stoichiometry (tested). The positive stoichiometry there is
+  the inventory-consistent one, which differs from the file's maximum positive
+  stoichiometry when the file's two windows do not hold the same charge
+  (:func:`window_mismatch` gives the difference; the test cell: 2.6e-6, 6.5 uV).
+* **Functions.** BPX functions are Python-syntax expressions in ``x``; our grammar
+  (:mod:`lionmpc.params.expressions`) reads them as they are (``x`` is the first
+  variable). BPX tables are read into :class:`~lionmpc.params.tables.Table1D` (cubic
+  B-spline; PyBaMM interpolates BPX tables linearly, a difference of the order of the
+  table's second differences).
+
+Export (:func:`to_bpx`): our functions of ``(theta, T)`` / ``(c, T)`` become functions of
+``x`` at the set's temperature (``T`` substituted, constant sub-expressions folded:
+the values are bit-identical), ``sqrt(u)`` is written ``(u)**0.5``; a function that
+still calls anything but BPX's ``exp``, ``tanh``, ``cosh`` (``atan`` of the paper's
+U_n) is tabulated on an adaptive grid such that linear interpolation is within
+:data:`TABLE_TOLERANCE_V` (OCPs). The thermodynamic factor and F and R have no BPX field and
+go to ``User-defined`` (read back by :func:`from_bpx`). The Reference temperature is
+the set's temperature, so no activation energy is needed. A set without an electrode
+area is written with 1 m2 (currents in A are then A/m2); without a nominal capacity,
+with the model's capacity of the SOC window.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lionmpc.params import expressions as ex
+from lionmpc.params.functions import P2DFunctions
+from lionmpc.params.io import ParameterFileError, ParameterSet
+from lionmpc.params.tables import Table1D
+
+#: Version written into the Header of exported files.
+BPX_VERSION = "1.0.0"
+#: BPX's default electrolyte concentration when the State omits it [mol.m-3].
+DEFAULT_ELECTROLYTE_CONCENTRATION = 1000.0
+#: CODATA 2018 (exact SI) Faraday and gas constants, used when the file does not carry
+#: ours (the values PyBaMM uses).
+FARADAY = 1.602176634e-19 * 6.02214076e23
+GAS_CONSTANT = 1.380649e-23 * 6.02214076e23
+#: Functions a BPX expression may call (bpx evaluates with ``from math import exp,
+#: tanh, cosh``, PyBaMM with the same three).
+BPX_FUNCTIONS = ("exp", "tanh", "cosh")
+#: Largest error of linear interpolation between the points of an exported OCP table [V].
+TABLE_TOLERANCE_V = 1e-6
+#: Relative tolerance of an exported electrolyte-function table [-].
+TABLE_TOLERANCE_REL = 1e-6
+#: Names of the User-defined fields written and read by lionmpc.
+UD_TDF = "Electrolyte thermodynamic factor times (1 - t+)"
+UD_F = "Faraday constant [C.mol-1]"
+UD_R = "Ideal gas constant [J.mol-1.K-1]"
+
+_P = "Parameterisation"
+_SECTIONS = {"n": "Negative electrode", "p": "Positive electrode", "s": "Separator"}
+
+
+def _bpx_module() -> Any:
+    try:
+        import bpx
+    except ImportError:
+        raise ParameterFileError("reading a BPX file needs the optional bpx package: "
+                                 "pip install 'lionmpc[bpx]'") from None
+    return bpx
+
+
+def _path(*parts: str) -> str:
+    return " > ".join(parts)
+
+
+def _validation_message(err: Any) -> str:
+    """One line from a pydantic ``ValidationError``: the first error's field path."""
+    errs = err.errors()
+    if not errs:
+        return str(err).splitlines()[0]
+    e = errs[0]
+    loc = [str(x) for x in e.get("loc", ()) if not (isinstance(x, str) and (
+        x.startswith(("function-", "union[", "Electrode", "Parameterisation"))
+        or x in ("float", "int", "str", "list[float]", "InterpolatedTable", "Function",
+                 "Particle", "Contact", "Cell", "json-or-python[json=float,python=float]")
+        or ("[" in x and x.endswith("]") and "," in x)))]
+    msg = str(e.get("msg", "invalid")).replace("\n", " ")
+    more = f" (and {len(errs) - 1} more error(s))" if len(errs) > 1 else ""
+    where = _path(*loc) if loc else "file"
+    return f"BPX {where}: {msg}{more}"
+
+
+def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterSet:
+    """The P2D :class:`ParameterSet` of a parsed BPX JSON object (``where`` names it in
+    errors; ``None``: no prefix)."""
+    bpx = _bpx_module()
+    from pydantic import ValidationError
+
+    pre = f"{where}: " if where else ""
+    if not isinstance(doc, Mapping):
+        raise ParameterFileError(f"{pre}a BPX file must hold a JSON object")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            model = bpx.parse_bpx_obj(copy.deepcopy(dict(doc)))
+    except ValidationError as err:
+        raise ParameterFileError(f"{pre}{_validation_message(err)}") from None
+    except (ValueError, TypeError, ArithmeticError, NameError, AttributeError, KeyError,
+            RecursionError) as err:
+        # bpx evaluates the OCPs in its own validator: an expression it cannot
+        # evaluate (an unknown function, an overflow) arrives here
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ParameterFileError(f"{pre}BPX file rejected by the bpx package: "
+                                 f"{type(err).__name__}: {msg}") from None
+    try:
+        return _from_model(model)
+    except ParameterFileError as err:
+        raise ParameterFileError(f"{pre}{err}") from None
+
+
+def from_bpx(source: str | Path | Mapping[str, Any]) -> ParameterSet:
+    """A BPX file (path) or parsed BPX object as a P2D :class:`ParameterSet`.
+
+    The file is validated by ``bpx.parse_bpx_obj``; the mapping is the module
+    docstring's table. ``ParameterFileError`` (one line, naming the field) otherwise,
+    also for a file that is not BPX (no ``Header.BPX``).
+    """
+    if isinstance(source, Mapping):
+        return parse_bpx(source)
+    from lionmpc.params.io import _no_duplicates, _reject_constant
+
+    where = str(source)
+    try:
+        text = Path(source).read_text(encoding="utf-8")
+        doc = json.loads(text, object_pairs_hook=_no_duplicates,
+                         parse_constant=_reject_constant)
+    except OSError as err:
+        raise ParameterFileError(f"{where}: cannot read ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise ParameterFileError(f"{where}: not UTF-8 text ({err.reason})") from None
+    except json.JSONDecodeError as err:
+        raise ParameterFileError(f"{where}: not valid JSON: {err.msg} at line {err.lineno}"
+                                 f" column {err.colno}") from None
+    except ParameterFileError as err:
+        raise ParameterFileError(f"{where}: {err}") from None
+    if not (isinstance(doc, dict) and isinstance(doc.get("Header"), dict)
+            and "BPX" in doc["Header"]):
+        raise ParameterFileError(f"{where}: not a BPX file (no Header.BPX)")
+    return parse_bpx(doc, where)
+
+
+# ----- BPX -> lionmpc ------------------------------------------------------------------
+def _arrhenius(Ea: float | None, R: float, T: float, T_ref: float) -> float:
+    if not Ea or T_ref == T:
+        return 1.0
+    return math.exp(Ea / R * (1.0 / T_ref - 1.0 / T))
+
+
+def _number(path: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ParameterFileError(f"BPX {path}: must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _function(path: str, spec: Any, name: str, factor: float = 1.0) -> Any:
+    """A :class:`P2DFunctions` member ``name`` from a BPX number/expression/table."""
+    from lionmpc.params.functions import FUNCTION_VARIABLES
+
+    variables = FUNCTION_VARIABLES[name]
+    try:
+        if isinstance(spec, bool):
+            raise ParameterFileError(f"BPX {path}: must be a number, expression or table")
+        if isinstance(spec, int | float):
+            v = _number(path, spec) * factor
+            return ex.Expression(repr(float(v)), variables)
+        if isinstance(spec, str):
+            text = str(spec).strip()
+            if factor != 1.0:
+                text = f"{factor!r} * ({text})"
+            return ex.Expression(text, variables)
+        x = list(getattr(spec, "x", None) or spec["x"])
+        y = list(getattr(spec, "y", None) or spec["y"])
+        order = np.argsort(np.asarray(x, dtype=float), kind="stable")
+        xs = [float(x[i]) for i in order]
+        ys = [float(y[i]) * factor for i in order]
+        return Table1D(tuple(xs), tuple(ys), variables)
+    except ParameterFileError:
+        raise
+    except (ValueError, TypeError, KeyError) as err:
+        raise ParameterFileError(f"BPX {path}: {err}") from None
+
+
+def _ocp(path: str, ocp: Any, dudt: Any, dT: float) -> Any:
+    """``U_ref(theta) + dT dU/dT(theta)`` (the entropic term only if ``dT != 0``)."""
+    u = _function(path, ocp, "U_n")
+    if dudt is None or dT == 0.0:
+        return u
+    d = _function(path.replace("OCP [V]", "Entropic change coefficient [V.K-1]"), dudt, "U_n")
+    if isinstance(u, ex.Expression) and isinstance(d, ex.Expression):
+        return ex.Expression(f"({u.text}) + {dT!r} * ({d.text})", ("theta", "T"))
+    x = np.asarray(u.x if isinstance(u, Table1D) else d.x)
+    y = np.asarray(u(x, 0.0)) + dT * np.asarray(d(x, 0.0))
+    return Table1D(tuple(x), tuple(y), ("theta", "T"))
+
+
+def _from_model(model: Any) -> ParameterSet:
+    from bpx.schema import ElectrodeBlended, ElectrodeBlendedSPM
+
+    from lionmpc.models.p2d.parameters import PARAMETER_RANGES, P2DParameters
+
+    par = model.parameterisation
+    header = model.header
+    missing = [s for s, a in (("Cell", "cell"), ("Electrolyte", "electrolyte"),
+                              ("Negative electrode", "negative_electrode"),
+                              ("Positive electrode", "positive_electrode"),
+                              ("Separator", "separator"))
+               if getattr(par, a, None) is None]
+    if missing:
+        raise ParameterFileError(
+            f"BPX {_P}: the P2D model needs the sections Cell, Electrolyte, Negative "
+            f"electrode, Positive electrode and Separator; missing {', '.join(missing)} "
+            f"(Header Model {header.model!r})")
+    el = {"n": par.negative_electrode, "p": par.positive_electrode}
+    for r, e in el.items():
+        if isinstance(e, ElectrodeBlended | ElectrodeBlendedSPM):
+            raise ParameterFileError(f"BPX {_path(_P, _SECTIONS[r], 'Particle')}: blended "
+                                     "electrodes are not supported (one active material "
+                                     "per electrode)")
+        if not hasattr(e, "conductivity") or not hasattr(e, "porosity"):
+            raise ParameterFileError(f"BPX {_path(_P, _SECTIONS[r])}: an SPM electrode (no "
+                                     "Conductivity, Porosity, Transport efficiency); the P2D "
+                                     "model needs a DFN parameterisation")
+    state = model.state
+    ic = state.initial_conditions if state is not None else None
+    te = state.thermal_environment if state is not None else None
+    if state is not None and state.degradation is not None:
+        raise ParameterFileError("BPX State > Degradation: LLI/LAM are not modelled by "
+                                 "lionmpc (remove the section or apply it to the parameters)")
+    if ic is not None and (ic.initial_hysteresis_state_negative is not None
+                           or ic.initial_hysteresis_state_positive is not None):
+        raise ParameterFileError("BPX State > Initial conditions > Initial hysteresis "
+                                 "state: the lionmpc P2D model has no OCP hysteresis")
+    ud = par.user_defined
+    extra = dict(ud.model_extra or {}) if ud is not None else {}
+    cell = par.cell
+    T_ref_given = cell.reference_temperature
+    T = None
+    for val in ((te.ambient_temperature if te else None),
+                (ic.initial_temperature if ic else None), T_ref_given):
+        if val is not None:
+            T = _number("State > Thermal environment > Ambient temperature [K]", val)
+            break
+    if T is None:
+        raise ParameterFileError("BPX State > Thermal environment > Ambient temperature "
+                                 "[K]: no temperature given (nor an initial or reference "
+                                 "temperature)")
+    T_ref = float(T_ref_given) if T_ref_given is not None else T
+    c0 = ic.initial_electrolyte_concentration if ic is not None else None
+    if c0 is None:
+        c0 = DEFAULT_ELECTROLYTE_CONCENTRATION
+        warnings.warn("BPX State > Initial conditions > Initial electrolyte concentration "
+                      f"[mol.m-3] not given: using {c0:g} mol.m-3 (the BPX reference)",
+                      UserWarning, stacklevel=3)
+    c0 = _number("State > Initial conditions > Initial electrolyte concentration [mol.m-3]",
+                 c0)
+    F = _number(_path(_P, "User-defined", UD_F), extra.get(UD_F, FARADAY))
+    R = _number(_path(_P, "User-defined", UD_R), extra.get(UD_R, GAS_CONSTANT))
+
+    nums: dict[str, Any] = {"F": F, "R": R, "T": T, "c0": c0}
+    src: dict[str, str] = {"F": _path(_P, "User-defined", UD_F),
+                           "R": _path(_P, "User-defined", UD_R),
+                           "T": "State > Thermal environment > Ambient temperature [K]",
+                           "c0": "State > Initial conditions > Initial electrolyte "
+                                 "concentration [mol.m-3]"}
+    cp = _path(_P, "Cell")
+    for f, attr, name in (("electrode_area", "electrode_area", "Electrode area [m2]"),
+                          ("v_min", "lower_voltage_cutoff", "Lower voltage cut-off [V]"),
+                          ("v_max", "upper_voltage_cutoff", "Upper voltage cut-off [V]"),
+                          ("nominal_capacity", "nominal_cell_capacity",
+                           "Nominal cell capacity [A.h]")):
+        nums[f] = _number(_path(cp, name), getattr(cell, attr))
+        src[f] = _path(cp, name)
+    nums["n_electrode_pairs"] = int(cell.number_of_electrodes)
+    src["n_electrode_pairs"] = _path(cp, "Number of electrode pairs connected in parallel "
+                                         "to make a cell")
+    elec = par.electrolyte
+    ep = _path(_P, "Electrolyte")
+    nums["t_plus"] = _number(_path(ep, "Cation transference number"),
+                             elec.cation_transference_number)
+    src["t_plus"] = _path(ep, "Cation transference number")
+    window: dict[str, tuple[float, float]] = {}
+    for r in ("p", "s", "n"):
+        sec = par.separator if r == "s" else el[r]
+        sp = _path(_P, _SECTIONS[r])
+        nums[f"l_{r}"] = _number(_path(sp, "Thickness [m]"), sec.thickness)
+        src[f"l_{r}"] = _path(sp, "Thickness [m]")
+        eps = _number(_path(sp, "Porosity"), sec.porosity)
+        B = _number(_path(sp, "Transport efficiency"), sec.transport_efficiency)
+        if not (0 < eps < 1):
+            raise ParameterFileError(f"BPX {_path(sp, 'Porosity')}: must be in (0, 1), "
+                                     f"got {eps!r}")
+        if not (0 < B < 1):
+            raise ParameterFileError(f"BPX {_path(sp, 'Transport efficiency')}: must be in "
+                                     f"(0, 1), got {B!r}")
+        nums[f"eps_{r}"] = eps
+        src[f"eps_{r}"] = _path(sp, "Porosity")
+        nums[f"brugg_{r}"] = math.log(B) / math.log(eps)
+        src[f"brugg_{r}"] = _path(sp, "Transport efficiency") + " (b = ln(B)/ln(eps))"
+        if r == "s":
+            continue
+        e = el[r]
+        Rp = _number(_path(sp, "Particle radius [m]"), e.particle_radius)
+        a = _number(_path(sp, "Surface area per unit volume [m-1]"),
+                    e.surface_area_per_unit_volume)
+        nums[f"Rp_{r}"] = Rp
+        src[f"Rp_{r}"] = _path(sp, "Particle radius [m]")
+        nums[f"epsf_{r}"] = 1.0 - eps - a * Rp / 3.0
+        src[f"epsf_{r}"] = (_path(sp, "Surface area per unit volume [m-1]")
+                            + " (eps_f = 1 - eps - a Rp / 3)")
+        if nums[f"epsf_{r}"] < 0.0:
+            raise ParameterFileError(
+                f"BPX {_path(sp, 'Surface area per unit volume [m-1]')}: a Rp / 3 = "
+                f"{a * Rp / 3.0:.6g} (active volume fraction) exceeds 1 - porosity = "
+                f"{1.0 - eps:.6g}")
+        csmax = _number(_path(sp, "Maximum concentration [mol.m-3]"), e.maximum_concentration)
+        nums[f"cs_max_{r}"] = csmax
+        src[f"cs_max_{r}"] = _path(sp, "Maximum concentration [mol.m-3]")
+        lo = _number(_path(sp, "Minimum stoichiometry"), e.minimum_stoichiometry)
+        hi = _number(_path(sp, "Maximum stoichiometry"), e.maximum_stoichiometry)
+        if not 0.0 < lo < hi < 1.0:
+            raise ParameterFileError(f"BPX {_path(sp, 'Minimum stoichiometry')}: need 0 < "
+                                     f"minimum < maximum stoichiometry < 1, got {lo!r}, {hi!r}")
+        window[r] = (lo, hi)
+        if not isinstance(e.diffusivity, int | float) or isinstance(e.diffusivity, bool):
+            raise ParameterFileError(
+                f"BPX {_path(sp, 'Diffusivity [m2.s-1]')}: a stoichiometry-dependent particle "
+                "diffusivity is not supported by the lionmpc P2D model (give a number)")
+        fD = _arrhenius(e.diffusivity_activation_energy, R, T, T_ref)
+        nums[f"Ds_{r}"] = _number(_path(sp, "Diffusivity [m2.s-1]"), e.diffusivity) * fD
+        src[f"Ds_{r}"] = _path(sp, "Diffusivity [m2.s-1]")
+        fk = _arrhenius(e.reaction_rate_constant_activation_energy, R, T, T_ref)
+        K = _number(_path(sp, "Reaction rate constant [mol.m-2.s-1]"),
+                    e.reaction_rate_constant)
+        nums[f"k_{r}"] = K / (csmax * math.sqrt(c0)) * fk
+        src[f"k_{r}"] = _path(sp, "Reaction rate constant [mol.m-2.s-1]")
+        nums[f"sigma_{r}"] = _number(_path(sp, "Conductivity [S.m-1]"), e.conductivity)
+        src[f"sigma_{r}"] = _path(sp, "Conductivity [S.m-1]")
+        nums[f"brugg_solid_{r}"] = 0.0
+        src[f"brugg_solid_{r}"] = _path(sp, "Conductivity [S.m-1]")
+    nums["cs0_n"] = window["n"][1] * nums["cs_max_n"]
+    nums["cs0_p"] = window["p"][0] * nums["cs_max_p"]
+    src["cs0_n"] = _path(_P, _SECTIONS["n"], "Maximum stoichiometry")
+    src["cs0_p"] = _path(_P, _SECTIONS["p"], "Minimum stoichiometry")
+    nums["ocv_min"] = 3.0  # placeholder, replaced from the window below
+    src["ocv_min"] = _path(_P, _SECTIONS["n"], "Minimum stoichiometry")
+    for f, v in nums.items():
+        lo_, hi_, lo_open, hi_open, unit = PARAMETER_RANGES[f]
+        bad = (v < lo_ or v > hi_ or (lo_open and v == lo_) or (hi_open and v == hi_))
+        if bad:
+            br = ("(" if lo_open else "[") + f"{lo_:g}, {hi_:g}" + (")" if hi_open else "]")
+            raise ParameterFileError(f"BPX {src[f]}: gives {f} = {v:.6g} {unit}, outside "
+                                     f"the range {br} of the lionmpc P2D model")
+
+    dT = T - T_ref
+    en, ep_ = el["n"], el["p"]
+    fDe = _arrhenius(elec.diffusivity_activation_energy, R, T, T_ref)
+    fke = _arrhenius(elec.conductivity_activation_energy, R, T, T_ref)
+    tdf_spec = extra.get(UD_TDF)
+    tdf = (_function(_path(_P, "User-defined", UD_TDF), _plain(tdf_spec), "tdf")
+           if tdf_spec is not None else ex.Expression(repr(1.0 - nums["t_plus"]), ("c", "T")))
+    funs = P2DFunctions(
+        U_p=_relabel(_ocp(_path(_P, _SECTIONS["p"], "OCP [V]"), _plain(ep_.ocp),
+                          _plain(ep_.dudt), dT), ("theta", "T")),
+        U_n=_relabel(_ocp(_path(_P, _SECTIONS["n"], "OCP [V]"), _plain(en.ocp),
+                          _plain(en.dudt), dT), ("theta", "T")),
+        D_e=_function(_path(ep, "Diffusivity [m2.s-1]"), _plain(elec.diffusivity), "D_e", fDe),
+        kappa_e=_function(_path(ep, "Conductivity [S.m-1]"), _plain(elec.conductivity),
+                          "kappa_e", fke),
+        tdf=tdf,
+    )
+    try:
+        p = P2DParameters(**nums, functions=funs)
+        th_n_min = window["n"][0]
+        th_p = p.theta_p_of_theta_n(th_n_min)
+        if not 0.0 < th_p < 1.0:
+            raise ParameterFileError(
+                f"BPX {_path(_P, _SECTIONS['n'], 'Minimum stoichiometry')}: on the lithium "
+                f"inventory of the SOC 100 % state the positive stoichiometry at SOC 0 % "
+                f"would be {th_p:.6g}, outside (0, 1)")
+        ocv = float(p.U_p(th_p) - p.U_n(th_n_min))
+        lo_, hi_ = PARAMETER_RANGES["ocv_min"][:2]
+        if not (math.isfinite(ocv) and lo_ <= ocv <= hi_):
+            raise ParameterFileError(
+                f"BPX {_path(_P, _SECTIONS['n'], 'Minimum stoichiometry')}: the OCV at SOC "
+                f"0 % is {ocv:.6g} V, outside [{lo_:g}, {hi_:g}] V")
+        p = p.replace(ocv_min=ocv)
+    except ParameterFileError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise ParameterFileError(f"BPX file gives an invalid P2D cell: {err}") from None
+    from lionmpc.params.io import check_p2d_functions
+    from lionmpc.params.schema import P2D_FUNCTIONS, key
+
+    try:
+        check_p2d_functions(p)
+    except ValueError as err:
+        msg = str(err)
+        bpx_names = {"U_p": _path(_P, _SECTIONS["p"], "OCP [V]"),
+                     "U_n": _path(_P, _SECTIONS["n"], "OCP [V]"),
+                     "D_e": _path(ep, "Diffusivity [m2.s-1]"),
+                     "kappa_e": _path(ep, "Conductivity [S.m-1]"),
+                     "tdf": _path(_P, "User-defined", UD_TDF)}
+        for f, (name, unit) in P2D_FUNCTIONS.items():
+            msg = msg.replace(repr(key(name, unit)), bpx_names[f])
+        raise ParameterFileError(f"BPX {msg}") from None
+    return ParameterSet(kind="P2D", params=p, title=header.title or "",
+                        description=header.description or "",
+                        references=header.references or "")
+
+
+def _plain(spec: Any) -> Any:
+    """A bpx ``Function`` as ``str``, an ``InterpolatedTable`` as a dict, else as is."""
+    if spec is None or isinstance(spec, bool | int | float):
+        return spec
+    if isinstance(spec, str):
+        return str(spec)
+    if hasattr(spec, "x") and hasattr(spec, "y"):
+        return {"x": list(spec.x), "y": list(spec.y)}
+    return spec
+
+
+def _relabel(fun: Any, variables: tuple[str, ...]) -> Any:
+    if tuple(fun.variables) == variables:
+        return fun
+    if isinstance(fun, ex.Expression):
+        return ex.Expression(fun.text, variables)
+    return Table1D(fun.x, fun.y, variables)
+
+
+def window_mismatch(pset_or_params: Any, doc: Mapping[str, Any]) -> dict[str, float]:
+    """How far the file's positive window end is from the inventory-consistent one.
+
+    Returns ``theta_p_file`` (the file's maximum positive stoichiometry),
+    ``theta_p_model`` (ours at SOC 0 %), their difference and the OCV difference [V].
+    """
+    p = getattr(pset_or_params, "params", pset_or_params)
+    th_file = float(doc[_P]["Positive electrode"]["Maximum stoichiometry"])
+    th_model = p.theta_p_of_theta_n(p.theta_min)
+    return {"theta_p_file": th_file, "theta_p_model": th_model,
+            "difference": th_model - th_file,
+            "ocv_difference_V": float(p.U_p(th_model) - p.U_p(th_file))}
+
+
+# ----- lionmpc -> BPX ------------------------------------------------------------------
+def _fold(tree: ex.Tree, env: dict[str, Any]) -> ex.Tree:
+    """Substitute numeric variables and fold constant sub-trees (exact: the evaluator's
+    own arithmetic is used); the first variable becomes ``x``."""
+    kind = tree[0]
+    if kind == "num":
+        return tree
+    if kind == "var":
+        v = env.get(tree[1])
+        return ("var", "x") if v is None else ("num", float(v))
+    if kind in ("neg", "pos"):
+        a = _fold(tree[1], env)
+        return ("num", ex.evaluate((kind, a), {})) if a[0] == "num" else (kind, a)
+    if kind == "bin":
+        a, b = _fold(tree[2], env), _fold(tree[3], env)
+        t = ("bin", tree[1], a, b)
+        return ("num", ex.evaluate(t, {})) if a[0] == b[0] == "num" else t
+    a = _fold(tree[2], env)
+    t = ("call", tree[1], a)
+    return ("num", ex.evaluate(t, {})) if a[0] == "num" else t
+
+
+def _calls(tree: ex.Tree) -> set[str]:
+    kind = tree[0]
+    if kind in ("num", "var"):
+        return set()
+    if kind in ("neg", "pos"):
+        return _calls(tree[1])
+    if kind == "bin":
+        return _calls(tree[2]) | _calls(tree[3])
+    return {tree[1]} | _calls(tree[2])
+
+
+def _text(tree: ex.Tree) -> str:
+    """BPX text of a folded tree (``sqrt(u)`` as ``(u)**0.5``; numbers by ``repr``)."""
+    kind = tree[0]
+    if kind == "num":
+        v = tree[1]
+        if not math.isfinite(v):
+            raise ValueError(f"number {v!r} cannot be written in a BPX expression")
+        return repr(v) if v >= 0 else f"(-{-v!r})"
+    if kind == "var":
+        return "x"
+    if kind in ("neg", "pos"):
+        return f"({'-' if kind == 'neg' else '+'}{_text(tree[1])})"
+    if kind == "bin":
+        return f"({_text(tree[2])} {tree[1]} {_text(tree[3])})"
+    if tree[1] == "sqrt":
+        return f"(({_text(tree[2])}) ** 0.5)"
+    return f"{tree[1]}({_text(tree[2])})"
+
+
+def _tabulate(f: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, tol: float,
+              rel: bool, max_points: int = 20_000) -> dict[str, list[float]]:
+    """Points on ``[lo, hi]`` such that linear interpolation is within ``tol`` (absolute,
+    or relative to |f| if ``rel``), by bisecting the intervals that miss it."""
+    x = np.linspace(lo, hi, 65)
+    for _ in range(40):
+        y = f(x)
+        xm = 0.5 * (x[1:] + x[:-1])
+        err = np.abs(f(xm) - 0.5 * (y[1:] + y[:-1]))
+        lim = tol * np.abs(f(xm)) if rel else tol
+        bad = err > lim
+        if not bad.any():
+            break
+        x = np.sort(np.concatenate([x, xm[bad]]))
+        if x.size > max_points:
+            raise ValueError(f"cannot tabulate within {tol:g} on {max_points} points")
+    y = f(x)
+    if not np.all(np.isfinite(y)):
+        raise ValueError(f"not finite on [{lo:g}, {hi:g}]")
+    return {"x": [float(v) for v in x], "y": [float(v) for v in y]}
+
+
+def _export_function(fun: Any, T: float, domain: tuple[float, float], tol: float,
+                     rel: bool) -> Any:
+    """BPX form of one of our functions at temperature ``T``: a number, an expression
+    in ``x`` with BPX's functions only, or a table on ``domain``."""
+    if isinstance(fun, Table1D):
+        return {"x": list(fun.x), "y": list(fun.y)}
+    env = {fun.variables[0]: None, "x": None, **{v: T for v in fun.variables[1:]}}
+    tree = _fold(fun.tree, env)
+    if tree[0] == "num":
+        return tree[1]
+    if _calls(tree) <= {*BPX_FUNCTIONS, "sqrt"}:
+        return _text(tree)
+
+    def g(v: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(np.asarray(fun(v, T), dtype=float), v.shape)
+
+    return _tabulate(g, domain[0], domain[1], tol, rel)
+
+
+def to_bpx(params: Any, *, title: str = "", description: str = "", references: str = "",
+           electrode_area: float | None = None) -> dict[str, Any]:
+    """A P2D set (:class:`P2DParameters` or a P2D :class:`ParameterSet`) as a BPX object.
+
+    The mapping is the inverse of :func:`from_bpx` (module docstring); the result is
+    validated by ``bpx.parse_bpx_obj``. ``electrode_area`` [m2] overrides the set's
+    (default: the set's, else 1 m2).
+    """
+    header_texts = {"title": title, "description": description, "references": references}
+    if isinstance(params, ParameterSet):
+        if params.kind != "P2D":
+            raise ValueError(f"only a P2D set can be written as BPX, got {params.kind!r}")
+        for k in header_texts:
+            header_texts[k] = header_texts[k] or getattr(params, k)
+        params = params.params
+    from lionmpc.models.p2d.parameters import P2DParameters
+
+    if not isinstance(params, P2DParameters):
+        raise TypeError(f"to_bpx needs P2DParameters, got {type(params).__name__}")
+    p = params
+    area = electrode_area if electrode_area is not None else (
+        p.electrode_area if p.electrode_area is not None else 1.0)
+    capacity = p.nominal_capacity if p.nominal_capacity is not None else (
+        p.capacity_Ah_per_m2 * area * p.n_electrode_pairs)
+    th_n = (p.theta_min, p.theta_max)
+    th_p = (p.cs0_p / p.cs_max_p, p.theta_p_of_theta_n(p.theta_min))
+    fn = p.functions
+    c_dom = (0.05 * p.c0, 4.0 * p.c0)
+
+    def electrode(r: str, window: tuple[float, float]) -> dict[str, Any]:
+        csmax = getattr(p, f"cs_max_{r}")
+        return {
+            "Thickness [m]": getattr(p, f"l_{r}"),
+            "Porosity": getattr(p, f"eps_{r}"),
+            "Transport efficiency": getattr(p, f"eps_{r}") ** getattr(p, f"brugg_{r}"),
+            "Conductivity [S.m-1]": p.sigma_eff(r),
+            "Particle radius [m]": getattr(p, f"Rp_{r}"),
+            "Surface area per unit volume [m-1]": p.specific_area(r),
+            "Maximum concentration [mol.m-3]": csmax,
+            "Minimum stoichiometry": window[0],
+            "Maximum stoichiometry": window[1],
+            "Diffusivity [m2.s-1]": getattr(p, f"Ds_{r}"),
+            "Reaction rate constant [mol.m-2.s-1]": getattr(p, f"k_{r}") * csmax
+            * math.sqrt(p.c0),
+            "OCP [V]": _export_function(getattr(fn, f"U_{r}"), p.T, (0.0, 1.0),
+                                        TABLE_TOLERANCE_V, False),
+        }
+
+    header: dict[str, Any] = {"BPX": BPX_VERSION}
+    for k, name in (("title", "Title"), ("description", "Description"),
+                    ("references", "References")):
+        if header_texts[k]:
+            header[name] = header_texts[k]
+    header["Model"] = "DFN"
+    doc: dict[str, Any] = {
+        "Header": header,
+        "Parameterisation": {
+            "Cell": {
+                "Electrode area [m2]": area,
+                "Number of electrode pairs connected in parallel to make a cell":
+                    p.n_electrode_pairs,
+                "Lower voltage cut-off [V]": p.v_min,
+                "Upper voltage cut-off [V]": p.v_max,
+                "Nominal cell capacity [A.h]": capacity,
+                "Reference temperature [K]": p.T,
+            },
+            "Electrolyte": {
+                "Cation transference number": p.t_plus,
+                "Diffusivity [m2.s-1]": _export_function(fn.D_e, p.T, c_dom,
+                                                         TABLE_TOLERANCE_REL, True),
+                "Conductivity [S.m-1]": _export_function(fn.kappa_e, p.T, c_dom,
+                                                         TABLE_TOLERANCE_REL, True),
+            },
+            "Negative electrode": electrode("n", th_n),
+            "Positive electrode": electrode("p", th_p),
+            "Separator": {
+                "Thickness [m]": p.l_s,
+                "Porosity": p.eps_s,
+                "Transport efficiency": p.eps_s ** p.brugg_s,
+            },
+            "User-defined": {
+                "description": (
+                    "lionmpc: the electrolyte thermodynamic factor times (1 - t+) as a "
+                    "function of the electrolyte concentration x [mol.m-3] at the "
+                    "reference temperature (BPX has no field for it: its thermodynamic "
+                    "factor is 1), and the Faraday and gas constants of the set"),
+                UD_TDF: _export_function(fn.tdf, p.T, c_dom, TABLE_TOLERANCE_REL, True),
+                UD_F: p.F,
+                UD_R: p.R,
+            },
+        },
+        "State": {
+            "Initial conditions": {
+                "Initial state-of-charge": 1.0,
+                "Initial temperature [K]": p.T,
+                "Initial electrolyte concentration [mol.m-3]": p.c0,
+            },
+            "Thermal environment": {"Ambient temperature [K]": p.T},
+        },
+    }
+    bpx = _bpx_module()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        bpx.parse_bpx_obj(copy.deepcopy(doc))  # raises if we wrote something invalid
+    return doc
+
+
+def dumps_bpx(doc: Mapping[str, Any]) -> str:
+    """The file text of a BPX object (JSON, 2-space indent, final newline)."""
+    return json.dumps(doc, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+
+
+def save_bpx(params: Any, path: str | Path, **kwargs: Any) -> Path:
+    """Write :func:`to_bpx` of ``params`` to ``path`` (keyword arguments as to_bpx)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(dumps_bpx(to_bpx(params, **kwargs)), encoding="utf-8")
+    return path
+
+
+__all__ = [
+    "BPX_VERSION",
+    "from_bpx",
+    "parse_bpx",
+    "save_bpx",
+    "to_bpx",
+    "window_mismatch",
+]
