@@ -23,19 +23,13 @@ Decisions:
   the Table AII functions), ``paper-controller`` (Table AIV's controller model) and
   ``thinfilm`` (Table II).
 
-How BPX and PyBaMM fit (a later session): a BPX file is JSON with ``Header.BPX`` (we
-recognise it and, for now, say that import is not implemented); its ``Parameterisation``
-keys are PyBaMM-style names with units like ours, its functions are expression strings
-in ``x`` (our grammar accepts ``x`` as the first variable and the same operators and
-functions, BPX's ``T`` included) or ``{"x": [...], "y": [...]}`` tables (exactly our
-table form). An importer maps BPX's names to our schema keys (the docstring of
-:mod:`~lionmpc.params.schema` lists where our quantities differ from PyBaMM's: active
-vs filler fraction, rate constant vs exchange-current density, the (1 - t+) factor)
-and builds a :class:`~lionmpc.params.io.ParameterSet`; BPX's extra fields (cut-offs,
-electrode area, stoichiometry window) become optional keys of a new format version.
-A ``pybamm.ParameterValues`` converts the same way: its numbers by name, its functions
-evaluated on CasADi symbols where PyBaMM's expression tree allows
-(``pybamm.CasadiConverter``) and else tabulated into :class:`Table1D`.
+BPX (:mod:`lionmpc.params.bpx`, optional extra ``lionmpc[bpx]``): a BPX file is
+recognised by its ``Header.BPX`` and loaded as it is (``load_p2d``, ``--params``):
+validated by the ``bpx`` package and mapped onto a P2D set (the module documents every
+field's mapping; ``docs/bpx.md``); :func:`to_bpx` / :func:`save_bpx` export a P2D set.
+PyBaMM (a later session): a ``pybamm.ParameterValues`` converts similarly: its numbers
+by name, its functions evaluated on CasADi symbols where PyBaMM's expression tree
+allows (``pybamm.CasadiConverter``) and else tabulated into :class:`Table1D`.
 """
 
 from __future__ import annotations
@@ -60,8 +54,15 @@ _IO_NAMES = (
 )
 
 
+_BPX_NAMES = ("from_bpx", "save_bpx", "to_bpx")
+
+
 def __getattr__(name: str) -> Any:
     # the loaders import the cell models, which import this package: loaded on first use
+    if name in _BPX_NAMES:
+        from lionmpc.params import bpx
+
+        return getattr(bpx, name)
     if name in _IO_NAMES:
         from lionmpc.params import io
 
@@ -78,4 +79,5 @@ __all__ = [
     "TableError",
     "paper_functions",
     *_IO_NAMES,
+    *_BPX_NAMES,
 ]

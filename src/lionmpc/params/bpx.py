@@ -99,16 +99,10 @@ Conventions, with how they were fixed:
   B-spline; PyBaMM interpolates BPX tables linearly, a difference of the order of the
   table's second differences).
 
-Export (:func:`to_bpx`): our functions of ``(theta, T)`` / ``(c, T)`` become functions of
-``x`` at the set's temperature (``T`` substituted, constant sub-expressions folded:
-the values are bit-identical), ``sqrt(u)`` is written ``(u)**0.5``; a function that
-still calls anything but BPX's ``exp``, ``tanh``, ``cosh`` (``atan`` of the paper's
-U_n) is tabulated on an adaptive grid such that linear interpolation is within
-:data:`TABLE_TOLERANCE_V` (OCPs). The thermodynamic factor and F and R have no BPX field and
-go to ``User-defined`` (read back by :func:`from_bpx`). The Reference temperature is
-the set's temperature, so no activation energy is needed. A set without an electrode
-area is written with 1 m2 (currents in A are then A/m2); without a nominal capacity,
-with the model's capacity of the SOC window.
+Export (:func:`to_bpx`, :func:`save_bpx`; :mod:`lionmpc.params.bpx_export` says how
+functions are written): the inverse mapping, with the thermodynamic factor and F and R
+in ``User-defined`` (read back here), so paper set -> BPX -> set gives the same voltage
+curve (2 uV, from the tabulated U_n; exact otherwise).
 """
 
 from __future__ import annotations
@@ -117,69 +111,82 @@ import copy
 import json
 import math
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from lionmpc.params import expressions as ex
+from lionmpc.params.bpx_export import (
+    BPX_FUNCTIONS,
+    BPX_VERSION,
+    DEFAULT_ELECTROLYTE_CONCENTRATION,
+    FARADAY,
+    GAS_CONSTANT,
+    TABLE_TOLERANCE_REL,
+    TABLE_TOLERANCE_V,
+    UD_F,
+    UD_R,
+    UD_TDF,
+    _bpx_module,
+    dumps_bpx,
+    save_bpx,
+    to_bpx,
+)
 from lionmpc.params.functions import P2DFunctions
 from lionmpc.params.io import ParameterFileError, ParameterSet
 from lionmpc.params.tables import Table1D
 
-#: Version written into the Header of exported files.
-BPX_VERSION = "1.0.0"
-#: BPX's default electrolyte concentration when the State omits it [mol.m-3].
-DEFAULT_ELECTROLYTE_CONCENTRATION = 1000.0
-#: CODATA 2018 (exact SI) Faraday and gas constants, used when the file does not carry
-#: ours (the values PyBaMM uses).
-FARADAY = 1.602176634e-19 * 6.02214076e23
-GAS_CONSTANT = 1.380649e-23 * 6.02214076e23
-#: Functions a BPX expression may call (bpx evaluates with ``from math import exp,
-#: tanh, cosh``, PyBaMM with the same three).
-BPX_FUNCTIONS = ("exp", "tanh", "cosh")
-#: Largest error of linear interpolation between the points of an exported OCP table [V].
-TABLE_TOLERANCE_V = 1e-6
-#: Relative tolerance of an exported electrolyte-function table [-].
-TABLE_TOLERANCE_REL = 1e-6
-#: Names of the User-defined fields written and read by lionmpc.
-UD_TDF = "Electrolyte thermodynamic factor times (1 - t+)"
-UD_F = "Faraday constant [C.mol-1]"
-UD_R = "Ideal gas constant [J.mol-1.K-1]"
-
 _P = "Parameterisation"
 _SECTIONS = {"n": "Negative electrode", "p": "Positive electrode", "s": "Separator"}
-
-
-def _bpx_module() -> Any:
-    try:
-        import bpx
-    except ImportError:
-        raise ParameterFileError("reading a BPX file needs the optional bpx package: "
-                                 "pip install 'lionmpc[bpx]'") from None
-    return bpx
 
 
 def _path(*parts: str) -> str:
     return " > ".join(parts)
 
 
+_TYPE_TOKENS = {"float", "int", "str", "bool", "InterpolatedTable", "Function", "list[float]",
+                "ElectrodeSingle", "ElectrodeBlended", "ElectrodeSingleSPM",
+                "ElectrodeBlendedSPM"}
+#: bpx validates the Header and the Parameterisation separately: their errors' locations
+#: start inside them
+_PARENT = {**{k: "Header" for k in ("BPX", "Title", "Description", "References", "Model")},
+           **{k: _P for k in ("Cell", "Electrolyte", "Negative electrode",
+                              "Positive electrode", "Separator", "User-defined")}}
+
+
 def _validation_message(err: Any) -> str:
-    """One line from a pydantic ``ValidationError``: the first error's field path."""
+    """One line from a pydantic ``ValidationError``: the most specific error (the longest
+    location: of a union's members, the one that got furthest) with its field path."""
     errs = err.errors()
     if not errs:
-        return str(err).splitlines()[0]
-    e = errs[0]
-    loc = [str(x) for x in e.get("loc", ()) if not (isinstance(x, str) and (
-        x.startswith(("function-", "union[", "Electrode", "Parameterisation"))
-        or x in ("float", "int", "str", "list[float]", "InterpolatedTable", "Function",
-                 "Particle", "Contact", "Cell", "json-or-python[json=float,python=float]")
-        or ("[" in x and x.endswith("]") and "," in x)))]
+        return f"BPX file: {str(err).splitlines()[0]}"
+    e = max(errs, key=lambda x: len(x.get("loc", ())))
+    loc = [str(x) for x in e.get("loc", ())
+           if not (str(x) in _TYPE_TOKENS or str(x).startswith(
+               ("function-", "json-or-python", "union[", "tagged-union[")))]
     msg = str(e.get("msg", "invalid")).replace("\n", " ")
+    if not loc and "model type" in msg:
+        loc = ["Header", "Model"]
+    if loc and loc[0] in _PARENT:
+        loc.insert(0, _PARENT[loc[0]])
     more = f" (and {len(errs) - 1} more error(s))" if len(errs) > 1 else ""
-    where = _path(*loc) if loc else "file"
-    return f"BPX {where}: {msg}{more}"
+    return f"BPX {_path(*loc) if loc else 'file'}: {msg}{more}"
+
+
+def _evaluation_field(doc: Mapping[str, Any], err: Exception) -> str:
+    """The field an exception of bpx's own validation comes from: bpx evaluates both
+    electrodes' ``OCP [V]`` (at the stoichiometry limits) in its validator."""
+    name = getattr(err, "name", None)
+    try:
+        par = doc[_P]
+        hits = [_path(_P, sec, "OCP [V]") for sec in ("Negative electrode", "Positive electrode")
+                if isinstance(par[sec].get("OCP [V]"), str) and (
+                    name is None or name in par[sec]["OCP [V]"])]
+    except (KeyError, TypeError, AttributeError):
+        hits = []
+    return " / ".join(hits) if hits else "file"
 
 
 def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterSet:
@@ -202,8 +209,8 @@ def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterS
         # bpx evaluates the OCPs in its own validator: an expression it cannot
         # evaluate (an unknown function, an overflow) arrives here
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise ParameterFileError(f"{pre}BPX file rejected by the bpx package: "
-                                 f"{type(err).__name__}: {msg}") from None
+        raise ParameterFileError(f"{pre}BPX {_evaluation_field(doc, err)}: rejected by "
+                                 f"the bpx package: {type(err).__name__}: {msg}") from None
     try:
         return _from_model(model)
     except ParameterFileError as err:
@@ -543,221 +550,15 @@ def window_mismatch(pset_or_params: Any, doc: Mapping[str, Any]) -> dict[str, fl
             "ocv_difference_V": float(p.U_p(th_model) - p.U_p(th_file))}
 
 
-# ----- lionmpc -> BPX ------------------------------------------------------------------
-def _fold(tree: ex.Tree, env: dict[str, Any]) -> ex.Tree:
-    """Substitute numeric variables and fold constant sub-trees (exact: the evaluator's
-    own arithmetic is used); the first variable becomes ``x``."""
-    kind = tree[0]
-    if kind == "num":
-        return tree
-    if kind == "var":
-        v = env.get(tree[1])
-        return ("var", "x") if v is None else ("num", float(v))
-    if kind in ("neg", "pos"):
-        a = _fold(tree[1], env)
-        return ("num", ex.evaluate((kind, a), {})) if a[0] == "num" else (kind, a)
-    if kind == "bin":
-        a, b = _fold(tree[2], env), _fold(tree[3], env)
-        t = ("bin", tree[1], a, b)
-        return ("num", ex.evaluate(t, {})) if a[0] == b[0] == "num" else t
-    a = _fold(tree[2], env)
-    t = ("call", tree[1], a)
-    return ("num", ex.evaluate(t, {})) if a[0] == "num" else t
-
-
-def _calls(tree: ex.Tree) -> set[str]:
-    kind = tree[0]
-    if kind in ("num", "var"):
-        return set()
-    if kind in ("neg", "pos"):
-        return _calls(tree[1])
-    if kind == "bin":
-        return _calls(tree[2]) | _calls(tree[3])
-    return {tree[1]} | _calls(tree[2])
-
-
-def _text(tree: ex.Tree) -> str:
-    """BPX text of a folded tree (``sqrt(u)`` as ``(u)**0.5``; numbers by ``repr``)."""
-    kind = tree[0]
-    if kind == "num":
-        v = tree[1]
-        if not math.isfinite(v):
-            raise ValueError(f"number {v!r} cannot be written in a BPX expression")
-        return repr(v) if v >= 0 else f"(-{-v!r})"
-    if kind == "var":
-        return "x"
-    if kind in ("neg", "pos"):
-        return f"({'-' if kind == 'neg' else '+'}{_text(tree[1])})"
-    if kind == "bin":
-        return f"({_text(tree[2])} {tree[1]} {_text(tree[3])})"
-    if tree[1] == "sqrt":
-        return f"(({_text(tree[2])}) ** 0.5)"
-    return f"{tree[1]}({_text(tree[2])})"
-
-
-def _tabulate(f: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, tol: float,
-              rel: bool, max_points: int = 20_000) -> dict[str, list[float]]:
-    """Points on ``[lo, hi]`` such that linear interpolation is within ``tol`` (absolute,
-    or relative to |f| if ``rel``), by bisecting the intervals that miss it."""
-    x = np.linspace(lo, hi, 65)
-    for _ in range(40):
-        y = f(x)
-        xm = 0.5 * (x[1:] + x[:-1])
-        err = np.abs(f(xm) - 0.5 * (y[1:] + y[:-1]))
-        lim = tol * np.abs(f(xm)) if rel else tol
-        bad = err > lim
-        if not bad.any():
-            break
-        x = np.sort(np.concatenate([x, xm[bad]]))
-        if x.size > max_points:
-            raise ValueError(f"cannot tabulate within {tol:g} on {max_points} points")
-    y = f(x)
-    if not np.all(np.isfinite(y)):
-        raise ValueError(f"not finite on [{lo:g}, {hi:g}]")
-    return {"x": [float(v) for v in x], "y": [float(v) for v in y]}
-
-
-def _export_function(fun: Any, T: float, domain: tuple[float, float], tol: float,
-                     rel: bool) -> Any:
-    """BPX form of one of our functions at temperature ``T``: a number, an expression
-    in ``x`` with BPX's functions only, or a table on ``domain``."""
-    if isinstance(fun, Table1D):
-        return {"x": list(fun.x), "y": list(fun.y)}
-    env = {fun.variables[0]: None, "x": None, **{v: T for v in fun.variables[1:]}}
-    tree = _fold(fun.tree, env)
-    if tree[0] == "num":
-        return tree[1]
-    if _calls(tree) <= {*BPX_FUNCTIONS, "sqrt"}:
-        return _text(tree)
-
-    def g(v: np.ndarray) -> np.ndarray:
-        return np.broadcast_to(np.asarray(fun(v, T), dtype=float), v.shape)
-
-    return _tabulate(g, domain[0], domain[1], tol, rel)
-
-
-def to_bpx(params: Any, *, title: str = "", description: str = "", references: str = "",
-           electrode_area: float | None = None) -> dict[str, Any]:
-    """A P2D set (:class:`P2DParameters` or a P2D :class:`ParameterSet`) as a BPX object.
-
-    The mapping is the inverse of :func:`from_bpx` (module docstring); the result is
-    validated by ``bpx.parse_bpx_obj``. ``electrode_area`` [m2] overrides the set's
-    (default: the set's, else 1 m2).
-    """
-    header_texts = {"title": title, "description": description, "references": references}
-    if isinstance(params, ParameterSet):
-        if params.kind != "P2D":
-            raise ValueError(f"only a P2D set can be written as BPX, got {params.kind!r}")
-        for k in header_texts:
-            header_texts[k] = header_texts[k] or getattr(params, k)
-        params = params.params
-    from lionmpc.models.p2d.parameters import P2DParameters
-
-    if not isinstance(params, P2DParameters):
-        raise TypeError(f"to_bpx needs P2DParameters, got {type(params).__name__}")
-    p = params
-    area = electrode_area if electrode_area is not None else (
-        p.electrode_area if p.electrode_area is not None else 1.0)
-    capacity = p.nominal_capacity if p.nominal_capacity is not None else (
-        p.capacity_Ah_per_m2 * area * p.n_electrode_pairs)
-    th_n = (p.theta_min, p.theta_max)
-    th_p = (p.cs0_p / p.cs_max_p, p.theta_p_of_theta_n(p.theta_min))
-    fn = p.functions
-    c_dom = (0.05 * p.c0, 4.0 * p.c0)
-
-    def electrode(r: str, window: tuple[float, float]) -> dict[str, Any]:
-        csmax = getattr(p, f"cs_max_{r}")
-        return {
-            "Thickness [m]": getattr(p, f"l_{r}"),
-            "Porosity": getattr(p, f"eps_{r}"),
-            "Transport efficiency": getattr(p, f"eps_{r}") ** getattr(p, f"brugg_{r}"),
-            "Conductivity [S.m-1]": p.sigma_eff(r),
-            "Particle radius [m]": getattr(p, f"Rp_{r}"),
-            "Surface area per unit volume [m-1]": p.specific_area(r),
-            "Maximum concentration [mol.m-3]": csmax,
-            "Minimum stoichiometry": window[0],
-            "Maximum stoichiometry": window[1],
-            "Diffusivity [m2.s-1]": getattr(p, f"Ds_{r}"),
-            "Reaction rate constant [mol.m-2.s-1]": getattr(p, f"k_{r}") * csmax
-            * math.sqrt(p.c0),
-            "OCP [V]": _export_function(getattr(fn, f"U_{r}"), p.T, (0.0, 1.0),
-                                        TABLE_TOLERANCE_V, False),
-        }
-
-    header: dict[str, Any] = {"BPX": BPX_VERSION}
-    for k, name in (("title", "Title"), ("description", "Description"),
-                    ("references", "References")):
-        if header_texts[k]:
-            header[name] = header_texts[k]
-    header["Model"] = "DFN"
-    doc: dict[str, Any] = {
-        "Header": header,
-        "Parameterisation": {
-            "Cell": {
-                "Electrode area [m2]": area,
-                "Number of electrode pairs connected in parallel to make a cell":
-                    p.n_electrode_pairs,
-                "Lower voltage cut-off [V]": p.v_min,
-                "Upper voltage cut-off [V]": p.v_max,
-                "Nominal cell capacity [A.h]": capacity,
-                "Reference temperature [K]": p.T,
-            },
-            "Electrolyte": {
-                "Cation transference number": p.t_plus,
-                "Diffusivity [m2.s-1]": _export_function(fn.D_e, p.T, c_dom,
-                                                         TABLE_TOLERANCE_REL, True),
-                "Conductivity [S.m-1]": _export_function(fn.kappa_e, p.T, c_dom,
-                                                         TABLE_TOLERANCE_REL, True),
-            },
-            "Negative electrode": electrode("n", th_n),
-            "Positive electrode": electrode("p", th_p),
-            "Separator": {
-                "Thickness [m]": p.l_s,
-                "Porosity": p.eps_s,
-                "Transport efficiency": p.eps_s ** p.brugg_s,
-            },
-            "User-defined": {
-                "description": (
-                    "lionmpc: the electrolyte thermodynamic factor times (1 - t+) as a "
-                    "function of the electrolyte concentration x [mol.m-3] at the "
-                    "reference temperature (BPX has no field for it: its thermodynamic "
-                    "factor is 1), and the Faraday and gas constants of the set"),
-                UD_TDF: _export_function(fn.tdf, p.T, c_dom, TABLE_TOLERANCE_REL, True),
-                UD_F: p.F,
-                UD_R: p.R,
-            },
-        },
-        "State": {
-            "Initial conditions": {
-                "Initial state-of-charge": 1.0,
-                "Initial temperature [K]": p.T,
-                "Initial electrolyte concentration [mol.m-3]": p.c0,
-            },
-            "Thermal environment": {"Ambient temperature [K]": p.T},
-        },
-    }
-    bpx = _bpx_module()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        bpx.parse_bpx_obj(copy.deepcopy(doc))  # raises if we wrote something invalid
-    return doc
-
-
-def dumps_bpx(doc: Mapping[str, Any]) -> str:
-    """The file text of a BPX object (JSON, 2-space indent, final newline)."""
-    return json.dumps(doc, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
-
-
-def save_bpx(params: Any, path: str | Path, **kwargs: Any) -> Path:
-    """Write :func:`to_bpx` of ``params`` to ``path`` (keyword arguments as to_bpx)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(dumps_bpx(to_bpx(params, **kwargs)), encoding="utf-8")
-    return path
-
-
 __all__ = [
+    "BPX_FUNCTIONS",
     "BPX_VERSION",
+    "DEFAULT_ELECTROLYTE_CONCENTRATION",
+    "FARADAY",
+    "GAS_CONSTANT",
+    "TABLE_TOLERANCE_REL",
+    "TABLE_TOLERANCE_V",
+    "dumps_bpx",
     "from_bpx",
     "parse_bpx",
     "save_bpx",
