@@ -287,8 +287,19 @@ def test_malformed_files_give_one_line_errors_naming_the_field():
     d["Parameterisation"]["Positive electrode"]["OCP [V]"] = "3.0 + x"
     cases.append((d, "Positive electrode > OCP [V]"))
     d = _doc()
+    # a syntax error that bpx's own parser lets through its validator (pyparsing)
+    d["Parameterisation"]["Positive electrode"]["Entropic change coefficient [V.K-1]"] = "exp(x"
+    cases.append((d, "Positive electrode > Entropic change coefficient [V.K-1]: the "
+                     "expression does not parse"))
+    d = _doc()
+    d["Parameterisation"]["Positive electrode"]["OCP [V]"] = "3.0 + foo(x)"
+    cases.append((d, "Positive electrode > OCP [V]: rejected by the bpx package: NameError"))
+    d = _doc()
+    d["Parameterisation"]["Cell"]["Bogus [m]"] = 1.0
+    cases.append((d, "Parameterisation > Cell > Bogus [m]: Extra inputs are not permitted"))
+    d = _doc()
     d["Header"]["Model"] = "SPM"
-    cases.append((d, "SPM"))
+    cases.append((d, "Header > Model"))
     d = _doc()
     d["Parameterisation"]["Cell"]["Lower voltage cut-off [V]"] = 0.2
     cases.append((d, "Cell > Lower voltage cut-off [V]"))

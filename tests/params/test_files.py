@@ -185,7 +185,9 @@ def test_errors_name_the_file_and_the_key(change, match) -> None:
      "Header.Kind must be one of"),
     ("{\"Header\": {\"lionmpc\": 1, \"Kind\": \"P2D\", \"Author\": \"me\"}, \"Parameters\": {}}",
      r"unknown Header key\(s\) \['Author'\]"),
-    ("{\"Header\": {\"BPX\": 0.4}, \"Parameterisation\": {}}", "this is a BPX file"),
+    # a BPX file is read by the BPX importer (lionmpc.params.bpx; tests/params/test_bpx.py)
+    ("{\"Header\": {\"BPX\": \"1.0.0\"}, \"Parameterisation\": {}}",
+     r"BPX Header > Model: Field required|lionmpc\[bpx\]"),
     ("{\"Header\": {\"lionmpc\": 1, \"lionmpc\": 1}}", "key 'lionmpc' appears twice"),
     ("{\"Header\": {\"lionmpc\": NaN}}", "NaN is not a JSON number"),
     (b"\xff\xfe", "not UTF-8"),

@@ -175,6 +175,34 @@ def _validation_message(err: Any) -> str:
     return f"BPX {_path(*loc) if loc else 'file'}: {msg}{more}"
 
 
+def _parse_errors() -> tuple[type[BaseException], ...]:
+    try:
+        import pyparsing
+    except ImportError:  # pragma: no cover - bpx depends on pyparsing
+        return ()
+    return (pyparsing.ParseBaseException,)
+
+
+def _unparsable_field(bpx: Any, doc: Mapping[str, Any]) -> str:
+    """The first string field of the Parameterisation that bpx's parser rejects."""
+    parser = bpx.ExpressionParser()
+
+    def walk(obj: Any, path: tuple[str, ...]) -> str | None:
+        if isinstance(obj, Mapping):
+            for k, v in obj.items():
+                found = walk(v, (*path, str(k)))
+                if found:
+                    return found
+        elif isinstance(obj, str) and path[-1] != "description":
+            try:
+                parser.parse_string(obj)
+            except Exception:  # any parser failure marks the field
+                return _path(*path)
+        return None
+
+    return walk(doc.get(_P, {}), (_P,)) or "file"
+
+
 def _evaluation_field(doc: Mapping[str, Any], err: Exception) -> str:
     """The field an exception of bpx's own validation comes from: bpx evaluates both
     electrodes' ``OCP [V]`` (at the stoichiometry limits) in its validator."""
@@ -204,6 +232,10 @@ def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterS
             model = bpx.parse_bpx_obj(copy.deepcopy(dict(doc)))
     except ValidationError as err:
         raise ParameterFileError(f"{pre}{_validation_message(err)}") from None
+    except _parse_errors() as err:
+        # bpx's expression parser lets a pyparsing syntax error through its validator
+        raise ParameterFileError(f"{pre}BPX {_unparsable_field(bpx, doc)}: the expression "
+                                 f"does not parse: {str(err).splitlines()[0]}") from None
     except (ValueError, TypeError, ArithmeticError, NameError, AttributeError, KeyError,
             RecursionError) as err:
         # bpx evaluates the OCPs in its own validator: an expression it cannot
@@ -215,6 +247,9 @@ def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterS
         return _from_model(model)
     except ParameterFileError as err:
         raise ParameterFileError(f"{pre}{err}") from None
+    except (ValueError, TypeError, ArithmeticError) as err:  # a safety net: one line
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ParameterFileError(f"{pre}BPX file gives no valid P2D cell: {msg}") from None
 
 
 def from_bpx(source: str | Path | Mapping[str, Any]) -> ParameterSet:
@@ -249,10 +284,16 @@ def from_bpx(source: str | Path | Mapping[str, Any]) -> ParameterSet:
 
 
 # ----- BPX -> lionmpc ------------------------------------------------------------------
-def _arrhenius(Ea: float | None, R: float, T: float, T_ref: float) -> float:
-    if not Ea or T_ref == T:
+def _arrhenius(Ea: Any, R: float, T: float, T_ref: float, path: str) -> float:
+    """``exp(Ea/R (1/T_ref - 1/T))``; 1 without an activation energy or at T = T_ref."""
+    if Ea is None or T_ref == T:
         return 1.0
-    return math.exp(Ea / R * (1.0 / T_ref - 1.0 / T))
+    Ea = _number(path, Ea)
+    try:
+        return math.exp(Ea / R * (1.0 / T_ref - 1.0 / T))
+    except OverflowError:
+        raise ParameterFileError(f"BPX {path}: the Arrhenius factor at T = {T:g} K "
+                                 "overflows") from None
 
 
 def _number(path: str, v: Any) -> float:
@@ -353,7 +394,16 @@ def _from_model(model: Any) -> ParameterSet:
         raise ParameterFileError("BPX State > Thermal environment > Ambient temperature "
                                  "[K]: no temperature given (nor an initial or reference "
                                  "temperature)")
-    T_ref = float(T_ref_given) if T_ref_given is not None else T
+    T_ref = (_number(_path(_P, "Cell", "Reference temperature [K]"), T_ref_given)
+             if T_ref_given is not None else T)
+    lo_T, hi_T = PARAMETER_RANGES["T"][:2]
+    if not lo_T <= T <= hi_T:
+        raise ParameterFileError(f"BPX State > Thermal environment > Ambient temperature "
+                                 f"[K]: gives T = {T:g} K, outside the range [{lo_T:g}, "
+                                 f"{hi_T:g}] of the lionmpc P2D model")
+    if not T_ref > 0:
+        raise ParameterFileError(f"BPX {_path(_P, 'Cell', 'Reference temperature [K]')}: "
+                                 f"must be > 0 K, got {T_ref:g}")
     c0 = ic.initial_electrolyte_concentration if ic is not None else None
     if c0 is None:
         c0 = DEFAULT_ELECTROLYTE_CONCENTRATION
@@ -434,10 +484,12 @@ def _from_model(model: Any) -> ParameterSet:
             raise ParameterFileError(
                 f"BPX {_path(sp, 'Diffusivity [m2.s-1]')}: a stoichiometry-dependent particle "
                 "diffusivity is not supported by the lionmpc P2D model (give a number)")
-        fD = _arrhenius(e.diffusivity_activation_energy, R, T, T_ref)
+        fD = _arrhenius(e.diffusivity_activation_energy, R, T, T_ref,
+                        _path(sp, "Diffusivity activation energy [J.mol-1]"))
         nums[f"Ds_{r}"] = _number(_path(sp, "Diffusivity [m2.s-1]"), e.diffusivity) * fD
         src[f"Ds_{r}"] = _path(sp, "Diffusivity [m2.s-1]")
-        fk = _arrhenius(e.reaction_rate_constant_activation_energy, R, T, T_ref)
+        fk = _arrhenius(e.reaction_rate_constant_activation_energy, R, T, T_ref,
+                        _path(sp, "Reaction rate constant activation energy [J.mol-1]"))
         K = _number(_path(sp, "Reaction rate constant [mol.m-2.s-1]"),
                     e.reaction_rate_constant)
         nums[f"k_{r}"] = K / (csmax * math.sqrt(c0)) * fk
@@ -454,7 +506,7 @@ def _from_model(model: Any) -> ParameterSet:
     src["ocv_min"] = _path(_P, _SECTIONS["n"], "Minimum stoichiometry")
     for f, v in nums.items():
         lo_, hi_, lo_open, hi_open, unit = PARAMETER_RANGES[f]
-        bad = (v < lo_ or v > hi_ or (lo_open and v == lo_) or (hi_open and v == hi_))
+        bad = (not lo_ <= v <= hi_ or (lo_open and v == lo_) or (hi_open and v == hi_))
         if bad:
             br = ("(" if lo_open else "[") + f"{lo_:g}, {hi_:g}" + (")" if hi_open else "]")
             raise ParameterFileError(f"BPX {src[f]}: gives {f} = {v:.6g} {unit}, outside "
@@ -462,8 +514,10 @@ def _from_model(model: Any) -> ParameterSet:
 
     dT = T - T_ref
     en, ep_ = el["n"], el["p"]
-    fDe = _arrhenius(elec.diffusivity_activation_energy, R, T, T_ref)
-    fke = _arrhenius(elec.conductivity_activation_energy, R, T, T_ref)
+    fDe = _arrhenius(elec.diffusivity_activation_energy, R, T, T_ref,
+                     _path(ep, "Diffusivity activation energy [J.mol-1]"))
+    fke = _arrhenius(elec.conductivity_activation_energy, R, T, T_ref,
+                     _path(ep, "Conductivity activation energy [J.mol-1]"))
     tdf_spec = extra.get(UD_TDF)
     tdf = (_function(_path(_P, "User-defined", UD_TDF), _plain(tdf_spec), "tdf")
            if tdf_spec is not None else ex.Expression(repr(1.0 - nums["t_plus"]), ("c", "T")))

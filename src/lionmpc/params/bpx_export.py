@@ -53,7 +53,11 @@ UD_R = "Ideal gas constant [J.mol-1.K-1]"
 
 def _bpx_module() -> Any:
     try:
-        import bpx
+        with warnings.catch_warnings():
+            # bpx 1.1's expression parser calls a pyparsing API deprecated in pyparsing
+            # 3.3 at import: not the user's concern
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import bpx
     except ImportError:
         raise ParameterFileError("reading a BPX file needs the optional bpx package: "
                                  "pip install 'lionmpc[bpx]'") from None
