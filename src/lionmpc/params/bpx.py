@@ -227,8 +227,8 @@ def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterS
     if not isinstance(doc, Mapping):
         raise ParameterFileError(f"{pre}a BPX file must hold a JSON object")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             model = bpx.parse_bpx_obj(copy.deepcopy(dict(doc)))
     except ValidationError as err:
         raise ParameterFileError(f"{pre}{_validation_message(err)}") from None
@@ -244,12 +244,19 @@ def parse_bpx(doc: Mapping[str, Any], where: str | None = "<BPX>") -> ParameterS
         raise ParameterFileError(f"{pre}BPX {_evaluation_field(doc, err)}: rejected by "
                                  f"the bpx package: {type(err).__name__}: {msg}") from None
     try:
-        return _from_model(model)
+        pset = _from_model(model)
     except ParameterFileError as err:
         raise ParameterFileError(f"{pre}{err}") from None
     except (ValueError, TypeError, ArithmeticError) as err:  # a safety net: one line
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ParameterFileError(f"{pre}BPX file gives no valid P2D cell: {msg}") from None
+    # bpx's own warnings (e.g. the OCV at the stoichiometry limits beyond a cut-off, a
+    # legacy v0.x file converted) are passed on once the file is known to be usable,
+    # naming the file; a file that fails gives its one-line error alone
+    for w in caught:
+        if not issubclass(w.category, DeprecationWarning):
+            warnings.warn(f"{pre}bpx: {w.message}", UserWarning, stacklevel=3)
+    return pset
 
 
 def from_bpx(source: str | Path | Mapping[str, Any]) -> ParameterSet:
