@@ -255,6 +255,12 @@ def test_missing_bpx_package_names_the_extra(monkeypatch):
         load_p2d(CELL)
 
 
+def test_old_bpx_package_is_refused_with_the_version(monkeypatch):
+    monkeypatch.setattr(bpx, "__version__", "0.5.0")
+    with pytest.raises(ParameterFileError, match=r"bpx >= 1.1 .*found bpx 0.5.0"):
+        load_p2d(CELL)
+
+
 def _err(doc) -> str:
     with pytest.raises(ParameterFileError) as info:
         parse_bpx(doc, "cell.json")

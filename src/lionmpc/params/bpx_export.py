@@ -61,6 +61,11 @@ def _bpx_module() -> Any:
     except ImportError:
         raise ParameterFileError("reading a BPX file needs the optional bpx package: "
                                  "pip install 'lionmpc[bpx]'") from None
+    major = str(getattr(bpx, "__version__", "0")).split(".")[0]
+    if not major.isdigit() or int(major) < 1:
+        raise ParameterFileError(f"lionmpc reads BPX with bpx >= 1.1 (the v1 schema), "
+                                 f"found bpx {getattr(bpx, '__version__', '?')}: pip install "
+                                 "-U 'lionmpc[bpx]'")
     return bpx
 
 
