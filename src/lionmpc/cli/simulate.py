@@ -66,9 +66,11 @@ APPLIES: dict[str, tuple[str, ...]] = {
     "voltage": ("cv",),
     "i_cut": ("cv", "cccv"),
 }
-DEFAULT_CURRENT = 63.0  # A/m^2, 3C of the Table AIII cell
-DEFAULT_V_MAX_CCCV = 4.2  # V
-DEFAULT_I_CUT_CCCV = 1.0  # A/m^2
+#: Defaults from the cell [decision]: the current is 3C of the --params cell (62.3
+#: A/m^2 for Table AIII, whose studies use 63), the CC-CV voltage and the CC cut-offs are
+#: the cell's own cut-offs (P2DParameters.v_max / v_min), the CV end current C/20.
+DEFAULT_C_RATE = 3.0
+DEFAULT_I_CUT_C_RATE = 1.0 / 20.0
 DEFAULT_T_MAX = 7200.0  # s
 #: options of the protocols only (the steps of an experiment or profile set these)
 PROTOCOL_ONLY = ("current", "v_max", "v_min", "voltage", "i_cut", "t_max")
@@ -102,16 +104,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                            "density [A/m^2]' rows (positive charges)")
     p.add_argument("--current", type=float, default=None,
                    help=f"applied current density [A/m^2], positive charges, |I| <= 100C "
-                        f"(cc, cccv; default {DEFAULT_CURRENT:g})")
+                        f"(cc, cccv; default {DEFAULT_C_RATE:g}C of the cell)")
     p.add_argument("--soc0", type=float, default=0.0,
                    help="initial SOC of a rested cell [%%], 0..100")
     p.add_argument("--v-max", type=float, default=None,
                    help="upper voltage cut-off [V] (cc; cccv: CV voltage, default "
-                        f"{DEFAULT_V_MAX_CCCV:g})")
+                        "the cell's upper cut-off)")
     p.add_argument("--v-min", type=float, default=None, help="lower voltage cut-off [V] (cc)")
     p.add_argument("--i-cut", type=float, default=None,
                    help="end of CV when |I_app| falls below this [A/m^2] (cv, cccv; "
-                        f"cccv default {DEFAULT_I_CUT_CCCV:g})")
+                        "cccv default C/20 of the cell)")
     p.add_argument("--voltage", type=float, default=None, help="CV voltage [V] (cv)")
     p.add_argument("--t-max", type=float, default=None,
                    help=f"time limit [s], at most {T_MAX_LIMIT:g} (protocols; default "
@@ -194,19 +196,20 @@ def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
     i_cut = None if args.i_cut is None else check_range(
         "--i-cut", args.i_cut, 0.0, i_max, lo_open=True, unit="A.m-2")
     if proto in ("cc", "cccv"):
-        cur = DEFAULT_CURRENT if args.current is None else args.current
+        cur = DEFAULT_C_RATE * params.one_c_current if args.current is None else args.current
         kw["I_app"] = check_range("--current", cur, -i_max, i_max,
                                   unit=f"A.m-2 (|I| <= {C_RATE_LIMIT:g}C)")
-    if proto == "cc":
-        kw.update(v_max=v_max, v_min=v_min)
+    if proto == "cc":  # the cell's cut-offs unless given
+        kw.update(v_max=params.v_max if v_max is None else v_max,
+                  v_min=params.v_min if v_min is None else v_min)
     elif proto == "cv":
         kw.update(V=volt("--voltage", args.voltage), i_cut=i_cut)
     else:
         if not kw["I_app"] > 0:
             raise ValueError(f"--current must be > 0 A.m-2 for cccv (a charge), got "
                              f"{kw['I_app']:g}")
-        kw["v_max"] = DEFAULT_V_MAX_CCCV if v_max is None else v_max
-        kw["i_cut"] = DEFAULT_I_CUT_CCCV if i_cut is None else i_cut
+        kw["v_max"] = params.v_max if v_max is None else v_max
+        kw["i_cut"] = DEFAULT_I_CUT_C_RATE * params.one_c_current if i_cut is None else i_cut
         if not kw["i_cut"] < kw["I_app"]:
             raise ValueError(f"--i-cut ({kw['i_cut']:g} A.m-2) must be below --current "
                              f"({kw['I_app']:g} A.m-2)")

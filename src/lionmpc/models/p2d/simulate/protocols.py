@@ -337,15 +337,18 @@ def simulate_cv(
 
 
 def simulate_cccv(
-    cell: P2DCell, I_app: float, v_max: float = 4.2, soc0: float | None = None, *,
+    cell: P2DCell, I_app: float, v_max: float | None = None, soc0: float | None = None, *,
     x0: Any = None, z0: Any = None, i_cut: float = 1.0, t_max: float = 7200.0,
     dt_out: float = 10.0, options: IntegratorOptions | None = None, chunk: int = 64,
     max_points: int = MAX_POINTS, guard: InterruptGuard | None = None,
 ) -> P2DSolution:
     """CC-CV charge: ``I_app`` [A/m^2] > 0 until ``v_max`` [V], then CV at ``v_max`` until
     the current falls to ``i_cut`` [A/m^2], or ``t_max`` [s] in total (arguments as in
-    :func:`simulate_cc`; ``0 < i_cut < I_app``)."""
+    :func:`simulate_cc`; ``0 < i_cut < I_app``; ``v_max`` defaults to the cell's upper
+    cut-off ``P2DParameters.v_max``)."""
     _check_cell(cell)
+    if v_max is None:
+        v_max = cell.params.v_max
     t_max, dt_out = _check_times(t_max, dt_out)
     I_app = _check_current(cell, "I_app", I_app)
     if not I_app > 0:
