@@ -1,75 +1,18 @@
-"""PyBaMM interoperability: ``pybamm.ParameterValues`` <-> lionmpc P2D parameter sets.
-
-Needs the optional extra ``lionmpc[pybamm]``; PyBaMM is imported only when a function
-of this module is called.
-
-:func:`from_pybamm` converts a named PyBaMM set (``"Chen2020"``, ``"Marquis2019"``, or
-any ``pybamm.ParameterValues``) into :class:`~lionmpc.models.p2d.P2DParameters`;
-:func:`to_pybamm` is the reverse, so the same cell runs in PyBaMM's DFN. The mapping,
-term by term (PyBaMM's DFN with ``thermal="isothermal"``, no SEI, no plating, no
-contact resistance, current collectors of the 1-D model):
-
-=========================================  ==============================================
-lionmpc                                    PyBaMM
-=========================================  ==============================================
-``l_*``, ``eps_*``, ``brugg_*``            thicknesses, porosities, "Bruggeman
-                                           coefficient (electrolyte)"
-``epsf = 1 - eps - active``                "... active material volume fraction"
-``sigma (1 - eps - epsf)^b``               ``sigma_pb (1 - eps)^b`` (PyBaMM's solid
-                                           fraction ``1 - eps`` includes the filler):
-                                           ``sigma = sigma_pb ((1 - eps) / (1 - eps -
-                                           epsf))^b``, ``b`` = "Bruggeman coefficient
-                                           (electrode)"
-``k``                                      ``j0 = F k c_e^0.5 cs^0.5 (cs_max - cs)^0.5``
-                                           (checked numerically to be of this form)
-``Ds``, ``t_plus``, ``sigma``              numbers; PyBaMM functions of stoichiometry
-                                           or T are evaluated at the set's T and must be
-                                           constant over the window
-``tdf = (1 - t+) TDF``                     PyBaMM's chi = 2 (1 - t+) TDF
-``U(theta, T)``                            ``U_ref(sto) + (T - T_ref) dU/dT(sto)``
-``D_e(c, T)``, ``kappa_e(c, T)``           the electrolyte functions
-``F``, ``R``                               ``pybamm.constants`` (see
-                                           :func:`pybamm_constants` for the reverse)
-``T``                                      "Ambient temperature [K]"
-``cs0 = theta_100 cs_max``                 PyBaMM's electrode-SOH window (x_100, y_100)
-                                           at its "Open-circuit voltage at 0% / 100% SOC"
-``ocv_min``                                "Open-circuit voltage at 0% SOC [V]"
-``v_min``, ``v_max``                       the lower/upper voltage cut-offs
-``electrode_area``                         electrode height x width
-``n_electrode_pairs``                      "Number of electrodes connected in parallel"
-=========================================  ==============================================
-
-Not mapped (PyBaMM terms that the lionmpc P2D model does not have): the OCP barrier
-``U_asymptotes`` that PyBaMM adds to every OCP (below 1e-9 V for stoichiometries in
-[0.005, 0.995], about 1 mV at 1e-3), the square-root regularisation of j0 near
-cs = 0 / cs_max, the double layer, SEI, plating, thermal models and the clipping of
-stoichiometries to [1e-10, 1 - 1e-10]. A contact resistance other than 0, more than one
-cell in series or a charge-transfer coefficient other than 0.5 raise ``ValueError``.
-
-Functions are converted *exactly* where PyBaMM's expression tree (built by calling the
-parameter function on ``pybamm.InputParameter`` symbols) uses only nodes our grammar
-(:mod:`lionmpc.params.expressions`) has: numbers, ``+ - * / **``, negation, ``abs``,
-``exp log sqrt sin cos sinh cosh tanh asinh atan``. Otherwise (``pybamm.Interpolant``,
-``maximum``, ``erf``, ...) the function is tabulated into a
-:class:`~lionmpc.params.tables.Table1D` (B-spline) on :data:`TABLE_POINTS` uniform
-points of :data:`OCP_TABLE_SPAN` (OCPs) or :data:`ELECTROLYTE_TABLE_SPAN` x c0
-(electrolyte functions, at the set's T), and the maximum deviation from PyBaMM at the
-midpoints of the grid is reported in :attr:`PyBaMMConversion.notes`.
-"""
+"""PyBaMM parameter set -> lionmpc P2D parameter set (see the package docstring)."""
 
 from __future__ import annotations
 
-import contextlib
-import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from lionmpc.params.expressions import Expression, Tree
+from lionmpc.params.expressions import Expression
 from lionmpc.params.functions import FUNCTION_VARIABLES, CellFunction, P2DFunctions
+from lionmpc.params.pybamm._common import _pybamm
+from lionmpc.params.pybamm.trees import UnsupportedNode, _number_text, symbol_to_text
 from lionmpc.params.tables import Table1D
 
 #: Points of a tabulated function (uniform grid) [decision: 1001, < 1 uV for the
@@ -82,28 +25,6 @@ ELECTROLYTE_TABLE_SPAN = (0.01, 4.0)
 #: Relative spread allowed when a PyBaMM function must be a constant (Ds, t+, sigma) or
 #: when j0 / (F sqrt(c_e cs (cs_max - cs))) must be: round-off only.
 CONSTANT_RTOL = 1e-9
-
-_MISSING = ("PyBaMM is not installed: install the optional extra with "
-            "`pip install 'lionmpc[pybamm]'`")
-
-_FUNCTION_NODES = {
-    "Exp": "exp", "Log": "log", "Sqrt": "sqrt", "Sin": "sin", "Cos": "cos",
-    "Sinh": "sinh", "Cosh": "cosh", "Tanh": "tanh", "Arcsinh": "asinh", "Arctan": "atan",
-}
-_BINARY_NODES = {"Addition": "+", "Subtraction": "-", "Multiplication": "*",
-                 "Division": "/", "Power": "**"}
-
-
-def _pybamm() -> Any:
-    try:
-        import pybamm
-    except ImportError as err:  # pragma: no cover - exercised without the extra
-        raise ImportError(_MISSING) from err
-    return pybamm
-
-
-class UnsupportedNode(ValueError):
-    """A PyBaMM expression node our grammar has no counterpart for."""
 
 
 @dataclass(frozen=True)
@@ -126,41 +47,6 @@ class PyBaMMConversion:
     notes: tuple[str, ...]
     window: tuple[float, float, float, float]
     table_errors: dict[str, float] = field(default_factory=dict)
-
-
-# ----- PyBaMM expression trees -> our grammar ----------------------------------------------
-def _number_text(v: float) -> str:
-    if not math.isfinite(v):
-        raise UnsupportedNode(f"non-finite number {v!r}")
-    return repr(float(v)) if v >= 0 else f"(-{float(-v)!r})"
-
-
-def symbol_to_text(sym: Any, names: dict[str, str]) -> str:
-    """Text in our grammar of a PyBaMM expression tree.
-
-    ``names`` maps the ``pybamm.InputParameter`` names of the tree to our variable
-    names. :class:`UnsupportedNode` for a node without a counterpart.
-    """
-    pybamm = _pybamm()
-    if isinstance(sym, int | float | np.floating | np.integer):
-        return _number_text(float(sym))
-    if isinstance(sym, pybamm.Scalar):  # Constant (F, R) is a Scalar
-        return _number_text(float(sym.value))
-    if isinstance(sym, pybamm.InputParameter):
-        if sym.name not in names:
-            raise UnsupportedNode(f"input {sym.name!r}")
-        return names[sym.name]
-    kind = type(sym).__name__
-    if kind in _BINARY_NODES and type(sym).__module__.startswith("pybamm"):
-        a, b = (symbol_to_text(c, names) for c in sym.children)
-        return f"({a} {_BINARY_NODES[kind]} {b})"
-    if kind == "Negate":
-        return f"(-{symbol_to_text(sym.children[0], names)})"
-    if kind == "AbsoluteValue":
-        return f"abs({symbol_to_text(sym.children[0], names)})"
-    if kind in _FUNCTION_NODES and isinstance(sym, pybamm.SpecificFunction):
-        return f"{_FUNCTION_NODES[kind]}({symbol_to_text(sym.children[0], names)})"
-    raise UnsupportedNode(f"{kind} ({sym.name!r})")
 
 
 def _inputs(args: tuple[str, ...]) -> list[Any]:
@@ -201,8 +87,8 @@ def _constant(value: Any, args: tuple[str, ...], grid: list[np.ndarray], what: s
               hint: str = "") -> float:
     """A PyBaMM parameter that must be a number over ``grid`` (one array per arg)."""
     if not callable(value):
-        return float(_pybamm().Scalar(value).value if not isinstance(value, int | float)
-                     else value)
+        pybamm = _pybamm()
+        return float(value.evaluate() if isinstance(value, pybamm.Symbol) else value)
     v = _casadi(value, args)(*grid)
     spread = float(np.max(v) - np.min(v))
     mean = float(np.mean(v))
@@ -230,10 +116,23 @@ def _parameter_values(source: Any) -> Any:
 
 
 def _get(pv: Any, name: str) -> Any:
+    """A parameter of ``pv``: a number, or a function whose result has the set's own
+    parameters (nested ``FunctionParameter``/``Parameter``, e.g. data interpolants)
+    substituted by ``pv.process_symbol``."""
     try:
-        return pv[name]
+        value = pv[name]
     except KeyError:
         raise ValueError(f"the PyBaMM parameter set has no {name!r}") from None
+    if not callable(value):
+        return value
+    pybamm = _pybamm()
+
+    def processed(*args: Any) -> Any:
+        out = value(*args)
+        return pv.process_symbol(out) if isinstance(out, pybamm.Symbol) else out
+
+    processed.__name__ = getattr(value, "__name__", name)
+    return processed
 
 
 def _num(pv: Any, name: str) -> float:
@@ -597,213 +496,3 @@ def from_pybamm(parameter_values: Any, *, temperature: float | None = None,
     :func:`convert_pybamm`, which also returns the notes and a saveable set)."""
     return convert_pybamm(parameter_values, temperature=temperature,
                           repair_ocp=repair_ocp).params
-
-
-# ----- lionmpc -> PyBaMM --------------------------------------------------------------------
-def _pybamm_functions() -> dict[str, Callable[[Any], Any]]:
-    pybamm = _pybamm()
-    return {"exp": pybamm.exp, "log": pybamm.log, "log10": pybamm.log10,
-            "sqrt": pybamm.sqrt, "sin": pybamm.sin, "cos": pybamm.cos,
-            "tan": lambda v: pybamm.sin(v) / pybamm.cos(v), "sinh": pybamm.sinh,
-            "cosh": pybamm.cosh, "tanh": pybamm.tanh, "asinh": pybamm.arcsinh,
-            "atan": pybamm.arctan, "abs": pybamm.AbsoluteValue}
-
-
-def _tree_to_pybamm(tree: Tree, env: dict[str, Any], funs: dict[str, Callable]) -> Any:
-    kind = tree[0]
-    if kind == "num":
-        return tree[1]
-    if kind == "var":
-        return env[tree[1]]
-    if kind == "neg":
-        return -_tree_to_pybamm(tree[1], env, funs)
-    if kind == "pos":
-        return _tree_to_pybamm(tree[1], env, funs)
-    if kind == "bin":
-        a = _tree_to_pybamm(tree[2], env, funs)
-        b = _tree_to_pybamm(tree[3], env, funs)
-        op = tree[1]
-        if op == "+":
-            return a + b
-        if op == "-":
-            return a - b
-        if op == "*":
-            return a * b
-        if op == "/":
-            return a / b
-        return a**b
-    return funs[tree[1]](_tree_to_pybamm(tree[2], env, funs))
-
-
-def function_to_pybamm(fun: CellFunction, name: str) -> Callable[..., Any]:
-    """A Python function of PyBaMM symbols evaluating one of our cell functions
-    (an :class:`Expression` exactly; a :class:`Table1D` as a ``pybamm.Interpolant``
-    with cubic interpolation, linear extrapolation being PyBaMM's own)."""
-    pybamm = _pybamm()
-    if isinstance(fun, Table1D):
-        x = np.asarray(fun.x)
-        y = np.asarray(fun.y)
-
-        def table(v: Any, *ignored: Any) -> Any:
-            return pybamm.Interpolant(x, y, v, name=name, interpolator="cubic")
-        return table
-    funs = _pybamm_functions()
-
-    def f(*args: Any) -> Any:
-        env = dict(zip(fun.variables, args, strict=True))
-        env["x"] = args[0]
-        return _tree_to_pybamm(fun.tree, env, funs)
-    return f
-
-
-@contextlib.contextmanager
-def pybamm_constants(F: float, R: float) -> Iterator[None]:
-    """Use these F [C/mol] and R [J/(mol K)] while a PyBaMM model is being built.
-
-    ``pybamm.LithiumIonParameters`` copies ``pybamm.constants.F`` and ``.R`` when a model
-    is constructed, so building the DFN inside this context makes every F and R of its
-    expression tree ours (the paper's cell uses F = 96487); restored on exit.
-    """
-    pybamm = _pybamm()
-    old_f, old_r = pybamm.constants.F, pybamm.constants.R
-    pybamm.constants.F = pybamm.Constant(F, "F")
-    pybamm.constants.R = pybamm.Constant(R, "R")
-    try:
-        yield
-    finally:
-        pybamm.constants.F, pybamm.constants.R = old_f, old_r
-
-
-def to_pybamm(params: Any, *, soc: float = 100.0, current_density: float = 0.0) -> Any:
-    """``pybamm.ParameterValues`` of a lionmpc P2D set, for PyBaMM's isothermal DFN.
-
-    Args:
-        params: the :class:`~lionmpc.models.p2d.P2DParameters`.
-        soc: initial SOC [%] of the rested cell (uniform concentrations, c = c0), on
-            our SOC window (:meth:`P2DParameters.stoichiometries`).
-        current_density: "Current function [A]" as our current density [A/m^2],
-            positive *charging* (PyBaMM's positive current discharges, so PyBaMM gets
-            ``-current_density`` x the total electrode area).
-
-    Geometry: a cell without an electrode area is 1 m^2 (height = width = 1 m, one
-    pair), so PyBaMM's current [A] is our density [A/m^2]; otherwise height = area,
-    width = 1 m. F and R are not parameters in PyBaMM: build the model inside
-    :func:`pybamm_constants` ``(params.F, params.R)`` when they differ from
-    ``pybamm.constants`` (the paper's F = 96487). The exchange-current functions carry
-    ``params.F`` as a number, so ``j0 = F k sqrt(c_e cs (cs_max - cs))`` holds
-    whatever F the model is built with. The solid conductivity is passed so that
-    PyBaMM's ``sigma_pb (1 - eps)^b`` equals our ``sigma (1 - eps - eps_f)^b``.
-    """
-    pybamm = _pybamm()
-    from lionmpc.models.p2d.parameters import P2DParameters
-
-    if not isinstance(params, P2DParameters):
-        raise TypeError(f"params must be P2DParameters, got {type(params).__name__}")
-    p = params
-    th_p, th_n = p.stoichiometries(soc)
-    fn = p.functions
-    F = p.F
-    area = 1.0 if p.electrode_area is None else p.electrode_area
-    n_pairs = 1 if p.electrode_area is None else p.n_electrode_pairs
-    u_p = function_to_pybamm(fn.U_p, "U_p")
-    u_n = function_to_pybamm(fn.U_n, "U_n")
-    d_e = function_to_pybamm(fn.D_e, "D_e")
-    kappa = function_to_pybamm(fn.kappa_e, "kappa_e")
-    tdf = function_to_pybamm(fn.tdf, "tdf")
-    T, t_plus = p.T, p.t_plus
-
-    def ocp_p(sto: Any) -> Any:
-        return u_p(sto, T)
-
-    def ocp_n(sto: Any) -> Any:
-        return u_n(sto, T)
-
-    def thermodynamic_factor(c_e: Any, temp: Any) -> Any:
-        # PyBaMM: chi = 2 (1 - t+) TDF; ours is the product (1 - t+) TDF
-        return tdf(c_e, temp) / (1.0 - t_plus)
-
-    def j0(k: float) -> Callable[..., Any]:
-        def j0_fun(c_e: Any, c_s_surf: Any, c_s_max: Any, temp: Any) -> Any:
-            return F * k * c_e**0.5 * c_s_surf**0.5 * (c_s_max - c_s_surf) ** 0.5
-        return j0_fun
-
-    def sigma_pb(r: str) -> float:
-        b = getattr(p, f"brugg_solid_{r}")
-        eps = getattr(p, f"eps_{r}")
-        sigma = getattr(p, f"sigma_{r}")
-        return sigma * (p.solid_fraction(r) / (1.0 - eps)) ** b if b else sigma
-
-    values: dict[str, Any] = {
-        "Electrode height [m]": area,
-        "Electrode width [m]": 1.0,
-        "Number of electrodes connected in parallel to make a cell": float(n_pairs),
-        "Number of cells connected in series to make a battery": 1.0,
-        "Negative electrode thickness [m]": p.l_n,
-        "Separator thickness [m]": p.l_s,
-        "Positive electrode thickness [m]": p.l_p,
-        "Negative current collector thickness [m]": 1e-5,  # unused (uniform collectors)
-        "Positive current collector thickness [m]": 1e-5,
-        "Negative current collector conductivity [S.m-1]": 1e8,
-        "Positive current collector conductivity [S.m-1]": 1e8,
-        "Contact resistance [Ohm]": 0.0,
-        "Negative electrode porosity": p.eps_n,
-        "Separator porosity": p.eps_s,
-        "Positive electrode porosity": p.eps_p,
-        "Negative electrode active material volume fraction": p.solid_fraction("n"),
-        "Positive electrode active material volume fraction": p.solid_fraction("p"),
-        "Negative electrode Bruggeman coefficient (electrolyte)": p.brugg_n,
-        "Separator Bruggeman coefficient (electrolyte)": p.brugg_s,
-        "Positive electrode Bruggeman coefficient (electrolyte)": p.brugg_p,
-        "Negative electrode Bruggeman coefficient (electrode)": p.brugg_solid_n,
-        "Positive electrode Bruggeman coefficient (electrode)": p.brugg_solid_p,
-        "Negative electrode conductivity [S.m-1]": sigma_pb("n"),
-        "Positive electrode conductivity [S.m-1]": sigma_pb("p"),
-        "Negative particle radius [m]": p.Rp_n,
-        "Positive particle radius [m]": p.Rp_p,
-        "Negative particle diffusivity [m2.s-1]": p.Ds_n,
-        "Positive particle diffusivity [m2.s-1]": p.Ds_p,
-        "Maximum concentration in negative electrode [mol.m-3]": p.cs_max_n,
-        "Maximum concentration in positive electrode [mol.m-3]": p.cs_max_p,
-        "Negative electrode OCP [V]": ocp_n,
-        "Positive electrode OCP [V]": ocp_p,
-        "Negative electrode OCP entropic change [V.K-1]": 0.0,
-        "Positive electrode OCP entropic change [V.K-1]": 0.0,
-        "Negative electrode exchange-current density [A.m-2]": j0(p.k_n),
-        "Positive electrode exchange-current density [A.m-2]": j0(p.k_p),
-        "Negative electrode charge transfer coefficient": 0.5,
-        "Positive electrode charge transfer coefficient": 0.5,
-        "Negative electrode double-layer capacity [F.m-2]": 0.2,  # unused (no DL option)
-        "Positive electrode double-layer capacity [F.m-2]": 0.2,
-        "Initial concentration in electrolyte [mol.m-3]": p.c0,
-        "Cation transference number": t_plus,
-        "Thermodynamic factor": thermodynamic_factor,
-        "Electrolyte diffusivity [m2.s-1]": d_e,
-        "Electrolyte conductivity [S.m-1]": kappa,
-        "Reference temperature [K]": T,
-        "Ambient temperature [K]": T,
-        "Initial temperature [K]": T,
-        "Total heat transfer coefficient [W.m-2.K-1]": 10.0,
-        "Initial concentration in negative electrode [mol.m-3]": th_n * p.cs_max_n,
-        "Initial concentration in positive electrode [mol.m-3]": th_p * p.cs_max_p,
-        "Nominal cell capacity [A.h]": (p.nominal_capacity if p.nominal_capacity
-                                        is not None and p.electrode_area is not None
-                                        else p.capacity_Ah_per_m2 * area * n_pairs),
-        "Current function [A]": -current_density * area * n_pairs,
-        "Lower voltage cut-off [V]": p.v_min,
-        "Upper voltage cut-off [V]": p.v_max,
-        "Open-circuit voltage at 0% SOC [V]": p.ocv_min,
-        "Open-circuit voltage at 100% SOC [V]": p.ocv_at_soc(100.0),
-    }
-    return pybamm.ParameterValues(values)
-
-
-__all__ = [
-    "PyBaMMConversion",
-    "UnsupportedNode",
-    "convert_pybamm",
-    "from_pybamm",
-    "function_to_pybamm",
-    "pybamm_constants",
-    "symbol_to_text",
-    "to_pybamm",
-]
