@@ -287,3 +287,104 @@ def test_chen2020_through_lionmpc_runs_like_chen2020_in_pybamms_dfn():
     t = np.linspace(0.0, min(t_end), 400)
     dv = sols[1]["Voltage [V]"](t) - sols[0]["Voltage [V]"](t)
     assert np.max(np.abs(dv)) < 1e-6
+
+
+@pytest.mark.pybamm
+def test_exported_table_is_the_same_b_spline_in_pybamm():
+    """marquis2019's tabulated graphite OCP becomes a PyBaMM cubic Interpolant, which
+    PyBaMM evaluates with CasADi's B-spline: the same function (2e-16 V measured)."""
+    pybamm = _pb()
+    import casadi as ca
+
+    from lionmpc.params import load_p2d
+    from lionmpc.params.pybamm import to_pybamm
+
+    p = load_p2d("marquis2019")
+    assert isinstance(p.functions.U_n, Table1D)
+    pv = to_pybamm(p, soc=50.0)
+    s = pybamm.InputParameter("s")
+    sym = pv.process_symbol(pv["Negative electrode OCP [V]"](s))
+    x = ca.MX.sym("x")
+    f = ca.Function("f", [x], [sym.to_casadi(inputs={"s": x})])
+    th = np.linspace(p.theta_min, p.theta_max, 301)
+    got = np.array([float(f(t)) for t in th])
+    np.testing.assert_allclose(got, p.U_n(th), rtol=0, atol=1e-12)
+
+
+def _random_trees():
+    from hypothesis import strategies as st
+
+    leaves = st.one_of(st.just("theta"), st.floats(-3.0, 3.0, allow_nan=False))
+    unary = ("exp", "tanh", "atan", "sinh", "cosh", "neg", "abs", "sqrt_abs", "log_abs")
+    binary = ("+", "-", "*", "/", "**2")
+
+    def extend(children):
+        return st.one_of(
+            st.tuples(st.sampled_from(unary), children),
+            st.tuples(st.sampled_from(binary), children, children),
+        )
+
+    return st.recursive(leaves, extend, max_leaves=8)
+
+
+def _build(tree, theta, lib):
+    if isinstance(tree, str):
+        return theta
+    if isinstance(tree, float):
+        return tree
+    op, *args = tree
+    vals = [_build(a, theta, lib) for a in args]
+    if op == "neg":
+        return -vals[0]
+    if op in ("exp", "tanh", "atan", "sinh", "cosh"):
+        return lib[op](vals[0] * 0.3)  # keep exp/sinh/cosh in range
+    if op == "abs":
+        return lib["abs"](vals[0])
+    if op == "sqrt_abs":
+        return lib["sqrt"](lib["abs"](vals[0]) + 0.5)
+    if op == "log_abs":
+        return lib["log"](lib["abs"](vals[0]) + 0.5)
+    a, b = vals
+    if op == "+":
+        return a + b
+    if op == "-":
+        return a - b
+    if op == "*":
+        return a * b
+    if op == "/":
+        return a / (b * b + 1.0)
+    return a**2
+
+
+@pytest.mark.pybamm
+def test_random_pybamm_trees_convert_to_the_same_function():
+    """Property: any tree of PyBaMM nodes in our grammar converts to text whose value
+    equals PyBaMM's own CasADi evaluation of the tree (10 random stoichiometries)."""
+    pybamm = _pb()
+    import casadi as ca
+    from hypothesis import given, settings
+
+    from lionmpc.params.expressions import Expression
+    from lionmpc.params.pybamm import symbol_to_text
+
+    lib = {"exp": pybamm.exp, "tanh": pybamm.tanh, "atan": pybamm.arctan,
+           "sinh": pybamm.sinh, "cosh": pybamm.cosh, "abs": pybamm.AbsoluteValue,
+           "sqrt": pybamm.sqrt, "log": pybamm.log}
+    th = np.linspace(0.01, 0.99, 10)
+
+    @settings(max_examples=60, deadline=None)
+    @given(_random_trees())
+    def check(tree):
+        sym = _build(tree, pybamm.InputParameter("theta"), lib)
+        if not isinstance(sym, pybamm.Symbol):
+            return  # a plain number: nothing of PyBaMM's to convert
+        x = ca.MX.sym("x")
+        f = ca.Function("f", [x], [sym.to_casadi(inputs={"theta": x})])
+        ref = np.array([float(f(t)) for t in th])
+        expr = Expression(symbol_to_text(sym, {"theta": "theta"}), ("theta", "T"))
+        got = np.asarray(expr(th, 298.15), dtype=float) * np.ones_like(th)
+        finite = np.isfinite(ref)
+        assert np.array_equal(finite, np.isfinite(got))
+        np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-12, atol=1e-12)
+
+    check()
