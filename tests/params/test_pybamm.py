@@ -388,3 +388,26 @@ def test_random_pybamm_trees_convert_to_the_same_function():
         np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-12, atol=1e-12)
 
     check()
+
+
+@pytest.mark.pybamm
+@pytest.mark.parametrize(("shipped", "name"), [("chen2020", "Chen2020"),
+                                               ("marquis2019", "Marquis2019")])
+def test_shipped_sets_are_a_fresh_conversion(shipped, name):
+    """The shipped files are what the converter gives today (regenerate them with
+    tests/data/generate_pybamm_sets.py if PyBaMM's set changes)."""
+    _pb()
+    from lionmpc.params import load_p2d
+    from lionmpc.params.pybamm import from_pybamm
+
+    ship, fresh = load_p2d(shipped), from_pybamm(name, repair_ocp=True)
+    for k, v in ship.as_dict().items():
+        assert fresh.as_dict()[k] == pytest.approx(v, rel=1e-12), k
+    th = np.linspace(ship.stoichiometries(0.0)[1], ship.theta_max, 101)
+    c = np.linspace(100.0, 3000.0, 101)
+    for f in ("U_n", "U_p"):
+        np.testing.assert_allclose(getattr(fresh.functions, f)(th, ship.T),
+                                   getattr(ship.functions, f)(th, ship.T), rtol=1e-12)
+    for f in ("D_e", "kappa_e", "tdf"):
+        np.testing.assert_allclose(getattr(fresh.functions, f)(c, ship.T),
+                                   getattr(ship.functions, f)(c, ship.T), rtol=1e-12)
