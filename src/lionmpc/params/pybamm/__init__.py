@@ -51,10 +51,17 @@ parameter function on ``pybamm.InputParameter`` symbols) uses only nodes our gra
 (:mod:`lionmpc.params.expressions`) has: numbers, ``+ - * / **``, negation, ``abs``,
 ``exp log sqrt sin cos sinh cosh tanh asinh atan``. Otherwise (``pybamm.Interpolant``,
 ``maximum``, ``erf``, ...) the function is tabulated into a
-:class:`~lionmpc.params.tables.Table1D` (B-spline) on :data:`TABLE_POINTS` uniform
-points of :data:`OCP_TABLE_SPAN` (OCPs) or :data:`ELECTROLYTE_TABLE_SPAN` x c0
+:class:`~lionmpc.params.tables.Table1D` (B-spline) on :data:`.convert.TABLE_POINTS` uniform
+points of :data:`.convert.OCP_TABLE_SPAN` (OCPs) or :data:`.convert.ELECTROLYTE_TABLE_SPAN` x c0
 (electrolyte functions, at the set's T), and the maximum deviation from PyBaMM at the
-midpoints of the grid is reported in :attr:`PyBaMMConversion.notes`.
+midpoints of the grid is reported in :attr:`PyBaMMConversion.notes`. A non-monotone
+OCP is refused, or with ``repair_ocp=True`` tabulated with its rising stretch bridged
+(Marquis2019's graphite OCP, 72 uV). Ecker2015 is refused: its positive particle
+diffusivity depends on stoichiometry.
+
+Modules: :mod:`.trees` (PyBaMM expression trees <-> our grammar), :mod:`.convert`
+(PyBaMM -> lionmpc), :mod:`.export` (lionmpc -> PyBaMM). Measured accuracy of the
+conversion and of the P2D model on the converted cells: ``docs/validation.md``.
 """
 
 from lionmpc.params.pybamm.convert import (
