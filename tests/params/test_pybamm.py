@@ -411,3 +411,17 @@ def test_shipped_sets_are_a_fresh_conversion(shipped, name):
     for f in ("D_e", "kappa_e", "tdf"):
         np.testing.assert_allclose(getattr(fresh.functions, f)(c, ship.T),
                                    getattr(ship.functions, f)(c, ship.T), rtol=1e-12)
+
+
+@pytest.mark.pybamm
+def test_to_pybamm_refuses_bad_arguments_before_building():
+    _pb()
+    from lionmpc.params.pybamm import to_pybamm
+
+    p = p2d.P2DParameters()
+    with pytest.raises(ValueError, match="current_density"):
+        to_pybamm(p, current_density=float("nan"))
+    with pytest.raises(ValueError, match="soc"):
+        to_pybamm(p, soc=120.0)
+    with pytest.raises(TypeError, match="P2DParameters"):
+        to_pybamm({"l_p": 1e-5})

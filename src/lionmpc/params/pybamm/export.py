@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -54,6 +55,10 @@ def to_pybamm(params: Any, *, soc: float = 100.0, current_density: float = 0.0) 
     if not isinstance(params, P2DParameters):
         raise TypeError(f"params must be P2DParameters, got {type(params).__name__}")
     p = params
+    if isinstance(current_density, bool) or not isinstance(current_density, int | float) \
+            or not math.isfinite(current_density):
+        raise ValueError(f"current_density must be a finite number [A/m2], got "
+                         f"{current_density!r}")
     th_p, th_n = p.stoichiometries(soc)
     fn = p.functions
     F = p.F
