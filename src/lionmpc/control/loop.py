@@ -45,7 +45,7 @@ from lionmpc.control.recording import (
     versions,
 )
 from lionmpc.control.result import ClosedLoopResult
-from lionmpc.models.simulator import Simulator
+from lionmpc.plants.base import Plant, PlantModel, plant_not_resumable
 from lionmpc.runtime import InterruptGuard
 
 __all__ = ["ClosedLoopResult", "run_closed_loop"]
@@ -80,9 +80,19 @@ def _finite_vector(name: str, value: Any, size: int | None) -> np.ndarray:
     return a
 
 
-def _check_args(controller: NMPC, plant: Simulator, x0: Any, z0: Any, n_steps: Any, u0: Any,
+def _check_args(controller: NMPC, plant: Plant, x0: Any, z0: Any, n_steps: Any, u0: Any,
                 estimator: Any, measurement_noise: Any, seed: Any, stop: Any,
                 record: Any, resume: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if not isinstance(plant, Plant) or not isinstance(getattr(plant, "model", None),
+                                                      PlantModel):
+        missing = [a for a in ("model", "dt", "substeps", "t_sub", "options", "step_dense")
+                   if not hasattr(plant, a)]
+        missing += [f"model.{a}" for a in ("name", "nx", "nz", "nu", "u_names",
+                                           "output_names", "output_labels", "output_index",
+                                           "output_function", "consistent_algebraic")
+                    if hasattr(plant, "model") and not hasattr(plant.model, a)]
+        raise ValueError(f"plant must satisfy lionmpc.plants.Plant (a Simulator or a "
+                         f"PyBaMMPlant); {type(plant).__name__} lacks {', '.join(missing)}")
     model = plant.model
     if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
         raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
@@ -138,8 +148,11 @@ def _check_args(controller: NMPC, plant: Simulator, x0: Any, z0: Any, n_steps: A
     return x, z, u
 
 
-def _resumability(controller: Any, estimator: Any) -> str:
+def _resumability(controller: Any, estimator: Any, plant: Any) -> str:
     """Why a run with these objects cannot be resumed ("" when it can)."""
+    reason = plant_not_resumable(plant)
+    if reason:
+        return f"the plant ({type(plant).__name__}) cannot be checkpointed: {reason}"
     if not (hasattr(controller, "warm_state") and hasattr(controller, "restore_warm_state")):
         return (f"the controller ({type(controller).__name__}) has no warm_state()/"
                 "restore_warm_state()")
@@ -150,7 +163,7 @@ def _resumability(controller: Any, estimator: Any) -> str:
     return ""
 
 
-def _setup_summary(controller: NMPC, plant: Simulator, x0: np.ndarray, z0: np.ndarray,
+def _setup_summary(controller: NMPC, plant: Plant, x0: np.ndarray, z0: np.ndarray,
                    n_steps: int, u0: np.ndarray, estimator: Any, noise: Any, seed: Any,
                    stop: Any) -> dict[str, Any]:
     """What defines a run (compared on resume)."""
@@ -169,7 +182,7 @@ def _setup_summary(controller: NMPC, plant: Simulator, x0: np.ndarray, z0: np.nd
 
 def run_closed_loop(
     controller: NMPC,
-    plant: Simulator,
+    plant: Plant,
     x0: np.ndarray,
     z0: np.ndarray,
     n_steps: int,
@@ -187,7 +200,10 @@ def run_closed_loop(
 
     Args:
         controller: the NMPC (its model may differ from the plant's).
-        plant: the plant simulator; its ``dt`` must equal the controller's.
+        plant: the plant, any :class:`~lionmpc.plants.base.Plant` (a
+            :class:`~lionmpc.models.simulator.Simulator` of a lionmpc model, or
+            :class:`~lionmpc.plants.pybamm.PyBaMMPlant`); its ``dt`` must equal the
+            controller's.
         x0, z0: initial plant state (z0 a guess; made consistent with the first input).
         n_steps: number of NMPC steps (>= 1).
         u0: input applied before t = 0 (for the move cost); default the lower bound
@@ -241,7 +257,7 @@ def run_closed_loop(
             "n_requested": n_steps}
     setup = _setup_summary(controller, plant, x_init, z_guess, n_steps, u_init, estimator,
                            measurement_noise, seed, stop)
-    not_resumable = _resumability(controller, estimator)
+    not_resumable = _resumability(controller, estimator, plant)
     folder = Path(record) if record is not None else None
 
     def build(records: list[dict[str, Any]], x0_: Any, z0_: Any, outcome: str,
