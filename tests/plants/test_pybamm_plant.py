@@ -219,3 +219,50 @@ def test_closed_loop_plant_failure_is_recorded_with_the_data_kept(plant, chen, t
     loaded = type(res).load(tmp_path / "run")
     assert loaded.outcome == "plant failed" and loaded.n_steps == 1
     np.testing.assert_array_equal(loaded.y_dense, res.y_dense)
+
+
+class _InterruptAt:
+    """The plant, raising KeyboardInterrupt at its ``k``-th step (a Ctrl-C mid-run)."""
+
+    def __init__(self, plant, k):
+        self._plant, self._k, self.calls = plant, k, 0
+
+    def __getattr__(self, name):
+        return getattr(self._plant, name)
+
+    def step_dense(self, x, z, u):
+        if self.calls == self._k:
+            self.calls += 1
+            raise KeyboardInterrupt
+        self.calls += 1
+        return self._plant.step_dense(x, z, u)
+
+
+def test_closed_loop_on_pybamm_resumes_to_the_uninterrupted_end_state(plant, chen, tmp_path):
+    """The PyBaMM plant's state is its (x, z) vectors, checkpointed with each step: a
+    run interrupted at step 2 and resumed ends where the uninterrupted run ends
+    (Formulation V-like controller, 0..3C, full state feedback through the map)."""
+    cell = P2DCell(chen)
+    cfg = NMPCConfig(p=2, m=1, dt=DT, controlled="SOC", setpoint=100.0, Q=1.0, R=0.0,
+                     u_bounds=(0.0, 3.0 * chen.one_c_current),
+                     u_scale=3.0 * chen.one_c_current, cost_scale=1e-4,
+                     output_bounds={"V": (chen.v_min, chen.v_max),
+                                    "eta_plating": (0.0, np.inf)})
+    x0, z0 = plant.rest_state(*chen.stoichiometries(SOC0))
+    smap = PyBaMMStateMap(plant, cell)
+
+    def run(p, **kw):
+        return run_closed_loop(NMPC(cell.dae, cfg), p, x0, z0, 4, u0=0.0, estimator=smap,
+                               **kw)
+
+    full = run(plant)
+    part = run(_InterruptAt(plant, 2), record=tmp_path)
+    assert part.outcome == "interrupted" and part.n_steps == 2
+    res = run(plant, record=tmp_path, resume=True)
+    assert full.outcome == res.outcome == "completed" and res.n_steps == 4
+    assert np.all(full.u[:, 0] > 0)  # it charged
+    # the NLP solver restarts after the resume: measured differences 0 (bit-identical)
+    # in u and x; tolerances at the solver's noise level (thin-film resume test)
+    np.testing.assert_allclose(res.u, full.u, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(res.x, full.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.y_dense, full.y_dense, rtol=0, atol=1e-9)
