@@ -172,7 +172,10 @@ def _setup_summary(controller: NMPC, plant: Plant, x0: np.ndarray, z0: np.ndarra
         "controller": controller.config, "controller_type": type(controller).__name__,
         "plant": {"model": model.name, "nx": model.nx, "nz": model.nz, "nu": model.nu,
                   "dt": plant.dt, "substeps": plant.substeps,
-                  "integrator": plant.options},
+                  "integrator": plant.options,
+                  # a plant may describe more of itself (e.g. PyBaMMPlant: its cell)
+                  **({"description": plant.describe()} if hasattr(plant, "describe")
+                     else {})},
         "n_steps": int(n_steps), "x0": x0, "z0": z0, "u0": u0,
         "estimator": "full state feedback" if estimator is None else
         type(estimator).__name__, "measurement_noise": dict(noise or {}),

@@ -263,6 +263,7 @@ class PyBaMMPlant:
         self.cs_max = {r: float(pv[f"Maximum concentration in {w} electrode [mol.m-3]"])
                        for r, w in (("n", "negative"), ("p", "positive"))}
         pv.update({CURRENT_INPUT: "[input]"})
+        self._parameter_values = pv
         if model is None:
             model = pybamm.lithium_ion.DFN(options={"thermal": "isothermal"})
         model = model.new_copy()
@@ -281,7 +282,9 @@ class PyBaMMPlant:
                                             submesh_types=submesh, solver=self.solver)
         self.simulation.build()
         self._built = bm = self.simulation.built_model
-        self._slices = {k.name: k_slices for k, k_slices in self.simulation._disc.y_slices.items()}
+        # where each PyBaMM state variable sits in y (the discretisation's map; PyBaMM
+        # keeps it on the simulation's private _disc)
+        self._slices = {k.name: sl for k, sl in self.simulation._disc.y_slices.items()}
         self.model = self._plant_model(name, bm)
 
     # ----- CasADi functions of PyBaMM's discretized expressions ---------------------------
@@ -443,7 +446,11 @@ class PyBaMMPlant:
         return X[-1], Z[-1]
 
     def describe(self) -> dict[str, Any]:
-        """The plant's set-up: model name, mesh, tolerances, area, SOC window."""
+        """The plant's set-up (part of a closed loop's set-up summary, compared on
+        resume): model name, mesh, tolerances, area, SOC window, PyBaMM version and the
+        set's numeric parameters (functions are not comparable and left out)."""
+        numbers_only = {str(k): float(v) for k, v in self._parameter_values.items()
+                        if isinstance(v, numbers.Real) and not isinstance(v, bool)}
         return {"model": self.model.name, "options": dataclasses.asdict(self.options),
                 "area_m2": self.area, "soc_window": list(self.soc_window),
-                "pybamm": self._pybamm.__version__}
+                "pybamm": self._pybamm.__version__, "parameters": numbers_only}
