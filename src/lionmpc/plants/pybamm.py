@@ -39,10 +39,16 @@ Decisions:
 * **Mesh** (:data:`DEFAULT_VAR_PTS`): 30 / 15 / 30 finite volumes through the
   negative electrode / separator / positive electrode, 30 radial volumes per particle
   clustered toward the surface (``Exponential1DSubMesh``, stretch 2), IDAKLU rtol =
-  atol = 1e-8. Measured on Chen2020 (a 3C charge from SOC 0 % for 600 s and a 1C
-  discharge from 100 %) against 60 / 30 / 60 with 60 radial volumes: see
-  ``tests/plants/test_pybamm_plant.py`` (:data:`MESH_CONVERGENCE` there holds the
-  numbers) -- the plant is converged to well below the controller's model error.
+  atol = 1e-8. Measured on Chen2020, a 2C charge from SOC 0 % for 300 s, against a
+  mesh twice as fine in every direction (60 / 30 / 60, 60 radial): voltage 0.77 mV max
+  (in the stiff first 30 s; 0.42 mV after), plating overpotential 0.20 mV max (0.10 mV
+  after 30 s); one 30 s step with 3 dense points 0.37 s against 0.87 s (loaded 2-core
+  machine). That is below the controller model's own error on this cell (1.4 mV in V,
+  0.75 mV in eta_plating after a 2C pulse, ``tests/plants/test_pybamm_state_map.py``);
+  a finer plant is ``PyBaMMPlantOptions(var_pts=...)``.
+* **Model variables**: the outputs and the state map read DFN variables (particle
+  concentrations in x and r, electrolyte concentration and potential); a model without
+  them (e.g. an SPM) fails when the plant is built.
 """
 
 from __future__ import annotations
