@@ -46,9 +46,9 @@ Decisions:
   machine). That is below the controller model's own error on this cell (1.4 mV in V,
   0.75 mV in eta_plating after a 2C pulse, ``tests/plants/test_pybamm_state_map.py``);
   a finer plant is ``PyBaMMPlantOptions(var_pts=...)``.
-* **Model variables**: the outputs and the state map read DFN variables (particle
-  concentrations in x and r, electrolyte concentration and potential); a model without
-  them (e.g. an SPM) fails when the plant is built.
+* **Model**: the outputs and the state map read DFN variables (particle
+  concentrations in x and r, electrolyte concentration and potential); the plant is
+  built and tested for PyBaMM's DFN only (other models: untested).
 """
 
 from __future__ import annotations
