@@ -187,3 +187,43 @@ def test_a_plant_that_leaves_the_models_domain_fails_the_run(tmp_path, capsys) -
     assert dense["Plant Minimum electrolyte concentration [mol.m-3]"].min() < 1.0
     s = json.loads((out / "summary.json").read_text())
     assert s["Health"] == "failed" and "domain" in s["Problem"]
+
+
+@pytest.mark.pybamm
+def test_pybamm_dfn_as_the_plant(tmp_path, capsys) -> None:
+    """--plant pybamm:Chen2020: PyBaMM's own DFN is charged by the controller designed on
+    lionmpc's chen2020 set. Its trajectory is an independent model's: it differs from the
+    same charge on lionmpc's plant (by more than round-off) but agrees within the
+    measured model difference (1.4 mV in V after a pulse, tests/plants; 3 mV margin)."""
+    pytest.importorskip("pybamm")
+    args = ["--params", "chen2020", "--i-max", "50", "--soc0", "20", "--t-max", "90",
+            "--no-progress"]
+    code, _, err = _run(["--out", str(tmp_path / "pb"), "--plant", "pybamm:Chen2020",
+                         *args], capsys)
+    assert code == 0, err
+    assert _run(["--out", str(tmp_path / "own"), *args], capsys)[0] == 0
+    pb = pd.read_csv(tmp_path / "pb" / "charge-dense.csv")
+    own = pd.read_csv(tmp_path / "own" / "charge-dense.csv")
+    assert len(pb) == len(own)
+    dv = np.abs(pb["Plant Cell voltage [V]"].to_numpy()
+                - own["Plant Cell voltage [V]"].to_numpy())
+    assert 1e-6 < dv[1:].max() < 3e-3
+    assert pb["Plant Cell voltage [V]"].max() <= 4.2 + 1e-3
+    cfg = (tmp_path / "pb" / "config.toml").read_text()
+    assert 'plant = "pybamm:Chen2020"' in cfg
+
+
+@pytest.mark.pybamm
+def test_pybamm_dfn_of_the_same_cell(tmp_path, capsys) -> None:
+    """--plant pybamm: PyBaMM's DFN of the --params cell (paper, via to_pybamm): within
+    the validated lionmpc-vs-DFN difference (0.5 mV max at N = 3, tests/models/
+    test_p2d_pybamm.py; 2 mV margin for the short transient after each step)."""
+    pytest.importorskip("pybamm")
+    args = ["--soc0", "30", "--t-max", "90", "--no-progress"]
+    assert _run(["--out", str(tmp_path / "pb"), "--plant", "pybamm", *args], capsys)[0] == 0
+    assert _run(["--out", str(tmp_path / "own"), *args], capsys)[0] == 0
+    pb = pd.read_csv(tmp_path / "pb" / "charge-dense.csv")
+    own = pd.read_csv(tmp_path / "own" / "charge-dense.csv")
+    dv = np.abs(pb["Plant Cell voltage [V]"].to_numpy()
+                - own["Plant Cell voltage [V]"].to_numpy())
+    assert dv[1:].max() < 2.5e-3

@@ -13,7 +13,9 @@ Decisions:
   model-plant mismatch), another parameter set (a file or a shipped name; the paper's
   Table AIV study is ``params = "paper-controller"``, ``plant = "paper"``), each with
   optional perturbations ``cell.plant_mismatch = "Ds_p=+20%,k_p=-10%"`` (relative, in %)
-  or ``"T=308.15"`` (absolute), applied to the plant's numbers.
+  or ``"T=308.15"`` (absolute), applied to the plant's numbers; or PyBaMM's DFN as an
+  independent plant: ``"pybamm"`` (the DFN of the same cell, mismatch allowed) or
+  ``"pybamm:Chen2020"`` (PyBaMM's own parameter set).
 * **Objectives.** ``"soc"``: track ``soc_target`` (the paper's Formulations IV/V);
   ``"voltage"``: track ``voltage_target`` [V] or the piecewise-linear profile of
   ``voltage_profile`` (CSV ``time [s], voltage [V]``; Formulation VI style);
@@ -97,7 +99,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("cell", "params", str, "paper",
            "the controller's cell: a parameter file (lionmpc JSON or BPX) or a shipped set"),
     Option("cell", "plant", str, "same",
-           "the charged cell: 'same' as --params, or another parameter file / shipped set"),
+           "the charged cell: 'same' as --params, another parameter file / shipped set, "
+           "'pybamm' (PyBaMM's DFN of the --params cell) or 'pybamm:NAME' (PyBaMM's DFN "
+           "of its set NAME, e.g. pybamm:Chen2020; needs lionmpc[pybamm])"),
     Option("cell", "plant_mismatch", str, "",
            "perturb the plant's numbers: 'Ds_p=+20%,k_p=-10%' (relative) or 'T=308.15'"),
     Option("cell", "n_points", int, 3,

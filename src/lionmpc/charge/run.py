@@ -34,6 +34,12 @@ from lionmpc.charge.config import ChargeConfig, apply_mismatch, dumps_config, lo
 
 RUN_NAME = "charge"
 RECORD = "record"
+#: IPOPT iteration limit per step [decision]: a cold start of Chen2020 at 2C from SOC
+#: 20 % took 113-181 iterations when it converged, and 500 when its 120 s prediction ran
+#: the electrolyte into depletion (where the model is guarded, not smooth; at 1C: 8
+#: iterations; give --c-min to keep the prediction in the domain); the deadline (dt)
+#: still bounds the time
+MAX_ITER = 500
 
 
 @dataclass
@@ -64,14 +70,69 @@ def _load_params(source: str, option: str) -> Any:
         raise ValueError(f"{option}: {err}") from None
 
 
+PYBAMM_PLANT = "pybamm"
+
+
+def _pybamm_set_name(cfg: ChargeConfig) -> str | None:
+    """``"Chen2020"`` for ``--plant pybamm:Chen2020``, ``""`` for ``--plant pybamm``,
+    None for a lionmpc plant."""
+    if cfg.plant == PYBAMM_PLANT:
+        return ""
+    if cfg.plant.startswith(PYBAMM_PLANT + ":"):
+        name = cfg.plant.split(":", 1)[1].strip()
+        if not name:
+            raise ValueError("--plant pybamm:NAME needs a PyBaMM parameter set's name")
+        return name
+    return None
+
+
 def resolve_cells(cfg: ChargeConfig) -> tuple[Any, Any]:
     """``(plant_params, model_params)``: the controller's cell, and the plant's (the same,
-    another set, with the mismatch applied)."""
+    another set, with the mismatch applied). For a PyBaMM plant the plant's lionmpc set
+    gives its SOC window and cut-offs: ``pybamm`` the controller's cell (its DFN built by
+    :func:`lionmpc.params.pybamm.to_pybamm`), ``pybamm:NAME`` PyBaMM's named set itself
+    (converted by :func:`lionmpc.params.pybamm.from_pybamm` for the window only)."""
     model = _load_params(cfg.params, "--params")
-    plant = model if cfg.plant == "same" else _load_params(cfg.plant, "--plant")
+    pb_name = _pybamm_set_name(cfg)
+    if pb_name:
+        from lionmpc.params.pybamm import from_pybamm
+
+        if cfg.plant_mismatch:
+            raise ValueError("--plant-mismatch applies to lionmpc plants and to --plant "
+                             "pybamm, not to a named PyBaMM set")
+        try:
+            plant = from_pybamm(pb_name)
+        except (ValueError, KeyError) as err:
+            raise ValueError(f"--plant {cfg.plant}: {err}") from None
+        return plant, model
+    same = pb_name == "" or cfg.plant == "same"
+    plant = model if same else _load_params(cfg.plant, "--plant")
     if cfg.plant_mismatch:
         plant = apply_mismatch(plant, cfg.plant_mismatch)
     return plant, model
+
+
+def _make_plant(cfg: ChargeConfig, plant_p: Any) -> tuple[Any, Any]:
+    """``(plant, plant_cell)``: a lionmpc :class:`Simulator` of the plant cell, or
+    PyBaMM's DFN (``plant_cell`` then None)."""
+    from lionmpc.models.p2d import P2DCell, P2DDiscretization
+    from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+    from lionmpc.models.simulator import Simulator
+
+    pb_name = _pybamm_set_name(cfg)
+    if pb_name is None:
+        cell = P2DCell(plant_p, P2DDiscretization.uniform(cfg.n_points, solid="full",
+                                                          n_r=cfg.plant_n_r), name="plant")
+        return Simulator(cell.dae, cfg.dt, DEFAULT_OPTIONS, substeps=cfg.substeps), cell
+    import pybamm
+
+    from lionmpc.params.pybamm import to_pybamm
+    from lionmpc.plants.pybamm import PyBaMMPlant
+
+    values = pybamm.ParameterValues(pb_name) if pb_name else to_pybamm(plant_p)
+    plant = PyBaMMPlant(values, cfg.dt, soc_window=(plant_p.theta_min, plant_p.theta_max),
+                        substeps=cfg.substeps)
+    return plant, None
 
 
 def resolved_settings(cfg: ChargeConfig, plant: Any, model: Any) -> dict[str, Any]:
@@ -118,12 +179,15 @@ def nmpc_config(cfg: ChargeConfig, res: dict[str, Any]) -> Any:
     return NMPCConfig(p=cfg.p, m=cfg.m, dt=cfg.dt, Q=cfg.Q, R=cfg.R,
                       u_bounds=(0.0, i_max), u_scale=i_max, output_bounds=bounds,
                       transcription=cfg.transcription, solver=cfg.solver,
-                      soft_penalty=1e6, **target)
+                      soft_penalty=1e6, max_iter=MAX_ITER, **target)
 
 
-def _start_state(cfg: ChargeConfig, plant_cell: Any, res: dict[str, Any]
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _start_state(cfg: ChargeConfig, plant: Any, plant_cell: Any, plant_p: Any,
+                 res: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     if not cfg.from_run:
+        if plant_cell is None:  # PyBaMM's DFN: a rested cell on the set's SOC window
+            th_p, th_n = plant_p.stoichiometries(res["soc0"])
+            return plant.rest_state(th_p, th_n)
         return plant_cell.initial_state(res["soc0"])
     from lionmpc.control import ClosedLoopResult
 
@@ -135,18 +199,22 @@ def _start_state(cfg: ChargeConfig, plant_cell: Any, res: dict[str, Any]
     if earlier.n_steps == 0:
         raise ValueError(f"--from-run {folder}: the run has no completed step")
     x, z = np.asarray(earlier.x[-1], float), np.asarray(earlier.z[-1], float)
-    if x.size != plant_cell.dae.nx or z.size != plant_cell.dae.nz:
+    if x.size != plant.model.nx or z.size != plant.model.nz:
         raise ValueError(f"--from-run {folder}: its plant has {x.size} differential "
-                         f"states, this plant {plant_cell.dae.nx}: the same cell and "
-                         "discretization (--n-points, --plant-n-r) are needed")
+                         f"states, this plant {plant.model.nx}: the same plant, cell and "
+                         "discretization (--plant, --n-points, --plant-n-r) are needed")
     return x, z
 
 
-def _estimator(cfg: ChargeConfig, plant_cell: Any, model_cell: Any, res: dict[str, Any]
-               ) -> Any:
+def _estimator(cfg: ChargeConfig, plant: Any, plant_cell: Any, model_cell: Any,
+               res: dict[str, Any]) -> Any:
     from lionmpc.estimation.state_map import P2DStateMap
 
     if cfg.feedback == "state":
+        if plant_cell is None:  # PyBaMM's DFN: its profiles onto the controller's nodes
+            from lionmpc.plants.state_map import PyBaMMStateMap
+
+            return PyBaMMStateMap(plant, model_cell)
         return P2DStateMap(plant_cell, model_cell)
     from lionmpc.estimation.ekf import ExtendedKalmanFilter
     from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
@@ -228,8 +296,6 @@ def run_charge(cfg: ChargeConfig, out: str | Path, progress: bool | IO[str] = Fa
     from lionmpc.control import NMPC, run_closed_loop
     from lionmpc.control.recording import SIDECAR
     from lionmpc.models.p2d import P2DCell, P2DDiscretization
-    from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
-    from lionmpc.models.simulator import Simulator
     from lionmpc.studies.p2d.runs import LoopMonitor, from_closed_loop
 
     folder = Path(out)
@@ -238,16 +304,14 @@ def run_charge(cfg: ChargeConfig, out: str | Path, progress: bool | IO[str] = Fa
     plant_p, model_p = resolve_cells(cfg)
     res_set = resolved_settings(cfg, plant_p, model_p)
     ncfg = nmpc_config(cfg, res_set)
-    plant_cell = P2DCell(plant_p, P2DDiscretization.uniform(cfg.n_points, solid="full",
-                                                            n_r=cfg.plant_n_r), name="plant")
+    plant, plant_cell = _make_plant(cfg, plant_p)
     model_cell = P2DCell(model_p, P2DDiscretization.uniform(cfg.n_points, solid="full",
                                                             n_r=cfg.model_n_r), name="model")
-    x0, z0 = _start_state(cfg, plant_cell, res_set)
-    soc_start = float(plant_cell.dae.evaluate_outputs(x0, z0, np.zeros(1))["SOC"])
+    x0, z0 = _start_state(cfg, plant, plant_cell, plant_p, res_set)
+    soc_start = float(plant.model.evaluate_outputs(x0, z0, np.zeros(1))["SOC"])
     res_set["soc_start"] = min(max(soc_start, 0.0), 100.0)
-    estimator = _estimator(cfg, plant_cell, model_cell, res_set)
+    estimator = _estimator(cfg, plant, plant_cell, model_cell, res_set)
     ctrl = NMPC(model_cell.dae, ncfg)
-    plant = Simulator(plant_cell.dae, cfg.dt, DEFAULT_OPTIONS, substeps=cfg.substeps)
     steps = max(1, round(cfg.t_max / cfg.dt))
     folder.mkdir(parents=True, exist_ok=True)
     resolved_options = {k: v for k, v in res_set.items() if k != "soc_start"}
