@@ -227,3 +227,12 @@ def test_pybamm_dfn_of_the_same_cell(tmp_path, capsys) -> None:
     dv = np.abs(pb["Plant Cell voltage [V]"].to_numpy()
                 - own["Plant Cell voltage [V]"].to_numpy())
     assert dv[1:].max() < 2.5e-3
+
+
+def test_quiet_prints_nothing_and_verbose_is_exclusive(tmp_path, capsys) -> None:
+    code, out, err = _run(["--out", str(tmp_path / "q"), "--quiet", *SHORT], capsys)
+    assert code == 0 and out == "" and err == ""
+    assert (tmp_path / "q" / "summary.json").is_file()  # the results are all there
+    code, _, err = _run(["--out", str(tmp_path / "v"), "--quiet", "--verbose", *SHORT],
+                        capsys)
+    assert code == 2 and "not allowed with argument" in err

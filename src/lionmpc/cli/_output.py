@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
+from typing import Any
 
 
 def check_output_dir(path: str | Path | None, option: str = "--out") -> Path:
@@ -25,3 +26,15 @@ def check_output_dir(path: str | Path | None, option: str = "--out") -> Path:
         raise ValueError(f"{option} {str(p)!r} is not a writable folder: "
                          f"{err.strerror or err}") from None
     return p
+
+
+def add_verbosity(parser: Any) -> None:
+    """``--quiet`` (no progress bars, no summary: only errors and failures) and
+    ``--verbose`` (solver and integrator diagnostics on the terminal as well as in
+    ``log.txt``), mutually exclusive; one meaning in every command."""
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--quiet", action="store_true",
+                   help="no progress bars and no summary; errors and failures only")
+    g.add_argument("--verbose", action="store_true",
+                   help="show solver/integrator diagnostics on the terminal too (they "
+                        "always go to log.txt)")

@@ -23,6 +23,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``charge`` on an ``argparse`` subparsers object (options from
     :data:`lionmpc.charge.OPTIONS`)."""
     from lionmpc.charge import OPTIONS
+    from lionmpc.cli._output import add_verbosity
 
     p = subparsers.add_parser("charge", help="NMPC charge of a cell into a run folder",
                               description=__doc__,
@@ -31,6 +32,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="TOML config file (sections and keys as the options below)")
     p.add_argument("--out", type=str, default="out/charge", help="run folder (new or empty)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verbosity(p)
     groups: dict[str, Any] = {}
     for opt in OPTIONS:
         g = groups.get(opt.section)
@@ -59,12 +61,14 @@ def run(args: argparse.Namespace) -> int:
     cli_values = {o.key: getattr(args, o.key) for o in OPTIONS}
     cfg = config_from_sources(file_values, cli_values)
     out = check_output_dir(args.out)
-    with InterruptGuard() as guard, capture_diagnostics(out / "log.txt") as log:
-        progress: Any = False if args.no_progress else log.terminal
+    with InterruptGuard() as guard, capture_diagnostics(out / "log.txt",
+                                                        echo=args.verbose) as log:
+        progress: Any = False if (args.no_progress or args.quiet) else log.terminal
         result = run_charge(cfg, out, progress=progress, guard=guard)
-    print_summary(result, sys.stdout)
-    if log.count:
-        print(log.summary(), file=sys.stderr)
+    if not args.quiet:
+        print_summary(result, sys.stdout)
+        if log.count:
+            print(log.summary(), file=sys.stderr)
     health = result.health
     if health.signal_name:
         print(f"lionmpc charge: interrupted by {health.signal_name}; completed steps kept "

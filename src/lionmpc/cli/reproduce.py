@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from lionmpc.cli._output import check_output_dir
+from lionmpc.cli._output import add_verbosity, check_output_dir
 from lionmpc.runtime import InterruptGuard, RunInterrupted, capture_diagnostics, exit_code_for
 from lionmpc.studies._health import EXIT_CONTROLLER_FAILED, MAX_FAILED_SHARE
 
@@ -64,6 +65,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     # str, not Path: Path("") is ".", which would hide an empty --out from the check
     p.add_argument("--out", default="results", help="output folder (created if needed)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    add_verbosity(p)
     p.add_argument("--quick", action="store_true",
                    help="short settings for smoke tests: p2d and cccv charge for 5 min "
                         "(10 NMPC steps) instead of to 99.5 %% SOC; the numbers are not the "
@@ -190,11 +192,14 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out)
     _check_records(studies, out, args.quick, args.resume, cells)
     stdout, code = sys.stdout, 0
-    with InterruptGuard() as guard, capture_diagnostics(out / "log.txt") as log:
+    with InterruptGuard() as guard, capture_diagnostics(out / "log.txt",
+                                                        echo=args.verbose) as log:
         terminal = log.terminal
         # P2D studies draw their bars on the terminal; the thin film (2-3 s) has none:
         # its loop's bar would write into the captured stderr, i.e. the log
-        progress: Any = False if args.no_progress else terminal
+        progress: Any = False if (args.no_progress or args.quiet) else terminal
+        if args.quiet:  # errors and failures only: the informative lines go nowhere
+            stdout = open(os.devnull, "w")  # noqa: SIM115 - closed with the process
         for name in studies:
             t0 = time.perf_counter()
             try:
@@ -233,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
         else:  # every study ran (no interrupt): the index of reproduce all
             if args.study == "all":
                 code = _report(write_index_report, out, code, stdout, terminal)
-    if log.count:
+    if log.count and not args.quiet:
         print(log.summary(), file=sys.stderr)
     return code
 

@@ -87,6 +87,7 @@ def run_mode(args: argparse.Namespace) -> str:
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the ``simulate`` subcommand on an ``argparse`` subparsers object."""
+    from lionmpc.cli._output import add_verbosity
     from lionmpc.models.p2d.simulate import DT_OUT_MIN, MAX_POINTS, T_MAX_LIMIT
 
     p = subparsers.add_parser(
@@ -131,6 +132,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="parameter set: a lionmpc JSON file or a shipped set's name "
                         "(paper, paper-controller)")
     p.add_argument("--out", type=str, default="out/simulate", help="output folder")
+    add_verbosity(p)
     p.set_defaults(func=run)
     return p
 
@@ -277,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     stem = f"p2d_{mode}"
     with InterruptGuard() as guard:
         interrupted: RunInterrupted | None = None
-        with capture_diagnostics(out / "log.txt") as diag:
+        with capture_diagnostics(out / "log.txt", echo=args.verbose) as diag:
             from lionmpc.models.p2d import (
                 P2DCell,
                 P2DDiscretization,
@@ -312,13 +314,14 @@ def run(args: argparse.Namespace) -> int:
         csv = sol.to_csv(out / f"{stem}.csv", extra=extra)
         png = _plot(sol, mode, out / f"{stem}.png")
     state = "" if sol.complete else " (INCOMPLETE)"
-    print(f"{mode}: {sol.reason} at t = {sol.t[-1]:.1f} s{state}, SOC "
-          f"{sol.SOC[-1]:.2f} %, V {sol.V[-1]:.4f} V")
-    if mode in ("experiment", "profile"):
-        print(_steps_summary(sol))
-    print(f"wrote {csv}\nwrote {csv.with_suffix('.json')}\nwrote {png}")
-    if diag.count:
-        print(f"simulate: {diag.summary()}", file=sys.stderr)
+    if not args.quiet:
+        print(f"{mode}: {sol.reason} at t = {sol.t[-1]:.1f} s{state}, SOC "
+              f"{sol.SOC[-1]:.2f} %, V {sol.V[-1]:.4f} V")
+        if mode in ("experiment", "profile"):
+            print(_steps_summary(sol))
+        print(f"wrote {csv}\nwrote {csv.with_suffix('.json')}\nwrote {png}")
+        if diag.count:
+            print(f"simulate: {diag.summary()}", file=sys.stderr)
     if interrupted is not None:
         print(f"simulate: {sol.reason} at t = {sol.t[-1]:.1f} s; partial results written "
               f"to {out}", file=sys.stderr)

@@ -24,9 +24,10 @@ from typing import IO, Any, TextIO
 class _CountingWriter(io.TextIOBase):
     """A text stream that appends to a file and counts the non-empty lines written."""
 
-    def __init__(self, sink: IO[str], tag: str) -> None:
+    def __init__(self, sink: IO[str], tag: str, echo: IO[str] | None = None) -> None:
         self._sink = sink
         self._tag = tag
+        self._echo = echo
         self.lines = 0
         self._at_line_start = True
 
@@ -41,6 +42,9 @@ class _CountingWriter(io.TextIOBase):
             self._sink.write(part)
             self._at_line_start = part.endswith("\n")
         self._sink.flush()
+        if self._echo is not None:  # --verbose: on the terminal too
+            self._echo.write(s)
+            self._echo.flush()
         return len(s)
 
     def flush(self) -> None:
@@ -86,11 +90,13 @@ class DiagnosticsLog:
 
 
 @contextlib.contextmanager
-def capture_diagnostics(path: str | Path | None) -> Iterator[DiagnosticsLog]:
+def capture_diagnostics(path: str | Path | None, echo: bool = False
+                        ) -> Iterator[DiagnosticsLog]:
     """Send ``sys.stdout``, ``sys.stderr`` and Python warnings to ``path`` (appended).
 
-    ``path=None`` discards them (still counted). The previous streams are restored on
-    exit, also after an exception.
+    ``path=None`` discards them (still counted). ``echo=True`` (``--verbose``) also
+    writes them to the terminal (the stderr active before the capture). The previous
+    streams are restored on exit, also after an exception.
     """
     terminal = sys.stderr
     if path is None:
@@ -99,14 +105,18 @@ def capture_diagnostics(path: str | Path | None) -> Iterator[DiagnosticsLog]:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         sink = open(path, "a", encoding="utf-8")  # noqa: SIM115
-    out_w, err_w = _CountingWriter(sink, "stdout"), _CountingWriter(sink, "stderr")
+    tee = terminal if echo else None
+    out_w, err_w = (_CountingWriter(sink, "stdout", tee), _CountingWriter(sink, "stderr", tee))
     log = DiagnosticsLog(path=path, terminal=terminal, _writers=[out_w, err_w])
 
     def _show(message: Any, category: type[Warning], filename: str, lineno: int,
               file: Any = None, line: Any = None) -> None:
         log.warning_count += 1
-        sink.write(f"[warning] {warnings.formatwarning(message, category, filename, lineno)}")
+        text = warnings.formatwarning(message, category, filename, lineno)
+        sink.write(f"[warning] {text}")
         sink.flush()
+        if tee is not None:
+            tee.write(text)
 
     old_show = warnings.showwarning
     warnings.showwarning = _show
