@@ -50,8 +50,10 @@ def chen2020_study(**changes: Any) -> tuple[P2DStudy, P2DParameters]:
     from lionmpc.params.io import load_p2d
 
     par = load_p2d("chen2020")
-    base: dict[str, Any] = {"I_max": C_RATE_MAX * par.one_c_current, "V_min": par.v_min,
-                            "V_max": par.v_max, "soc_stop": 80.0, "t_max": 3600.0}
+    # the study's cells are the set itself (plant and controller model); the voltage
+    # window and the current limit follow from it (P2DStudy)
+    base: dict[str, Any] = {"plant_params": "chen2020", "model_params": "chen2020",
+                            "c_rate": C_RATE_MAX, "soc_stop": 80.0, "t_max": 3600.0}
     base.update(changes)
     return P2DStudy(**base), par  # type: ignore[arg-type]
 
