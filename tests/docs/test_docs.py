@@ -30,9 +30,15 @@ def test_the_docs_have_python_blocks() -> None:
     assert len(blocks(ROOT / "docs" / "guide.md")) >= 4
 
 
+#: optional third-party packages a doc's examples need (its blocks skip without them)
+EXTRAS = {"bpx.md": ("bpx",)}
+
+
 @pytest.mark.parametrize("path", [p for p in DOCS if blocks(p)],
                          ids=lambda p: p.name)
 def test_python_blocks_run(path: Path, tmp_path: Path) -> None:
+    for extra in EXTRAS.get(path.name, ()):
+        pytest.importorskip(extra)
     namespace: dict = {"__name__": "__docs__"}
     cwd = os.getcwd()
     os.chdir(tmp_path)
