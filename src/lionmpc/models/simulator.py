@@ -28,6 +28,19 @@ DT_RANGE = (1e-6, 1e7)
 SUBSTEPS_RANGE = (1, 10_000)
 
 
+def check_sampling(dt: Any, substeps: Any) -> None:
+    """A plant's sampling interval ``dt`` [s] (in :data:`DT_RANGE`) and its dense output
+    points per interval ``substeps`` (an integer in :data:`SUBSTEPS_RANGE`);
+    ``ValueError`` naming the argument and the range."""
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (
+            math.isfinite(dt) and DT_RANGE[0] <= dt <= DT_RANGE[1]):
+        raise ValueError(f"dt must be in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s, got {dt!r}")
+    if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or not (
+            SUBSTEPS_RANGE[0] <= substeps <= SUBSTEPS_RANGE[1]):
+        raise ValueError(f"substeps must be an integer in [{SUBSTEPS_RANGE[0]}, "
+                         f"{SUBSTEPS_RANGE[1]}], got {substeps!r}")
+
+
 class SimulationError(RuntimeError):
     """The DAE integrator failed (e.g. the state left the model's domain)."""
 
@@ -147,13 +160,7 @@ class Simulator:
     ) -> None:
         if not isinstance(model, DAEModel):
             raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
-        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (
-                math.isfinite(dt) and DT_RANGE[0] <= dt <= DT_RANGE[1]):
-            raise ValueError(f"dt must be in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s, got {dt!r}")
-        if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or not (
-                SUBSTEPS_RANGE[0] <= substeps <= SUBSTEPS_RANGE[1]):
-            raise ValueError(f"substeps must be an integer in [{SUBSTEPS_RANGE[0]}, "
-                             f"{SUBSTEPS_RANGE[1]}], got {substeps!r}")
+        check_sampling(dt, substeps)
         if options is not None and not isinstance(options, IntegratorOptions):
             raise TypeError(f"options must be IntegratorOptions, got {type(options).__name__}")
         self.model = model

@@ -84,7 +84,9 @@ class ExpressionError(ValueError):
     """An expression that is not in the grammar (the message names the problem)."""
 
 
-def _python_op(op: str, a: Any, b: Any) -> Any:
+def python_op(op: str, a: Any, b: Any) -> Any:
+    """``a op b`` for a binary operator of the grammar (``+ - * / **``), with the
+    operands' own arithmetic (NumPy, CasADi, PyBaMM symbols)."""
     if op == "+":
         return a + b
     if op == "-":
@@ -98,12 +100,12 @@ def _python_op(op: str, a: Any, b: Any) -> Any:
 
 def _binop(op: str, a: Any, b: Any) -> Any:
     if isinstance(a, _CASADI_TYPES) or isinstance(b, _CASADI_TYPES):
-        return _python_op(op, a, b)
+        return python_op(op, a, b)
     both_float = isinstance(a, float) and isinstance(b, float)
     # NumPy float64 arithmetic is IEEE like Python's, but gives inf/nan where Python
     # raises (1/0, overflow) or returns a complex number ((-1)**0.5)
     with np.errstate(all="ignore"):
-        out = _python_op(op, np.float64(a) if both_float else a, b)
+        out = python_op(op, np.float64(a) if both_float else a, b)
     return float(out) if both_float else out
 
 

@@ -65,7 +65,7 @@ import numpy as np
 
 from lionmpc.models.dae import ConsistencyError
 from lionmpc.models.p2d.model import OUTPUT_LABELS
-from lionmpc.models.simulator import DT_RANGE, SUBSTEPS_RANGE, TOLERANCE_RANGE, SimulationError
+from lionmpc.models.simulator import TOLERANCE_RANGE, SimulationError, check_sampling
 
 #: the PyBaMM input parameter set every step [A]
 CURRENT_INPUT = "Current function [A]"
@@ -230,13 +230,7 @@ class PyBaMMPlant:
         if not isinstance(parameter_values, pybamm.ParameterValues):
             raise TypeError("parameter_values must be a pybamm.ParameterValues, got "
                             f"{type(parameter_values).__name__}")
-        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (
-                math.isfinite(dt) and DT_RANGE[0] <= dt <= DT_RANGE[1]):
-            raise ValueError(f"dt must be in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s, got {dt!r}")
-        if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or not (
-                SUBSTEPS_RANGE[0] <= substeps <= SUBSTEPS_RANGE[1]):
-            raise ValueError(f"substeps must be an integer in [{SUBSTEPS_RANGE[0]}, "
-                             f"{SUBSTEPS_RANGE[1]}], got {substeps!r}")
+        check_sampling(dt, substeps)
         try:
             th0, th1 = (float(v) for v in soc_window)
         except (TypeError, ValueError):

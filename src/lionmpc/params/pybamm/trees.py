@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from lionmpc.params.expressions import Tree
+from lionmpc.params.expressions import Tree, python_op
 from lionmpc.params.functions import CellFunction
 from lionmpc.params.pybamm._common import _pybamm
 from lionmpc.params.tables import Table1D
@@ -80,18 +80,8 @@ def _tree_to_pybamm(tree: Tree, env: dict[str, Any], funs: dict[str, Callable]) 
     if kind == "pos":
         return _tree_to_pybamm(tree[1], env, funs)
     if kind == "bin":
-        a = _tree_to_pybamm(tree[2], env, funs)
-        b = _tree_to_pybamm(tree[3], env, funs)
-        op = tree[1]
-        if op == "+":
-            return a + b
-        if op == "-":
-            return a - b
-        if op == "*":
-            return a * b
-        if op == "/":
-            return a / b
-        return a**b
+        return python_op(tree[1], _tree_to_pybamm(tree[2], env, funs),
+                         _tree_to_pybamm(tree[3], env, funs))
     return funs[tree[1]](_tree_to_pybamm(tree[2], env, funs))
 
 
