@@ -216,30 +216,21 @@ def _estimator(cfg: ChargeConfig, plant: Any, plant_cell: Any, model_cell: Any,
 
             return PyBaMMStateMap(plant, model_cell)
         return P2DStateMap(plant_cell, model_cell)
-    from lionmpc.estimation.ekf import ExtendedKalmanFilter
-    from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+    from lionmpc.studies.p2d.runs import voltage_ekf
 
-    dae = model_cell.dae
-    xs = model_cell.layout.x_slices()
-    lb, ub = np.full(dae.nx, 1e-4), np.full(dae.nx, 1 - 1e-4)  # stoichiometries
-    for key in ("c_p", "c_s", "c_n"):  # electrolyte c / c0
-        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
     guess = res.get("soc_guess")
     if guess is None:  # a start from an earlier run: the plant's SOC there
         guess = res["soc_start"]
-    xg, zg = model_cell.initial_state(guess)
     r_v = max(cfg.noise_v, 1e-3) ** 2  # a filter needs R_v > 0; 1 mV floor
-    return ExtendedKalmanFilter(dae, cfg.dt, ["V"], Q_w=1e-6, R_v=r_v, x0=xg, z0=zg,
-                                P0=1e-2, options=DEFAULT_OPTIONS, x_lb=lb, x_ub=ub)
+    return voltage_ekf(model_cell, cfg.dt, guess, R_v=r_v)
 
 
 def summarize(run: Any, res: Any, resolved: dict[str, Any], cfg: ChargeConfig
               ) -> dict[str, Any]:
     """The run's summary, every number from the plant's dense data and the per-step
     table (``run``: a :class:`~lionmpc.studies.p2d.runs.ChargeRun`)."""
-    m = run.summary()
+    m, loop = run.summary(), res.summary()
     V, eta = run.V, run.eta_plating
-    st = res.solve_time[np.isfinite(res.solve_time)]
     out: dict[str, Any] = {
         "Outcome": res.outcome, "Stop reason": res.stop_reason,
         "Steps": int(res.n_steps),
@@ -252,11 +243,8 @@ def summarize(run: Any, res: Any, resolved: dict[str, Any], cfg: ChargeConfig
         "Max voltage violation [V]": float(max(V.max() - resolved["v_max"], 0.0)),
         "Current limit [A.m-2]": resolved["i_max"],
         "Max current [A.m-2]": float(np.max(run.I_app)),
-        "Failed steps": int(np.count_nonzero(~np.asarray(res.success, bool))),
-        "Fallback steps": int(np.count_nonzero(res.fallback)),
-        "NMPC solve time median [s]": float(np.median(st)) if st.size else math.nan,
-        "NMPC solve time p95 [s]": float(np.percentile(st, 95)) if st.size else math.nan,
-        "NMPC solve time max [s]": float(st.max()) if st.size else math.nan,
+        **{k: loop[k] for k in ("Failed steps", "Fallback steps", "NMPC solve time median [s]",
+                                "NMPC solve time p95 [s]", "NMPC solve time max [s]")},
     }
     if cfg.eta_min is not None:
         out["Plating margin [V]"] = cfg.eta_min
@@ -350,7 +338,7 @@ def _write_report(res: Any, folder: Path, cfg: ChargeConfig, res_set: dict[str, 
     from lionmpc.report import write_run_report
 
     config = {o.key: getattr(cfg, o.key) for o in OPTIONS}
-    config.update({k: v for k, v in res_set.items()})
+    config.update(res_set)
     write_run_report(res, folder / "report.html", name=RUN_NAME, config=config)
 
 

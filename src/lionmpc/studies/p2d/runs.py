@@ -400,6 +400,24 @@ def run_nmpc(
     return from_closed_loop(name, res, health, t_sim)
 
 
+def voltage_ekf(model_cell: P2DCell, dt: float, soc_guess: float, R_v: float,
+                Q_w: float = 1e-6, P0: float = 1e-2) -> Any:
+    """An :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter` on ``model_cell``'s DAE
+    measuring the cell voltage (``R_v`` [V^2]), from a rested cell at ``soc_guess`` [%],
+    its corrected estimates kept in the model's domain (stoichiometries in [1e-4,
+    1 - 1e-4], electrolyte ``c / c0`` in [1e-3, 10])."""
+    from lionmpc.estimation.ekf import ExtendedKalmanFilter
+
+    dae = model_cell.dae
+    xs = model_cell.layout.x_slices()
+    lb, ub = np.full(dae.nx, 1e-4), np.full(dae.nx, 1 - 1e-4)  # stoichiometries
+    for key in ("c_p", "c_s", "c_n"):  # electrolyte c / c0
+        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
+    xg, zg = model_cell.initial_state(soc_guess)
+    return ExtendedKalmanFilter(dae, dt, ["V"], Q_w=Q_w, R_v=R_v, x0=xg, z0=zg, P0=P0,
+                                options=DEFAULT_OPTIONS, x_lb=lb, x_ub=ub)
+
+
 def run_nmpc_output_feedback(
     study: P2DStudy, soc_guess: float = 20.0, v_noise: float = 1e-3, Q_w: float = 1e-6,
     name: str = "formulation-IV-ekf", cells: tuple[P2DCell, P2DCell] | None = None,
@@ -415,17 +433,10 @@ def run_nmpc_output_feedback(
 
     Returns the run and the estimated SOC at each step [%].
     """
-    from lionmpc.estimation.ekf import ExtendedKalmanFilter
-
     plant_cell, model_cell = cells or study.cells()
     dae = model_cell.dae
-    xs = model_cell.layout.x_slices()
-    lb, ub = np.full(dae.nx, 1e-4), np.full(dae.nx, 1 - 1e-4)  # stoichiometries
-    for key in ("c_p", "c_s", "c_n"):  # electrolyte c / c0
-        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
-    xg, zg = model_cell.initial_state(soc_guess)
-    ekf = ExtendedKalmanFilter(dae, study.dt, ["V"], Q_w=Q_w, R_v=v_noise**2, x0=xg, z0=zg,
-                               P0=1e-2, options=DEFAULT_OPTIONS, x_lb=lb, x_ub=ub)
+    zg = model_cell.initial_state(soc_guess)[1]
+    ekf = voltage_ekf(model_cell, study.dt, soc_guess, R_v=v_noise**2, Q_w=Q_w)
     x0, z0 = plant_cell.initial_state(study.soc0)
     plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
     steps = n_steps or study.ekf_steps
