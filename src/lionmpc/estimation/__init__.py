@@ -1,7 +1,9 @@
-"""State estimation: plant-to-model state maps (full state feedback) and an extended
-Kalman filter (output feedback)."""
+"""State estimation: plant-to-model state maps (full state feedback), the estimator
+protocol and an extended Kalman filter (output feedback)."""
 
+from lionmpc.estimation.base import Estimator, NISCheck, nis, nis_consistency
 from lionmpc.estimation.ekf import ExtendedKalmanFilter
 from lionmpc.estimation.state_map import P2DStateMap
 
-__all__ = ["ExtendedKalmanFilter", "P2DStateMap"]
+__all__ = ["Estimator", "ExtendedKalmanFilter", "NISCheck", "P2DStateMap", "nis",
+           "nis_consistency"]

@@ -22,6 +22,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc.estimation.base import NIS_KEY, innovation_key, nis
 from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.simulator import IntegratorOptions, make_integrator
 
@@ -90,6 +91,7 @@ class ExtendedKalmanFilter:
         self.innovations: list[np.ndarray] = []
         #: updates rejected because the corrected state had no consistent algebraic state
         self.skipped_updates = 0
+        self._last: dict[str, np.ndarray] = {}  # innovation, S, C, A of the last sample
 
     def predict(self, u: Any) -> None:
         """Propagate the estimate and covariance over one interval with input ``u``."""
@@ -97,6 +99,7 @@ class ExtendedKalmanFilter:
         self.z = self.model.consistent_algebraic(self.x, u, self.z)  # the input jumped
         xf, zf, A = self._predict_fn(self.x, self.z, u)
         A = np.asarray(A)
+        self._last["A"] = A
         self.x, self.z = np.asarray(xf).ravel(), np.asarray(zf).ravel()
         self.P = A @ self.P @ A.T + self.Q_w
 
@@ -110,6 +113,7 @@ class ExtendedKalmanFilter:
         K = np.linalg.solve(S, C @ self.P).T
         innov = np.ravel(y) - y_hat.ravel()
         self.innovations.append(innov)
+        self._last.update(innovation=innov, S=S, C=C)
         x_new = np.clip(self.x + K @ innov, self.x_lb, self.x_ub)
         try:
             z_new = self.model.consistent_algebraic(x_new, u, self.z)
@@ -132,6 +136,28 @@ class ExtendedKalmanFilter:
         self.update(np.ravel(y_outputs)[self._idx], u_prev)
         self._started = True
         return self.x.copy(), self.z.copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Covariance ``P`` of the differential-state estimate (a copy, nx x nx)."""
+        return self.P.copy()
+
+    def diagnostics(self) -> dict[str, float | str]:
+        """The last update: ``"innovation <name>"`` [output units] per measured output,
+        ``"NIS"`` (``nu' S^-1 nu``), ``"innovation std <name>"`` (``sqrt(S_ii)``) and
+        ``"skipped updates"``; NaN before the first sample (see
+        :mod:`lionmpc.estimation.base`)."""
+        nu = self._last.get("innovation")
+        S = self._last.get("S")
+        out: dict[str, float | str] = {}
+        for i, name in enumerate(self.measured):
+            out[innovation_key(name)] = float(nu[i]) if nu is not None else float("nan")
+        out[NIS_KEY] = nis(nu, S) if nu is not None else float("nan")
+        for i, name in enumerate(self.measured):
+            out[f"innovation std {name}"] = (float(np.sqrt(S[i, i])) if S is not None
+                                             else float("nan"))
+        out["skipped updates"] = float(self.skipped_updates)
+        return out
 
     # ----- checkpoints (resuming a recorded closed loop) ---------------------------------
     def get_state(self) -> dict[str, Any]:
