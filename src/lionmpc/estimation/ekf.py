@@ -159,6 +159,11 @@ class ExtendedKalmanFilter:
         out["skipped updates"] = float(self.skipped_updates)
         return out
 
+    def linearization(self) -> dict[str, np.ndarray]:
+        """The last sample's ``A = dF/dx`` (prediction into it; absent at the first
+        sample) and ``C`` (its update), copies."""
+        return {k: self._last[k].copy() for k in ("A", "C") if k in self._last}
+
     # ----- checkpoints (resuming a recorded closed loop) ---------------------------------
     def get_state(self) -> dict[str, Any]:
         """Everything :meth:`observe` depends on besides the model: the estimate

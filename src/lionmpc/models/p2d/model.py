@@ -189,8 +189,13 @@ class P2DCell:
         """Voltage-controlled variant: ``u = [V]`` [V]; ``I_app / I_ref`` is algebraic."""
         return self._build(voltage_controlled=True)
 
-    def _build(self, voltage_controlled: bool) -> DAEModel:
-        p = self.params
+    def _build(self, voltage_controlled: bool, params: Any = None,
+               n_factors: int = 0) -> DAEModel:
+        # hook of lionmpc.models.p2d.symbolic: ``n_factors`` extra differential states
+        # (zero dynamics) and ``params(x_extra)``, a stand-in for self.params whose
+        # fields may be expressions of them (parameter factors for joint estimation)
+        x = ca.SX.sym("x", self.layout.nx + n_factors)
+        p = self.params if params is None else params(x[self.layout.nx:])
         fn = p.functions  # OCPs and electrolyte properties: part of the parameter set
         g = self.grids
         lay = self.layout
@@ -203,7 +208,6 @@ class P2DCell:
         a = {r: p.specific_area(r) for r in ("p", "n")}
         jref = {r: Iref / (a[r] * F * l[r]) for r in ("p", "n")}
 
-        x = ca.SX.sym("x", lay.nx)
         z = ca.SX.sym("z", lay.nz + (1 if voltage_controlled else 0))
         u = ca.SX.sym("V" if voltage_controlled else "I_app", 1)
         xs, zs = lay.x_slices(), lay.z_slices()
@@ -355,7 +359,8 @@ class P2DCell:
         V = phi1["p"][0] - phi1["n"][-1]
         if voltage_controlled:
             alg.append(V - u[0])
-        ode = ca.vertcat(c_rhs["p"], c_rhs["s"], c_rhs["n"], sol_rhs["p"], sol_rhs["n"])
+        ode = ca.vertcat(c_rhs["p"], c_rhs["s"], c_rhs["n"], sol_rhs["p"], sol_rhs["n"],
+                         ca.SX(n_factors, 1))
         alg_v = ca.vertcat(*alg)
 
         # ---- outputs: cell voltage V = Phi1(0) - Phi1(L); state of charge (paper Eq. 17,
@@ -384,7 +389,7 @@ class P2DCell:
             "n_Li_solid": n_li,
             "n_salt": n_salt,
         }
-        if not voltage_controlled:
+        if not voltage_controlled and params is None:
             # profile expressions, kept for :meth:`profiles`
             self._profile_exprs = {
                 "c": all_c,
@@ -398,7 +403,8 @@ class P2DCell:
         z_names = self._z_names() + (["I_app_scaled"] if voltage_controlled else [])
         return DAEModel(
             x=x, z=z, u=u, ode=ode, alg=alg_v, outputs=outputs,
-            output_labels=dict(OUTPUT_LABELS), x_names=self._x_names(), z_names=z_names,
+            output_labels=dict(OUTPUT_LABELS), z_names=z_names,
+            x_names=self._x_names() + [f"factor[{i}]" for i in range(n_factors)],
             u_names=["V"] if voltage_controlled else ["I_app"],
             name=f"{self.name}_cv" if voltage_controlled else self.name,
             parameters=self.params,
