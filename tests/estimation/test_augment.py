@@ -173,6 +173,27 @@ def test_wrapper_follows_the_protocol_and_resumes(tf_model, tf_x0z0):
     assert est2.diagnostics() == est.diagnostics()
 
 
+def test_wrapper_in_the_closed_loop(tf_model, tf_plant_model, tf_x0z0):
+    # the thin-film output-feedback loop of test_ekf, its estimator wrapped: the
+    # controller gets the physical state (1 entry), the loop records it
+    from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
+
+    est, _ = _tf_wrapped(tf_model)
+    cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 2))
+    res = run_closed_loop(NMPC(tf_model, cfg), Simulator(tf_plant_model, 100.0), *tf_x0z0,
+                          20, estimator=est, measurement_noise={"z": 1e-3}, seed=1)
+    assert res.x_hat.shape == (20, 1)
+    err = np.abs(res.x_hat[:, 0] - res.x[:-1, 0])
+    # initial error 0.10; the plain EKF of test_ekf is within 0.03 after 3 samples
+    # measured: 0.02 at the first sample, up to 0.097 while charging (the plant's W is
+    # 10 % off, a capacity error a voltage bias cannot represent: the bias state trades
+    # against y, worse than the plain EKF's 0.03), 1e-4..1e-3 once the film is at the
+    # setpoint (last 4 samples); bounds 2x the measured values
+    assert err[-4:].max() < 2e-3
+    assert err.max() < 0.2
+    assert not res.fallback.any()
+
+
 def test_wrapper_bad_arguments(tf_model, small_cells):
     aug = output_disturbance(tf_model, ("z",))
     xg, zg = thin_film_initial_state(tf_model, 0.1)
@@ -241,3 +262,85 @@ def test_observability_monitor_bad_arguments(tf_model):
         ObservabilityMonitor(tf_model, ["z"], 1.0, [1.0], window=0)
     with pytest.raises(ValueError, match="threshold must be > 0"):
         ObservabilityMonitor(tf_model, ["z"], 1.0, [1.0], threshold=0.0)
+
+
+# ----- the P2D mismatch: plant Table AIII (n_r = 10), model Table AIV (n_r = 4) -------------
+N_STEPS = 30  # 15 min at dt = 30 s
+SOC0 = 40.0
+
+
+@pytest.fixture(scope="module")
+def p2d_charge():
+    """The plant's charge, measured every 30 s: 63 A/m^2 until 4.15 V, then tapered
+    (``I <- I (1 - (V - 4.15) / 0.1)``, a CV-like end, V <= 4.18 V), from SOC 40 %.
+    Returns (model cell, measured outputs incl. 2 mV voltage noise, inputs, true SOC)."""
+    from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+    from lionmpc.studies.p2d.config import P2DStudy
+
+    plant_cell, model_cell = P2DStudy().cells()
+    pd = plant_cell.dae
+    sim = Simulator(pd, DT, DEFAULT_OPTIONS)
+    x, z = plant_cell.initial_state(SOC0)
+    rng = np.random.default_rng(1)
+    u_prev, current, Y, U, soc = np.array([0.0]), 63.0, [], [], []
+    iv = pd.output_index("V")
+    for _ in range(N_STEPS):
+        z = pd.consistent_algebraic(x, u_prev, z)
+        y = _y(pd, x, z, u_prev)
+        soc.append(y[pd.output_index("SOC")])
+        if y[iv] > 4.15:
+            current = max(current * (1.0 - (y[iv] - 4.15) / 0.1), 2.0)
+        y[iv] += rng.normal(0.0, 2e-3)
+        Y.append(y)
+        u_prev = np.array([current])
+        U.append(u_prev)
+        x, z = sim.step(x, z, u_prev)
+    return model_cell, Y, U, np.array(soc)
+
+
+def _soc_errors(est, model_cell, Y, U, soc):
+    md = model_cell.dae
+    err, u_prev = [], np.array([0.0])
+    for y, u in zip(Y, U, strict=True):
+        xh, zh = est.observe(y, u_prev)
+        err.append(md.evaluate_outputs(xh, zh, u_prev)["SOC"])
+        u_prev = u
+    return np.array(err) - soc
+
+
+@pytest.mark.slow
+def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
+    # initial estimate 30 SOC points high (70 % for a cell at 40 %); plain EKF against
+    # joint estimation of Ds_p and k_p (the default bias removal)
+    from lionmpc.estimation.base import nis_consistency
+
+    model_cell, Y, U, soc = p2d_charge
+    plain = p2d_voltage_estimator(model_cell, DT, SOC0 + 30.0, (2e-3) ** 2, bias=None)
+    joint = p2d_voltage_estimator(model_cell, DT, SOC0 + 30.0, (2e-3) ** 2)
+    e_plain = _soc_errors(plain, model_cell, Y, U, soc)
+    nis = []
+    md, e_joint, u_prev = model_cell.dae, [], np.array([0.0])
+    for y, u in zip(Y, U, strict=True):
+        xh, zh = joint.observe(y, u_prev)
+        e_joint.append(md.evaluate_outputs(xh, zh, u_prev)["SOC"])
+        nis.append(joint.diagnostics()["NIS"])
+        u_prev = u
+    e_joint = np.array(e_joint) - soc
+    par = joint.parameters
+    ds, k = (par["Positive particle diffusivity [m2.s-1]"],
+             par["Positive electrode reaction rate constant [m2.5.mol-0.5.s-1]"])
+    # measured (loaded machine, seed 1): plain 2.14 points at 10 min and 1.35 at 15 min;
+    # joint 0.037 and -0.11, mean |error| over the last 5 min 7.2x smaller; Ds_p 1.976e-14
+    # (true 2e-14, model 2.4e-14); k_p 7.49e-10 (true 6.31e-10, model 7.57e-10): the
+    # voltage of this charge barely tells k_p; NIS mean 0.53, below the 95 % chi-square
+    # bounds [1.22, 2.97] (a conservative filter: the tuned Q_w is generous)
+    assert e_plain[20] > 1.5  # the bias exists (the 2.4-point EKF bias of issue 11)
+    assert abs(e_joint[20]) < 1.0  # requirement: within 2 points after 10 min
+    assert abs(e_joint[-1]) < 0.5  # requirement: within 1 point at the end
+    ratio = np.abs(e_plain[20:]).mean() / np.abs(e_joint[20:]).mean()
+    assert ratio > 4
+    assert abs(ds - 2e-14) / 2e-14 < 0.05  # started 20 % off
+    assert abs(k - 6.3066e-10) <= 1.1 * abs(7.567e-10 - 6.3066e-10)  # no worse than nominal
+    check = nis_consistency(nis[10:], n_y=2)
+    assert not check.overconfident, check
+    assert joint.diagnostics()["weakly observable"] == 0.0  # 2 mV sensor: never flagged

@@ -15,9 +15,36 @@ physical ``(x, z)``:
 (b) **output disturbance** (:func:`output_disturbance`, any DAEModel): a bias ``d`` per
     measured output, ``y = h(x, z, u) + d``.
 
-Measured choice of the default (:data:`DEFAULT_BIAS`): see :func:`p2d_voltage_estimator`
-and the numbers there (P2D plant "paper", model "paper-controller", 2 mV noise, 63 A/m^2
-charge from SOC 20 %, initial estimates 30 points off in both directions).
+Measured choice of the default, :data:`DEFAULT_BIAS` = ``"parameters"`` [decision].
+Set-up: :class:`~lionmpc.studies.p2d.P2DStudy` cells (plant "paper" = Table AIII with
+``n_r = 10``, model "paper-controller" = Table AIV with ``n_r = 4``), dt = 30 s, 2 mV
+voltage noise, a closed-loop-like charge (63 A/m^2 until 4.15 V, then tapered, V <= 4.18
+V, 20 min), :func:`p2d_voltage_estimator` with its defaults and the initial SOC estimate
+30 points off. SOC error [points] at 10 min / at the end (20 min):
+
+=============================  ==============  ==============  ==============  ==============
+plant SOC0, guess              40 %, 10 %      40 %, 70 %      35 %, 5 %       35 %, 65 %
+=============================  ==============  ==============  ==============  ==============
+plain EKF                      2.09 / 0.70     2.14 / 0.72     2.21 / 0.82     2.34 / 0.84
+(a) parameters Ds_p, k_p       -0.95 / -0.11   0.04 / -0.01    -1.25 / -0.09   -0.43 / -0.02
+(b) voltage disturbance        -0.53 / -1.50   2.91 / 2.57     -1.27 / -2.38   3.73 / 3.08
+=============================  ==============  ==============  ==============  ==============
+
+(a) meets the aim (within 2 points after 10 min, within 1 at the end) in all four; the
+plain EKF keeps its ~2-point bias through the constant-current phase; (b) does not help:
+with the voltage alone a constant voltage offset and an SOC offset are nearly the same
+signal (they differ only through the OCV's curvature), so the bias state trades one for
+the other and ends 1.5-3 points off. (a) estimates the positive particle diffusivity to
+1.95-1.99e-14 m2/s (true 2e-14, model 2.4e-14); ``k_p`` is barely identifiable from these
+charges (7.47e-10, 6.31e-10, 8.85e-10, 7.97e-10 against the true 6.31e-10): estimating
+``Ds_p`` alone gives the same SOC errors (-0.94 / -0.11 and 0.04 / -0.01 at 40 %), both are
+kept since Table AIV changes both. Cost: one EKF step on the 35-state augmented model
+takes about as long as on the 33-state model (0.6-0.8 s on the loaded machine, either).
+Two settings of :func:`p2d_voltage_estimator` matter for all three variants: the SOC
+prior along the lithiation direction (``soc_std``) and the lithium-inventory
+pseudo-measurement (``inventory_std``); without the latter a 30-point error leaves a
+lithium-inventory error and the plain EKF is 5.5 (low guess) points off at 10 min, (a)
+7.2.
 """
 
 from __future__ import annotations
