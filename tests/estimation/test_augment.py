@@ -3,6 +3,8 @@ that returns the physical state, the observability flag, and the P2D mismatch ru
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -167,7 +169,10 @@ def test_wrapper_follows_the_protocol_and_resumes(tf_model, tf_x0z0):
     snap = est.get_state()
     cont = [est.observe(ys[k], [1.0])[0] for k in range(4, 8)]
     est2, _ = _tf_wrapped(tf_model, 0.4)
-    est2.set_state(snap)
+    # through the JSON encoding of the closed loop's checkpoints
+    from lionmpc.control.recording import decode, encode
+
+    est2.set_state(decode(json.loads(json.dumps(encode(snap)))))
     again = [est2.observe(ys[k], [1.0])[0] for k in range(4, 8)]
     np.testing.assert_array_equal(np.array(cont), np.array(again))
     assert est2.diagnostics() == est.diagnostics()
