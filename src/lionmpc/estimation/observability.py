@@ -20,7 +20,8 @@ estimate may drift). Default: ``N = 10`` samples, ``threshold = 1`` unit (one SO
 point, the accuracy the bias-free estimators aim at). At rest ``C v`` is the OCV slope
 ``dU/dSOC``, so for the paper's cell (slope >= 2.7 mV per SOC point between 0 and 100 %)
 with a 2 mV sensor ``resolution <= 0.23`` points: never flagged; with a 10 mV sensor
-the 25-45 % plateau (2.7-4 mV/%) is flagged and 60-100 % (> 8 mV/%) is not.
+(flag below 10 / sqrt(10) = 3.2 mV per point) the plateau at about 30-45 % SOC
+(2.7-3.1 mV/%) is flagged and 60-100 % (> 8 mV/%) is not (tested at 35 % and 90 %).
 """
 
 from __future__ import annotations
