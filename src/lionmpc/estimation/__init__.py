@@ -2,6 +2,7 @@
 Kalman filter (output feedback)."""
 
 from lionmpc.estimation.ekf import ExtendedKalmanFilter
+from lionmpc.estimation.mhe import MovingHorizonEstimator
 from lionmpc.estimation.state_map import P2DStateMap
 
-__all__ = ["ExtendedKalmanFilter", "P2DStateMap"]
+__all__ = ["ExtendedKalmanFilter", "MovingHorizonEstimator", "P2DStateMap"]
