@@ -366,7 +366,7 @@ class MovingHorizonEstimator:
         held = (np.tile(x[:, None], (1, K)), np.tile(z[:, None], (1, K)))
         try:
             zc = self.model.consistent_algebraic(x, u, z)
-        except Exception:  # noqa: BLE001 - a failed guess only costs iterations
+        except Exception:  # a failed guess only costs iterations
             return held
         xu = np.concatenate([x, u])
         V0 = np.concatenate([np.tile(x, K), np.tile(zc, K)])
@@ -381,7 +381,7 @@ class MovingHorizonEstimator:
             Zc = np.asarray(res["zf"]).reshape(nz, K, order="F")
             if np.all(np.isfinite(Xc)) and np.all(np.isfinite(Zc)):
                 return Xc, Zc
-        except Exception:  # noqa: BLE001
+        except Exception:
             pass
         return held
 
@@ -455,7 +455,7 @@ class MovingHorizonEstimator:
                 raise RuntimeError("non-finite EKF step")
             self.x_bar, self.P_bar = ekf.x.copy(), 0.5 * (ekf.P + ekf.P.T)
             note = ""
-        except Exception as err:  # noqa: BLE001 - keep the previous solution's estimate
+        except Exception as err:  # keep the previous solution's estimate
             self.x_bar = np.clip(Xs[:, 1] if Xs.shape[1] > 1 else Xs[:, 0], self.x_lb,
                                  self.x_ub)
             self.P_bar = self.P_bar + self.Q_w
@@ -488,7 +488,7 @@ class MovingHorizonEstimator:
             x_pred = self.x_bar.copy()
             try:
                 z_pred = self.model.consistent_algebraic(x_pred, u, self.z)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 z_pred = self.z.copy()
         y_pred = np.asarray(self._meas_fn(x_pred, z_pred, u)[0]).ravel()
         innov = y - y_pred
@@ -519,12 +519,12 @@ class MovingHorizonEstimator:
                 sol = self._solver_warm(**args)
             else:
                 sol = self._solver(**args)
-        except Exception as exc:  # noqa: BLE001 - recorded, EKF fallback
+        except Exception as exc:  # recorded, EKF fallback
             err = " ".join(str(exc).split())[:200]
         elapsed = time.perf_counter() - t0
         try:
             stats = dict((self._solver if self._lam is None else self._solver_warm).stats())
-        except Exception:  # noqa: BLE001
+        except Exception:
             stats = {}
         status = str(stats.get("return_status", "exception: " + err if err else "unknown"))
         iters = int(stats.get("iter_count", 0))
@@ -544,7 +544,7 @@ class MovingHorizonEstimator:
                 self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
                 self.x, self.z, self.P = Xs[:, n - 1].copy(), Zs[:, n - 1].copy(), P
                 P_pred_S = S
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 ok = False
                 status = f"{status}; post-processing failed: {' '.join(str(exc).split())[:120]}"
         if not ok:
@@ -571,7 +571,7 @@ class MovingHorizonEstimator:
             ekf.predict(u)
             self.x_bar = ekf.x.copy()
             return 0.5 * (ekf.P + ekf.P.T)
-        except Exception:  # noqa: BLE001
+        except Exception:
             return self.P + self.Q_w
 
     def _fallback(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -589,7 +589,7 @@ class MovingHorizonEstimator:
             ekf.update(y, u)
             if np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P)):
                 self.x, self.z, self.P = ekf.x.copy(), ekf.z.copy(), ekf.P.copy()
-        except Exception:  # noqa: BLE001 - keep the previous estimate, grow P
+        except Exception:  # keep the previous estimate, grow P
             self.P = self.P + self.Q_w
         ekf.innovations.clear()
         return S
@@ -712,8 +712,8 @@ class MovingHorizonEstimator:
             if lam[0].size != self._nw or lam[1].size != self._lbg.size:
                 raise ValueError(f"MHE state: lam_x needs {self._nw}, lam_g "
                                  f"{self._lbg.size} entries")
-        arrays = [x, z, xb, P, Pb, Y, U] + (list(lam) if lam is not None else []) + ([w] if w is not None else []) + (
-            [*lin[0], *lin[1]] if lin is not None else [])
+        arrays = [x, z, xb, P, Pb, Y, U] + (list(lam) if lam is not None else []) + (
+            [w] if w is not None else []) + ([*lin[0], *lin[1]] if lin is not None else [])
         if not all(np.all(np.isfinite(a)) for a in arrays):
             raise ValueError("MHE state must be finite")
         innov = np.asarray(state.get("innovations", np.zeros((0, self.ny))),
