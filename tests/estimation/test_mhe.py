@@ -84,7 +84,7 @@ def test_fallback_is_the_ekf_when_every_solve_fails(tf_model):
     # one IPOPT iteration never converges from these guesses: every sample falls back
     # to the EKF step from the previous estimate and covariance, so the MHE reproduces
     # an EKF on the same data (round-off)
-    ys, us, truth = _tf_data(tf_model, 0.05, 2.0, 5, noise=1e-3)
+    ys, us, _ = _tf_data(tf_model, 0.05, 2.0, 5, noise=1e-3)
     kw = _tf_kw(tf_model, 0.15)
     mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=3, max_iter=1, **kw)
     ekf = ExtendedKalmanFilter(tf_model, DT_TF, ["z"], **kw)
@@ -100,7 +100,7 @@ def test_fallback_is_the_ekf_when_every_solve_fails(tf_model):
 
 
 def test_covariance_and_diagnostics(tf_model):
-    ys, us, truth = _tf_data(tf_model, 0.05, 2.0, 10, noise=1e-3)
+    ys, us, _ = _tf_data(tf_model, 0.05, 2.0, 10, noise=1e-3)
     kw = _tf_kw(tf_model, 0.15)
     mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=4, **kw)
     ekf = ExtendedKalmanFilter(tf_model, DT_TF, ["z"], **kw)
@@ -118,8 +118,8 @@ def test_covariance_and_diagnostics(tf_model):
             "status", "objective", "window", "failed solves"} <= set(d)
     assert d["window"] == 4.0 and d["status"] == "Solve_Succeeded"
     # the innovation is the EKF's on the same data (a priori, measured minus predicted):
-    # both estimates converged, measured 1e-6 V apart
-    assert d["innovation z"] == pytest.approx(ekf.innovations[-1][0], abs=2e-5)
+    # both estimates converged, measured 6e-7 V apart (innovation 5.3e-5 V)
+    assert d["innovation z"] == pytest.approx(ekf.innovations[-1][0], abs=1e-5)
     nu, s = d["innovation z"], d["innovation std z"]
     assert d["NIS"] == pytest.approx((nu / s) ** 2, rel=1e-9)
     assert len(mhe.innovations) == 10
@@ -193,9 +193,10 @@ def test_mhe_in_the_closed_loop(tf_model, tf_plant_model, tf_x0z0):
     assert res.outcome == "completed"
     err = np.abs(res.x_hat[:, 0] - res.x[:-1, 0])
     # the EKF's test gets below 0.03 after 3 samples; the MHE's first update already
-    # removes the 0.10 initial error (measured max error 0.018 over the run: the +10 %
-    # W mismatch); the plant settles within 0.01 of the setpoint as with the EKF
-    assert err.max() < 0.03
+    # removes the 0.10 initial error (measured max error 0.010 over the run, from the
+    # +10 % W mismatch; 0.01 margin); the plant settles within 0.01 of the setpoint as
+    # with the EKF (measured 0.904)
+    assert err[0] < 0.01 and err.max() < 0.02
     assert abs(res.output("y")[-1] - 0.9) < 0.01
     assert mhe.failed_solves == 0 and not res.fallback.any()
     assert len(mhe.statuses) == 30
@@ -269,24 +270,35 @@ def test_p2d_converges_from_30_soc_points_off_under_noise():
 
 
 @pytest.mark.slow
-def test_p2d_perfect_model_noise_free_recovers_the_state():
-    # the controller's own cell as plant (IDAS 1e-8), no noise, 10 SOC points off:
-    # measured SOC error after 20 samples 0.0x %; the voltage residual is the
-    # collocation error of one degree-4 element per 30 s (0.1 mV)
+def test_p2d_perfect_model_noise_free():
+    # the controller's own cell as plant (IDAS 1e-8), no noise, 2C, 10 SOC points off.
+    # Measured: the voltage is matched (innovation 0.05 mV at the end, from -58 mV), the
+    # SOC error falls 10 -> 0.81 % in 10 min (EKF on the same data: 1.47 %) and then
+    # creeps down (0.90 -> 0.81 % over the last 5 samples): with the voltage alone the
+    # split of lithium between the electrodes is weakly observable over a 5-min
+    # window, so the prior still holds part of the initial error (Q_w = 1e-9: the same
+    # 0.81 %). Bounds: measured + 0.3 % SOC, 0.15 mV.
     study, _, model, opts, lb, ub = _p2d()
     dae = model.dae
     ys, us = _p2d_data(model, study.dt, 20, SOC0, I_CHARGE, 0.0)
     xg, zg = model.initial_state(SOC0 + 10.0)
-    mhe = MovingHorizonEstimator(dae, study.dt, ["V"], Q_w=1e-6, R_v=(2e-3) ** 2, x0=xg,
-                                 z0=zg, P0=1e-2, options=opts, x_lb=lb, x_ub=ub, N=10)
+    kw = dict(Q_w=1e-6, R_v=(2e-3) ** 2, x0=xg, z0=zg, P0=1e-2, options=opts, x_lb=lb,
+              x_ub=ub)
+    mhe = MovingHorizonEstimator(dae, study.dt, ["V"], N=10, **kw)
+    ekf = ExtendedKalmanFilter(dae, study.dt, ["V"], **kw)
     i_soc = dae.output_index("SOC")
-    err = [_soc(dae, *mhe.observe(y, u), u) - y[i_soc] for y, u in zip(ys, us, strict=True)]
-    assert abs(err[0]) == pytest.approx(10.0, abs=0.2)
-    assert np.abs(err[-5:]).max() < MEASURED_PERFECT_BOUND
+    err, e_ekf, innov = [], [], []
+    for y, u in zip(ys, us, strict=True):
+        err.append(_soc(dae, *mhe.observe(y, u), u) - y[i_soc])
+        innov.append(mhe.diagnostics()["innovation V"])
+        e_ekf.append(_soc(dae, *ekf.observe(y, u), u) - y[i_soc])
+    err = np.array(err)
+    assert abs(err[0]) == pytest.approx(8.1, abs=0.5)  # the first update: 10 -> 8.1 %
+    assert np.abs(err[-5:]).max() < 1.2
+    assert np.all(np.diff(err[-5:]) < 0)  # still converging
+    assert abs(err[-1]) < abs(e_ekf[-1])
+    assert np.abs(innov[-5:]).max() < 2e-4
     assert mhe.failed_solves == 0
-
-
-MEASURED_PERFECT_BOUND = 0.2
 
 
 @pytest.mark.slow
@@ -299,11 +311,13 @@ def test_p2d_collocation_interval_against_idas_1e10():
     mhe = MovingHorizonEstimator(dae, study.dt, ["V"], Q_w=1e-6, R_v=(2e-3) ** 2, x0=x0,
                                  z0=z0, P0=1e-2, options=opts, x_lb=lb, x_ub=ub, N=1)
     u = np.array([63.0])
-    Xc, Zc = mhe._simulate(x0, z0, u)
+    Xc, Zc = mhe._nlp.simulate(x0, z0, u)
     ref = Simulator(dae, study.dt, IntegratorOptions(abstol=1e-10, reltol=1e-10))
     xr, zr = ref.step(x0, z0, u)
     V = dae.evaluate_outputs(Xc[:, -1], Zc[:, -1], u)["V"]
     Vr = dae.evaluate_outputs(xr, zr, u)["V"]
-    # measured |dV| = ... mV, max |dx| = ... (scaled states)
+    # measured |dV| = 0.053 mV, max |dx| = 5.0e-4 (scaled states); at 1C 0.016 mV, at
+    # 8C 0.18 mV (the controller's figure); IDAS at the plant's 1e-5: 0.0004 mV.
+    # Bounds: about 2x the measured values
     assert abs(V - Vr) < 1e-4
     assert np.abs(Xc[:, -1] - xr).max() < 1e-3

@@ -69,12 +69,12 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
+from lionmpc.estimation._mhe_nlp import WindowNLP, inv_factor
 from lionmpc.estimation.ekf import ExtendedKalmanFilter, _cov
 from lionmpc.models.dae import DAEModel
-from lionmpc.models.simulator import IntegratorOptions, make_integrator
+from lionmpc.models.simulator import IntegratorOptions
 
 #: allowed window length [samples], collocation degree and elements per interval
 N_RANGE = (1, 1000)
@@ -98,18 +98,6 @@ def _pd(name: str, value: Any, n: int) -> np.ndarray:
         raise ValueError(f"{name} must be positive definite for the MHE (its inverse is a "
                          "weight of the cost)")
     return a
-
-
-def _inv_factor(P: np.ndarray) -> np.ndarray:
-    """``L`` with ``L' L = P^-1`` (symmetrized; eigenvalues floored at 1e-14 max)."""
-    P = 0.5 * (P + P.T)
-    try:
-        Lc = np.linalg.cholesky(P)
-        return np.linalg.solve(Lc, np.eye(P.shape[0]))
-    except np.linalg.LinAlgError:
-        ev, V = np.linalg.eigh(P)
-        ev = np.maximum(ev, 1e-14 * max(float(ev.max()), 1e-300))
-        return (V / np.sqrt(ev)).T
 
 
 def _vector(name: str, value: Any, n: int) -> np.ndarray:
@@ -200,132 +188,9 @@ class MovingHorizonEstimator:
         # ----- the pieces: arrival/fallback EKF, guess integrator, NLP ------------------
         self._ekf = ExtendedKalmanFilter(model, dt, self.measured, self.Q_w, self.R_v, x0,
                                          z0, P0, self.options, lb, ub)
-        self._build_nlp()
-        tau = np.asarray(ca.collocation_points(self.degree, "radau"))
-        h = self.dt / self.elements
-        grid = np.concatenate([e * h + h * tau for e in range(self.elements)])
-        self._guess_F = make_integrator(model, grid, self.options, name=f"{model.name}_mhe_g")
+        self._nlp = WindowNLP(self)
         self._x0, self._z0, self._P0 = x0, z0, P0
         self.reset()
-
-    # ----- construction ---------------------------------------------------------------
-    def _build_nlp(self) -> None:
-        model, N = self.model, self.N
-        nx, nz, nu, ny = self.nx, self.nz, self.nu, self.ny
-        d, ne = self.degree, self.elements
-        K = d * ne
-        h = self.dt / ne
-        C, D, _ = ca.collocation_coeff(ca.collocation_points(d, "radau"))
-        C, D = np.asarray(C), np.asarray(D).ravel()
-        f = model.dae_function
-        y_all = ca.vertcat(*[model.outputs[n] for n in self.measured])
-        hfun = ca.Function("mhe_h", [model.x, model.z, model.u], [y_all])
-        Lq = ca.DM(_inv_factor(self.Q_w))
-        Lr = ca.DM(_inv_factor(self.R_v))
-
-        x_bar = ca.SX.sym("x_bar", nx)
-        Lp = ca.SX.sym("Lp", nx, nx)
-        Y = ca.SX.sym("Y", ny, N)
-        U = ca.SX.sym("U", nu, N)
-        mask = ca.SX.sym("mask", N)
-        z_ref = ca.SX.sym("z_ref", nz)
-        X0, Z0 = ca.SX.sym("X0", nx), ca.SX.sym("Z0", nz)
-        blocks, g = [X0, Z0], [f(X0, Z0, U[:, 0])[1]]
-        r0 = Lr @ (Y[:, 0] - hfun(X0, Z0, U[:, 0]))
-        J = ca.sumsqr(Lp @ (X0 - x_bar)) + mask[0] * ca.sumsqr(r0)
-        xs_fn_out, zs_fn_out = [X0], [Z0]
-        Xk = X0
-        # one interval's collocation residual, for the interval Jacobians A_i
-        xa, ua = ca.SX.sym("xa", nx), ca.SX.sym("ua", nu)
-        Xca, Zca = ca.SX.sym("Xca", nx, K), ca.SX.sym("Zca", nz, K)
-        res_a = self._interval_residual(f, C, D, h, xa, Xca, Zca, ua, ca.SX.zeros(nx), 1.0,
-                                        ca.SX.zeros(nz))[0]
-        Va = ca.vertcat(ca.vec(Xca), ca.vec(Zca))
-        # A = d x_end / d x_start of one interval, by implicit differentiation of its
-        # collocation equations (sparse LU inside CasADi)
-        jac = ca.Function("mhe_interval_jacs", [xa, Xca, Zca, ua],
-                          [ca.jacobian(res_a, Va), ca.jacobian(res_a, xa)])
-        xm, um = ca.MX.sym("xm", nx), ca.MX.sym("um", nu)
-        Xm, Zm = ca.MX.sym("Xm", nx, K), ca.MX.sym("Zm", nz, K)
-        GV, Gx = jac(xm, Xm, Zm, um)
-        dV = -ca.solve(GV, Gx, "csparse")
-        self._interval_A = ca.Function("mhe_interval_A", [xm, Xm, Zm, um],
-                                       [dV[(K - 1) * nx:K * nx, :]])
-        # the same collocation equations solved for one interval: the prediction
-        G = ca.Function("mhe_interval_res", [Va, ca.vertcat(xa, ua)], [res_a])
-        self._interval_solve = ca.rootfinder(
-            "mhe_interval", "newton", G, {"abstol": 1e-10, "max_iter": 30,
-                                          "error_on_fail": False})
-        self._interval_res = G
-        for i in range(1, N):
-            Xc, Zc, Wi = ca.SX.sym(f"Xc{i}", nx, K), ca.SX.sym(f"Zc{i}", nz, K), ca.SX.sym(
-                f"W{i}", nx)
-            res, Xk = self._interval_residual(f, C, D, h, Xk, Xc, Zc, U[:, i], Wi, mask[i],
-                                              z_ref)
-            g.append(res)
-            blocks += [ca.vec(Xc), ca.vec(Zc), Wi]
-            ri = Lr @ (Y[:, i] - hfun(Xk, Zc[:, K - 1], U[:, i]))
-            J += ca.sumsqr(Lq @ Wi) + mask[i] * ca.sumsqr(ri)
-            xs_fn_out.append(Xk)
-            zs_fn_out.append(Zc[:, K - 1])
-        w = ca.vertcat(*blocks)
-        par = ca.vertcat(x_bar, ca.vec(Lp), ca.vec(Y), ca.vec(U), mask, z_ref)
-        self._nb = (nx + nz) * K + nx  # entries per interval block
-        self._K = K
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol,
-                "ipopt.acceptable_tol": 1e-6, "error_on_fail": False,
-                "ipopt.mu_strategy": "adaptive", "ipopt.mu_init": 1e-4,
-                "ipopt.warm_start_bound_push": 1e-8, "ipopt.warm_start_mult_bound_push": 1e-8,
-                "ipopt.mumps_pivot_order": 0, "ipopt.mumps_mem_percent": 5}
-        opts.update(self.solver_options)
-        nlp = {"x": w, "p": par, "f": J, "g": ca.vertcat(*g)}
-        self._solver = ca.nlpsol(f"{model.name}_mhe", "ipopt", nlp, opts)
-        # from the second solve on: the shifted primal-dual solution with a small barrier
-        # (about half the iterations on the P2D: 4-5 against 5-10 per sample)
-        warm = {**opts, "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6}
-        warm.update(self.solver_options)
-        self._solver_warm = ca.nlpsol(f"{model.name}_mhe_warm", "ipopt", nlp, warm)
-        self._ng_blk = (nx + nz) * K
-        self._traj_fn = ca.Function("mhe_traj", [w], [ca.horzcat(*xs_fn_out),
-                                                      ca.horzcat(*zs_fn_out)])
-        self._meas_fn = ca.Function(
-            "mhe_meas", [model.x, model.z, model.u],
-            [y_all, ca.jacobian(y_all, model.x), ca.jacobian(y_all, model.z),
-             ca.jacobian(model.alg, model.x), ca.jacobian(model.alg, model.z)])
-        ng = int(ca.vertcat(*g).numel())
-        self._lbg = self._ubg = np.zeros(ng)
-        inf = np.inf
-        lbx = [self.x_lb, np.full(nz, -inf)]
-        ubx = [self.x_ub, np.full(nz, inf)]
-        for _ in range(1, N):
-            lbx += [np.tile(self.x_lb, K), np.full(nz * K + nx, -inf)]
-            ubx += [np.tile(self.x_ub, K), np.full(nz * K + nx, inf)]
-        self._lbx, self._ubx = np.concatenate(lbx), np.concatenate(ubx)
-        self._nw = int(w.numel())
-
-    @staticmethod
-    def _interval_residual(f: ca.Function, C: np.ndarray, D: np.ndarray, h: float,
-                           x_start: Any, Xc: Any, Zc: Any, u: Any, w: Any, active: Any,
-                           z_ref: Any) -> tuple[Any, Any]:
-        """Radau collocation residuals of one interval (``ne`` elements of degree ``d``,
-        ``Xc``/``Zc`` one column per node) with the noise rate ``w / dt`` added to the
-        ODE; ``active = 0`` masks the interval (``dx/dt = w / dt``, ``z = z_ref``).
-        Returns the residual and the state at the interval's end."""
-        d = C.shape[1]
-        ne = Xc.shape[1] // d
-        dt = h * ne
-        res = []
-        Xk = x_start
-        for e in range(ne):
-            Xs = ca.horzcat(Xk, Xc[:, e * d:(e + 1) * d])
-            for j in range(d):
-                col = e * d + j
-                ode, alg = f(Xc[:, col], Zc[:, col], u)
-                res += [Xs @ C[:, j] - h * (active * ode + w / dt),
-                        active * alg + (1 - active) * (Zc[:, col] - z_ref)]
-            Xk = Xs @ D
-        return ca.vertcat(*res), Xk
 
     def reset(self) -> None:
         """Back to the state right after construction (no sample seen)."""
@@ -351,69 +216,6 @@ class MovingHorizonEstimator:
         self._last: dict[str, Any] = {}
 
     # ----- helpers ----------------------------------------------------------------------
-    def _block(self, i: int) -> slice:
-        """Slice of interval ``i`` (1..N-1) in the decision vector."""
-        s = self.nx + self.nz + (i - 1) * self._nb
-        return slice(s, s + self._nb)
-
-    def _simulate(self, x: np.ndarray, z: np.ndarray, u: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        """Nodes ``(Xc, Zc)`` (nx x K, nz x K) of one interval from ``x`` under ``u``:
-        the collocation equations solved by Newton's method (the NLP's own
-        discretization); an IDAS simulation if Newton fails; the held state if both
-        fail."""
-        nx, nz, K = self.nx, self.nz, self._K
-        held = (np.tile(x[:, None], (1, K)), np.tile(z[:, None], (1, K)))
-        try:
-            zc = self.model.consistent_algebraic(x, u, z)
-        except Exception:  # a failed guess only costs iterations
-            return held
-        xu = np.concatenate([x, u])
-        V0 = np.concatenate([np.tile(x, K), np.tile(zc, K)])
-        V = np.asarray(self._interval_solve(V0, xu)).ravel()
-        r = np.asarray(self._interval_res(V, xu)).ravel()
-        if np.all(np.isfinite(V)) and np.max(np.abs(r)) < 1e-8:
-            return (V[:nx * K].reshape(nx, K, order="F"),
-                    V[nx * K:].reshape(nz, K, order="F"))
-        try:
-            res = self._guess_F(x0=x, z0=zc, p=u)
-            Xc = np.asarray(res["xf"]).reshape(nx, K, order="F")
-            Zc = np.asarray(res["zf"]).reshape(nz, K, order="F")
-            if np.all(np.isfinite(Xc)) and np.all(np.isfinite(Zc)):
-                return Xc, Zc
-        except Exception:
-            pass
-        return held
-
-    def _shift(self, v: np.ndarray, head: int, blk: int, slide: bool) -> np.ndarray:
-        """Shift a per-stage vector (``head`` entries of the window start, then one
-        block of ``blk`` per interval) by one sample when the window slides: the head
-        takes the first interval's end values' place approximately (kept), blocks move
-        one up, the newest block is zero."""
-        if not slide or self.N == 1:
-            return v.copy()
-        out = v.copy()
-        out[head:-blk] = v[head + blk:]
-        out[-blk:] = 0.0
-        return out
-
-    def _linearize(self, w: np.ndarray, n: int, Xs: np.ndarray, Zs: np.ndarray
-                   ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Interval Jacobians ``A_i`` (i = 1..n-1) and output Jacobians ``C_j``
-        (j = 0..n-1) along the trajectory in ``w``."""
-        nx, nz, K = self.nx, self.nz, self._K
-        A, Cs = [], []
-        for j in range(n):
-            u = self._U[j]
-            if j > 0:
-                blk = w[self._block(j)]
-                Xc = blk[:nx * K].reshape(nx, K, order="F")
-                Zc = blk[nx * K:(nx + nz) * K].reshape(nz, K, order="F")
-                A.append(np.asarray(self._interval_A(Xs[:, j - 1], Xc, Zc, u)))
-            _, hx, hz, gx, gz = (np.asarray(m) for m in self._meas_fn(Xs[:, j], Zs[:, j], u))
-            Cs.append(hx - hz @ np.linalg.solve(gz, gx) if nz else hx)
-        return A, Cs
-
     def _riccati(self, A: list[np.ndarray], Cs: list[np.ndarray]
                  ) -> tuple[np.ndarray, np.ndarray]:
         """EKF recursion from ``P_bar`` through the window: (P at the window end, the
@@ -435,7 +237,7 @@ class MovingHorizonEstimator:
         the previous window's solution, whose estimate of the new start sample is the
         new ``x_bar``; after a fallback sample (no solution), an IDAS EKF step from the
         leaving sample's estimate. Returns "" or a failure note."""
-        Xs, Zs = (np.asarray(m) for m in self._traj_fn(self._w))
+        Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(self._w))
         if self._lin is not None:
             A, Cs = self._lin
             P, C = self.P_bar, Cs[0]
@@ -482,7 +284,7 @@ class MovingHorizonEstimator:
         # the prediction of this sample from the previous estimate (= the new interval's
         # initial guess); the first sample has no interval
         if self._started:
-            Xc_new, Zc_new = self._simulate(self.x, self.z, u)
+            Xc_new, Zc_new = self._nlp.simulate(self.x, self.z, u)
             x_pred, z_pred = Xc_new[:, -1], Zc_new[:, -1]
         else:
             x_pred = self.x_bar.copy()
@@ -490,7 +292,7 @@ class MovingHorizonEstimator:
                 z_pred = self.model.consistent_algebraic(x_pred, u, self.z)
             except Exception:
                 z_pred = self.z.copy()
-        y_pred = np.asarray(self._meas_fn(x_pred, z_pred, u)[0]).ravel()
+        y_pred = np.asarray(self._nlp.meas_fn(x_pred, z_pred, u)[0]).ravel()
         innov = y - y_pred
         self.innovations.append(innov)
         # the window: slide (arrival update, shift) or grow
@@ -511,19 +313,20 @@ class MovingHorizonEstimator:
         t0 = time.perf_counter()
         sol, stats, err = None, {}, ""
         try:
-            args = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
-                    "lbg": self._lbg, "ubg": self._ubg}
+            args = {"x0": w0, "p": par, "lbx": self._nlp.lbx, "ubx": self._nlp.ubx,
+                    "lbg": self._nlp.lbg, "ubg": self._nlp.ubg}
+            nlp = self._nlp
             if self._lam is not None:  # warm start: the shifted multipliers, barrier small
-                args["lam_x0"] = self._shift(self._lam[0], self.nx + self.nz, self._nb, slide)
-                args["lam_g0"] = self._shift(self._lam[1], self.nz, self._ng_blk, slide)
-                sol = self._solver_warm(**args)
+                args["lam_x0"] = nlp.shift(self._lam[0], self.nx + self.nz, nlp.nb, slide)
+                args["lam_g0"] = nlp.shift(self._lam[1], self.nz, nlp.ng_blk, slide)
+                sol = self._nlp.solver_warm(**args)
             else:
-                sol = self._solver(**args)
+                sol = self._nlp.solver(**args)
         except Exception as exc:  # recorded, EKF fallback
             err = " ".join(str(exc).split())[:200]
         elapsed = time.perf_counter() - t0
         try:
-            stats = dict((self._solver if self._lam is None else self._solver_warm).stats())
+            stats = dict((self._nlp.solver if self._lam is None else self._nlp.solver_warm).stats())
         except Exception:
             stats = {}
         status = str(stats.get("return_status", "exception: " + err if err else "unknown"))
@@ -533,10 +336,10 @@ class MovingHorizonEstimator:
         if ok:
             try:
                 w = np.asarray(sol["x"]).ravel()
-                Xs, Zs = (np.asarray(m) for m in self._traj_fn(w))
+                Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(w))
                 if not (np.all(np.isfinite(w)) and np.all(np.isfinite(Xs))):
                     raise RuntimeError("non-finite solution")
-                A, Cs = self._linearize(w, n, Xs, Zs)
+                A, Cs = self._nlp.linearize(w, self._U, n, Xs, Zs)
                 P, S = self._riccati(A, Cs)
                 if not np.all(np.isfinite(P)):
                     raise RuntimeError("non-finite covariance")
@@ -582,7 +385,7 @@ class MovingHorizonEstimator:
         try:
             if self._started:
                 ekf.predict(u)
-            _, hx, hz, gx, gz = (np.asarray(m) for m in self._meas_fn(
+            _, hx, hz, gx, gz = (np.asarray(m) for m in self._nlp.meas_fn(
                 ekf.x, self.model.consistent_algebraic(ekf.x, u, ekf.z), u))
             C = hx - hz @ np.linalg.solve(gz, gx) if self.nz else hx
             S = C @ ekf.P @ C.T + self.R_v
@@ -596,28 +399,28 @@ class MovingHorizonEstimator:
 
     def _initial_guess(self, slide: bool, n: int, x_pred: np.ndarray, z_pred: np.ndarray,
                        Xc_new: np.ndarray | None, Zc_new: np.ndarray | None) -> np.ndarray:
-        nx, nz, K, N = self.nx, self.nz, self._K, self.N
+        nx, nz, K, N = self.nx, self.nz, self._nlp.K, self.N
         if self._w is None:  # first sample
-            w = np.empty(self._nw)
+            w = np.empty(self._nlp.nw)
             w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
         else:
             w = self._w.copy()
             if slide and N > 1:  # drop the oldest sample
-                Xs, Zs = (np.asarray(m) for m in self._traj_fn(w))
+                Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(w))
                 w[:nx], w[nx:nx + nz] = Xs[:, 1], Zs[:, 1]
                 for i in range(1, N - 1):
-                    w[self._block(i)] = self._w[self._block(i + 1)]
+                    w[self._nlp.block(i)] = self._w[self._nlp.block(i + 1)]
             elif N == 1:
                 w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
         if N > 1 and n > 1 and Xc_new is not None:
             blk = np.concatenate([np.clip(Xc_new, self.x_lb[:, None], self.x_ub[:, None]
                                           ).ravel(order="F"), Zc_new.ravel(order="F"),
                                   np.zeros(nx)])
-            w[self._block(n - 1)] = blk
+            w[self._nlp.block(n - 1)] = blk
         held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
                                np.tile(z_pred, K), np.zeros(nx)])
         for i in range(n, N):  # masked intervals: held at the newest state
-            w[self._block(i)] = held
+            w[self._nlp.block(i)] = held
         return w
 
     def _parameters(self, n: int, z_ref: np.ndarray) -> np.ndarray:
@@ -626,7 +429,7 @@ class MovingHorizonEstimator:
         U = np.tile(self._U[-1], (N, 1))
         Y[:n], U[:n] = self._Y, self._U
         mask = (np.arange(N) < n).astype(float)
-        Lp = _inv_factor(self.P_bar)
+        Lp = inv_factor(self.P_bar)
         return np.concatenate([self.x_bar, Lp.ravel(order="F"), Y.ravel(), U.ravel(), mask,
                                z_ref])
 
@@ -694,10 +497,10 @@ class MovingHorizonEstimator:
         w = None if state.get("w") is None else np.ravel(np.asarray(state["w"], dtype=float))
         if (x.size != nx or z.size != nz or xb.size != nx or P.shape != (nx, nx)
                 or Pb.shape != (nx, nx) or Y.shape[0] != U.shape[0] or Y.shape[0] > self.N
-                or (w is not None and w.size != self._nw)):
+                or (w is not None and w.size != self._nlp.nw)):
             raise ValueError(f"MHE state: x, x_bar need {nx}, z {nz} entries, P and P_bar "
                              f"{nx}x{nx}, Y and U at most N = {self.N} rows each, w "
-                             f"{self._nw} entries")
+                             f"{self._nlp.nw} entries")
         lin = None
         if state.get("A") is not None and state.get("C") is not None:
             A = np.asarray(state["A"], dtype=float).reshape(-1, nx, nx)
@@ -709,9 +512,9 @@ class MovingHorizonEstimator:
         if state.get("lam_x") is not None and state.get("lam_g") is not None:
             lam = (np.ravel(np.asarray(state["lam_x"], dtype=float)),
                    np.ravel(np.asarray(state["lam_g"], dtype=float)))
-            if lam[0].size != self._nw or lam[1].size != self._lbg.size:
-                raise ValueError(f"MHE state: lam_x needs {self._nw}, lam_g "
-                                 f"{self._lbg.size} entries")
+            if lam[0].size != self._nlp.nw or lam[1].size != self._nlp.lbg.size:
+                raise ValueError(f"MHE state: lam_x needs {self._nlp.nw}, lam_g "
+                                 f"{self._nlp.lbg.size} entries")
         arrays = [x, z, xb, P, Pb, Y, U] + (list(lam) if lam is not None else []) + (
             [w] if w is not None else []) + ([*lin[0], *lin[1]] if lin is not None else [])
         if not all(np.all(np.isfinite(a)) for a in arrays):
