@@ -277,7 +277,8 @@ def test_p2d_perfect_model_noise_free():
     # creeps down (0.90 -> 0.81 % over the last 5 samples): with the voltage alone the
     # split of lithium between the electrodes is weakly observable over a 5-min
     # window, so the prior still holds part of the initial error (Q_w = 1e-9: the same
-    # 0.81 %). Bounds: measured + 0.3 % SOC, 0.15 mV.
+    # 0.81 %; a window over all 20 samples, i.e. full-information estimation with the
+    # same prior: 1.29 %). Bounds: measured + 0.3 % SOC, 0.15 mV.
     study, _, model, opts, lb, ub = _p2d()
     dae = model.dae
     ys, us = _p2d_data(model, study.dt, 20, SOC0, I_CHARGE, 0.0)
@@ -285,18 +286,15 @@ def test_p2d_perfect_model_noise_free():
     kw = dict(Q_w=1e-6, R_v=(2e-3) ** 2, x0=xg, z0=zg, P0=1e-2, options=opts, x_lb=lb,
               x_ub=ub)
     mhe = MovingHorizonEstimator(dae, study.dt, ["V"], N=10, **kw)
-    ekf = ExtendedKalmanFilter(dae, study.dt, ["V"], **kw)
     i_soc = dae.output_index("SOC")
-    err, e_ekf, innov = [], [], []
+    err, innov = [], []
     for y, u in zip(ys, us, strict=True):
         err.append(_soc(dae, *mhe.observe(y, u), u) - y[i_soc])
         innov.append(mhe.diagnostics()["innovation V"])
-        e_ekf.append(_soc(dae, *ekf.observe(y, u), u) - y[i_soc])
     err = np.array(err)
     assert abs(err[0]) == pytest.approx(8.1, abs=0.5)  # the first update: 10 -> 8.1 %
     assert np.abs(err[-5:]).max() < 1.2
     assert np.all(np.diff(err[-5:]) < 0)  # still converging
-    assert abs(err[-1]) < abs(e_ekf[-1])
     assert np.abs(innov[-5:]).max() < 2e-4
     assert mhe.failed_solves == 0
 

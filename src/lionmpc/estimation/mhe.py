@@ -21,12 +21,15 @@ Decisions [decision]:
   (the controller's default, :class:`~lionmpc.control.problem.NMPCConfig`, the scheme
   of :mod:`lionmpc.control.collocation`), all CasADi SX with the exact Hessian, IPOPT.
   On the P2D (paper-controller cell, 3 points per region, n_r = 4, dt = 30 s) one
-  degree-4 element predicts the voltage after a 0 -> 63 A/m^2 step within 0.1 mV of
-  IDAS at 1e-10 (``tests/estimation/test_mhe.py``), far below the 2 mV voltage noise.
-  Multiple shooting with IDAS inside the NLP was not used: every IPOPT iteration would
-  need IDAS forward *and* second-order sensitivities per interval (the EKF's one
-  forward-sensitivity IDAS call per sample already costs about as much as a whole MHE
-  solve, see ``benchmarks/bench_estimators.py``).
+  degree-4 element predicts the voltage one interval after a step from rest within
+  0.016 / 0.053 / 0.18 mV of IDAS at 1e-10 at 1C / 3C / 8C (max state error 2e-3,
+  scaled; ``tests/estimation/test_mhe.py``), far below a 2 mV voltage noise. IDAS at the
+  plant's 1e-5 is more accurate (4e-4 mV) but multiple shooting with it inside the NLP
+  needs, per IPOPT iteration, forward sensitivities of every interval (each as costly
+  as the EKF's one prediction per sample) plus second-order ones for the Hessian: with
+  N = 10 and 3-5 iterations that is > 30 EKF predictions per sample (an estimate, not
+  built), against a measured MHE/EKF update-time ratio near 1 for the collocation NLP
+  (``benchmarks/bench_estimators.py``).
 * **Process noise** enters each interval as a constant rate ``w_i / dt`` added to
   ``dx/dt``: to first order the EKF's additive ``w`` at the interval end (same ``Q_w``
   per interval), and the state at the sample is the last Radau node, whose algebraic
@@ -39,22 +42,29 @@ Decisions [decision]:
   ``z = z_ref`` (the predicted algebraic state), which keeps them feasible and
   well-conditioned.
 * **Arrival cost** (the "EKF arrival-cost update"): ``x_bar, P`` start as ``x0, P0``.
-  When sample ``j0`` leaves the window, an :class:`ExtendedKalmanFilter` step taken
-  *from the MHE's estimate of x_{j0}* (from the window solved at the previous sample)
-  with covariance ``P`` -- update with ``y_{j0}``, predict with ``u_{j0+1}`` -- gives the
-  new ``x_bar, P`` at the new window start. (The smoothed estimate already holds the
-  window's later measurements, a usual double counting of MHE arrival costs: it makes
-  the prior slightly over-confident, never inconsistent with the data.)
+  When sample ``j0`` leaves the window, one EKF step -- update with ``y_{j0}``, predict
+  over the first interval -- linearized along the window solved at the previous sample
+  (the collocation Jacobians below) gives the new ``P``, and that solution's estimate
+  of the new start sample is the new ``x_bar`` (bounded to the domain). After a
+  fallback sample (no solution to linearize at) the step is the
+  :class:`ExtendedKalmanFilter`'s own (IDAS sensitivities) from the leaving sample's
+  estimate. The smoothed ``x_bar`` already holds the window's later measurements, the
+  usual double counting of MHE arrival costs: the prior is slightly over-confident in
+  its mean (``P`` itself only holds the samples that left).
 * **Covariance** (:attr:`covariance`): the arrival covariance propagated through the
   window by the EKF's Riccati recursion, linearized along the MHE solution (interval
   Jacobians ``A_i`` by implicit differentiation of the collocation equations, output
   Jacobians ``C_j = h_x - h_z g_z^-1 g_x``).
 * **Innovation** (:attr:`innovations`, :meth:`diagnostics`): as the EKF's, the measured
-  minus the predicted output, the prediction being one IDAS simulation of the previous
-  estimate over the interval (also the initial guess of the new interval); ``S = C
-  P_pred C' + R_v`` from the window's recursion, ``NIS = nu' S^-1 nu``.
-* **Warm start**: the previous solution shifted by one sample (when the window slides;
-  as it is while the window grows) with the simulated new interval appended.
+  minus the predicted output; the prediction is the previous estimate propagated over
+  the interval by the collocation equations (Newton's method; IDAS if Newton fails),
+  which is also the new interval's initial guess. ``S = C P_pred C' + R_v`` from the
+  window's recursion, ``NIS = nu' S^-1 nu``.
+* **Warm start**: the previous primal-dual solution shifted by one sample (when the
+  window slides; unshifted while it grows), the new interval from the prediction, and
+  IPOPT's warm-start init point with a small initial barrier (1e-6): 3-5 iterations per
+  sample on the P2D against 5-10 from the primal guess alone. The first solve, and the
+  first after a fallback, start from the primal guess only.
 * **Failures**: a solve that does not converge (IPOPT status other than solved /
   solved to acceptable level, an exception, non-finite values) is not used: the sample
   falls back to an EKF predict + update from the previous estimate and covariance; the
