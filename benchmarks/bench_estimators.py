@@ -4,9 +4,10 @@ Workload: the paper's plant ("paper", Table AIII, n_r = 10) charged at 2C (42 A/
 from 20 % SOC for 15 min (30 samples of 30 s), voltage measured with 2 mV noise
 (seed 0); the estimators use the controller's cell ("paper-controller", Table AIV,
 n_r = 4) and start from 50 % SOC (30 points off). Each estimator gets the same
-measurements; the time of ``observe`` is taken per sample. Prints median / p95 / max
-update time per estimator, the ratio to the EKF, NLP iterations and the SOC error after
-10 min and at the end.
+measurements, the estimators take turns at every sample (so load changes of a shared
+machine hit all of them alike); the time of ``observe`` is taken per sample. Prints
+median / p95 / max update time per estimator, the ratio to the EKF, NLP iterations and
+the SOC error after 10 min and at the end.
 
     python benchmarks/bench_estimators.py [--samples 30] [--windows 10 5]
 """
@@ -65,17 +66,20 @@ def main() -> None:
         estimators[f"MHE N={N}"] = MovingHorizonEstimator(dae, study.dt, ["V"], N=N, **kw)
         build[f"MHE N={N}"] = time.perf_counter() - t0
     i10 = min(20, args.samples - 1)  # 10 min = 20 samples of 30 s
-    rows = {}
-    for name, est in estimators.items():
-        times, soc_err = [], []
-        for y, u, s in zip(ys, us, soc_true, strict=True):
+    # interleaved per sample, so that load changes of a shared machine hit all alike
+    times: dict[str, list[float]] = {name: [] for name in estimators}
+    soc_err: dict[str, list[float]] = {name: [] for name in estimators}
+    for y, u, s in zip(ys, us, soc_true, strict=True):
+        for name, est in estimators.items():
             t0 = time.perf_counter()
             xh, zh = est.observe(y, u)
-            times.append(time.perf_counter() - t0)
-            soc_err.append(dae.evaluate_outputs(xh, dae.consistent_algebraic(xh, u, zh), u)
-                           ["SOC"] - s)
-        t = np.array(times[1:])  # the first sample has no prediction
-        rows[name] = (np.median(t), np.percentile(t, 95), t.max(), soc_err, est)
+            times[name].append(time.perf_counter() - t0)
+            soc_err[name].append(dae.evaluate_outputs(
+                xh, dae.consistent_algebraic(xh, u, zh), u)["SOC"] - s)
+    rows = {}
+    for name, est in estimators.items():
+        t = np.array(times[name][1:])  # the first sample has no prediction
+        rows[name] = (np.median(t), np.percentile(t, 95), t.max(), soc_err[name], est)
     base = rows["EKF"][0]
     print(f"P2D, {args.samples} samples of {study.dt:g} s, 2C from 20 % SOC, estimate "
           "from 50 %, 2 mV noise (machine possibly loaded: compare ratios)")

@@ -232,3 +232,44 @@ class WindowNLP:
             Cs.append(hx - hz @ np.linalg.solve(gz, gx) if nz else hx)
         return A, Cs
 
+    def initial_guess(self, w_prev: np.ndarray | None, slide: bool, n: int,
+                      x_pred: np.ndarray, z_pred: np.ndarray, Xc_new: np.ndarray | None,
+                      Zc_new: np.ndarray | None) -> np.ndarray:
+        """The decision vector to start from: ``w_prev`` (the last solution) shifted by
+        one sample if the window slid, interval ``n - 1`` (the newest) from the
+        prediction ``Xc_new, Zc_new``, masked intervals held at the prediction."""
+        nx, nz, K, N = self.nx, self.nz, self.K, self.N
+        if w_prev is None:  # first sample
+            w = np.empty(self.nw)
+            w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
+        else:
+            w = w_prev.copy()
+            if slide and N > 1:  # drop the oldest sample
+                Xs, Zs = (np.asarray(m) for m in self.traj_fn(w))
+                w[:nx], w[nx:nx + nz] = Xs[:, 1], Zs[:, 1]
+                for i in range(1, N - 1):
+                    w[self.block(i)] = w_prev[self.block(i + 1)]
+            elif N == 1:
+                w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
+        if N > 1 and n > 1 and Xc_new is not None:
+            blk = np.concatenate([np.clip(Xc_new, self.x_lb[:, None], self.x_ub[:, None]
+                                          ).ravel(order="F"), Zc_new.ravel(order="F"),
+                                  np.zeros(nx)])
+            w[self.block(n - 1)] = blk
+        held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
+                               np.tile(z_pred, K), np.zeros(nx)])
+        for i in range(n, N):  # masked intervals: held at the newest state
+            w[self.block(i)] = held
+        return w
+
+    def parameters(self, x_bar: np.ndarray, P_bar: np.ndarray, Y_win: np.ndarray,
+                   U_win: np.ndarray, z_ref: np.ndarray) -> np.ndarray:
+        """The parameter vector for the window's ``n`` samples ``Y_win`` (n x ny) and
+        inputs ``U_win`` (n x nu); the stages after them masked."""
+        N, n = self.N, Y_win.shape[0]
+        Y = np.zeros((N, self.ny))
+        U = np.tile(U_win[-1], (N, 1))
+        Y[:n], U[:n] = Y_win, U_win
+        mask = (np.arange(N) < n).astype(float)
+        Lp = inv_factor(P_bar)
+        return np.concatenate([x_bar, Lp.ravel(order="F"), Y.ravel(), U.ravel(), mask, z_ref])

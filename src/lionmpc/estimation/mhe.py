@@ -81,7 +81,7 @@ from typing import Any
 
 import numpy as np
 
-from lionmpc.estimation._mhe_nlp import WindowNLP, inv_factor
+from lionmpc.estimation._mhe_nlp import WindowNLP
 from lionmpc.estimation.ekf import ExtendedKalmanFilter, _cov
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import IntegratorOptions
@@ -317,9 +317,10 @@ class MovingHorizonEstimator:
         if slide and self.N == 1:  # the window is the current sample: prior = prediction
             self.x_bar = x_pred.copy()
             self.P_bar = self._prior_n1(u)
-        w0 = self._initial_guess(slide, n, x_pred, z_pred, Xc_new if self._started else None,
-                                 Zc_new if self._started else None)
-        par = self._parameters(n, z_pred)
+        w0 = self._nlp.initial_guess(self._w, slide, n, x_pred, z_pred,
+                                     Xc_new if self._started else None,
+                                     Zc_new if self._started else None)
+        par = self._nlp.parameters(self.x_bar, self.P_bar, self._Y, self._U, z_pred)
         t0 = time.perf_counter()
         sol, stats, err = None, {}, ""
         try:
@@ -406,42 +407,6 @@ class MovingHorizonEstimator:
             self.P = self.P + self.Q_w
         ekf.innovations.clear()
         return S
-
-    def _initial_guess(self, slide: bool, n: int, x_pred: np.ndarray, z_pred: np.ndarray,
-                       Xc_new: np.ndarray | None, Zc_new: np.ndarray | None) -> np.ndarray:
-        nx, nz, K, N = self.nx, self.nz, self._nlp.K, self.N
-        if self._w is None:  # first sample
-            w = np.empty(self._nlp.nw)
-            w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
-        else:
-            w = self._w.copy()
-            if slide and N > 1:  # drop the oldest sample
-                Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(w))
-                w[:nx], w[nx:nx + nz] = Xs[:, 1], Zs[:, 1]
-                for i in range(1, N - 1):
-                    w[self._nlp.block(i)] = self._w[self._nlp.block(i + 1)]
-            elif N == 1:
-                w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
-        if N > 1 and n > 1 and Xc_new is not None:
-            blk = np.concatenate([np.clip(Xc_new, self.x_lb[:, None], self.x_ub[:, None]
-                                          ).ravel(order="F"), Zc_new.ravel(order="F"),
-                                  np.zeros(nx)])
-            w[self._nlp.block(n - 1)] = blk
-        held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
-                               np.tile(z_pred, K), np.zeros(nx)])
-        for i in range(n, N):  # masked intervals: held at the newest state
-            w[self._nlp.block(i)] = held
-        return w
-
-    def _parameters(self, n: int, z_ref: np.ndarray) -> np.ndarray:
-        N = self.N
-        Y = np.zeros((N, self.ny))
-        U = np.tile(self._U[-1], (N, 1))
-        Y[:n], U[:n] = self._Y, self._U
-        mask = (np.arange(N) < n).astype(float)
-        Lp = inv_factor(self.P_bar)
-        return np.concatenate([self.x_bar, Lp.ravel(order="F"), Y.ravel(), U.ravel(), mask,
-                               z_ref])
 
     # ----- diagnostics --------------------------------------------------------------------
     @property
