@@ -117,17 +117,17 @@ class WindowNLP:
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol,
                 "ipopt.acceptable_tol": 1e-6, "error_on_fail": False,
-                "ipopt.mu_strategy": "adaptive", "ipopt.mu_init": 1e-4,
+                "ipopt.mu_strategy": "adaptive", "ipopt.mu_init": 1e-6,
+                "ipopt.warm_start_init_point": "yes",
                 "ipopt.warm_start_bound_push": 1e-8, "ipopt.warm_start_mult_bound_push": 1e-8,
                 "ipopt.mumps_pivot_order": 0, "ipopt.mumps_mem_percent": 5}
         opts.update(self.solver_options)
         nlp = {"x": w, "p": par, "f": J, "g": ca.vertcat(*g)}
+        # one solver, always started from the given point with a small barrier: from the
+        # shifted primal-dual solution 3-5 iterations per P2D sample (5-10 with IPOPT's
+        # default start), and fewer from the first guess too (6 against 10 on the P2D,
+        # 4-5 against 9-12 on the thin film)
         self.solver = ca.nlpsol(f"{model.name}_mhe", "ipopt", nlp, opts)
-        # from the second solve on: the shifted primal-dual solution with a small barrier
-        # (about half the iterations on the P2D: 4-5 against 5-10 per sample)
-        warm = {**opts, "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6}
-        warm.update(self.solver_options)
-        self.solver_warm = ca.nlpsol(f"{model.name}_mhe_warm", "ipopt", nlp, warm)
         self.ng_blk = (nx + nz) * K
         self.traj_fn = ca.Function("mhe_traj", [w], [ca.horzcat(*xs_fn_out),
                                                       ca.horzcat(*zs_fn_out)])

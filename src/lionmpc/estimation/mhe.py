@@ -61,10 +61,12 @@ Decisions [decision]:
   which is also the new interval's initial guess. ``S = C P_pred C' + R_v`` from the
   window's recursion, ``NIS = nu' S^-1 nu``.
 * **Warm start**: the previous primal-dual solution shifted by one sample (when the
-  window slides; unshifted while it grows), the new interval from the prediction, and
-  IPOPT's warm-start init point with a small initial barrier (1e-6): 3-5 iterations per
-  sample on the P2D against 5-10 from the primal guess alone. The first solve, and the
-  first after a fallback, start from the primal guess only.
+  window slides; unshifted while it grows), the new interval from the prediction;
+  IPOPT starts at that point with a small barrier (``warm_start_init_point``,
+  ``mu_init = 1e-6``): 3-5 iterations per sample on the P2D against 5-10 with IPOPT's
+  default start. The first solve, and the first after a fallback, get no multipliers.
+  One ``nlpsol`` only: building it is the MHE's set-up cost (the exact Hessian of the
+  SX NLP; seconds for the P2D with N = 10).
 * **Failures**: a solve that does not converge (IPOPT status other than solved /
   solved to acceptable level, an exception, non-finite values) is not used: the sample
   falls back to an EKF predict + update from the previous estimate and covariance; the
@@ -330,14 +332,12 @@ class MovingHorizonEstimator:
             if self._lam is not None:  # warm start: the shifted multipliers, barrier small
                 args["lam_x0"] = nlp.shift(self._lam[0], self.nx + self.nz, nlp.nb, slide)
                 args["lam_g0"] = nlp.shift(self._lam[1], self.nz, nlp.ng_blk, slide)
-                sol = self._nlp.solver_warm(**args)
-            else:
-                sol = self._nlp.solver(**args)
+            sol = self._nlp.solver(**args)
         except Exception as exc:  # recorded, EKF fallback
             err = " ".join(str(exc).split())[:200]
         elapsed = time.perf_counter() - t0
         try:
-            stats = dict((self._nlp.solver if self._lam is None else self._nlp.solver_warm).stats())
+            stats = dict(self._nlp.solver.stats())
         except Exception:
             stats = {}
         status = str(stats.get("return_status", "exception: " + err if err else "unknown"))
