@@ -91,7 +91,7 @@ class WindowNLP:
         Xm, Zm = ca.MX.sym("Xm", nx, K), ca.MX.sym("Zm", nz, K)
         GV, Gx = jac(xm, Xm, Zm, um)
         dV = -ca.solve(GV, Gx, "csparse")
-        self._interval_A = ca.Function("mhe_interval_A", [xm, Xm, Zm, um],
+        self.interval_A = ca.Function("mhe_interval_A", [xm, Xm, Zm, um],
                                        [dV[(K - 1) * nx:K * nx, :]])
         # the same collocation equations solved for one interval: the prediction
         G = ca.Function("mhe_interval_res", [Va, ca.vertcat(xa, ua)], [res_a])
@@ -227,7 +227,7 @@ class WindowNLP:
                 blk = w[self.block(j)]
                 Xc = blk[:nx * K].reshape(nx, K, order="F")
                 Zc = blk[nx * K:(nx + nz) * K].reshape(nz, K, order="F")
-                A.append(np.asarray(self._interval_A(Xs[:, j - 1], Xc, Zc, u)))
+                A.append(np.asarray(self.interval_A(Xs[:, j - 1], Xc, Zc, u)))
             _, hx, hz, gx, gz = (np.asarray(m) for m in self.meas_fn(Xs[:, j], Zs[:, j], u))
             Cs.append(hx - hz @ np.linalg.solve(gz, gx) if nz else hx)
         return A, Cs

@@ -317,8 +317,8 @@ class MovingHorizonEstimator:
         self._U = np.vstack([self._U, u])[-self.N:]
         n = self._Y.shape[0]
         if slide and self.N == 1:  # the window is the current sample: prior = prediction
-            self.x_bar = x_pred.copy()
-            self.P_bar = self._prior_n1(u)
+            self.x_bar = np.clip(x_pred, self.x_lb, self.x_ub)
+            self.P_bar = self._prior_n1(u, Xc_new, Zc_new)
         w0 = self._nlp.initial_guess(self._w, slide, n, x_pred, z_pred,
                                      Xc_new if self._started else None,
                                      Zc_new if self._started else None)
@@ -377,16 +377,25 @@ class MovingHorizonEstimator:
         self._started = True
         return self.x.copy(), self.z.copy()
 
-    def _prior_n1(self, u: np.ndarray) -> np.ndarray:
-        """``N = 1``: the window-start prior is the EKF prediction of the last estimate."""
-        ekf = self._ekf
-        ekf.x, ekf.z, ekf.P = self.x.copy(), self.z.copy(), self.P.copy()
+    def _prior_n1(self, u: np.ndarray, Xc: np.ndarray, Zc: np.ndarray) -> np.ndarray:
+        """``N = 1``: the prior covariance is the last one predicted over the interval,
+        ``A P A' + Q_w``, ``A`` from the collocation equations at the prediction ``Xc,
+        Zc`` (the IDAS EKF prediction if that fails)."""
         try:
-            ekf.predict(u)
-            self.x_bar = ekf.x.copy()
-            return 0.5 * (ekf.P + ekf.P.T)
+            A = np.asarray(self._nlp.interval_A(self.x, Xc, Zc, u))
+            if not np.all(np.isfinite(A)):
+                raise RuntimeError("non-finite interval Jacobian")
+            P = A @ self.P @ A.T + self.Q_w
+            return 0.5 * (P + P.T)
         except Exception:
-            return self.P + self.Q_w
+            ekf = self._ekf
+            ekf.x, ekf.z, ekf.P = self.x.copy(), self.z.copy(), self.P.copy()
+            try:
+                ekf.predict(u)
+                self.x_bar = np.clip(ekf.x, self.x_lb, self.x_ub)
+                return 0.5 * (ekf.P + ekf.P.T)
+            except Exception:
+                return self.P + self.Q_w
 
     def _fallback(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """EKF predict (from the previous estimate) + update; returns S."""
