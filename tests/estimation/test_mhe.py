@@ -319,3 +319,39 @@ def test_p2d_collocation_interval_against_idas_1e10():
     # Bounds: about 2x the measured values
     assert abs(V - Vr) < 1e-4
     assert np.abs(Xc[:, -1] - xr).max() < 1e-3
+
+
+class _InterruptedPlant(Simulator):
+    """A plant whose ``fail_at``-th step is interrupted (SIGINT)."""
+
+    def __init__(self, *a, fail_at, **kw):
+        super().__init__(*a, **kw)
+        self.fail_at, self.calls = fail_at, 0
+
+    def step_dense(self, x, z, u):
+        self.calls += 1
+        if self.calls > self.fail_at:
+            raise KeyboardInterrupt
+        return super().step_dense(x, z, u)
+
+
+def test_recorded_closed_loop_resumes_to_the_same_estimates(tf_model, tf_plant_model,
+                                                            tf_x0z0, tmp_path):
+    cfg = NMPCConfig(p=3, m=3, dt=DT_TF, controlled="y", setpoint=0.9, u_bounds=(0, 2))
+
+    def run(plant, **kw):
+        mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=4, **_tf_kw(tf_model, 0.15))
+        return run_closed_loop(NMPC(tf_model, cfg), plant, *tf_x0z0, 12, u0=0.0,
+                               estimator=mhe, measurement_noise={"z": 1e-3}, seed=3, **kw)
+
+    full = run(Simulator(tf_plant_model, DT_TF))
+    part = run(_InterruptedPlant(tf_plant_model, DT_TF, fail_at=6), record=tmp_path)
+    assert part.outcome == "interrupted" and part.n_steps == 6
+    res = run(Simulator(tf_plant_model, DT_TF), record=tmp_path, resume=True)
+    assert res.outcome == "completed" and res.n_steps == 12
+    # the MHE's checkpoint (window, prior, warm start, multipliers) is restored exactly;
+    # the fresh NMPC solver may differ at solver tolerance (test_recording: 2e-7 in u
+    # with the EKF). Measured here: x_hat identical, max |du| = 1.5e-14; tolerances
+    # 1e-9 in x_hat and u (round-off of the solver through a different call history)
+    np.testing.assert_allclose(res.x_hat, full.x_hat, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.u, full.u, rtol=0, atol=1e-9)
