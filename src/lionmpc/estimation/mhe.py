@@ -126,9 +126,10 @@ class MovingHorizonEstimator:
         model, dt, measured, Q_w, R_v, x0, z0, P0, options, x_lb, x_ub: as for
             :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter` (``Q_w``, ``R_v`` and
             ``P0`` must be positive definite here). ``options`` are the integrator
-            options of the arrival-cost EKF, of its fallback and of the prediction
-            (initial guess) of each new interval; ``x_lb``/``x_ub`` are bounds of the NLP
-            on the differential states at every collocation node.
+            options of the EKF steps after a failed solve (the fallback and the next
+            arrival update) and of the IDAS prediction used when Newton's method on the
+            collocation equations fails; ``x_lb``/``x_ub`` are bounds of the NLP on the
+            differential states at every collocation node (``x0`` must lie within).
         N: window length [samples] (measurements; ``N - 1`` intervals), 1..1000.
             ``N = 1`` is an iterated EKF update (a nonlinear MAP update at each sample).
         collocation_degree: Radau degree per element (1..9); default the controller's.
