@@ -99,6 +99,27 @@ def test_fallback_is_the_ekf_when_every_solve_fails(tf_model):
     assert mhe.diagnostics()["failed solves"] == 5.0
 
 
+def test_an_unforeseen_error_is_recorded_and_the_next_sample_solves(tf_model, monkeypatch):
+    ys, us, truth = _tf_data(tf_model, 0.05, 2.0, 6)
+    mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=3, **_tf_kw(tf_model, 0.15))
+    for y, u in zip(ys[:3], us[:3], strict=True):
+        mhe.observe(y, u)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("broken parameters")
+
+    monkeypatch.setattr(mhe._nlp, "parameters", broken)
+    x_hat, _ = mhe.observe(ys[3], us[3])  # does not raise: the EKF step
+    assert mhe.failed_solves == 1 and "RuntimeError: broken parameters" in mhe.statuses[-1]
+    assert mhe.statuses[-1].startswith("fallback (EKF)")
+    assert abs(x_hat[0] - truth[3]) < 1e-3  # the EKF from a converged estimate
+    monkeypatch.undo()
+    for y, u, t in zip(ys[4:], us[4:], truth[4:], strict=True):
+        assert abs(mhe.observe(y, u)[0][0] - t) < 1e-5
+    assert mhe.statuses[-1] == "Solve_Succeeded" and mhe.failed_solves == 1
+    assert len(mhe.innovations) == len(mhe.statuses) == 6
+
+
 def test_covariance_and_diagnostics(tf_model):
     ys, us, _ = _tf_data(tf_model, 0.05, 2.0, 10, noise=1e-3)
     kw = _tf_kw(tf_model, 0.15)

@@ -188,8 +188,11 @@ class WindowNLP:
             return held
         xu = np.concatenate([x, u])
         V0 = np.concatenate([np.tile(x, K), np.tile(zc, K)])
-        V = np.asarray(self._interval_solve(V0, xu)).ravel()
-        r = np.asarray(self._interval_res(V, xu)).ravel()
+        try:
+            V = np.asarray(self._interval_solve(V0, xu)).ravel()
+            r = np.asarray(self._interval_res(V, xu)).ravel()
+        except Exception:  # try IDAS below
+            V = r = np.full(1, np.nan)
         if np.all(np.isfinite(V)) and np.max(np.abs(r)) < 1e-8:
             return (V[:nx * K].reshape(nx, K, order="F"),
                     V[nx * K:].reshape(nz, K, order="F"))
@@ -239,9 +242,11 @@ class WindowNLP:
         one sample if the window slid, interval ``n - 1`` (the newest) from the
         prediction ``Xc_new, Zc_new``, masked intervals held at the prediction."""
         nx, nz, K, N = self.nx, self.nz, self.K, self.N
-        if w_prev is None:  # first sample
-            w = np.empty(self.nw)
-            w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
+        held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
+                               np.tile(z_pred, K), np.zeros(nx)])
+        if w_prev is None:  # first sample (or no usable previous solution)
+            w = np.concatenate([np.clip(x_pred, self.x_lb, self.x_ub), z_pred,
+                                np.tile(held, N - 1)])
         else:
             w = w_prev.copy()
             if slide and N > 1:  # drop the oldest sample
@@ -256,8 +261,6 @@ class WindowNLP:
                                           ).ravel(order="F"), Zc_new.ravel(order="F"),
                                   np.zeros(nx)])
             w[self.block(n - 1)] = blk
-        held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
-                               np.tile(z_pred, K), np.zeros(nx)])
         for i in range(n, N):  # masked intervals: held at the newest state
             w[self.block(i)] = held
         return w

@@ -249,20 +249,26 @@ class MovingHorizonEstimator:
         (update with the leaving sample, predict over the first interval) linearized at
         the previous window's solution, whose estimate of the new start sample is the
         new ``x_bar``; after a fallback sample (no solution), an IDAS EKF step from the
-        leaving sample's estimate. Returns "" or a failure note."""
-        Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(self._w))
-        if self._lin is not None:
-            A, Cs = self._lin
-            P, C = self.P_bar, Cs[0]
-            S = C @ P @ C.T + self.R_v
-            Kg = np.linalg.solve(S, C @ P).T
-            IKC = np.eye(self.nx) - Kg @ C
-            P = IKC @ P @ IKC.T + Kg @ self.R_v @ Kg.T
-            P = A[0] @ P @ A[0].T + self.Q_w
-            self.x_bar, self.P_bar = np.clip(Xs[:, 1], self.x_lb, self.x_ub), 0.5 * (P + P.T)
-            return ""
+        leaving sample's estimate (from ``x_bar`` itself if there is no trajectory, after
+        an unforeseen error). Returns "" or a failure note."""
+        if self._w is not None:
+            Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(self._w))
+            if self._lin is not None:
+                A, Cs = self._lin
+                P, C = self.P_bar, Cs[0]
+                S = C @ P @ C.T + self.R_v
+                Kg = np.linalg.solve(S, C @ P).T
+                IKC = np.eye(self.nx) - Kg @ C
+                P = IKC @ P @ IKC.T + Kg @ self.R_v @ Kg.T
+                P = A[0] @ P @ A[0].T + self.Q_w
+                self.x_bar = np.clip(Xs[:, 1], self.x_lb, self.x_ub)
+                self.P_bar = 0.5 * (P + P.T)
+                return ""
+            x_start, z_start, x_next = Xs[:, 0], Zs[:, 0], Xs[:, 1]
+        else:
+            x_start, z_start, x_next = self.x_bar, self.z, self.x
         ekf = self._ekf
-        ekf.x, ekf.z, ekf.P = Xs[:, 0].copy(), Zs[:, 0].copy(), self.P_bar.copy()
+        ekf.x, ekf.z, ekf.P = x_start.copy(), z_start.copy(), self.P_bar.copy()
         try:
             ekf.update(self._Y[0], self._U[0])
             ekf.predict(self._U[1])
@@ -271,8 +277,7 @@ class MovingHorizonEstimator:
             self.x_bar, self.P_bar = ekf.x.copy(), 0.5 * (ekf.P + ekf.P.T)
             note = ""
         except Exception as err:  # keep the previous solution's estimate
-            self.x_bar = np.clip(Xs[:, 1] if Xs.shape[1] > 1 else Xs[:, 0], self.x_lb,
-                                 self.x_ub)
+            self.x_bar = np.clip(x_next, self.x_lb, self.x_ub)
             self.P_bar = self.P_bar + self.Q_w
             note = f"arrival update failed ({' '.join(str(err).split())[:120]})"
         ekf.innovations.clear()
@@ -293,6 +298,28 @@ class MovingHorizonEstimator:
         if u.size != self.nu:
             raise ValueError(f"u_prev must hold {self.nu} value(s), got {u.size}")
         y = y_all[self._idx]
+        Y0, U0, n_innov = self._Y, self._U, len(self.innovations)
+        try:
+            return self._observe(y, u)
+        except Exception as exc:  # anything unforeseen: recorded, EKF step, data kept
+            self._Y = np.vstack([Y0, y])[-self.N:]
+            self._U = np.vstack([U0, u])[-self.N:]
+            del self.innovations[n_innov:]
+            self.innovations.append(np.full(self.ny, np.nan))
+            self.failed_solves += 1
+            S = self._fallback(y, u)
+            self._w, self._lin, self._lam = None, None, None
+            status = f"fallback (EKF): {type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+            self.statuses.append(status)
+            self.iterations.append(0)
+            self.solve_times.append(float("nan"))
+            self._last = {"innovation": self.innovations[-1], "S": S, "iterations": 0,
+                          "solve_time": float("nan"), "status": status,
+                          "objective": float("nan"), "window": self._Y.shape[0]}
+            self._started = True
+            return self.x.copy(), self.z.copy()
+
+    def _observe(self, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         notes = []
         # the prediction of this sample from the previous estimate (= the new interval's
         # initial guess); the first sample has no interval
