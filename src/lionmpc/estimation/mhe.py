@@ -70,8 +70,10 @@ Decisions [decision]:
 * **Failures**: a solve that does not converge (IPOPT status other than solved /
   solved to acceptable level, an exception, non-finite values) is not used: the sample
   falls back to an EKF predict + update from the previous estimate and covariance; the
-  reason is kept in :attr:`statuses`, the count in :attr:`failed_solves`. :meth:`observe`
-  never raises (arguments are checked when the estimator is built).
+  reason is kept in :attr:`statuses`, the count in :attr:`failed_solves`. Any other
+  error inside a sample is handled alike (the sample's data stay in the window, the
+  next arrival update starts from the prior). :meth:`observe` never raises once the
+  estimator is built, except for measurements or inputs of the wrong size.
 """
 
 from __future__ import annotations
