@@ -28,6 +28,29 @@ def inv_factor(P: np.ndarray) -> np.ndarray:
 
 
 
+def kalman_update(P: np.ndarray, C: np.ndarray, R: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF's covariance update (Joseph form) with output Jacobian ``C``: returns
+    the updated ``P`` and the innovation covariance ``S = C P C' + R``."""
+    S = C @ P @ C.T + R
+    K = np.linalg.solve(S, C @ P).T
+    IKC = np.eye(P.shape[0]) - K @ C
+    return IKC @ P @ IKC.T + K @ R @ K.T, S
+
+
+def riccati(P0: np.ndarray, A: list[np.ndarray], Cs: list[np.ndarray], Q: np.ndarray,
+            R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF recursion from ``P0`` (prior at the window start) through the window:
+    update with ``C_0``, then predict with ``A_j`` and update with ``C_j``. Returns the
+    covariance at the window end and the innovation covariance of its last sample."""
+    P, S = P0.copy(), None
+    for j, Cj in enumerate(Cs):
+        if j > 0:
+            P = A[j - 1] @ P @ A[j - 1].T + Q
+        P, S = kalman_update(P, Cj, R)
+    return 0.5 * (P + P.T), S
+
+
 class WindowNLP:
     """The window NLP of an estimator (built once for its ``N``), with the helpers that
     work on its decision vector ``w``: ``[x_0, z_0, block_1, ..., block_{N-1}]``, block

@@ -85,7 +85,7 @@ from typing import Any
 
 import numpy as np
 
-from lionmpc.estimation._mhe_nlp import WindowNLP
+from lionmpc.estimation._mhe_nlp import WindowNLP, kalman_update, riccati
 from lionmpc.estimation.ekf import ExtendedKalmanFilter, _cov
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import IntegratorOptions
@@ -231,21 +231,6 @@ class MovingHorizonEstimator:
         self._last: dict[str, Any] = {}
 
     # ----- helpers ----------------------------------------------------------------------
-    def _riccati(self, A: list[np.ndarray], Cs: list[np.ndarray]
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """EKF recursion from ``P_bar`` through the window: (P at the window end, the
-        innovation covariance S of the last sample)."""
-        P, I = self.P_bar.copy(), np.eye(self.nx)
-        S = Cs[0] @ P @ Cs[0].T + self.R_v
-        for j, Cj in enumerate(Cs):
-            if j > 0:
-                P = A[j - 1] @ P @ A[j - 1].T + self.Q_w
-            S = Cj @ P @ Cj.T + self.R_v
-            Kg = np.linalg.solve(S, Cj @ P).T
-            IKC = I - Kg @ Cj
-            P = IKC @ P @ IKC.T + Kg @ self.R_v @ Kg.T
-        return 0.5 * (P + P.T), S
-
     def _arrival_update(self) -> str:
         """Move ``x_bar, P_bar`` from the leaving sample to the next one: an EKF step
         (update with the leaving sample, predict over the first interval) linearized at
@@ -257,11 +242,7 @@ class MovingHorizonEstimator:
             Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(self._w))
             if self._lin is not None:
                 A, Cs = self._lin
-                P, C = self.P_bar, Cs[0]
-                S = C @ P @ C.T + self.R_v
-                Kg = np.linalg.solve(S, C @ P).T
-                IKC = np.eye(self.nx) - Kg @ C
-                P = IKC @ P @ IKC.T + Kg @ self.R_v @ Kg.T
+                P = kalman_update(self.P_bar, Cs[0], self.R_v)[0]
                 P = A[0] @ P @ A[0].T + self.Q_w
                 self.x_bar = np.clip(Xs[:, 1], self.x_lb, self.x_ub)
                 self.P_bar = 0.5 * (P + P.T)
@@ -381,7 +362,7 @@ class MovingHorizonEstimator:
                 if not (np.all(np.isfinite(w)) and np.all(np.isfinite(Xs))):
                     raise RuntimeError("non-finite solution")
                 A, Cs = self._nlp.linearize(w, self._U, n, Xs, Zs)
-                P, S = self._riccati(A, Cs)
+                P, S = riccati(self.P_bar, A, Cs, self.Q_w, self.R_v)
                 if not np.all(np.isfinite(P)):
                     raise RuntimeError("non-finite covariance")
                 self._w, self._lin = w, (A, Cs)
