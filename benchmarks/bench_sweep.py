@@ -5,16 +5,19 @@ One process runs the same sweep (the paper cell, ``--points`` points over p and 
 plant's Ds_p, each a charge of ``--t-max`` s at dt = 60 s, coarse mesh) for each
 configuration, every run into a fresh folder (no resume), and prints per run:
 
-* wall time of ``run_sweep`` (cluster start-up included) and closed loops per minute;
-* the steady-state rate: rows per minute between the first and the last finished row
-  (cluster start-up and the first NLP builds excluded);
+* wall time of ``run_sweep`` on an already started cluster and closed loops per
+  minute, for each configuration in turn, ``--rounds`` times (interleaved, so a change
+  of the machine's load hits every configuration alike; round 0 includes the workers'
+  NLP builds, later rounds reuse their caches); the cluster start-up time apart;
 * median / p95 / max of the per-point task time (``Wall time [s]`` of the rows);
-* the speed-up ratio of 2 workers over 1 (same mode) and of processes over threads.
+* the speed-up ratio of 2 workers over 1 (same mode) and of processes over threads
+  (medians over the rounds).
 
 Then the per-task scheduler overhead: ``--noop`` no-op tasks through the same kind of
 cluster, time per task (submit to result, median of 3 batches).
 
-    python benchmarks/bench_sweep.py [--points 12] [--t-max 1800] [--modes threads,processes]
+    python benchmarks/bench_sweep.py [--points 12] [--t-max 900] [--rounds 2]
+        [--modes threads,processes] [--workers 1,2]
 
 The machine may be loaded by other jobs: read the ratios (same process, same sweep),
 not the absolute times.
@@ -62,52 +65,67 @@ def _overhead(processes: bool, n: int) -> float:
 
 
 def main() -> None:
+    from distributed import Client, LocalCluster
+
     from lionmpc.sweep.execute import run_sweep
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=12)
-    ap.add_argument("--t-max", type=float, default=1800.0)
+    ap.add_argument("--t-max", type=float, default=900.0)
     ap.add_argument("--modes", default="threads,processes")
     ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--noop", type=int, default=200)
     args = ap.parse_args()
     spec = _spec(args.points, args.t_max)
     n = len(spec.points().points)
-    print(f"sweep: {n} points, t_max {args.t_max:g} s, dt 60 s (machine possibly loaded)")
-    rates: dict[tuple[str, int], float] = {}
+    print(f"sweep: {n} points, t_max {args.t_max:g} s, dt 60 s; {args.rounds} rounds, the "
+          "configurations interleaved (machine possibly loaded: read the ratios)")
+    configs = [(m, int(w)) for m in args.modes.split(",") for w in args.workers.split(",")]
+    clusters, clients, startup = {}, {}, {}
+    for mode, w in configs:
+        t0 = time.perf_counter()
+        clusters[(mode, w)] = LocalCluster(n_workers=w, threads_per_worker=1,
+                                           processes=(mode == "processes"),
+                                           dashboard_address=":0", silence_logs=40)
+        clients[(mode, w)] = Client(clusters[(mode, w)])
+        startup[(mode, w)] = time.perf_counter() - t0
+    rates: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
+    tasks: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
+    try:
+        for r in range(args.rounds):
+            for cfg in configs:
+                with tempfile.TemporaryDirectory() as out:
+                    t0 = time.perf_counter()
+                    res = run_sweep(spec, out, scheduler=clients[cfg], resume=False, log=None)
+                    wall = time.perf_counter() - t0
+                rows = res.rows
+                ok = int((rows["status"] == "completed").sum())
+                rates[cfg].append(60.0 * n / wall)
+                tasks[cfg] += list(rows["Wall time [s]"].to_numpy(float))
+                print(f"round {r}: {cfg[0]:9s} {cfg[1]} worker(s): wall {wall:6.1f} s, "
+                      f"{60.0 * n / wall:6.1f} loops/min; {ok}/{n} completed, "
+                      f"{int(rows['Steps'].sum())} NMPC steps")
+    finally:
+        for c in clients.values():
+            c.close()
+        for c in clusters.values():
+            c.close()
+    print("\nper configuration (all rounds; round 0 includes each worker's NLP builds):")
+    med = {}
+    for cfg in configs:
+        t = np.array(tasks[cfg])
+        med[cfg] = float(np.median(rates[cfg]))
+        print(f"{cfg[0]:9s} {cfg[1]} worker(s): cluster start {startup[cfg]:5.1f} s; "
+              f"{med[cfg]:6.1f} loops/min (median of rounds); task time median "
+              f"{np.median(t):.2f} s p95 {np.percentile(t, 95):.2f} s max {t.max():.2f} s")
     for mode in args.modes.split(","):
-        for w in (int(x) for x in args.workers.split(",")):
-            with tempfile.TemporaryDirectory() as out:
-                stamps: list[float] = []
-
-                def tick(ev, stamps=stamps) -> None:
-                    if ev.row is not None:
-                        stamps.append(time.perf_counter())
-
-                t0 = time.perf_counter()
-                res = run_sweep(spec, out, n_workers=w, processes=(mode == "processes"),
-                                resume=False, log=None, progress=tick)
-                wall = time.perf_counter() - t0
-            steady = (60.0 * (len(stamps) - 1) / (stamps[-1] - stamps[0])
-                      if len(stamps) > 1 and stamps[-1] > stamps[0] else float("nan"))
-            rows = res.rows
-            task = rows["Wall time [s]"].to_numpy(float)
-            steps = int(rows["Steps"].sum())
-            ok = int((rows["status"] == "completed").sum())
-            rate = 60.0 * n / wall
-            rates[(mode, w)] = rate
-            print(f"{mode:9s} {w} worker(s): wall {wall:7.1f} s, {rate:6.1f} loops/min "
-                  f"(steady {steady:6.1f}), "
-                  f"task median {np.median(task):.2f} s p95 {np.percentile(task, 95):.2f} s "
-                  f"max {task.max():.2f} s; {ok}/{n} completed, {steps} NMPC steps")
-    for mode in args.modes.split(","):
-        if (mode, 1) in rates and (mode, 2) in rates:
-            print(f"speed-up 2 vs 1 worker ({mode}): "
-                  f"{rates[(mode, 2)] / rates[(mode, 1)]:.2f}x")
+        if (mode, 1) in med and (mode, 2) in med:
+            print(f"speed-up 2 vs 1 worker ({mode}): {med[(mode, 2)] / med[(mode, 1)]:.2f}x")
     for w in (1, 2):
-        if ("threads", w) in rates and ("processes", w) in rates:
+        if ("threads", w) in med and ("processes", w) in med:
             print(f"processes / threads, {w} worker(s): "
-                  f"{rates[('processes', w)] / rates[('threads', w)]:.2f}x")
+                  f"{med[('processes', w)] / med[('threads', w)]:.2f}x")
     for mode in args.modes.split(","):
         per = _overhead(mode == "processes", args.noop)
         print(f"scheduler overhead ({mode}, 2 workers): {1e3 * per:.2f} ms per no-op task")

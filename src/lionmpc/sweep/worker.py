@@ -92,6 +92,14 @@ class WorkerCache:
 
 _LOCAL = threading.local()
 
+#: one closed loop at a time per process [decision, measured]: CasADi's calls hold the
+#: GIL (two worker threads ran the benchmark sweep at 0.7x the rate of one) and two
+#: threads solving at once crashed the process (a segmentation fault in 1 of 2 runs of
+#: the 10-point test sweep on 2 threads; IPOPT's linear solver MUMPS is not
+#: thread-safe). Worker threads of one process therefore take turns; parallel points
+#: need worker processes (the default of ``run_sweep``).
+_RUN_LOCK = threading.Lock()
+
 
 def worker_cache() -> WorkerCache:
     """This thread's :class:`WorkerCache` (a Dask worker runs its tasks on a fixed pool
@@ -220,7 +228,8 @@ def run_point(task: dict[str, Any], cache: WorkerCache | None = None) -> dict[st
         cfg = ChargeConfig(**task["config"])
         out = task.get("out")
         trajectory = Path(out) / TRAJECTORIES_DIR if task.get("trajectory") and out else None
-        _run(cfg, cache, row, trajectory)
+        with _RUN_LOCK:
+            _run(cfg, cache, row, trajectory)
     except Exception as err:  # a point's failure is its row, never the sweep's
         row["status"] = "failed"
         row["reason"] = f"{type(err).__name__}: {err}".strip()
