@@ -9,7 +9,9 @@ configuration, every run into a fresh folder (no resume), and prints per run:
   minute, for each configuration in turn, ``--rounds`` times (interleaved, so a change
   of the machine's load hits every configuration alike; round 0 includes the workers'
   NLP builds, later rounds reuse their caches); the cluster start-up time apart;
-* median / p95 / max of the per-point task time (``Wall time [s]`` of the rows);
+* median / p95 / max of the per-point task time (``Wall time [s]`` of the rows) and
+  the CPU seconds per point (the workers' processes; threads: this whole process), the
+  number that a loaded machine does not blur;
 * the speed-up ratio of 2 workers over 1 (same mode) and of processes over threads
   (medians over the rounds).
 
@@ -47,6 +49,17 @@ def _spec(points: int, t_max: float):
 
 def _noop(i: int) -> int:
     return i
+
+
+def _cpu() -> float:
+    return time.process_time()
+
+
+def _cpu_total(client, processes: bool) -> float:
+    """CPU seconds used so far by the cluster's workers (threads: this process)."""
+    if not processes:
+        return time.process_time()
+    return float(sum(client.run(_cpu).values()))
 
 
 def _overhead(processes: bool, n: int) -> float:
@@ -92,19 +105,24 @@ def main() -> None:
         startup[(mode, w)] = time.perf_counter() - t0
     rates: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
     tasks: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
+    cpu: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
     try:
         for r in range(args.rounds):
             for cfg in configs:
+                procs = cfg[0] == "processes"
                 with tempfile.TemporaryDirectory() as out:
+                    c0 = _cpu_total(clients[cfg], procs)
                     t0 = time.perf_counter()
                     res = run_sweep(spec, out, scheduler=clients[cfg], resume=False, log=None)
                     wall = time.perf_counter() - t0
+                    cpu[cfg].append((_cpu_total(clients[cfg], procs) - c0) / n)
                 rows = res.rows
                 ok = int((rows["status"] == "completed").sum())
                 rates[cfg].append(60.0 * n / wall)
                 tasks[cfg] += list(rows["Wall time [s]"].to_numpy(float))
                 print(f"round {r}: {cfg[0]:9s} {cfg[1]} worker(s): wall {wall:6.1f} s, "
-                      f"{60.0 * n / wall:6.1f} loops/min; {ok}/{n} completed, "
+                      f"{60.0 * n / wall:6.1f} loops/min, CPU {cpu[cfg][-1]:.2f} s per point; "
+                      f"{ok}/{n} completed, "
                       f"{int(rows['Steps'].sum())} NMPC steps")
     finally:
         for c in clients.values():
@@ -117,7 +135,8 @@ def main() -> None:
         t = np.array(tasks[cfg])
         med[cfg] = float(np.median(rates[cfg]))
         print(f"{cfg[0]:9s} {cfg[1]} worker(s): cluster start {startup[cfg]:5.1f} s; "
-              f"{med[cfg]:6.1f} loops/min (median of rounds); task time median "
+              f"{med[cfg]:6.1f} loops/min (median of rounds), CPU per point "
+              f"{np.median(cpu[cfg]):.2f} s; task time median "
               f"{np.median(t):.2f} s p95 {np.percentile(t, 95):.2f} s max {t.max():.2f} s")
     for mode in args.modes.split(","):
         if (mode, 1) in med and (mode, 2) in med:

@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -19,11 +18,11 @@ pytest.importorskip("dask")
 pytest.importorskip("distributed")
 pytest.importorskip("pyarrow")
 
-from lionmpc.charge import ChargeConfig  # noqa: E402
-from lionmpc.sweep.execute import finished_ids, run_sweep  # noqa: E402
-from lionmpc.sweep.schema import VOLATILE, columns, part_files, read_results  # noqa: E402
-from lionmpc.sweep.spec import SweepSpec  # noqa: E402
-from lionmpc.sweep.worker import WorkerCache, run_point  # noqa: E402
+from lionmpc.charge import ChargeConfig
+from lionmpc.sweep.execute import finished_ids, run_sweep
+from lionmpc.sweep.schema import VOLATILE, columns, part_files, read_results
+from lionmpc.sweep.spec import SweepSpec
+from lionmpc.sweep.worker import WorkerCache, run_point
 
 #: a cheap charge: the paper cell on the coarsest mesh, 5 samples of 120 s at 3C
 CHEAP = dict(params="paper", n_points=1, plant_n_r=3, model_n_r=2, dt=120.0, t_max=600.0,
@@ -173,6 +172,7 @@ def test_killed_sweep_on_worker_processes_resumes(reference, tmp_path):
     n_before = len(part_files(out))
     assert 3 <= n_before < 10, n_before
     read_results(out)  # every file there is complete
-    res = run_sweep(_spec(), out, n_workers=2, processes=True, log=None)
+    # (resumed in threads: the cheaper start; what matters is the folder the kill left)
+    res = run_sweep(_spec(), out, n_workers=1, processes=False, log=None)
     assert res.n_resumed == n_before and res.n_run == 10 - n_before
     assert _stable(res.rows).equals(_stable(reference.rows))
