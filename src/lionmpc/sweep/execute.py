@@ -9,14 +9,25 @@ finishes (``results/part-<id>.parquet``: written to a hidden temporary file, the
 renamed, so a reader never sees half a file), so a sweep that is killed loses only the
 points that were running, and the same call resumes it.
 
-Threads or processes [decision, measured by ``benchmarks/bench_sweep.py --modes``]: the
-default is worker *processes*. CasADi's Python calls (IPOPT solves, IDAS steps) hold
-the GIL for their whole C++ computation, so two worker threads in one process run the
-closed loops one after the other: on 2 cores the same 12-point sweep ran 1.9x faster on
-2 processes than on 1, and on 2 threads 1.0x (no gain; the measured numbers are in the
-benchmark's output and the branch report). Processes also isolate a solver crash (a
-dead worker's point becomes a ``"failed"`` row; Dask reruns the other points it held).
-``processes=False`` is the cheaper start-up for a sweep of a few points.
+Threads or processes [decision, measured with ``benchmarks/bench_sweep.py``]: the
+default is worker *processes*, one single-threaded worker per core. CasADi's Python
+calls (IPOPT solves, IDAS steps) hold the GIL, so worker threads of one process cannot
+run closed loops side by side: on 2 cores, 2 threads ran the benchmark's 12-point sweep
+at 0.70x the rate of 1 thread (the loops interleave and contend), and two threads
+solving at once crashed the process (a segmentation fault in 1 of 2 runs of the
+10-point test sweep). Threads of one process therefore take turns
+(:data:`lionmpc.sweep.worker._RUN_LOCK`), and parallel points need processes. The CPU
+time of a point is the same in both within 20 % (0.60 s in-process, 0.69-0.75 s in a
+Dask worker process, whose statistical profiler takes ~7 %); what processes cost is
+their start-up (9-12 s for 1-2 workers on the loaded machine, against 0.3 s for
+threads; the first point of each process also builds its NLPs), so
+``processes=False`` is the cheaper choice for a sweep of a few short points or a
+debugger. A dead worker process (a solver crash) costs only its point: Dask reruns the
+tasks it held elsewhere, and a point that keeps killing workers becomes a ``"failed"``
+row (``KilledWorker``).
+
+Trajectories (``SweepSpec.trajectories``) are written by the workers into ``OUT``: with
+an external scheduler, ``OUT`` must be a folder the workers share.
 """
 
 from __future__ import annotations
