@@ -4,6 +4,7 @@ worker's cache reused."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -176,3 +177,36 @@ def test_killed_sweep_on_worker_processes_resumes(reference, tmp_path):
     res = run_sweep(_spec(), out, n_workers=1, processes=False, log=None)
     assert res.n_resumed == n_before and res.n_run == 10 - n_before
     assert _stable(res.rows).equals(_stable(reference.rows))
+
+
+def _exit_worker() -> None:
+    os._exit(1)
+
+
+@pytest.mark.slow
+def test_lost_worker_point_is_a_failed_row_and_the_sweep_goes_on(tmp_path):
+    """Dask's tools: the worker process is killed (``client.run(os._exit)``) while it
+    holds points; with no retries allowed, those points become ``"failed"`` rows naming
+    the lost worker, the nanny restarts the worker and the other points run."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    killed = []
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
+            LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                         dashboard_address=":0", silence_logs=50) as cluster, \
+            Client(cluster) as client:
+        def kill_once(ev):
+            if ev.row is not None and not killed:
+                killed.append(ev.row["id"])
+                # (the worker's connection closes under the call)
+                with contextlib.suppress(Exception):
+                    client.run(_exit_worker)
+
+        res = run_sweep(_spec(), tmp_path, scheduler=client, progress=kill_once, log=None)
+    rows = res.rows
+    assert len(rows) == 10  # every point has its row
+    lost = rows[rows["reason"].str.startswith("worker lost")]
+    assert len(lost) >= 1 and (lost["status"] == "failed").all()
+    assert (rows.loc[~rows.index.isin(lost.index), "status"] == "completed").all()
+    assert res.n_failed == len(lost)
