@@ -184,10 +184,11 @@ def _exit_worker() -> None:
 
 
 @pytest.mark.slow
-def test_lost_worker_point_is_a_failed_row_and_the_sweep_goes_on(tmp_path):
+def test_lost_worker_point_is_a_stopped_row_the_sweep_goes_on_and_resume_reruns_it(tmp_path):
     """Dask's tools: the worker process is killed (``client.run(os._exit)``) while it
-    holds points; with no retries allowed, those points become ``"failed"`` rows naming
-    the lost worker, the nanny restarts the worker and the other points run."""
+    holds points; with no retries allowed, those points become ``"stopped"`` rows naming
+    the lost worker, the nanny restarts the worker and the other points run. A resumed
+    sweep runs the stopped points again (a lost worker says nothing about the point)."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -207,6 +208,9 @@ def test_lost_worker_point_is_a_failed_row_and_the_sweep_goes_on(tmp_path):
     rows = res.rows
     assert len(rows) == 10  # every point has its row
     lost = rows[rows["reason"].str.startswith("worker lost")]
-    assert len(lost) >= 1 and (lost["status"] == "failed").all()
+    assert len(lost) >= 1 and (lost["status"] == "stopped").all()
     assert (rows.loc[~rows.index.isin(lost.index), "status"] == "completed").all()
-    assert res.n_failed == len(lost)
+    assert res.n_failed == 0
+    again = run_sweep(_spec(), tmp_path, n_workers=1, log=None)
+    assert again.n_run == len(lost) and again.n_resumed == 10 - len(lost)
+    assert (again.rows["status"] == "completed").all() and len(again.rows) == 10

@@ -251,7 +251,7 @@ def _client(scheduler: Any, n_workers: int | None, processes: bool,
 
 
 def _failed_row(point: Any, err: BaseException) -> dict[str, Any]:
-    return empty_row(point.id, point.index, dict(point.axes), "failed",
+    return empty_row(point.id, point.index, dict(point.axes), "stopped",
                      f"worker lost: {type(err).__name__}: {err}", "unknown")
 
 

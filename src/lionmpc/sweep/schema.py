@@ -55,10 +55,11 @@ PART_PREFIX = "part-"
 #:   cell, solver or integrator failure), the plant left the model's domain, or the
 #:   loop ended by a failure; ``reason``: the error or stop reason. Its metrics are
 #:   NaN where no data was produced;
-#: * ``"stopped"``: the run was interrupted (a signal) before it ran its course. A
-#:   resumed sweep runs ``"stopped"`` points again. (Reserved: the worker of
-#:   :mod:`lionmpc.sweep.worker` has no interrupt guard and writes no such row; a point
-#:   that was running when a sweep was killed has no row at all and runs again.)
+#: * ``"stopped"``: the run did not run its course for a reason outside the point
+#:   itself: its worker was lost (killed, out of memory, a crashed process; ``reason``
+#:   ``"worker lost: ..."``). A resumed sweep runs ``"stopped"`` points again (a
+#:   deterministic rerun need not end the same way). A point that was running when the
+#:   whole sweep was killed has no row at all and runs again too.
 STATUSES = ("completed", "degraded", "failed", "stopped")
 
 #: statuses a resumed sweep does not run again
