@@ -104,6 +104,7 @@ class DirectCollocation(Transcription):
 
         s, penalty, rows, lo, hi, bkeys = self._soft_rows(items, ca.SX)
         J += penalty
+        first_bound_row = len(lbg)  # the bound rows follow the collocation equations
         g += rows
         lbg += lo
         ubg += hi
@@ -116,7 +117,7 @@ class DirectCollocation(Transcription):
                                  self._nlp_options())
         self._predict = ca.Function("predict", [wv, par],
                                     [ca.vertcat(*y_pred), ca.vertcat(*y_con)])
-        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        self._set_constraints(lbg, ubg, first_bound_row, bkeys)
         n_u, n_s = nu * m, s.numel()
         self._u_slice = slice(0, n_u)
         self._slack_slice = slice(n_u, n_u + n_s)
@@ -189,8 +190,10 @@ class DirectCollocation(Transcription):
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
         warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
+        backoff: np.ndarray | None = None,
     ) -> StepSolution:
         cfg, prob, nu = self.config, self.problem, self.model.nu
+        lbg, ubg = self.constraint_bounds(backoff)
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
         if warm is not None:
             U0 = np.vstack([warm.U[1:], warm.U[-1:]])
@@ -212,7 +215,7 @@ class DirectCollocation(Transcription):
                                      np.tile(np.ravel(z0), self._n_points),
                                      np.tile(np.ravel(z0), cfg.m)])
         args = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
-                "lbg": self._lbg, "ubg": self._ubg}
+                "lbg": lbg, "ubg": ubg}
         self._dual_guess(warm, args)
         sol, stats, elapsed, err = self._run_solver(self._solver, args)
         elapsed = time.perf_counter() - t0  # the guess simulation counts too

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
@@ -173,6 +175,48 @@ class NMPC:
         self._last = self._last_good if state["last_is_good"] else self._unpack(state["last"])
         self._steps_since_good = int(state["steps_since_good"])
 
+    @cached_property
+    def _bound_sensitivity(self) -> ca.Function:
+        """``(x, z, u) -> (h_x, h_z, g_x, g_z)`` of the bounded outputs ``h``."""
+        m = self.model
+        h = ca.vertcat(*[m.outputs[n] for n in self.problem.bounded_outputs])
+        return ca.Function("bound_sensitivity", [m.x, m.z, m.u],
+                           [ca.jacobian(h, m.x), ca.jacobian(h, m.z),
+                            ca.jacobian(m.alg, m.x), ca.jacobian(m.alg, m.z)])
+
+    def output_sigma(self, x: np.ndarray, z: np.ndarray, u: np.ndarray,
+                     covariance: np.ndarray) -> np.ndarray:
+        """``sigma_j = sqrt(c_j P c_j^T)`` per bounded output [output units]: the standard
+        deviation of each bounded output implied by the covariance ``P`` of the
+        differential-state estimate, with ``c_j = h_x - h_z g_z^-1 g_x`` the total
+        derivative at ``(x, z, u)`` (``z`` consistent with ``u``)."""
+        nb = len(self.problem.bounded_outputs)
+        if not nb:
+            return np.zeros(0)
+        hx, hz, gx, gz = (np.asarray(a) for a in self._bound_sensitivity(x, z, u))
+        C = hx - hz @ np.linalg.solve(gz, gx) if self.model.nz else hx
+        var = np.einsum("ij,jk,ik->i", C, covariance, C)
+        return np.sqrt(np.maximum(var, 0.0))
+
+    def backoff(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
+                covariance: Any) -> np.ndarray:
+        """The back-off ``b_j = q sigma_j`` per bounded output (see
+        :attr:`NMPCConfig.backoff_quantile`), capped at half of a two-sided window;
+        zeros when ``covariance`` is None or the quantile is None/0. ``ValueError``
+        naming the argument when ``covariance`` is not a finite nx x nx matrix."""
+        prob, q = self.problem, self.config.backoff_quantile
+        nb = len(prob.bounded_outputs)
+        if covariance is None or not q or not nb:
+            return np.zeros(nb)
+        nx = self.model.nx
+        P = np.asarray(covariance, dtype=float)
+        if P.shape != (nx, nx) or not np.all(np.isfinite(P)):
+            raise ValueError(f"covariance must be a finite {nx}x{nx} matrix (the covariance "
+                             f"of the estimate of the controller model's differential "
+                             f"states), got shape {P.shape}")
+        b = float(q) * self.output_sigma(x, z, u_prev, P)
+        return np.minimum(b, 0.5 * (prob.y_ub - prob.y_lb))
+
     def output_bias(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
                     y_meas: np.ndarray) -> np.ndarray:
         """Measured minus model output of each bounded output (the correction used when
@@ -193,20 +237,25 @@ class NMPC:
 
     def step(
         self, t: float, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray,
-        y_meas: np.ndarray | None = None,
+        y_meas: np.ndarray | None = None, covariance: np.ndarray | None = None,
     ) -> ControlMove:
         """Solve at time ``t`` [s] from state estimate ``(x, z)``; ``u_prev`` was applied
         last; ``y_meas`` are the plant's measured outputs (model output order), used by
-        ``output_correction``."""
+        ``output_correction``; ``covariance`` is the covariance of the estimate ``x``
+        (output feedback), from which the bounds' back-off is computed
+        (:attr:`NMPCConfig.backoff_quantile`; none without it)."""
         cfg, prob = self.config, self.problem
         v_set = prob.setpoint_horizon(t)
+        b = self.backoff(x, z, u_prev, covariance)
         bias = None
         if cfg.output_correction != "off" and y_meas is not None:
             try:
                 bias = self.output_bias(x, z, u_prev, y_meas)
             except RuntimeError:  # consistent initialization failed: no correction
                 bias = None
-        sol = self.transcription.solve(x, z, u_prev, v_set, warm=self._last_good, y_bias=bias)
+        sol = self.transcription.solve(x, z, u_prev, v_set, warm=self._last_good, y_bias=bias,
+                                       **({"backoff": b} if np.any(b) else {}))
+        sol.backoff = b
         finite = bool(np.all(np.isfinite(sol.U)))
         if finite:
             below = np.max(prob.u_lb - sol.U, initial=0.0)
@@ -223,6 +272,10 @@ class NMPC:
                       f"{cfg.deadline:.3g} s ({sol.status})")
         elif not sol.success:
             reason = f"solver failed: {sol.status}"
+            if np.any(b):
+                reason += (" (bounds tightened by the back-off "
+                           + ", ".join(f"{n} {v:.3g}" for n, v in
+                                       zip(prob.bounded_outputs, b, strict=True)) + ")")
         elif not finite:
             reason = "solver returned a non-finite plan"
         if not reason and self._check is not None:

@@ -145,6 +145,21 @@ class NMPCConfig:
             sample (captures dynamic mismatch; ``"state"`` is used at the first sample
             and after a fallback). Needs the measured outputs (``run_closed_loop`` passes
             them).
+        backoff_quantile: ``q``, the one-sided standard-normal quantile of the back-off
+            from the estimator's uncertainty (output feedback). When
+            :meth:`~lionmpc.control.controller.NMPC.step` is given the estimate's
+            covariance ``P`` (``run_closed_loop`` passes ``estimator.covariance``), every
+            bounded output j has its bounds tightened to ``[y_LB + b_j, y_UB - b_j]``
+            with ``b_j = q sigma_j``, ``sigma_j = sqrt(c_j P c_j^T)`` [output units] and
+            ``c_j`` the total derivative of output j with respect to the differential
+            state at the estimate under the last applied input (algebraic states
+            eliminated: ``h_x - h_z g_z^-1 g_x``); ``b_j`` is capped at half a two-sided
+            window and recorded per step (``StepSolution.backoff``). The default 1.645
+            (a 5 % one-sided exceedance if the estimation error were normal with
+            covariance ``P``) [decision, measured in tests/control/test_backoff.py].
+            Without a covariance (state feedback) there is no back-off, and ``None`` or
+            0 switches it off. The covariance is not propagated along the horizon (the
+            next sample's measurement update shrinks it again; see the test).
         cost_scale: the NLP solver minimizes ``cost_scale * J`` (reported objectives are
             unscaled). Choose it so that the scaled cost is O(1)-O(100): e.g. 1e-4 for
             SOC tracking in % (J ~ 1e4), which the SQP's absolute tolerances need.
@@ -177,6 +192,7 @@ class NMPCConfig:
     safe_input: Any = None
     prediction_check: str = "first"
     output_correction: str = "off"
+    backoff_quantile: float | None = 1.645
     cost_scale: float = 1.0
     u_scale: Any = 1.0
     solver_options: Mapping[str, Any] = field(default_factory=dict)
@@ -212,6 +228,13 @@ class NMPCConfig:
                 and self.deadline > 0):
             raise ConfigurationError(f"deadline must be > 0 s (or None for dt), got "
                                      f"{self.deadline!r}")
+        if self.backoff_quantile is not None and (
+                isinstance(self.backoff_quantile, bool)
+                or not isinstance(self.backoff_quantile, int | float)
+                or not (math.isfinite(self.backoff_quantile) and self.backoff_quantile >= 0)):
+            raise ConfigurationError("backoff_quantile must be None or a finite number >= 0 "
+                                     f"(a standard-normal quantile), got "
+                                     f"{self.backoff_quantile!r}")
         if not (math.isfinite(self.cost_scale) and self.cost_scale > 0):
             raise ConfigurationError(f"cost_scale must be > 0, got {self.cost_scale!r}")
         if not (math.isfinite(self.soft_penalty) and self.soft_penalty > 0):

@@ -99,7 +99,7 @@ class SingleShooting(Transcription):
         self._solver = ca.nlpsol(f"{model.name}_shooting", cfg.solver, nlp, self._nlp_options())
         self._predict = ca.Function("predict", [w, par],
                                     [ca.vertcat(*y_pred), ca.vertcat(*y_con)])
-        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        self._set_constraints(lbg, ubg, 0, gkeys)  # every row is an output bound
         self._u_slice = slice(0, nu * m)
         self._slack_slice = slice(nu * m, nu * m + s.numel())
         us = problem.u_scale
@@ -147,15 +147,17 @@ class SingleShooting(Transcription):
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
         warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
+        backoff: np.ndarray | None = None,
     ) -> StepSolution:
         cfg, nu = self.config, self.model.nu
+        lbg, ubg = self.constraint_bounds(backoff)
         ny = len(self.model.outputs)
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
         par = np.concatenate([np.ravel(x0), np.ravel(z0), u_prev, np.asarray(v_set).T.ravel(),
                               self._bias(y_bias)])
         w0 = self.initial_guess(u_prev, warm)
         args: dict[str, Any] = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
-                                "lbg": self._lbg, "ubg": self._ubg}
+                                "lbg": lbg, "ubg": ubg}
         self._dual_guess(warm, args)
         sol, stats, elapsed, err = self._run_solver(self._solver, args)
         if sol is None and warm is not None:

@@ -5,6 +5,13 @@ CasADi NLP once (construction), then solves it cheaply at every sample (``solve`
 warm-started from the shifted previous solution. The receding-horizon loop only
 talks to this interface, so the sequential method (``shooting.py``) and the
 simultaneous one (``collocation.py``) are interchangeable.
+
+Back-off [decision]: every transcription registers which rows of its constraint vector
+``g`` are output bounds (:attr:`Transcription.bound_rows`: row, bounded output, side,
+constraint point) with :meth:`Transcription._set_constraints`, and builds the solver's
+``lbg``/``ubg`` at solve time with :meth:`Transcription.constraint_bounds`, so a bound
+tightened by ``backoff`` (``[y_LB + b, y_UB - b]``) needs no NLP rebuild and every
+transcription (shooting, collocation, an SQP) tightens the same rows the same way.
 """
 
 from __future__ import annotations
@@ -44,6 +51,8 @@ class StepSolution:
             same model under the same plan| per bounded/controlled output name over the
             horizon's constraint points, in the output's units (empty when not checked).
         deadline_missed: the solve took longer than ``NMPCConfig.deadline``.
+        backoff: the back-off the bounds were tightened by, per bounded output (output
+            units, shape (n_bounded,); zeros when none), set by the controller.
         plan_violation: how far the optimizer's raw plan lies outside the input bounds
             (max over entries, input units; 0 when inside).
     """
@@ -64,6 +73,35 @@ class StepSolution:
     prediction_error: dict[str, float] = field(default_factory=dict)
     deadline_missed: bool = False
     plan_violation: float = 0.0
+    backoff: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class BoundRows:
+    """Which rows of a transcription's constraint vector ``g`` are output bounds.
+
+    Attributes:
+        index: row of ``g`` (int, shape (n_rows,)).
+        output: index into ``ResolvedProblem.bounded_outputs`` of the row's output.
+        side: +1 for an upper-bound row (``y (- s) <= y_UB``), -1 for a lower-bound row
+            (``y (+ s) >= y_LB``).
+        point: ``(interval i, point j)`` of the row's constraint point (see
+            :meth:`~lionmpc.control.problem.ResolvedProblem.constraint_points`).
+    """
+
+    index: np.ndarray
+    output: np.ndarray
+    side: np.ndarray
+    point: tuple[tuple[int, int], ...]
+
+    @classmethod
+    def from_keys(cls, first_row: int, keys: list[tuple]) -> BoundRows:
+        """Rows ``first_row, first_row + 1, ...`` with the keys ``(i, j, output, side)``
+        that :meth:`Transcription._bound_items` gives them."""
+        return cls(index=first_row + np.arange(len(keys), dtype=int),
+                   output=np.array([int(k[2]) for k in keys], dtype=int),
+                   side=np.array([1 if k[3] == "ub" else -1 for k in keys], dtype=int),
+                   point=tuple((int(k[0]), int(k[1])) for k in keys))
 
 
 class Transcription(ABC):
@@ -72,6 +110,11 @@ class Transcription(ABC):
     #: decision-vector slice holding the scaled free moves, set by subclasses
     _u_slice: slice
     _slack_slice: slice
+    #: the untightened constraint bounds, set by :meth:`_set_constraints`
+    _lbg: np.ndarray
+    _ubg: np.ndarray
+    #: the output-bound rows of ``g``, set by :meth:`_set_constraints`
+    bound_rows: BoundRows
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem) -> None:
         self.model = model
@@ -144,6 +187,59 @@ class Transcription(ABC):
             keys.append(key)
         penalty = cfg.soft_penalty * ca.sum1(s) if soft else sym(0)
         return s, penalty, rows, lbg, ubg, keys
+
+    def _set_constraints(self, lbg: list[float], ubg: list[float], first_bound_row: int,
+                         bound_keys: list[tuple]) -> None:
+        """Store the NLP's untightened ``lbg``/``ubg`` and which rows are output bounds:
+        the ``len(bound_keys)`` rows from ``first_bound_row`` on, with the keys that
+        :meth:`_soft_rows` returned (every transcription calls this once it has built
+        ``g``; :meth:`constraint_bounds` then tightens those rows)."""
+        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        rows = BoundRows.from_keys(first_bound_row, bound_keys)
+        if rows.index.size and rows.index[-1] >= self._lbg.size:
+            raise ValueError(f"bound rows up to {rows.index[-1]} beyond the {self._lbg.size} "
+                             "constraint rows")
+        self.bound_rows = rows
+
+    def check_backoff(self, backoff: Any) -> np.ndarray:
+        """``backoff`` as a float array of shape (n_bounded,): finite and >= 0 (``None``:
+        zeros), no larger than half of each two-sided window (the tightened interval
+        ``[y_LB + b, y_UB - b]`` must not be empty). ``ValueError`` naming the output
+        otherwise."""
+        prob = self.problem
+        n = len(prob.bounded_outputs)
+        if backoff is None:
+            return np.zeros(n)
+        b = np.ravel(np.asarray(backoff, dtype=float))
+        if b.shape != (n,):
+            raise ValueError(f"backoff must have one entry per bounded output "
+                             f"{list(prob.bounded_outputs)} (shape ({n},)), got shape "
+                             f"{np.shape(backoff)}")
+        for j, name in enumerate(prob.bounded_outputs):
+            if not (np.isfinite(b[j]) and b[j] >= 0):
+                raise ValueError(f"backoff of {name!r} must be finite and >= 0, got {b[j]!r}")
+            half = 0.5 * (prob.y_ub[j] - prob.y_lb[j])
+            if b[j] > half:
+                raise ValueError(
+                    f"backoff of {name!r} ({b[j]:.6g}) exceeds half its window "
+                    f"[{prob.y_lb[j]:.6g}, {prob.y_ub[j]:.6g}]: the tightened bound would be "
+                    "empty")
+        return b
+
+    def constraint_bounds(self, backoff: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """The solver's ``(lbg, ubg)`` with each output-bound row tightened by its
+        output's back-off: upper rows get ``y_UB - b``, lower rows ``y_LB + b`` (copies;
+        the stored bounds are unchanged, so ``backoff=None`` or zeros give them bit for
+        bit). Soft rows stay soft: the slack relaxes the tightened bound."""
+        b = self.check_backoff(backoff)
+        if not np.any(b):
+            return self._lbg, self._ubg
+        lbg, ubg = self._lbg.copy(), self._ubg.copy()
+        rows = self.bound_rows
+        upper = rows.side > 0
+        ubg[rows.index[upper]] -= b[rows.output[upper]]
+        lbg[rows.index[~upper]] += b[rows.output[~upper]]
+        return lbg, ubg
 
     def _move_cost(self, U: Any, u_prev: Any) -> Any:
         """``sum_i (U_i - U_{i-1})^T R (U_i - U_{i-1})`` for SX or MX moves ``U`` (nu, m)."""
@@ -219,6 +315,7 @@ class Transcription(ABC):
     def solve(
         self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
         warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
+        backoff: np.ndarray | None = None,
     ) -> StepSolution:
         """Solve the NMPC problem from state ``(x0, z0)``.
 
@@ -229,6 +326,9 @@ class Transcription(ABC):
             warm: the previous step's solution; its shifted plan is the initial guess.
             y_bias: correction added to each bounded output's prediction (plant minus
                 model output at the current state), shape (n_bounded,); default 0.
+            backoff: tightening of each bounded output's bounds to ``[y_LB + b,
+                y_UB - b]``, shape (n_bounded,), >= 0; default 0 (the bounds as
+                configured). Applied with :meth:`constraint_bounds` (no rebuild).
         """
 
     def _bias(self, y_bias: np.ndarray | None) -> np.ndarray:

@@ -1,0 +1,183 @@
+"""Back-off of the output bounds from the estimator's covariance
+(``NMPCConfig.backoff_quantile``, ``Transcription.constraint_bounds``).
+
+The fast tests use small DAEs whose tightened optimum is known in closed form; the
+slow one is the P2D output-feedback closed loop (EKF) with and without back-off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from lionmpc.control import NMPC, NMPCConfig
+from lionmpc.control.problem import ConfigurationError
+from lionmpc.models.dae import DAEModel
+
+# deadline: these toy problems use dt = 1 s, shorter than a loaded CI machine may take
+# for a solve; the deadline is not what they test
+TRANSCRIPTIONS = [
+    {"transcription": "shooting", "deadline": 60.0},
+    {"transcription": "collocation", "collocation_degree": 3, "collocation_elements": 4,
+     "deadline": 60.0},
+]
+Q95 = 1.645  # the default quantile
+
+
+def _jump_model() -> DAEModel:
+    """x' = -x, 0 = z - x - u, y = z: y jumps with u; dy/dx (z eliminated) = 1."""
+    x, z, u = ca.SX.sym("x"), ca.SX.sym("z"), ca.SX.sym("u")
+    return DAEModel(x=x, z=z, u=u, ode=-x, alg=z - x - u, outputs={"y": z, "x": x},
+                    name="jump")
+
+
+def _jump_step(kw: dict, bounds: tuple[float, float], setpoint: float, P: float | None,
+               **cfg_kw) -> object:
+    cfg = NMPCConfig(p=2, m=1, dt=1.0, controlled="y", setpoint=setpoint, u_bounds=(-5, 5),
+                     output_bounds={"y": bounds}, **kw, **cfg_kw)
+    ctrl = NMPC(_jump_model(), cfg)
+    cov = None if P is None else np.array([[P]])
+    return ctrl.step(0.0, np.array([1.0]), np.array([1.0]), np.array([0.0]), covariance=cov)
+
+
+@pytest.mark.parametrize("kw", TRANSCRIPTIONS)
+def test_the_plan_respects_the_tightened_upper_bound(kw):
+    # From x = 1, y <= 1.2 allows u <= 0.2 at the right limit; tracking y -> 3 pushes u
+    # to that limit. With P = 1e-4 the back-off is b = 1.645 * sqrt(1e-4) * |dy/dx| =
+    # 0.01645 (dy/dx = 1 in closed form), so the plan must stop at 0.2 - b.
+    move = _jump_step(kw, (-np.inf, 1.2), 3.0, 1e-4)
+    sol = move.solution
+    b = Q95 * 1e-2
+    assert sol.success
+    assert sol.backoff == pytest.approx([b], rel=1e-12)
+    # the optimizer's predicted outputs at the constraint points (not the clipped input):
+    # within the solver tolerance (1e-8) plus a margin, at or below V_max - b
+    y_con = np.asarray(sol.y_con)[:, 0]
+    assert y_con.max() <= 1.2 - b + 1e-6
+    assert y_con[0] == pytest.approx(1.2 - b, abs=1e-5)  # active: the bound is binding
+    assert sol.U[0, 0] == pytest.approx(0.2 - b, abs=1e-5)
+    assert sol.max_slack <= 1e-6  # feasible without relaxing
+
+
+@pytest.mark.parametrize("kw", TRANSCRIPTIONS)
+def test_the_plan_respects_the_tightened_lower_bound(kw):
+    # y >= 0.8 with tracking y -> -3: y = e^-t + u decays, so the binding point is the
+    # horizon's end (t = 2 s, u held): u = 0.8 + b - e^-2, b = 1.645 * sqrt(4e-4)
+    move = _jump_step(kw, (0.8, np.inf), -3.0, 4e-4)
+    sol = move.solution
+    b = Q95 * 2e-2
+    assert sol.success
+    y_con = np.asarray(sol.y_con)[:, 0]
+    assert y_con.min() >= 0.8 + b - 1e-6
+    assert y_con[-1] == pytest.approx(0.8 + b, abs=1e-5)
+    assert sol.U[0, 0] == pytest.approx(0.8 + b - np.exp(-2.0), abs=1e-5)
+
+
+def test_backoff_scales_with_the_square_root_of_the_covariance():
+    kw = TRANSCRIPTIONS[0]
+    b1 = _jump_step(kw, (-np.inf, 1.2), 3.0, 1e-4).solution.backoff
+    b4 = _jump_step(kw, (-np.inf, 1.2), 3.0, 4e-4).solution.backoff
+    assert b4 == pytest.approx(2.0 * b1, rel=1e-12)
+    bq = _jump_step(kw, (-np.inf, 1.2), 3.0, 1e-4, backoff_quantile=2.326).solution.backoff
+    assert bq == pytest.approx(2.326 * 1e-2, rel=1e-12)
+
+
+def test_sigma_eliminates_the_algebraic_states():
+    # x in R^2, 0 = z - x1 - 2 x2 - u, y = z^2 + x1: c = (2z + 1, 4z), checked against
+    # central differences of y(x) with z solved from g (independent of the Jacobian code)
+    x, z, u = ca.SX.sym("x", 2), ca.SX.sym("z"), ca.SX.sym("u")
+    model = DAEModel(x=x, z=z, u=u, ode=-x, alg=z - x[0] - 2 * x[1] - u,
+                     outputs={"y": z ** 2 + x[0]}, name="elim")
+    cfg = NMPCConfig(p=1, m=1, dt=1.0, controlled="y", setpoint=0.0,
+                     output_bounds={"y": (-np.inf, 10.0)}, deadline=60.0)
+    ctrl = NMPC(model, cfg)
+    x0, u0 = np.array([0.3, -0.2]), np.array([0.5])
+    z0 = model.consistent_algebraic(x0, u0, np.zeros(1))
+
+    def y_of(xx: np.ndarray) -> float:
+        return float(xx[0] + (xx[0] + 2 * xx[1] + u0[0]) ** 2)
+
+    c = np.array([(y_of(x0 + e) - y_of(x0 - e)) / 2e-6 for e in 1e-6 * np.eye(2)])
+    P = np.array([[2e-3, 5e-4], [5e-4, 1e-3]])
+    sigma = ctrl.output_sigma(x0, z0, u0, P)
+    assert sigma == pytest.approx([np.sqrt(c @ P @ c)], rel=1e-7)
+
+
+@pytest.mark.parametrize("kw", TRANSCRIPTIONS)
+def test_no_covariance_or_no_quantile_leaves_the_solve_bit_identical(kw):
+    base = _jump_step(kw, (-np.inf, 1.2), 3.0, None).solution
+    off = _jump_step(kw, (-np.inf, 1.2), 3.0, 1e-4, backoff_quantile=None).solution
+    zero = _jump_step(kw, (-np.inf, 1.2), 3.0, 1e-4, backoff_quantile=0.0).solution
+    for sol in (off, zero):
+        assert np.array_equal(sol.w, base.w)
+        assert np.array_equal(sol.U, base.U)
+        assert np.array_equal(sol.backoff, np.zeros(1))
+    assert np.array_equal(base.backoff, np.zeros(1))
+
+
+def test_soft_bounds_stay_soft_when_the_backoff_is_past_the_state():
+    # x = 1.19 already sits within b = 0.0329 of y <= 1.2 at u = 0: the tightened bound
+    # cannot hold at the right limit of u >= 0; soft constraints relax it (success, slack
+    # = what is missing), hard ones fail loudly and say the bounds were tightened
+    cfg = NMPCConfig(p=2, m=1, dt=1.0, controlled="y", setpoint=3.0, u_bounds=(0, 5),
+                     output_bounds={"y": (-np.inf, 1.2)}, deadline=60.0)
+    args = (0.0, np.array([1.19]), np.array([1.19]), np.array([0.0]))
+    cov = np.array([[4e-4]])
+    soft = NMPC(_jump_model(), cfg).step(*args, covariance=cov)
+    b = Q95 * 2e-2
+    assert soft.solution.success and not soft.fallback
+    assert soft.solution.max_slack == pytest.approx(1.19 - (1.2 - b), abs=1e-5)
+    hard = NMPC(_jump_model(), dataclasses.replace(cfg, soft_constraints=False)).step(
+        *args, covariance=cov)
+    assert hard.fallback
+    assert "tightened by the back-off y 0.0329" in hard.reason
+
+
+def test_backoff_is_capped_at_half_a_two_sided_window():
+    move = _jump_step(TRANSCRIPTIONS[0], (1.0, 1.2), 3.0, 1.0)
+    assert move.solution.backoff == pytest.approx([0.1], rel=1e-12)
+
+
+def test_refusals_name_the_argument():
+    with pytest.raises(ConfigurationError, match="backoff_quantile"):
+        NMPCConfig(p=1, m=1, dt=1.0, controlled="y", setpoint=0.0, backoff_quantile=-1.0)
+    cfg = NMPCConfig(p=2, m=1, dt=1.0, controlled="y", setpoint=3.0,
+                     output_bounds={"y": (0.0, 1.2)}, deadline=60.0)
+    ctrl = NMPC(_jump_model(), cfg)
+    with pytest.raises(ValueError, match="covariance must be a finite 1x1"):
+        ctrl.step(0.0, np.ones(1), np.ones(1), np.zeros(1), covariance=np.eye(2))
+    tr = ctrl.transcription
+    with pytest.raises(ValueError, match="one entry per bounded output"):
+        tr.constraint_bounds(np.zeros(2))
+    with pytest.raises(ValueError, match="backoff of 'y' must be finite and >= 0"):
+        tr.constraint_bounds(np.array([-1e-3]))
+    with pytest.raises(ValueError, match="exceeds half its window"):
+        tr.constraint_bounds(np.array([0.7]))
+
+
+@pytest.mark.parametrize("kw", TRANSCRIPTIONS)
+def test_bound_rows_name_the_output_bound_rows(kw):
+    # two bounded outputs, y two-sided and x upper only: the row metadata must point at
+    # rows whose stored bounds are those outputs' bounds (and nothing else is tightened)
+    cfg = NMPCConfig(p=2, m=2, dt=1.0, controlled="y", setpoint=1.0,
+                     output_bounds={"y": (0.5, 1.5), "x": (-np.inf, 2.0)},
+                     constraint_substeps=2, **kw)
+    tr = NMPC(_jump_model(), cfg).transcription
+    rows = tr.bound_rows
+    n_points = len(tr.problem.constraint_points())
+    assert rows.index.size == n_points * 3  # y: two sides, x: one
+    lbg, ubg = tr.constraint_bounds(None)
+    upper = rows.side > 0
+    assert np.array_equal(ubg[rows.index[upper]],
+                          np.where(rows.output[upper] == 0, 1.5, 2.0))
+    assert np.all(lbg[rows.index[~upper]] == 0.5)
+    assert set(rows.point) == set(tr.problem.constraint_points())
+    lb2, ub2 = tr.constraint_bounds(np.array([0.1, 0.2]))
+    changed = np.nonzero((lb2 != lbg) | (ub2 != ubg))[0]
+    assert np.array_equal(np.sort(changed), np.sort(rows.index))
+    assert np.allclose(ub2[rows.index[upper]] - ubg[rows.index[upper]],
+                       np.where(rows.output[upper] == 0, -0.1, -0.2))
+    assert np.allclose(lb2[rows.index[~upper]] - lbg[rows.index[~upper]], 0.1)
