@@ -148,6 +148,35 @@ def _check_args(controller: NMPC, plant: Plant, x0: Any, z0: Any, n_steps: Any, 
     return x, z, u
 
 
+def _diagnostic_keys(estimator: Any) -> list[str]:
+    """The keys of ``estimator.diagnostics()`` (called before the first sample: the
+    recorded column set); none when it fails there."""
+    try:
+        return [str(k) for k in estimator.diagnostics()]
+    except Exception:  # an estimator with nothing to say before its first update
+        return []
+
+
+def _diag_value(v: Any) -> float | str:
+    """A diagnostics value as stored per step: a float, or its text."""
+    if isinstance(v, bool | int | float | np.number):
+        return float(v)
+    return _one_line(v)
+
+
+def _estimate_outputs(model: Any, x_hat: np.ndarray, z_hat: np.ndarray,
+                      u: np.ndarray) -> np.ndarray:
+    """The controller model's outputs at the estimate, algebraic state made consistent
+    with the input ``u`` applied from the sample (NaN where that fails)."""
+    n = len(model.output_names)
+    try:
+        z = model.consistent_algebraic(x_hat, u, z_hat)
+        y = np.ravel(np.asarray(model.output_function(x_hat, z, u), dtype=float))
+    except Exception:  # a diagnostic column: never stops the run
+        return np.full(n, np.nan)
+    return y if y.size == n else np.full(n, np.nan)
+
+
 def _resumability(controller: Any, estimator: Any, plant: Any) -> str:
     """Why a run with these objects cannot be resumed ("" when it can)."""
     reason = plant_not_resumable(plant)
@@ -217,7 +246,12 @@ def run_closed_loop(
             function to be resumable). An object with ``observe(y, u_prev) -> (x_hat,
             z_hat)`` (e.g. :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) gets
             only the measured plant outputs: output feedback; to be resumed it needs
-            ``get_state()``/``set_state(d)``.
+            ``get_state()``/``set_state(d)``. An output-feedback estimator with a
+            ``covariance`` (of its estimate, after ``observe``) has it passed to the
+            controller, which backs the output bounds off by it
+            (:attr:`~lionmpc.control.problem.NMPCConfig.backoff_quantile`); one with
+            ``diagnostics() -> dict`` has that recorded each step (``Estimator <key>``
+            columns; the keys are fixed by a call before the first sample).
         measurement_noise: standard deviation per output name of Gaussian noise added
             to the plant outputs the controller and estimator see (output units).
         seed: seed of the measurement-noise generator.
@@ -253,11 +287,17 @@ def run_closed_loop(
     output_feedback = hasattr(estimator, "observe")
     ctrl_model = getattr(controller, "model", model)
     pred_names = tuple(dict.fromkeys((*prob.bounded_outputs, *cfg.controlled)))
+    has_cov = output_feedback and hasattr(estimator, "covariance")
+    has_diag = output_feedback and callable(getattr(estimator, "diagnostics", None))
     info = {"output_names": list(names), "output_labels": dict(model.output_labels),
             "input_names": list(model.u_names) or [f"u{i}" for i in range(nu)],
             "controlled": list(cfg.controlled), "prediction_names": list(pred_names),
             "p": p, "nu": nu, "nx_hat": ctrl_model.nx, "dt": plant.dt,
-            "n_requested": n_steps}
+            "n_requested": n_steps,
+            "estimate_names": list(ctrl_model.output_names),
+            "estimate_labels": dict(ctrl_model.output_labels),
+            "bounded_outputs": list(prob.bounded_outputs),
+            "estimator_keys": _diagnostic_keys(estimator) if has_diag else []}
     setup = _setup_summary(controller, plant, x_init, z_guess, n_steps, u_init, estimator,
                            measurement_noise, seed, stop)
     not_resumable = _resumability(controller, estimator, plant)
@@ -272,7 +312,9 @@ def run_closed_loop(
             prediction_names=pred_names, p=p, nu=nu, nx_hat=info["nx_hat"], dt=plant.dt,
             n_requested=n_steps, outcome=outcome, stop_reason=reason,
             interrupted=interrupted, wall_time=wall, first_step=first,
-            meta={"record": str(folder)} if folder is not None else {})
+            meta={"record": str(folder)} if folder is not None else {},
+            estimate_names=info["estimate_names"], estimate_labels=info["estimate_labels"],
+            bounded_outputs=info["bounded_outputs"], estimator_keys=info["estimator_keys"])
 
     # ----- a new run or the continuation of a recorded one ------------------------------
     rng = np.random.default_rng(seed)
@@ -305,6 +347,9 @@ def run_closed_loop(
         if not_resumable:
             raise ValueError(f"resume: cannot resume with these objects: {not_resumable}")
         x0_rec, z0_rec = header["x0"], header["z0"]
+        # the recorded column set (the streamed CSV rows must match their header)
+        info["estimator_keys"] = list(header["info"].get("estimator_keys",
+                                                         info["estimator_keys"]))
         records = [s["step"] for s in steps]
         controller.reset()
         if steps:
@@ -385,11 +430,18 @@ def run_closed_loop(
                               else estimator(x, z))
                     xh = _finite_vector("the state estimate x_hat", xh, info["nx_hat"])
                     zh = _finite_vector("the algebraic estimate z_hat", zh, None)
+                    cov = np.asarray(estimator.covariance, dtype=float) if has_cov else None
+                    diag = dict(estimator.diagnostics()) if has_diag else {}
                     stage = "controller"
-                    move = controller.step(t, xh, zh, u_prev, y_meas=y_meas)
+                    move = controller.step(t, xh, zh, u_prev, y_meas=y_meas,
+                                           **({"covariance": cov} if has_cov else {}))
                     sol = move.solution
                     u_ctrl = _finite_vector("the controller's input", move.u, nu)
                     u = np.clip(u_ctrl, prob.u_lb, prob.u_ub)
+                    b = getattr(sol, "backoff", None)
+                    b = (np.zeros(len(prob.bounded_outputs)) if b is None
+                         else np.ravel(np.asarray(b, dtype=float)))
+                    y_hat = _estimate_outputs(ctrl_model, xh, zh, u)
                     plan = np.asarray(sol.U, dtype=float)
                     plan = plan.reshape(p, nu) if plan.size == p * nu else np.full((p, nu),
                                                                                   np.nan)
@@ -415,7 +467,8 @@ def run_closed_loop(
                         "iterations": int(sol.iterations), "status": _one_line(sol.status),
                         "success": bool(sol.success), "fallback": bool(move.fallback),
                         "objective": float(sol.objective), "max_slack": float(sol.max_slack),
-                        "y_pred": y_pred, "x_hat": xh,
+                        "y_pred": y_pred, "x_hat": xh, "y_hat": y_hat, "backoff": b,
+                        "estimator": {str(k_): _diag_value(v) for k_, v in diag.items()},
                         "reason": _one_line(getattr(move, "reason", "")),
                         "clipped": bool(getattr(move, "clipped", False))
                         or bool(np.any(u != u_ctrl)),

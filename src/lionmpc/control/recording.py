@@ -37,8 +37,11 @@ import numpy as np
 from lionmpc.control.result import INCOMPLETE, ClosedLoopResult
 
 STEPS, DENSE, CHECKPOINT, SIDECAR = "steps.csv", "dense.csv", "checkpoint.jsonl", "run.json"
-#: format version of the record folder
-FORMAT = 1
+#: format version of the record folder. 2: the step records add ``y_hat`` (the
+#: controller model's outputs at the estimate), ``backoff`` and ``estimator`` (the
+#: estimator's diagnostics), the header's ``info`` their names; format-1 records still
+#: load (those columns NaN or absent).
+FORMAT = 2
 
 
 # ----- JSON with arrays -------------------------------------------------------------------
@@ -205,6 +208,10 @@ def result_from_record(header: Mapping[str, Any], steps: list[dict[str, Any]],
         nx_hat=info["nx_hat"], dt=info["dt"], n_requested=info["n_requested"],
         outcome=outcome, stop_reason=stop_reason, interrupted=side.get("interrupted"),
         wall_time=wall, meta={"record": str(header.get("folder", ""))},
+        estimate_names=info.get("estimate_names", ()),
+        estimate_labels=info.get("estimate_labels", {}),
+        bounded_outputs=info.get("bounded_outputs", ()),
+        estimator_keys=info.get("estimator_keys", ()),
     )
 
 

@@ -68,6 +68,15 @@ class ClosedLoopResult:
         x, z: plant states at t_0..t_N (row 0 consistent with ``u0``; rows k >= 1 at
             the end of interval k-1), (N+1, n).
         x_hat: the controller's state estimate at t_k, (N, nx of the controller model).
+        y_hat: the controller model's outputs at the estimate (``x_hat`` with its
+            algebraic state consistent with ``u``, the input applied from t_k: the instant
+            ``y`` holds), (N, n_hat) with names ``estimate_names``; NaN where they could
+            not be evaluated. With state feedback the estimate is the (mapped) plant
+            state, so e.g. the estimated SOC is the plant's SOC seen by the model.
+        backoff: bounded output name -> (N,) back-off of its bounds [output units]
+            (``StepSolution.backoff``; 0 without a covariance, NaN in old records).
+        estimator: name -> (N,) the estimator's ``diagnostics()`` after each update
+            (output feedback with an estimator that has them; e.g. ``"NIS"``).
     Between samples (the plant truth; see the module docstring):
         t_dense, y_dense, k_dense: times [s], plant outputs and the step index of each
             dense point, shapes (M,), (M, ny), (M,); ``u[k_dense]`` is the input there.
@@ -111,6 +120,11 @@ class ClosedLoopResult:
     plan_violation: np.ndarray = field(default_factory=lambda: np.zeros(0))
     prediction_error: dict[str, np.ndarray] = field(default_factory=dict)
     step_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    y_hat: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    estimate_names: tuple[str, ...] = ()
+    estimate_labels: dict[str, str] = field(default_factory=dict)
+    backoff: dict[str, np.ndarray] = field(default_factory=dict)
+    estimator: dict[str, np.ndarray] = field(default_factory=dict)
     outcome: str = "completed"
     interrupted: str | None = None
     n_requested: int = 0
@@ -127,10 +141,16 @@ class ClosedLoopResult:
         n_requested: int, outcome: str, stop_reason: str | None,
         interrupted: str | None = None, wall_time: float = 0.0,
         meta: Mapping[str, Any] | None = None, first_step: int = 0,
+        estimate_names: Sequence[str] = (), estimate_labels: Mapping[str, str] | None = None,
+        bounded_outputs: Sequence[str] = (), estimator_keys: Sequence[str] | None = None,
     ) -> ClosedLoopResult:
         """Assemble a result from per-step records (as built by ``run_closed_loop`` and
         stored in a record's ``checkpoint.jsonl``); ``first_step`` is the step index of
-        ``records[0]`` (non-zero only for the one-step pieces a record streams)."""
+        ``records[0]`` (non-zero only for the one-step pieces a record streams).
+        Records without ``y_hat``, ``backoff`` or ``estimator`` (format 1) give NaN and
+        no estimator columns. ``estimator_keys``: the estimator diagnostics to keep (a
+        fixed column set, so streamed CSV rows match their header; missing ones NaN);
+        ``None``: every key the records hold."""
         n, ny, n_v = len(records), len(output_names), len(controlled)
 
         def arr(key: str, shape: tuple[int, ...], dtype: Any = float) -> np.ndarray:
@@ -145,6 +165,21 @@ class ClosedLoopResult:
         yd = [np.asarray(r["y_dense"], dtype=float).reshape(-1, ny) for r in records]
         pe = {name: np.array([float(r["prediction_error"].get(name, np.nan))
                               for r in records]) for name in prediction_names}
+        n_hat = len(estimate_names)
+        y_hat = np.array([np.ravel(np.asarray(r.get("y_hat", np.full(n_hat, np.nan)),
+                                              dtype=float)) for r in records],
+                         dtype=float).reshape(n, n_hat)
+        backoff = {}
+        for j, name in enumerate(bounded_outputs):
+            backoff[name] = np.array([float(np.ravel(r["backoff"])[j]) if "backoff" in r
+                                      else np.nan for r in records])
+        est_keys = (list(dict.fromkeys(k for r in records for k in r.get("estimator", {})))
+                    if estimator_keys is None else list(estimator_keys))
+        estimator = {}
+        for key in est_keys:
+            vals = [r.get("estimator", {}).get(key, np.nan) for r in records]
+            numeric = all(isinstance(v, int | float | np.number) for v in vals)
+            estimator[key] = np.array(vals, dtype=float if numeric else object)
         meta = dict(meta or {})
         meta["prediction_names"] = list(prediction_names)
         return cls(
@@ -163,7 +198,9 @@ class ClosedLoopResult:
             reason=[str(r["reason"]) for r in records], clipped=arr("clipped", (n,), bool),
             deadline_missed=arr("deadline_missed", (n,), bool), plan=arr("plan", (n, p, nu)),
             plan_violation=arr("plan_violation", (n,)), prediction_error=pe,
-            step_time=arr("step_time", (n,)), outcome=outcome, stop_reason=stop_reason,
+            step_time=arr("step_time", (n,)), y_hat=y_hat,
+            estimate_names=tuple(estimate_names), estimate_labels=dict(estimate_labels or {}),
+            backoff=backoff, estimator=estimator, outcome=outcome, stop_reason=stop_reason,
             interrupted=interrupted, n_requested=int(n_requested), dt=float(dt),
             wall_time=float(wall_time), meta=meta, first_step=int(first_step),
         )
@@ -283,8 +320,11 @@ class ClosedLoopResult:
     def to_frame(self) -> Any:
         """A tidy pandas DataFrame, one row per completed step, columns with units.
 
-        Plant outputs are the right limits at t_k; ``NMPC plan i <input>`` is the
-        optimizer's raw (unclipped) move i of the step's plan.
+        Plant outputs are the right limits at t_k; ``Estimated <label>`` the controller
+        model's outputs at the estimate (the same instant); ``Back-off <label>`` the
+        tightening of each bounded output's bounds; ``Estimator <key>`` the estimator's
+        diagnostics (output feedback); ``NMPC plan i <input>`` is the optimizer's raw
+        (unclipped) move i of the step's plan.
         """
         import pandas as pd
 
@@ -292,6 +332,9 @@ class ClosedLoopResult:
                                 "Time [s]": self.t}
         cols.update(self._input_columns(self.u))
         cols.update(self._plant_columns(self.y))
+        for j, name in enumerate(self.estimate_names):
+            if name not in self.input_names:
+                cols[f"Estimated {self.estimate_labels.get(name, name)}"] = self.y_hat[:, j]
         for j, name in enumerate(self.controlled):
             cols[f"Setpoint {self.output_labels.get(name, name)}"] = self.setpoint[:, j]
         cols["NMPC solve time [s]"] = self.solve_time
@@ -309,6 +352,10 @@ class ClosedLoopResult:
         cols["Max soft-constraint slack"] = self.max_slack
         for name, err in self.prediction_error.items():
             cols[f"NMPC prediction error {self.output_labels.get(name, name)}"] = err
+        for name, b in self.backoff.items():
+            cols[f"Back-off {self.output_labels.get(name, name)}"] = b
+        for key, vals in self.estimator.items():
+            cols[f"Estimator {key}"] = vals
         for i in range(self.plan.shape[1]):
             for j, name in enumerate(self.input_names):
                 cols[f"NMPC plan {i + 1} {self.output_labels.get(name, name)}"] = \

@@ -133,6 +133,11 @@ class ExtendedKalmanFilter:
         self._started = True
         return self.x.copy(), self.z.copy()
 
+    @property
+    def covariance(self) -> np.ndarray:
+        """Covariance ``P`` of the differential-state estimate (a copy, nx x nx)."""
+        return self.P.copy()
+
     # ----- checkpoints (resuming a recorded closed loop) ---------------------------------
     def get_state(self) -> dict[str, Any]:
         """Everything :meth:`observe` depends on besides the model: the estimate
