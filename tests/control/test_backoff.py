@@ -181,3 +181,71 @@ def test_bound_rows_name_the_output_bound_rows(kw):
     assert np.allclose(ub2[rows.index[upper]] - ubg[rows.index[upper]],
                        np.where(rows.output[upper] == 0, -0.1, -0.2))
     assert np.allclose(lb2[rows.index[~upper]] - lbg[rows.index[~upper]], 0.1)
+
+
+# ----- the P2D closed loop with output feedback -------------------------------------------
+V_MAX, V_NOISE = 4.2, 2e-3
+
+
+def _p2d_output_feedback(q: float | None, n_steps: int) -> object:
+    """Formulation V (V <= 4.2 V, eta_plating >= 0) at 3C with m = p = 4, plant "paper",
+    model "paper-controller", an EKF on the model measuring V with 2 mV noise, from a
+    plant at SOC 60 % and an estimate at 70 %."""
+    from lionmpc.control import run_closed_loop
+    from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+    from lionmpc.models.simulator import Simulator
+    from lionmpc.studies.p2d.runs import voltage_ekf
+    from lionmpc.studies.p2d_nmpc import P2DStudy
+
+    study = P2DStudy(m_charge=4, soc0=60.0)
+    plant_cell, model_cell = study.cells()
+    ekf = voltage_ekf(model_cell, study.dt, 70.0, R_v=V_NOISE ** 2)
+    cfg = dataclasses.replace(study.config("V"), backoff_quantile=q)
+    x0, z0 = plant_cell.initial_state(study.soc0)
+    plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
+    res = run_closed_loop(NMPC(model_cell.dae, cfg), plant, x0, z0, n_steps, u0=0.0,
+                          estimator=ekf, measurement_noise={"V": V_NOISE}, seed=0)
+    return res, ekf
+
+
+@pytest.mark.slow
+def test_p2d_output_feedback_keeps_the_plant_inside_the_tightened_bounds():
+    """With back-off (default q = 1.645) the plan's predicted V stays at or below
+    4.2 V - b (b = 2.4-5.6 mV here) and the plant's dense trajectory within V <= 4.2 V +
+    5 mV and eta_plating >= -2 mV.
+
+    Measured (this set-up, 20 steps; and a full 3C charge from SOC 0 with the same
+    m = p = 4, EKF guess 20 %): without back-off the plant's V peaks at 4.19790 V
+    (full charge: 4.19700 V), with it at 4.19544 V (4.19469 V): the back-off takes its
+    2.3-2.5 mV of headroom; eta_plating's minimum 59.8 vs 60.5 mV (52.1 vs 52.5 mV), far
+    from its bound at 3C. Neither run leaves the bounds: late in the charge the EKF's V
+    estimate runs 0.5-3 mV above the plant's (model-plant mismatch), on the safe side.
+    Time to 95 % SOC (full charge, dense plant SOC): 1307.3 s without, 1313.1 s with
+    (+0.44 %). The EKF's SOC error stays about 10 points over these 20 steps (the frame's
+    ``Estimated State of charge [%]``), so the charge ends at a plant SOC of 93.4 %.
+    """
+    n = 14  # up to 420 s: V reaches its bound at about 270 s
+    res, ekf = _p2d_output_feedback(Q95, n)
+    assert res.completed and res.success.all()
+    v = res.output("V", dense=True)
+    eta = res.output("eta_plating", dense=True)
+    assert v.max() <= V_MAX + 5e-3
+    assert eta.min() >= -2e-3
+    # the optimizer's plan respects the tightened bound: the predicted V at the p sample
+    # points (constraint points, constraint_substeps = 1) within IPOPT's tolerance (1e-8)
+    # plus margin of 1e-6 V, without slack; and the tightened bound is binding somewhere
+    b = res.backoff["V"]
+    assert np.all(b > 0) and np.all(res.backoff["eta_plating"] > 0)
+    iv = res.output_names.index("V")
+    v_plan = res.y_pred[:, :, iv]
+    assert np.all(res.max_slack <= 1e-6)
+    assert np.all(v_plan <= V_MAX - b[:, None] + 1e-6)
+    assert np.max(v_plan - (V_MAX - b[:, None])) >= -1e-4
+    f = res.to_frame()
+    assert f["Plant State of charge [%]"].iloc[0] == pytest.approx(60.0, abs=1e-6)
+    # one update from the 70 % guess moves the estimate little (measured 69.94 %)
+    assert f["Estimated State of charge [%]"].iloc[0] == pytest.approx(70.0, abs=0.5)
+    assert {"Back-off Cell voltage [V]",
+            "Back-off Lithium plating overpotential [V]"} <= set(f.columns)
+    has_diag = any(c.startswith("Estimator ") for c in f.columns)
+    assert has_diag == callable(getattr(ekf, "diagnostics", None))
