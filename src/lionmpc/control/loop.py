@@ -5,7 +5,8 @@ apply)::
 
     x_hat, z_hat = estimator(x, z)                   # full state feedback (default), or
     x_hat, z_hat = estimator.observe(y, u_prev)      # output feedback (e.g. an EKF)
-    move = controller.step(t, x_hat, z_hat, u_prev)  # optimize, take U_1
+    move = controller.step(t, x_hat, z_hat, u_prev,  # optimize, take U_1; bounds backed
+                           covariance=estimator.covariance)  # off by the estimate's P
     x, z = plant.step(x, z, move.u)                  # the plant is a separate model
 
 Nothing escapes :func:`run_closed_loop` [decision]: arguments are checked before any

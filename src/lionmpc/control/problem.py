@@ -155,11 +155,21 @@ class NMPCConfig:
             state at the estimate under the last applied input (algebraic states
             eliminated: ``h_x - h_z g_z^-1 g_x``); ``b_j`` is capped at half a two-sided
             window and recorded per step (``StepSolution.backoff``). The default 1.645
-            (a 5 % one-sided exceedance if the estimation error were normal with
-            covariance ``P``) [decision, measured in tests/control/test_backoff.py].
-            Without a covariance (state feedback) there is no back-off, and ``None`` or
-            0 switches it off. The covariance is not propagated along the horizon (the
-            next sample's measurement update shrinks it again; see the test).
+            (5 % one-sided exceedance if the estimation error were normal with covariance
+            ``P``) [decision, measured]: on the P2D output-feedback loop (paper plant,
+            paper-controller model, EKF on V with 2 mV noise, 3C charges) the model's V
+            at the estimate exceeded the plant's by more than 1.645 sigma_V at 1 % of the
+            samples (95th percentile of error / sigma_V: 1.02-1.06); the plating
+            overpotential's error was 5-20x its sigma (``P`` does not know the
+            model-plant mismatch) but on the safe side, so a smaller q is not justified
+            by these data. The cost there: 2.3-2.5 mV less V headroom, +0.44 % time to
+            95 % SOC (tests/control/test_backoff.py). Without a covariance (state
+            feedback) there is no back-off, bit for bit, and ``None`` or 0 switches it
+            off. ``P`` is not propagated along the horizon [decision]: only the first
+            interval is applied before the next measurement update, while the open-loop
+            ``A P A^T + Q_w`` of the EKF grows sigma_V 1.3-1.4x in one interval (1.8-3.6x at
+            the horizon's end, p = 4), which would tighten the later points for
+            uncertainty the loop never sees.
         cost_scale: the NLP solver minimizes ``cost_scale * J`` (reported objectives are
             unscaled). Choose it so that the scaled cost is O(1)-O(100): e.g. 1e-4 for
             SOC tracking in % (J ~ 1e4), which the SQP's absolute tolerances need.
