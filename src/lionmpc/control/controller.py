@@ -21,6 +21,10 @@ def make_transcription(model: DAEModel, config: NMPCConfig) -> Transcription:
         from lionmpc.control.shooting import SingleShooting
 
         return SingleShooting(model, problem)
+    if config.transcription == "sqp":
+        from lionmpc.control.sqp import SQPTranscription
+
+        return SQPTranscription(model, problem)
     from lionmpc.control.collocation import DirectCollocation
 
     return DirectCollocation(model, problem)

@@ -97,8 +97,18 @@ class NMPCConfig:
             problem has the hard problem's solution whenever that is feasible) when it
             exceeds the constraints' multipliers; a point that needs slack does not
             relax any other point.
-        transcription: ``"shooting"`` (sequential; the paper's method) or
-            ``"collocation"`` (simultaneous; direct collocation, the paper's future work).
+        transcription: ``"shooting"`` (sequential; the paper's method),
+            ``"collocation"`` (simultaneous; direct collocation, the paper's future work)
+            or ``"sqp"`` (the collocation's discretization per interval, its unknowns
+            eliminated by Newton's method; multiple shooting, condensed Gauss-Newton SQP
+            with a dense qpOASES QP, IPOPT collocation as the fallback:
+            :mod:`lionmpc.control.sqp`). With ``"sqp"``, ``max_iter`` and ``tol`` are the
+            SQP's (converged: scaled input step and defects <= ``100 tol``).
+        rti: real-time iterations (``transcription="sqp"`` only): one SQP iteration per
+            sample from the shifted previous solution instead of a converged solve; the
+            linearization is prepared after the previous feedback and the feedback is the
+            QP alone (``StepSolution.solve_time`` is that delay). Opt-in: its deviation
+            from the converged optimum is stated in :mod:`lionmpc.control.sqp`.
         solver: NLP solver: ``"ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP; with
             qpOASES subproblems in single shooting). IPOPT is the default of both
             transcriptions because it is the robust one on the P2D: in single shooting
@@ -165,6 +175,7 @@ class NMPCConfig:
     soft_constraints: bool = True
     soft_penalty: float = 1e4
     transcription: str = "shooting"
+    rti: bool = False
     solver: str = "ipopt"
     integrator: IntegratorOptions = field(default_factory=IntegratorOptions)
     max_iter: int = 100
@@ -200,9 +211,14 @@ class NMPCConfig:
                 or self.constraint_substeps < 1):
             raise ConfigurationError("constraint_substeps must be an integer >= 1, got "
                                      f"{self.constraint_substeps!r}")
-        if self.transcription not in ("shooting", "collocation"):
-            raise ConfigurationError("transcription must be 'shooting' or 'collocation', got "
-                                     f"{self.transcription!r}")
+        if self.transcription not in ("shooting", "collocation", "sqp"):
+            raise ConfigurationError("transcription must be 'shooting', 'collocation' or "
+                                     f"'sqp', got {self.transcription!r}")
+        if not isinstance(self.rti, bool | np.bool_):
+            raise ConfigurationError(f"rti must be True or False, got {self.rti!r}")
+        if self.rti and self.transcription != "sqp":
+            raise ConfigurationError("rti (real-time iterations) needs transcription='sqp', "
+                                     f"got transcription={self.transcription!r}")
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
                                      f"{self.solver!r}")
@@ -232,7 +248,7 @@ class NMPCConfig:
                                      f"{self.warm_start!r}")
         if self.collocation_degree < 1 or self.collocation_elements < 1:
             raise ConfigurationError("collocation_degree and collocation_elements must be >= 1")
-        if (self.transcription == "collocation"
+        if (self.transcription in ("collocation", "sqp")
                 and self.collocation_elements % self.constraint_substeps):
             raise ConfigurationError(
                 f"collocation_elements ({self.collocation_elements}) must be a multiple of "

@@ -1,0 +1,215 @@
+"""The SQP iterate (moves, shooting nodes, collocation guesses) and its numeric pieces:
+evaluation, merit function, condensed-QP multipliers, shift, layout of ``StepSolution.w``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lionmpc.control.problem import ResolvedProblem
+from lionmpc.control.sqp.functions import NEWTON_FAIL, Layout, SQPFunctions, factor
+from lionmpc.control.transcription import StepSolution
+
+
+class IntervalFailure(RuntimeError):
+    """The Newton solve of an interval did not converge (or gave non-finite values)."""
+
+
+@dataclass
+class Iterate:
+    """One SQP iterate.
+
+    Attributes:
+        Us: scaled free moves ``U / u_scale``, (nu, m).
+        S: shooting nodes (nx, p): ``S[:, 0]`` the state the first interval starts from
+            (the measured state in the converged SQP; the predicted one in a prepared
+            real-time iteration), ``S[:, i]`` the start of interval i.
+        K: collocation unknowns of each interval (guesses or solutions), (nk, p).
+    """
+
+    Us: np.ndarray
+    S: np.ndarray
+    K: np.ndarray
+
+    def pack(self) -> np.ndarray:
+        """``StepSolution.w``: ``[vec(Us), vec(S), vec(K)]`` (column-major)."""
+        return np.concatenate([self.Us.ravel(order="F"), self.S.ravel(order="F"),
+                               self.K.ravel(order="F")])
+
+    @classmethod
+    def unpack(cls, w: np.ndarray, lay: Layout) -> Iterate:
+        a = lay.nu * lay.m
+        b = a + lay.nx * lay.p
+        return cls(w[:a].reshape(lay.nu, lay.m, order="F").copy(),
+                   w[a:b].reshape(lay.nx, lay.p, order="F").copy(),
+                   w[b:].reshape(lay.nk, lay.p, order="F").copy())
+
+    @staticmethod
+    def size(lay: Layout) -> int:
+        return lay.nu * lay.m + (lay.nx + lay.nk) * lay.p
+
+    def copy(self) -> Iterate:
+        return Iterate(self.Us.copy(), self.S.copy(), self.K.copy())
+
+
+@dataclass
+class Evaluation:
+    """Nonlinear values at an iterate: collocation solutions ``K`` (nk, p), interval ends
+    ``X_end`` (nx, p), outputs ``Y`` (ny, (n+1) p) and defects ``c`` (nx, p-1)."""
+
+    K: np.ndarray
+    X_end: np.ndarray
+    Y: np.ndarray
+    c: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def x_end_of(K: np.ndarray, lay: Layout) -> np.ndarray:
+    """The interval-end states from the collocation unknowns (Radau: the last point is
+    the element end), (nx, p)."""
+    dne = (lay.nk - lay.nz) // (lay.nx + lay.nz)
+    return K[lay.nx * (dne - 1):lay.nx * dne, :]
+
+
+def evaluation(out: dict, it: Iterate) -> Evaluation:
+    """An :class:`Evaluation` from the outputs of ``evaluate``/``prepare`` (checked)."""
+    res = np.asarray(out["res"]).ravel()
+    K, Xe, Y = (np.asarray(out[k]) for k in ("K", "X_end", "Y"))
+    if not (np.all(res <= NEWTON_FAIL) and np.all(np.isfinite(K)) and np.all(np.isfinite(Y))):
+        worst = int(np.nanargmax(np.where(np.isfinite(res), res, np.inf)))
+        raise IntervalFailure(f"Newton solve of interval {worst} did not converge "
+                              f"(residual {res[worst]:.3g} > {NEWTON_FAIL:g})")
+    c = Xe[:, :-1] - it.S[:, 1:]
+    return Evaluation(K, Xe, Y, c, {k: np.asarray(v) for k, v in out.items()
+                                    if k not in ("K", "X_end", "Y", "res")})
+
+
+class Numerics:
+    """Cost, merit, multipliers and shift of the SQP on one problem."""
+
+    def __init__(self, fns: SQPFunctions, problem: ResolvedProblem) -> None:
+        self.fns, self.lay, self.prob = fns, fns.layout, problem
+        cfg = problem.config
+        self.cfg = cfg
+        lay = self.lay
+        self.soft = cfg.soft_constraints and lay.n_rows > 0
+        self.row_b = np.array([r[2] for r in lay.rows], dtype=int)
+        self.row_side = np.array([r[3] for r in lay.rows], dtype=float)
+        nb = len(problem.bounded_index)
+        self.row_col = np.array([r[0] * (lay.n + 1) + r[1] for r in lay.rows], dtype=int)
+        self.row_jb = np.array([r[1] * nb + r[2] for r in lay.rows], dtype=int)
+        self.row_int = np.array([r[0] for r in lay.rows], dtype=int)
+        self.nq = factor(problem.Q).shape[0]  # tracking residuals per interval
+
+    # -- values ---------------------------------------------------------------------------
+    def evaluate(self, it: Iterate) -> Evaluation:
+        Ui = self.plan(it.Us)
+        out = self.fns.evaluate(it.K, it.S, Ui.T)
+        return evaluation(dict(zip(("K", "X_end", "Y", "res"), out, strict=True)), it)
+
+    def plan(self, Us: np.ndarray) -> np.ndarray:
+        """(p, nu) plan in input units from the scaled moves (moves after m held)."""
+        U = (Us * self.prob.u_scale[:, None]).T
+        return U[np.minimum(np.arange(self.lay.p), self.lay.m - 1)]
+
+    def violations(self, ev: Evaluation, bias: np.ndarray, backoff: np.ndarray) -> np.ndarray:
+        """Bound violation of each row (>= 0) [output units]."""
+        if not self.lay.n_rows:
+            return np.zeros(0)
+        prob = self.prob
+        y = ev.Y[prob.bounded_index[self.row_b], self.row_col] + bias[self.row_b]
+        ub = prob.y_ub[self.row_b] - backoff[self.row_b]
+        lb = prob.y_lb[self.row_b] + backoff[self.row_b]
+        v = np.where(self.row_side > 0, y - ub, lb - y)
+        return np.maximum(v, 0.0)
+
+    def costs(self, ev: Evaluation, it: Iterate, u_prev: np.ndarray,
+              v_set: np.ndarray) -> tuple[float, float]:
+        """(tracking, move) costs (unscaled) at an evaluated iterate."""
+        prob, lay = self.prob, self.lay
+        cols = np.arange(lay.p) * (lay.n + 1) + lay.n
+        e = ev.Y[prob.controlled_index][:, cols] - np.asarray(v_set).T
+        J_t = float(np.einsum("ip,ij,jp->", e, prob.Q, e))
+        U = self.plan(it.Us)[: lay.m]
+        dU = np.diff(np.vstack([u_prev, U]), axis=0)
+        J_m = float(np.einsum("ki,ij,kj->", dU, prob.R, dU))
+        return J_t, J_m
+
+    def merit(self, ev: Evaluation, it: Iterate, u_prev: np.ndarray, v_set: np.ndarray,
+              bias: np.ndarray, backoff: np.ndarray, nu: float) -> tuple[float, float]:
+        """(L1 merit (scaled), objective (unscaled: tracking + move + penalty))."""
+        cfg = self.cfg
+        J_t, J_m = self.costs(ev, it, u_prev, v_set)
+        viol = self.violations(ev, bias, backoff)
+        defects = float(np.abs(ev.c).sum())
+        if self.soft:
+            obj = J_t + J_m + cfg.soft_penalty * float(viol.sum())
+            return cfg.cost_scale * obj + nu * defects, obj
+        obj = J_t + J_m
+        return cfg.cost_scale * obj + nu * (defects + float(viol.sum())), obj
+
+    # -- multipliers of the continuity constraints (backward recursion) -------------------
+    def defect_multipliers(self, prep: dict, rho_new: np.ndarray, lam_rows: np.ndarray,
+                           ) -> np.ndarray:
+        """Multipliers of ``s_{i+1} = F(s_i, U_i)`` (i = 0..p-2) of the uncondensed QP
+        from the condensed QP's solution: ``lam_i = dphi_i/ds_i + dY_i^T mu_i +
+        A_i^T lam_{i+1}``, ``lam_p = 0`` (the horizon end is no node), (nx, p-1)."""
+        lay, cs = self.lay, self.cfg.cost_scale
+        nx, p, nq = lay.nx, lay.p, self.nq
+        A, dV, dY = prep["A"], prep["dV"], prep["dY"]
+        lam = np.zeros((nx, p))
+        nxt = np.zeros(nx)
+        for i in range(p - 1, 0, -1):
+            g = A[:, i * nx:(i + 1) * nx].T @ nxt
+            if nq:
+                g += 2 * cs * dV[:, i * nx:(i + 1) * nx].T @ rho_new[i * nq:(i + 1) * nq]
+            sel = self.row_int == i
+            if np.any(sel):
+                g += dY[self.row_jb[sel], i * nx:(i + 1) * nx].T @ lam_rows[sel]
+            lam[:, i] = g
+            nxt = g
+        return lam[:, 1:]
+
+    # -- warm start -----------------------------------------------------------------------
+    def shifted(self, it: Iterate, x0: np.ndarray) -> Iterate:
+        """The iterate shifted by one interval, the last repeated, starting at ``x0``."""
+        lay = self.lay
+        Us = np.hstack([it.Us[:, 1:], it.Us[:, -1:]])
+        S = np.hstack([it.S[:, 1:], x_end_of(it.K[:, -1:], lay)])
+        S[:, 0] = np.ravel(x0)
+        K = np.hstack([it.K[:, 1:], it.K[:, -1:]])
+        lb, ub = self.prob.u_lb / self.prob.u_scale, self.prob.u_ub / self.prob.u_scale
+        return Iterate(np.clip(Us, lb[:, None], ub[:, None]), S, K)
+
+    def from_collocation(self, sol: StepSolution, d_ne: int) -> Iterate | None:
+        """The SQP iterate of a :class:`~lionmpc.control.collocation.DirectCollocation`
+        solution (same discretization: its states at the collocation points are the
+        intervals' unknowns, its last point of each interval the next node)."""
+        lay = self.lay
+        if sol.w is None:
+            return None
+        w = np.asarray(sol.w)
+        nx, nz, p, m = lay.nx, lay.nz, lay.p, lay.m
+        n_u, n_pts = lay.nu * m, p * d_ne
+        n_s = w.size - n_u - (nx + nz) * n_pts - nz * m
+        if n_s < 0:
+            return None
+        o = n_u + n_s
+        Xc = w[o:o + nx * n_pts].reshape(nx, n_pts, order="F")
+        o += nx * n_pts
+        Zc = w[o:o + nz * n_pts].reshape(nz, n_pts, order="F")
+        o += nz * n_pts
+        Z0 = w[o:o + nz * m].reshape(nz, m, order="F")
+        K = np.zeros((lay.nk, p))
+        S = np.zeros((nx, p))
+        for i in range(p):
+            cols = slice(i * d_ne, (i + 1) * d_ne)
+            z0 = Z0[:, i] if i < m else Zc[:, i * d_ne]
+            K[:, i] = np.concatenate([Xc[:, cols].ravel(order="F"),
+                                      Zc[:, cols].ravel(order="F"), z0])
+            if i > 0:
+                S[:, i] = Xc[:, i * d_ne - 1]
+        Us = w[:n_u].reshape(lay.nu, m, order="F")
+        return Iterate(Us.copy(), S, K)

@@ -1,0 +1,432 @@
+"""``transcription="sqp"``: multiple shooting with Newton-eliminated collocation and a
+condensed Gauss-Newton SQP (dense QP by qpOASES), with real-time iterations.
+
+The problem is the one of the other transcriptions (same Radau discretization as
+:mod:`lionmpc.control.collocation`, same constraint points, same exact L1 soft bounds);
+only the solver differs:
+
+* per interval the collocation unknowns are solved by Newton's method for the interval's
+  node state and input (:mod:`lionmpc.control.sqp.functions`); the p intervals are
+  independent given the nodes (multiple shooting), and their linearizations (implicit
+  function theorem) are condensed onto the m free moves;
+* Gauss-Newton Hessian (every cost here is least squares: tracking ``Q``, moves ``R``; the
+  L1 penalty is linear in the slacks), one slack per bound row in the QP;
+* line search on the L1 merit function (cost + penalty + ``nu`` * |continuity defects|,
+  ``nu`` above the defects' multipliers) with Armijo's rule on the QP's predicted decrease;
+* converged when a full step moves no scaled input by more than ``100 tol`` and leaves no
+  defect above ``100 tol`` (``NMPCConfig.tol``, 1e-8: 1e-6, i.e. 6e-5 A/m^2 at
+  ``u_scale`` 63 A/m^2). Otherwise (``max_iter``, the deadline, a failed QP or Newton
+  solve) the IPOPT collocation solve of the same problem is the fallback, and
+  ``StepSolution.status`` says why (``"sqp: ...; fallback ipopt: <IPOPT status>"``).
+
+Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
+The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
+shifted guess, whose first node is the model's prediction of the next state) runs right
+after the feedback, i.e. after the input is known, inside the same ``solve`` call; the
+*feedback* at the next sample is the QP with the measured state entering linearly
+(initial-value embedding: ``dx0 = x0 - s_0``). ``StepSolution.solve_time`` is the
+feedback delay only; ``SQPStepSolution.preparation_time`` the preparation. The first
+sample, and any whose warm start is not the solution prepared last (after a fallback,
+a reset or a resume), is a converged SQP solve.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.control.problem import ResolvedProblem
+from lionmpc.control.sqp.functions import SQPFunctions, build_functions
+from lionmpc.control.sqp.iterate import (
+    Evaluation,
+    IntervalFailure,
+    Iterate,
+    Numerics,
+    evaluation,
+    x_end_of,
+)
+from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
+from lionmpc.models.dae import DAEModel
+from lionmpc.models.simulator import make_integrator
+
+#: Armijo constant and the smallest step of the line search
+ARMIJO, ALPHA_MIN = 1e-4, 1e-3
+
+#: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
+QP_OPTIONS: dict[str, dict[str, Any]] = {
+    "qpoases": {"printLevel": "none", "error_on_fail": False},
+    "hpipm": {"error_on_fail": False, "hpipm.iter_max": 100},
+}
+
+
+@dataclass
+class SQPStepSolution(StepSolution):
+    """:class:`StepSolution` with the SQP's timings.
+
+    Attributes:
+        preparation_time: real-time iterations: wall time of the preparation for the next
+            sample done after this one's feedback [s] (0 for converged solves).
+        qp_time: wall time inside the QP solver over the step [s].
+        line_search: backtracking steps taken over the step.
+    """
+
+    preparation_time: float = 0.0
+    qp_time: float = 0.0
+    line_search: int = 0
+
+
+@dataclass
+class _Prepared:
+    """A linearization made by the preparation phase, for the feedback of the next
+    sample (``source`` is the solution it belongs to: the warm start it expects)."""
+
+    it: Iterate
+    prep: dict[str, np.ndarray]
+    source: StepSolution | None = None
+
+
+class SQPTranscription(Transcription):
+    """Structure-exploiting Gauss-Newton SQP over multiple shooting (see the module)."""
+
+    def __init__(self, model: DAEModel, problem: ResolvedProblem, qp_solver: str = "qpoases",
+                 newton: str = "fast_newton") -> None:
+        super().__init__(model, problem)
+        cfg = self.config
+        self.fns: SQPFunctions = build_functions(model, problem, newton)
+        self.lay = self.fns.layout
+        self.num = Numerics(self.fns, problem)
+        fb = self.fns.feedback
+        self._qp_solver = qp_solver
+        self._qp = ca.conic("sqp_qp", qp_solver,
+                            {"h": fb.sparsity_out("h"), "a": fb.sparsity_out("a")},
+                            QP_OPTIONS[qp_solver])
+        self._prep_names = self.fns.prepare.name_out()
+        self._t_con = problem.constraint_times()
+        self._con_cols = np.array([i * (self.lay.n + 1) + j for i, j in
+                                   problem.constraint_points()], dtype=int)
+        # the fallback: the IPOPT collocation solve of the same problem
+        from lionmpc.control.collocation import DirectCollocation
+
+        fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False,
+                                   solver="ipopt")
+        self._fallback = DirectCollocation(model, fcfg.resolve(model))
+        d_ne = cfg.collocation_degree * cfg.collocation_elements
+        self._d_ne = d_ne
+        tau = np.asarray(ca.collocation_points(cfg.collocation_degree, "radau"))
+        h = cfg.dt / cfg.collocation_elements
+        grid = np.concatenate([e * h + h * tau for e in range(cfg.collocation_elements)])
+        self._guess_F = make_integrator(model, grid, cfg.integrator,
+                                        name=f"{model.name}_sqp_guess")
+        self._prepared: _Prepared | None = None
+        self._u_slice = slice(0, self.lay.nu * self.lay.m)
+        self._slack_slice = slice(0, 0)
+
+    # -- exported Functions ---------------------------------------------------------------
+    def functions(self) -> dict[str, ca.Function]:
+        """The step as CasADi Functions (MX/SX only; ``rootfinder`` is ``fast_newton``,
+        code-generable): ``prepare`` (Newton solves, linearization and condensing of all
+        intervals), ``feedback`` (the QP's data, affine in the sample's state, setpoint,
+        bias and back-off), ``qp`` (the ``ca.conic``), ``evaluate`` (nonlinear values
+        only) and ``rootfinder`` (one interval's Newton solve)."""
+        return {**self.fns.as_dict(), "qp": self._qp}
+
+    # -- pieces ---------------------------------------------------------------------------
+    def _prepare(self, it: Iterate) -> tuple[dict[str, np.ndarray], Evaluation]:
+        out = self.fns.prepare(it.K, it.S, it.Us)
+        prep = {k: np.asarray(v) for k, v in zip(self._prep_names, out, strict=True)}
+        return prep, evaluation(prep, it)
+
+    def _solve_qp(self, prep: dict, it: Iterate, x0: np.ndarray, u_prev: np.ndarray,
+                  v_set: np.ndarray, bias: np.ndarray, backoff: np.ndarray,
+                  ) -> tuple[dict[str, np.ndarray] | None, str, float]:
+        """The condensed QP at the sample's data: (solution or None, status, wall time)."""
+        fb = self.fns.feedback
+        args = [prep[k] for k in ("rho0", "Jx", "Ju", "yb0", "Yx", "Yu")]
+        qd = fb(*args, it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff)
+        q = dict(zip(fb.name_out(), qd, strict=True))
+        t0 = time.perf_counter()
+        try:
+            sol = self._qp(h=q["h"], g=q["g"], a=q["a"], lba=q["lba"], uba=q["uba"],
+                           lbx=q["lbx"], ubx=q["ubx"])
+            stats = self._qp.stats()
+        except RuntimeError as exc:
+            return None, f"QP failed: {str(exc).strip().splitlines()[-1][:120]}", \
+                time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
+        if not stats.get("success", False):
+            return None, f"QP failed: {stats.get('return_status', 'unknown')}", elapsed
+        res = {k: np.asarray(v).ravel() for k, v in sol.items()}
+        res["rho"] = np.asarray(q["rho"]).ravel()
+        x = res["x"]
+        if not np.all(np.isfinite(x)):
+            return None, "QP failed: non-finite step", elapsed
+        return res, "ok", elapsed
+
+    def _expand(self, prep: dict, it: Iterate, dUs: np.ndarray, x0: np.ndarray,
+                alpha: float) -> Iterate:
+        """The iterate after a step ``alpha`` (dUs and the condensed node steps)."""
+        lay = self.lay
+        dx0 = np.ravel(x0) - it.S[:, 0]
+        new = it.copy()
+        new.Us = it.Us + alpha * dUs.reshape(lay.nu, lay.m, order="F")
+        new.S[:, 0] = np.ravel(x0) if alpha == 1.0 else it.S[:, 0] + alpha * dx0
+        if lay.p > 1:
+            dS = prep["Tx"] @ dx0 + prep["Tu"] @ dUs + prep["t"].ravel()
+            new.S[:, 1:] = it.S[:, 1:] + alpha * dS.reshape(lay.nx, lay.p - 1, order="F")
+        return new
+
+    def _initial(self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray,
+                 warm: StepSolution | None) -> Iterate:
+        """Warm start: the previous iterate shifted; cold: a simulation of the held input."""
+        lay = self.lay
+        if warm is not None and warm.w is not None and warm.w.size == Iterate.size(lay):
+            return self.num.shifted(Iterate.unpack(np.asarray(warm.w), lay), x0)
+        if warm is not None and warm.U is not None:
+            U = np.vstack([warm.U[1:], warm.U[-1:]])
+        else:
+            U = np.tile(np.ravel(u_prev), (lay.p, 1))
+        U = np.clip(U, self.problem.u_lb, self.problem.u_ub)
+        return self._simulated(x0, z0, U)
+
+    def _simulated(self, x0: np.ndarray, z0: np.ndarray, U: np.ndarray) -> Iterate:
+        """Iterate from an IDAS simulation of the plan ``U`` (p, nu) on the collocation
+        grid (constant states if that simulation fails)."""
+        lay, d_ne = self.lay, self._d_ne
+        nx, nz = lay.nx, lay.nz
+        Us = (U[: lay.m] / self.problem.u_scale).T
+        S = np.zeros((nx, lay.p))
+        K = np.zeros((lay.nk, lay.p))
+        x, z = np.ravel(x0), np.ravel(z0)
+        for i in range(lay.p):
+            S[:, i] = x
+            try:
+                res = self._guess_F(x0=x, z0=z, p=U[i])
+                Xi = np.asarray(res["xf"]).reshape(nx, d_ne, order="F")
+                Zi = np.asarray(res["zf"]).reshape(nz, d_ne, order="F")
+            except RuntimeError:
+                Xi, Zi = np.tile(x[:, None], d_ne), np.tile(z[:, None], d_ne)
+            K[:, i] = np.concatenate([Xi.ravel(order="F"), Zi.ravel(order="F"), Zi[:, 0]])
+            x, z = Xi[:, -1], Zi[:, -1]
+        return Iterate(Us, S, K)
+
+    def _solution(self, it: Iterate, ev: Evaluation, u_prev: np.ndarray, v_set: np.ndarray,
+                  bias: np.ndarray, backoff: np.ndarray, **kw: Any) -> SQPStepSolution:
+        """A StepSolution at an evaluated iterate (predictions from the Newton solves)."""
+        lay = self.lay
+        it = Iterate(it.Us, it.S, ev.K)
+        _, obj = self.num.merit(ev, it, u_prev, v_set, bias, backoff, 0.0)
+        viol = self.num.violations(ev, bias, backoff)
+        cols = np.arange(lay.p) * (lay.n + 1) + lay.n
+        return SQPStepSolution(
+            U=expand_plan(self.num.plan(it.Us)[: lay.m], lay.p), y_pred=ev.Y[:, cols].T,
+            t_con=self._t_con, y_con=ev.Y[:, self._con_cols].T, objective=obj,
+            max_slack=float(viol.max()) if viol.size else 0.0, w=it.pack(), **kw)
+
+    # -- the converged SQP ----------------------------------------------------------------
+    def _sqp(self, it: Iterate, x0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+             bias: np.ndarray, backoff: np.ndarray, t_start: float,
+             ) -> tuple[Iterate, Evaluation | None, str, int, bool, float, int]:
+        """Gauss-Newton SQP with line search from ``it`` (with ``S[:, 0] = x0``).
+
+        Returns (iterate, its evaluation, status, iterations, converged, QP time,
+        backtracking steps)."""
+        cfg, num = self.config, self.num
+        it = it.copy()
+        it.S[:, 0] = np.ravel(x0)
+        nu_pen, t_qp, n_ls = 0.0, 0.0, 0
+        ev: Evaluation | None = None
+        tol = 100.0 * cfg.tol
+        for k in range(1, cfg.max_iter + 1):
+            try:
+                prep, ev0 = self._prepare(it)
+            except (IntervalFailure, RuntimeError) as exc:
+                return it, None, f"sqp: {exc}", k - 1, False, t_qp, n_ls
+            it.K = ev0.K
+            qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
+            t_qp += tq
+            if qp is None:
+                return it, ev0, f"sqp: {status} at iteration {k}", k, False, t_qp, n_ls
+            nU = self.lay.nu * self.lay.m
+            dUs = qp["x"][:nU]
+            rho_new = qp["rho"] + prep["Ju"] @ dUs
+            lam_rows = qp["lam_a"]
+            lam_c = num.defect_multipliers(prep, rho_new, lam_rows)
+            bound = float(np.max(np.abs(lam_c), initial=0.0))
+            if not num.soft:
+                bound = max(bound, float(np.max(np.abs(lam_rows), initial=0.0)))
+            nu_pen = max(nu_pen, 1.1 * bound + 1e-12)
+            phi0, _ = num.merit(ev0, it, u_prev, v_set, bias, backoff, nu_pen)
+            m_new = self._model_value(qp, rho_new)
+            decrease = max(phi0 - m_new, 0.0)
+            alpha = 1.0
+            while True:
+                trial = self._expand(prep, it, dUs, x0, alpha)
+                try:
+                    ev = num.evaluate(trial)
+                    phi, _ = num.merit(ev, trial, u_prev, v_set, bias, backoff, nu_pen)
+                    ok = phi <= phi0 - ARMIJO * alpha * decrease + 1e-12 * abs(phi0)
+                except (IntervalFailure, RuntimeError):
+                    ok, ev = False, None
+                if ok or alpha <= ALPHA_MIN:
+                    break
+                alpha *= 0.5
+                n_ls += 1
+            if ev is None:
+                return it, ev0, f"sqp: Newton failed along the step at iteration {k}", k, \
+                    False, t_qp, n_ls
+            trial.K = ev.K
+            it = trial
+            step = float(np.max(np.abs(alpha * dUs), initial=0.0))
+            defect = float(np.max(np.abs(ev.c), initial=0.0))
+            if alpha == 1.0 and step <= tol and defect <= tol:
+                return it, ev, f"sqp: converged in {k} iteration(s)", k, True, t_qp, n_ls
+            if time.perf_counter() - t_start > cfg.deadline:
+                return it, ev, f"sqp: deadline reached after {k} iteration(s)", k, False, \
+                    t_qp, n_ls
+        return it, ev, f"sqp: not converged in max_iter = {cfg.max_iter} iteration(s)", \
+            cfg.max_iter, False, t_qp, n_ls
+
+    def _model_value(self, qp: dict, rho_new: np.ndarray) -> float:
+        """The QP model of the merit function at the step (the linearized defects and,
+        hard, bound rows are met by the QP's step)."""
+        cfg = self.config
+        val = cfg.cost_scale * float(rho_new @ rho_new)
+        if self.num.soft:
+            nU = self.lay.nu * self.lay.m
+            val += cfg.cost_scale * cfg.soft_penalty * float(np.sum(qp["x"][nU:]))
+        return val
+
+    # -- the interface --------------------------------------------------------------------
+    def solve(
+        self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+        warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
+        backoff: np.ndarray | None = None,
+    ) -> StepSolution:
+        """Solve the NMPC problem (see :meth:`Transcription.solve`).
+
+        Args:
+            backoff: tightening of each bounded output's bounds, shape (n_bounded,), >= 0
+                [output units]: the bounds become ``[y_LB + b, y_UB - b]``; default 0.
+        """
+        t0 = time.perf_counter()
+        x0 = np.ravel(np.asarray(x0, dtype=float))
+        u_prev = np.ravel(np.asarray(u_prev, dtype=float))
+        v_set = np.asarray(v_set, dtype=float)
+        bias = self._bias(y_bias)
+        nb = len(self.problem.bounded_outputs)
+        bo = np.zeros(nb) if backoff is None else np.ravel(np.asarray(backoff, dtype=float))
+        if bo.shape != (nb,) or not np.all(np.isfinite(bo)) or np.any(bo < 0):
+            raise ValueError(f"backoff must be {nb} finite value(s) >= 0 (one per bounded "
+                             f"output {list(self.problem.bounded_outputs)}), got {bo.tolist()}")
+        prepared = self._prepared
+        self._prepared = None
+        if self.config.rti and prepared is not None and warm is not None \
+                and prepared.source is warm:
+            sol = self._rti_feedback(prepared, x0, u_prev, v_set, bias, bo, t0)
+        else:
+            sol = self._converged(x0, z0, u_prev, v_set, warm, bias, bo, t0)
+        if self.config.rti and sol.success:
+            t1 = time.perf_counter()
+            self._prepare_next(sol, x0, u_prev, v_set, bias, bo)
+            sol.preparation_time = time.perf_counter() - t1
+        return sol
+
+    def _converged(self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray,
+                   v_set: np.ndarray, warm: StepSolution | None, bias: np.ndarray,
+                   bo: np.ndarray, t0: float) -> SQPStepSolution:
+        it = self._initial(x0, z0, u_prev, warm)
+        it, ev, status, k, conv, t_qp, n_ls = self._sqp(it, x0, u_prev, v_set, bias, bo, t0)
+        if conv and ev is not None:
+            return self._solution(it, ev, u_prev, v_set, bias, bo, success=True,
+                                  status=status, iterations=k,
+                                  solve_time=time.perf_counter() - t0, qp_time=t_qp,
+                                  line_search=n_ls)
+        return self._fall_back(status, k, x0, z0, u_prev, v_set, warm, bias, bo, t0, t_qp,
+                               n_ls)
+
+    def _fall_back(self, status: str, k: int, x0: np.ndarray, z0: np.ndarray,
+                   u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
+                   bias: np.ndarray, bo: np.ndarray, t0: float, t_qp: float,
+                   n_ls: int) -> SQPStepSolution:
+        """The IPOPT collocation solve of the same problem, its solution in SQP form."""
+        cfg = self.config
+        ny = self.lay.ny
+        if time.perf_counter() - t0 > cfg.deadline:
+            return SQPStepSolution(
+                U=np.full((cfg.p, self.lay.nu), np.nan), y_pred=np.full((cfg.p, ny), np.nan),
+                success=False, status=f"{status}; no time left for the fallback",
+                iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
+                max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
+        if np.any(bo > 0):  # the collocation NLP has no back-off parameter: tighten here
+            return SQPStepSolution(
+                U=np.full((cfg.p, self.lay.nu), np.nan), y_pred=np.full((cfg.p, ny), np.nan),
+                success=False, status=f"{status}; the IPOPT fallback cannot apply a back-off",
+                iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
+                max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
+        hint = None if warm is None else StepSolution(
+            U=warm.U, y_pred=warm.y_pred, success=True, status="", iterations=0,
+            solve_time=0.0, objective=np.nan, max_slack=0.0)
+        fsol = self._fallback.solve(x0, z0, u_prev, v_set, warm=hint, y_bias=bias)
+        it = self.num.from_collocation(fsol, self._d_ne) if fsol.success else None
+        sol = SQPStepSolution(
+            U=fsol.U, y_pred=fsol.y_pred, t_con=fsol.t_con, y_con=fsol.y_con,
+            success=fsol.success, status=f"{status}; fallback ipopt: {fsol.status}",
+            iterations=k + fsol.iterations, solve_time=time.perf_counter() - t0,
+            objective=fsol.objective, max_slack=fsol.max_slack, qp_time=t_qp,
+            line_search=n_ls)
+        if it is not None:
+            it.S[:, 0] = x0
+            sol.w = it.pack()
+        return sol
+
+    # -- real-time iterations -------------------------------------------------------------
+    def _rti_feedback(self, prepared: _Prepared, x0: np.ndarray, u_prev: np.ndarray,
+                      v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray,
+                      t0: float) -> SQPStepSolution:
+        """The feedback: the QP of the prepared linearization at the measured state."""
+        it, prep = prepared.it, prepared.prep
+        qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, bo)
+        lay = self.lay
+        if qp is None:
+            return self._fall_back(f"rti: {status}", 1, x0, np.zeros(lay.nz), u_prev, v_set,
+                                   prepared.source, bias, bo, t0, tq, 0)
+        dUs = qp["x"][: lay.nu * lay.m]
+        new = self._expand(prep, it, dUs, x0, 1.0)
+        t_fb = time.perf_counter() - t0
+        U = expand_plan(self.num.plan(new.Us)[: lay.m], lay.p)
+        sol = SQPStepSolution(U=U, y_pred=np.full((lay.p, lay.ny), np.nan), success=True,
+                              status="rti: one iteration", iterations=1, solve_time=t_fb,
+                              objective=np.nan, max_slack=np.nan, w=new.pack(), qp_time=tq)
+        return sol
+
+    def _prepare_next(self, sol: SQPStepSolution, x0: np.ndarray, u_prev: np.ndarray,
+                      v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray) -> None:
+        """Preparation (after the feedback): the nonlinear predictions of the new plan
+        (for ``y_pred``/``y_con``), then the linearization at the shifted iterate."""
+        lay = self.lay
+        it = Iterate.unpack(np.asarray(sol.w), lay)
+        try:
+            if sol.status.startswith("rti"):
+                ev = self.num.evaluate(it)
+                it.K = ev.K
+                full = self._solution(it, ev, u_prev, v_set, bias, bo, success=True,
+                                      status=sol.status, iterations=1,
+                                      solve_time=sol.solve_time)
+                sol.y_pred, sol.y_con, sol.t_con = full.y_pred, full.y_con, full.t_con
+                sol.objective, sol.max_slack, sol.w = full.objective, full.max_slack, full.w
+            nxt = self.num.shifted(it, x0)
+            # the first node is the model's prediction of the next state
+            nxt.S[:, 0] = self._predicted_state(it)
+            prep, ev_n = self._prepare(nxt)
+            nxt.K = ev_n.K
+            self._prepared = _Prepared(nxt, prep, sol)
+        except (IntervalFailure, RuntimeError):
+            self._prepared = None
+
+    def _predicted_state(self, it: Iterate) -> np.ndarray:
+        return x_end_of(it.K[:, :1], self.lay).ravel()
