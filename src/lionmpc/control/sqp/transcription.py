@@ -263,13 +263,16 @@ class SQPTranscription(Transcription):
             phi0, _ = num.merit(ev0, it, u_prev, v_set, bias, backoff, nu_pen)
             m_new = self._model_value(qp, rho_new)
             decrease = max(phi0 - m_new, 0.0)
+            small = float(np.max(np.abs(dUs), initial=0.0)) <= tol
             alpha = 1.0
             while True:
                 trial = self._expand(prep, it, dUs, x0, alpha)
                 try:
                     ev = num.evaluate(trial)
                     phi, _ = num.merit(ev, trial, u_prev, v_set, bias, backoff, nu_pen)
-                    ok = phi <= phi0 - ARMIJO * alpha * decrease + 1e-12 * abs(phi0)
+                    # a step below the tolerance is taken whole: its merit change is
+                    # rounding (the Newton solves' 1e-10)
+                    ok = small or phi <= phi0 - ARMIJO * alpha * decrease + 1e-10 * abs(phi0)
                 except (IntervalFailure, RuntimeError):
                     ok, ev = False, None
                 if ok or alpha <= ALPHA_MIN:

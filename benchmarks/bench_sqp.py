@@ -1,0 +1,192 @@
+"""The SQP transcription against IPOPT collocation, in one process, on the same loops.
+
+For P2D Formulations IV, V (charges to 99.5 % SOC) and VI (the servo run) the same closed
+loop (study plant, controller model, state map) is run with
+
+* ``collocation``: direct Radau collocation + IPOPT (the study's default),
+* ``sqp``: the converged Gauss-Newton SQP (``transcription="sqp"``),
+* ``rti``: real-time iterations (``rti=True``; the step time is the feedback delay, the
+  preparation done after the feedback is reported beside it);
+
+and prints per variant the median, p95, p99 and max step (solve) time, the whole loop's
+wall time, the ratios against collocation, max |dU| against collocation per step
+[A/m^2] and, for RTI, its deviation from the converged closed loop (current [A/m^2],
+SOC [%], plant V_max [V]). Then: the SQP step time against p = 2..16 (Formulation IV,
+m = 1, a warm-started step at 50 % SOC) with the fitted exponent t ~ p^k, for SQP and
+collocation; the QP solvers (qpOASES against HPIPM) on the same QPs; a thin-film step.
+
+The machine may be loaded: compare the ratios (all variants run in this process).
+
+    python benchmarks/bench_sqp.py [--quick] [--skip-loops]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
+from lionmpc.control.sqp import SQPTranscription
+from lionmpc.estimation.state_map import P2DStateMap
+from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+from lionmpc.models.simulator import Simulator
+from lionmpc.models.thinfilm import ThinFilmParameters, thin_film_initial_state, thin_film_model
+from lionmpc.studies.p2d_nmpc import VI_DURATION_S, P2DStudy
+
+VARIANTS = {"collocation": {"transcription": "collocation"},
+            "sqp": {"transcription": "sqp"},
+            "rti": {"transcription": "sqp", "rti": True}}
+
+
+def loop(study: P2DStudy, cells: tuple, form: str, n_steps: int, **changes: object):
+    plant_cell, model_cell = cells
+    cfg = dataclasses.replace(study.config(form), **changes)
+    ctrl = NMPC(model_cell.dae, cfg)
+    plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
+    x0, z0 = plant_cell.initial_state(study.soc0)
+    stop = None
+    if form in ("IV", "V"):
+        def stop(y: dict[str, float]) -> bool:
+            return y["SOC"] >= study.soc_stop
+    prep: list[float] = []
+    if changes.get("rti"):
+        tr = ctrl.transcription
+        solve = tr.solve
+
+        def timed(*a, **k):
+            sol = solve(*a, **k)
+            prep.append(getattr(sol, "preparation_time", np.nan))
+            return sol
+        tr.solve = timed  # type: ignore[method-assign]
+    t0 = time.perf_counter()
+    res = run_closed_loop(ctrl, plant, x0, z0, n_steps, u0=0.0, stop=stop,
+                          estimator=P2DStateMap(plant_cell, model_cell))
+    return res, time.perf_counter() - t0, np.array(prep)
+
+
+def stats(t: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(t)), "p95": float(np.percentile(t, 95)),
+            "p99": float(np.percentile(t, 99)), "max": float(np.max(t))}
+
+
+def closed_loops(study: P2DStudy, cells: tuple, quick: bool) -> None:
+    print("closed loops (step = NMPC solve time; RTI: feedback delay) [ms]")
+    print(f"{'form':4s} {'variant':11s} {'steps':>5s} {'median':>8s} {'p95':>8s} {'p99':>8s} "
+          f"{'max':>8s} {'loop s':>7s} {'med/coll':>8s} {'loop/coll':>9s} {'max|dU|':>9s} "
+          f"{'fallbk':>6s}")
+    for form in ("IV", "V", "VI"):
+        n = round((300.0 if quick else VI_DURATION_S) / study.dt) if form == "VI" else (
+            10 if quick else round(study.t_max / study.dt))
+        runs = {name: loop(study, cells, form, n, **ch) for name, ch in VARIANTS.items()}
+        ref, t_ref, _ = runs["collocation"]
+        s_ref = stats(ref.solve_time)
+        for name, (res, wall, prep) in runs.items():
+            s = stats(res.solve_time)
+            k = min(res.n_steps, ref.n_steps)
+            du = float(np.max(np.abs(res.u[:k] - ref.u[:k])))
+            print(f"{form:4s} {name:11s} {res.n_steps:5d} {1e3 * s['median']:8.2f} "
+                  f"{1e3 * s['p95']:8.2f} {1e3 * s['p99']:8.2f} {1e3 * s['max']:8.2f} "
+                  f"{wall:7.1f} {s['median'] / s_ref['median']:8.3f} {wall / t_ref:9.3f} "
+                  f"{du:9.2e} {int(res.fallback.sum()):6d}")
+            if name == "rti" and prep.size:
+                print(f"{'':16s} RTI preparation (after the feedback): median "
+                      f"{1e3 * np.nanmedian(prep):.2f} ms, max {1e3 * np.nanmax(prep):.2f} ms")
+        conv, rti = runs["sqp"][0], runs["rti"][0]
+        k = min(conv.n_steps, rti.n_steps)
+        soc_c, soc_r = conv.output("SOC")[:k], rti.output("SOC")[:k]
+        vd_c, vd_r = conv.y_dense[:, conv.output_names.index("V")], rti.y_dense[
+            :, rti.output_names.index("V")]
+        print(f"{'':16s} RTI vs converged SQP: max |dI| "
+              f"{np.max(np.abs(conv.u[:k] - rti.u[:k])):.3g} A/m^2, max |dSOC| "
+              f"{np.max(np.abs(soc_c - soc_r)):.3g} %, plant V_max "
+              f"{vd_c.max():.5f} / {vd_r.max():.5f} V (diff {1e3 * (vd_r.max() - vd_c.max()):+.3f}"
+              f" mV), steps {conv.n_steps} / {rti.n_steps}")
+
+
+def _step_time(model, cfg: NMPCConfig, x0, z0, reps: int) -> float:
+    ctrl = NMPC(model, cfg)
+    u = np.array([cfg.u_bounds[1]])
+    ctrl.step(0.0, x0, z0, u)
+    ts = []
+    for k in range(reps):
+        mv = ctrl.step(cfg.dt * (k + 1), x0, z0, u)
+        ts.append(mv.solution.solve_time)
+    return float(np.median(ts))
+
+
+def p_scaling(study: P2DStudy, cells: tuple, quick: bool) -> None:
+    plant_cell, model_cell = cells
+    x0, z0 = model_cell.initial_state(50.0)
+    ps = [2, 4, 8] if quick else [2, 4, 8, 12, 16]
+    print("step time against p (Formulation IV, m = 1, SOC 50 %, warm) [ms]")
+    out = {}
+    for tr in ("sqp", "collocation"):
+        ts = []
+        for p in ps:
+            cfg = dataclasses.replace(study.config("IV"), p=p, transcription=tr,
+                                      prediction_check="off")
+            ts.append(_step_time(model_cell.dae, cfg, x0, z0, 3 if quick else 5))
+        k = np.polyfit(np.log(ps), np.log(ts), 1)[0]
+        out[tr] = ts
+        print(f"  {tr:11s} " + " ".join(f"p={p}: {1e3 * t:7.2f}" for p, t in zip(ps, ts,
+                                                                          strict=True))
+              + f"   exponent {k:.2f}")
+    print("  ratio coll/sqp " + " ".join(f"{c / s:6.2f}" for c, s in zip(
+        out["collocation"], out["sqp"], strict=True)))
+
+
+def qp_solvers(study: P2DStudy, cells: tuple) -> None:
+    _, model_cell = cells
+    x0, z0 = model_cell.initial_state(60.0)
+    cfg = dataclasses.replace(study.config("V"), transcription="sqp")
+    res = {}
+    for qp in ("qpoases", "hpipm"):
+        try:
+            tr = SQPTranscription(model_cell.dae, cfg.resolve(model_cell.dae), qp_solver=qp)
+        except RuntimeError as exc:
+            print(f"  {qp}: not available ({str(exc).splitlines()[-1][:80]})")
+            continue
+        v = cfg.resolve(model_cell.dae).setpoint_horizon(0.0)
+        sol = tr.solve(x0, z0, np.zeros(1), v)
+        ts = []
+        for _ in range(5):
+            s2 = tr.solve(x0, z0, np.zeros(1), v, warm=sol)
+            ts.append(s2.qp_time / max(s2.iterations, 1))
+        res[qp] = (float(np.median(ts)), sol.U[0, 0], sol.status)
+        print(f"  {qp:8s} QP time per iteration {1e6 * res[qp][0]:8.1f} us, U_0 = "
+              f"{res[qp][1]:.6f} A/m^2 ({res[qp][2]})")
+
+
+def thin_film() -> None:
+    prm = ThinFilmParameters()
+    model = thin_film_model(prm, name="model")
+    x0, z0 = thin_film_initial_state(model, 0.05)
+    base = NMPCConfig(p=3, m=2, dt=100.0, controlled="y", setpoint=0.2, u_bounds=(0, 3))
+    out = {}
+    for tr in ("collocation", "sqp"):
+        out[tr] = _step_time(model, dataclasses.replace(base, transcription=tr), x0, z0, 10)
+    print(f"thin film step (p = 3, m = 2): collocation {1e3 * out['collocation']:.2f} ms, sqp "
+          f"{1e3 * out['sqp']:.2f} ms, ratio {out['collocation'] / out['sqp']:.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="10-step loops, p up to 8")
+    ap.add_argument("--skip-loops", action="store_true")
+    args = ap.parse_args()
+    study = P2DStudy()
+    cells = study.cells()
+    print("SQP benchmark (the machine may be loaded: read the ratios)")
+    if not args.skip_loops:
+        closed_loops(study, cells, args.quick)
+    p_scaling(study, cells, args.quick)
+    print("QP solvers on the Formulation V QP (SOC 60 %)")
+    qp_solvers(study, cells)
+    thin_film()
+
+
+if __name__ == "__main__":
+    main()
