@@ -118,7 +118,7 @@ def _step_time(model, cfg: NMPCConfig, x0, z0, reps: int) -> float:
 
 
 def p_scaling(study: P2DStudy, cells: tuple, quick: bool) -> None:
-    plant_cell, model_cell = cells
+    model_cell = cells[1]
     x0, z0 = model_cell.initial_state(50.0)
     ps = [2, 4, 8] if quick else [2, 4, 8, 12, 16]
     print("step time against p (Formulation IV, m = 1, SOC 50 %, warm) [ms]")

@@ -144,10 +144,12 @@ class SQPFunctions:
     evaluate: ca.Function
     prepare: ca.Function
     feedback: ca.Function
+    linearize: ca.Function
 
     def as_dict(self) -> dict[str, ca.Function]:
         return {"rootfinder": self.rootfinder, "evaluate": self.evaluate,
-                "prepare": self.prepare, "feedback": self.feedback}
+                "prepare": self.prepare, "feedback": self.feedback,
+                "linearize": self.linearize}
 
 
 def build_functions(model: DAEModel, problem: ResolvedProblem,
@@ -197,6 +199,12 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
     RK, Rq, oK, oq = jac(K, s, u)
     J_all = oq - oK @ ca.solve(RK, Rq, "qr")
     lin = ca.Function("interval_lin", [Kg, s, u], [K, x_end, Y, res, J_all])
+    # directional version: sensitivities along the seeds D (nx + nu, nd) only
+    nd = nu * m
+    Dq = ca.MX.sym("D", nx + nu, nd)
+    dK = -ca.solve(RK, Rq @ Dq, "qr")
+    lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
+                          [K, x_end, Y, res, oq @ Dq + oK @ dK, dK])
     lin_map = lin.map("linearize", "serial", p, [], [])
 
     nb = len(bidx)
@@ -329,4 +337,69 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         ["rho0", "Jx", "Ju", "yb0", "Yx", "Yu", "s0", "Us", "x0", "u_prev", "v_set",
          "y_bias", "backoff"],
         ["h", "g", "a", "lba", "uba", "lbx", "ubx", "rho"])
-    return SQPFunctions(lay, rf, evaluate, prepare, feedback)
+    linearize = _sequential(problem, lay, one, lin_dir, LQ, LR, bidx, cidx)
+    return SQPFunctions(lay, rf, evaluate, prepare, feedback, linearize)
+
+
+def _sequential(problem: ResolvedProblem, lay: Layout, one: ca.Function, lin_dir: ca.Function,
+                LQ: np.ndarray, LR: np.ndarray, bidx: list[int], cidx: list[int],
+                ) -> ca.Function:
+    """``linearize(Kg, x0, Us)``: the intervals chained from ``x0`` (each node the previous
+    interval's end: no defects) and the sensitivities of the residuals and bound rows with
+    respect to the scaled moves only (forward, ``nu m`` directions per interval), in the
+    output layout of ``prepare`` (``Jx``, ``Yx`` zero: the state is fixed), plus the nodes
+    ``S`` and ``dK`` (nk, nu m p), the collocation unknowns' sensitivities (the Newton
+    guesses of a trial point are predicted with them)."""
+    nx, nu, p, m, n, nk = lay.nx, lay.nu, lay.p, lay.m, lay.n, lay.nk
+    nb, nU = len(bidx), nu * m
+    KgM, x0, Us = ca.MX.sym("Kg", nk, p), ca.MX.sym("x0", nx), ca.MX.sym("Us", nu, m)
+    us = problem.u_scale
+    U = ca.diag(ca.DM(us)) @ Us
+    x: Any = x0
+    Tu: Any = ca.MX(nx, nU)
+    Ks, Xe, Ys, rs, S, dKs = [], [], [], [], [], []
+    rho0, Ju, ybr = [], [], {}
+    for i in range(p):
+        k = min(i, m - 1)
+        Ek = ca.DM(nu, nU)
+        for r in range(nu):
+            Ek[r, k * nu + r] = float(us[r])
+        D = ca.vertcat(Tu, Ek)
+        K, xe, Y, res, J, dK = lin_dir(KgM[:, i], x, U[:, k], D)
+        dKs.append(dK)
+        S.append(x)
+        Ks.append(K)
+        Xe.append(xe)
+        Ys.append(Y)
+        rs.append(res)
+        dY = J[nx:nx + nb * (n + 1), :]
+        dV = J[nx + nb * (n + 1):, :]
+        if LQ.shape[0]:
+            rho0.append(ca.DM(LQ) @ Y[cidx, n])
+            Ju.append(ca.DM(LQ) @ dV)
+        ybr[i] = (ca.vec(Y[bidx, :]) if nb else ca.MX(0, 1), dY)
+        Tu = J[:nx, :]
+        x = xe
+    if LR.shape[0]:
+        L = ca.DM(LR)
+        for i in range(m):
+            E = ca.DM(nu, nU)
+            for r in range(nu):
+                E[r, i * nu + r] = float(us[r])
+                if i > 0:
+                    E[r, (i - 1) * nu + r] = -float(us[r])
+            rho0.append(L @ (U[:, i] - (U[:, i - 1] if i > 0 else 0)))
+            Ju.append(L @ E)
+    yb0 = [ybr[i][0][j * nb + b] for (i, j, b, _s) in lay.rows]
+    Yu = [ybr[i][1][j * nb + b, :] for (i, j, b, _s) in lay.rows]
+
+    def cat(rows: list, ncol: int) -> Any:
+        return ca.vertcat(*rows) if rows else ca.MX(0, ncol)
+
+    rho0v, yb0v = cat(rho0, 1), cat(yb0, 1)
+    outs = [ca.horzcat(*Ks), ca.horzcat(*Xe), ca.horzcat(*Ys), ca.vertcat(*rs),
+            rho0v, ca.MX(rho0v.numel(), nx), cat(Ju, nU), yb0v, ca.MX(yb0v.numel(), nx),
+            cat(Yu, nU), ca.horzcat(*S), ca.horzcat(*dKs)]
+    return ca.Function("sqp_linearize", [KgM, x0, Us], outs, ["Kg", "x0", "Us"],
+                       ["K", "X_end", "Y", "res", "rho0", "Jx", "Ju", "yb0", "Yx", "Yu", "S",
+                        "dK"])

@@ -150,28 +150,6 @@ class Numerics:
         obj = J_t + J_m
         return cfg.cost_scale * obj + nu * (defects + float(viol.sum())), obj
 
-    # -- multipliers of the continuity constraints (backward recursion) -------------------
-    def defect_multipliers(self, prep: dict, rho_new: np.ndarray, lam_rows: np.ndarray,
-                           ) -> np.ndarray:
-        """Multipliers of ``s_{i+1} = F(s_i, U_i)`` (i = 0..p-2) of the uncondensed QP
-        from the condensed QP's solution: ``lam_i = dphi_i/ds_i + dY_i^T mu_i +
-        A_i^T lam_{i+1}``, ``lam_p = 0`` (the horizon end is no node), (nx, p-1)."""
-        lay, cs = self.lay, self.cfg.cost_scale
-        nx, p, nq = lay.nx, lay.p, self.nq
-        A, dV, dY = prep["A"], prep["dV"], prep["dY"]
-        lam = np.zeros((nx, p))
-        nxt = np.zeros(nx)
-        for i in range(p - 1, 0, -1):
-            g = A[:, i * nx:(i + 1) * nx].T @ nxt
-            if nq:
-                g += 2 * cs * dV[:, i * nx:(i + 1) * nx].T @ rho_new[i * nq:(i + 1) * nq]
-            sel = self.row_int == i
-            if np.any(sel):
-                g += dY[self.row_jb[sel], i * nx:(i + 1) * nx].T @ lam_rows[sel]
-            lam[:, i] = g
-            nxt = g
-        return lam[:, 1:]
-
     # -- warm start -----------------------------------------------------------------------
     def shifted(self, it: Iterate, x0: np.ndarray) -> Iterate:
         """The iterate shifted by one interval, the last repeated, starting at ``x0``."""

@@ -40,7 +40,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.control.problem import ResolvedProblem
+from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.sqp.functions import SQPFunctions, build_functions
 from lionmpc.control.sqp.iterate import (
     Evaluation,
@@ -113,7 +113,8 @@ class SQPTranscription(Transcription):
         from lionmpc.control.collocation import DirectCollocation
 
         fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False,
-                                   solver="ipopt")
+                                   solver="ipopt",
+                                   max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
         self._fallback = DirectCollocation(model, fcfg.resolve(model))
         d_ne = cfg.collocation_degree * cfg.collocation_elements
         self._d_ne = d_ne
@@ -228,65 +229,66 @@ class SQPTranscription(Transcription):
             max_slack=float(viol.max()) if viol.size else 0.0, w=it.pack(), **kw)
 
     # -- the converged SQP ----------------------------------------------------------------
+    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray,
+                   ) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
+        """The chained intervals from ``x0`` under ``Us`` and their linearization."""
+        fn = self.fns.linearize
+        out = dict(zip(fn.name_out(), fn(Kg, x0, Us), strict=True))
+        prep = {k: np.asarray(v) for k, v in out.items()}
+        it = Iterate(np.asarray(Us, dtype=float).copy(), prep["S"], prep["K"])
+        return it, prep, evaluation(prep, it)
+
     def _sqp(self, it: Iterate, x0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
              bias: np.ndarray, backoff: np.ndarray, t_start: float,
              ) -> tuple[Iterate, Evaluation | None, str, int, bool, float, int]:
-        """Gauss-Newton SQP with line search from ``it`` (with ``S[:, 0] = x0``).
+        """Gauss-Newton SQP with line search from the moves of ``it`` (its collocation
+        unknowns as Newton guesses), the nodes chained from ``x0``.
 
         Returns (iterate, its evaluation, status, iterations, converged, QP time,
         backtracking steps)."""
         cfg, num = self.config, self.num
-        it = it.copy()
-        it.S[:, 0] = np.ravel(x0)
         nu_pen, t_qp, n_ls = 0.0, 0.0, 0
-        ev: Evaluation | None = None
         tol = 100.0 * cfg.tol
+        nU = self.lay.nu * self.lay.m
+        try:
+            it, prep, ev = self._linearize(it.K, x0, it.Us)
+        except (IntervalFailure, RuntimeError) as exc:
+            return it, None, f"sqp: {exc}", 0, False, t_qp, n_ls
         for k in range(1, cfg.max_iter + 1):
-            try:
-                prep, ev0 = self._prepare(it)
-            except (IntervalFailure, RuntimeError) as exc:
-                return it, None, f"sqp: {exc}", k - 1, False, t_qp, n_ls
-            it.K = ev0.K
             qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
             t_qp += tq
             if qp is None:
-                return it, ev0, f"sqp: {status} at iteration {k}", k, False, t_qp, n_ls
-            nU = self.lay.nu * self.lay.m
+                return it, ev, f"sqp: {status} at iteration {k}", k, False, t_qp, n_ls
             dUs = qp["x"][:nU]
             rho_new = qp["rho"] + prep["Ju"] @ dUs
-            lam_rows = qp["lam_a"]
-            lam_c = num.defect_multipliers(prep, rho_new, lam_rows)
-            bound = float(np.max(np.abs(lam_c), initial=0.0))
-            if not num.soft:
-                bound = max(bound, float(np.max(np.abs(lam_rows), initial=0.0)))
-            nu_pen = max(nu_pen, 1.1 * bound + 1e-12)
-            phi0, _ = num.merit(ev0, it, u_prev, v_set, bias, backoff, nu_pen)
-            m_new = self._model_value(qp, rho_new)
-            decrease = max(phi0 - m_new, 0.0)
+            if not num.soft:  # hard rows: the merit's weight above their multipliers
+                nu_pen = max(nu_pen, 1.1 * float(np.max(np.abs(qp["lam_a"]), initial=0.0)))
+            phi0, _ = num.merit(ev, it, u_prev, v_set, bias, backoff, nu_pen)
+            decrease = max(phi0 - self._model_value(qp, rho_new), 0.0)
             small = float(np.max(np.abs(dUs), initial=0.0)) <= tol
             alpha = 1.0
             while True:
-                trial = self._expand(prep, it, dUs, x0, alpha)
+                Us = it.Us + alpha * dUs.reshape(self.lay.nu, self.lay.m, order="F")
+                # Newton guesses predicted to first order (one iteration or two each)
+                Kg = it.K + alpha * np.einsum("kij,j->ki", prep["dK"].reshape(
+                    self.lay.nk, self.lay.p, nU), dUs)
                 try:
-                    ev = num.evaluate(trial)
-                    phi, _ = num.merit(ev, trial, u_prev, v_set, bias, backoff, nu_pen)
+                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us)
+                    phi, _ = num.merit(ev_t, trial, u_prev, v_set, bias, backoff, nu_pen)
                     # a step below the tolerance is taken whole: its merit change is
                     # rounding (the Newton solves' 1e-10)
                     ok = small or phi <= phi0 - ARMIJO * alpha * decrease + 1e-10 * abs(phi0)
                 except (IntervalFailure, RuntimeError):
-                    ok, ev = False, None
+                    ok, trial = False, None
                 if ok or alpha <= ALPHA_MIN:
                     break
                 alpha *= 0.5
                 n_ls += 1
-            if ev is None:
-                return it, ev0, f"sqp: Newton failed along the step at iteration {k}", k, \
+            if trial is None:
+                return it, ev, f"sqp: Newton failed along the step at iteration {k}", k, \
                     False, t_qp, n_ls
-            trial.K = ev.K
-            it = trial
-            step = float(np.max(np.abs(alpha * dUs), initial=0.0))
-            defect = float(np.max(np.abs(ev.c), initial=0.0))
-            if alpha == 1.0 and step <= tol and defect <= tol:
+            it, prep, ev = trial, prep_t, ev_t
+            if small:
                 return it, ev, f"sqp: converged in {k} iteration(s)", k, True, t_qp, n_ls
             if time.perf_counter() - t_start > cfg.deadline:
                 return it, ev, f"sqp: deadline reached after {k} iteration(s)", k, False, \

@@ -4,12 +4,20 @@ transcription (the study's plant, controller model and state map)."""
 from __future__ import annotations
 
 import dataclasses
+import sys
+from pathlib import Path
 
 from lionmpc.control import NMPC, ClosedLoopResult, run_closed_loop
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import Simulator
 from lionmpc.studies.p2d_nmpc import P2DStudy
+
+# the prediction-accuracy cases of the default transcription (tests/control), reused
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from test_p2d_prediction_accuracy import CASES, TARGET, TIGHT, _state
+
+__all__ = ["CASES", "TARGET", "TIGHT", "_state", "p2d_loop"]
 
 
 def p2d_loop(study: P2DStudy, cells: tuple, formulation: str, n_steps: int,
