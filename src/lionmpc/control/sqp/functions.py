@@ -24,7 +24,14 @@ CasADi takes by the implicit function theorem (one factorization of dR/dK at the
   scaled free moves ``Us`` (nu, m) with the initial-state deviation ``dx0`` kept as a
   parameter (initial-value embedding; see :func:`build_functions`);
 * ``feedback(prep..., x0, u_prev, v_set, y_bias, backoff) -> QP data``: affine in the
-  sample's data, the dense QP over (``dUs``, slacks) for ``ca.conic``.
+  sample's data, the dense QP over (``dUs``, slacks) for ``ca.conic``;
+* ``linearize(Kg, x0, Us)`` / ``simulate(Kg, x0, Us)``: the intervals chained from the
+  state ``x0`` (no defects), linearized along the moves only / values only (the
+  converged SQP's iterations).
+
+The real-time iteration's step is ``prepare`` (after the previous feedback), then
+``feedback`` and the QP; the converged SQP's is ``linearize``, ``feedback``, the QP and a
+line search over ``linearize``/``simulate``.
 """
 
 from __future__ import annotations
@@ -145,11 +152,12 @@ class SQPFunctions:
     prepare: ca.Function
     feedback: ca.Function
     linearize: ca.Function
+    simulate: ca.Function
 
     def as_dict(self) -> dict[str, ca.Function]:
         return {"rootfinder": self.rootfinder, "evaluate": self.evaluate,
                 "prepare": self.prepare, "feedback": self.feedback,
-                "linearize": self.linearize}
+                "linearize": self.linearize, "simulate": self.simulate}
 
 
 def build_functions(model: DAEModel, problem: ResolvedProblem,
@@ -338,7 +346,22 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
          "y_bias", "backoff"],
         ["h", "g", "a", "lba", "uba", "lbx", "ubx", "rho"])
     linearize = _sequential(problem, lay, one, lin_dir, LQ, LR, bidx, cidx)
-    return SQPFunctions(lay, rf, evaluate, prepare, feedback, linearize)
+    # the chained intervals without derivatives (the converged SQP's last point)
+    KgM2, x0c, Usc = ca.MX.sym("Kg", nk, p), ca.MX.sym("x0", nx), ca.MX.sym("Us", nu, m)
+    Uc = ca.diag(us) @ Usc
+    xc: Any = x0c
+    outs_c: list[list] = [[], [], [], [], []]
+    for i in range(p):
+        Kc, xe_c, Yc, rc = one(KgM2[:, i], xc, Uc[:, min(i, m - 1)])
+        for lst, v in zip(outs_c, (Kc, xe_c, Yc, rc, xc), strict=True):
+            lst.append(v)
+        xc = xe_c
+    simulate = ca.Function(
+        "sqp_simulate", [KgM2, x0c, Usc],
+        [ca.horzcat(*outs_c[0]), ca.horzcat(*outs_c[1]), ca.horzcat(*outs_c[2]),
+         ca.vertcat(*outs_c[3]), ca.horzcat(*outs_c[4])],
+        ["Kg", "x0", "Us"], ["K", "X_end", "Y", "res", "S"])
+    return SQPFunctions(lay, rf, evaluate, prepare, feedback, linearize, simulate)
 
 
 def _sequential(problem: ResolvedProblem, lay: Layout, one: ca.Function, lin_dir: ca.Function,

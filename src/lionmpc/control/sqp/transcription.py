@@ -6,25 +6,41 @@ The problem is the one of the other transcriptions (same Radau discretization as
 only the solver differs:
 
 * per interval the collocation unknowns are solved by Newton's method for the interval's
-  node state and input (:mod:`lionmpc.control.sqp.functions`); the p intervals are
-  independent given the nodes (multiple shooting), and their linearizations (implicit
-  function theorem) are condensed onto the m free moves;
+  start state and input (:mod:`lionmpc.control.sqp.functions`), the sensitivities by the
+  implicit function theorem (one sparse QR of dR/dK per interval and linearization);
 * Gauss-Newton Hessian (every cost here is least squares: tracking ``Q``, moves ``R``; the
-  L1 penalty is linear in the slacks), one slack per bound row in the QP;
-* line search on the L1 merit function (cost + penalty + ``nu`` * |continuity defects|,
-  ``nu`` above the defects' multipliers) with Armijo's rule on the QP's predicted decrease;
-* converged when a full step moves no scaled input by more than ``100 tol`` and leaves no
-  defect above ``100 tol`` (``NMPCConfig.tol``, 1e-8: 1e-6, i.e. 6e-5 A/m^2 at
-  ``u_scale`` 63 A/m^2). Otherwise (``max_iter``, the deadline, a failed QP or Newton
-  solve) the IPOPT collocation solve of the same problem is the fallback, and
-  ``StepSolution.status`` says why (``"sqp: ...; fallback ipopt: <IPOPT status>"``).
+  L1 penalty is linear in the slacks: no exact or BFGS Hessian is needed), one slack per
+  bound row, condensed onto the m free moves (+ slacks): a dense QP, qpOASES
+  (``ca.conic``; HPIPM measured in ``benchmarks/bench_sqp.py``: it failed on these
+  QPs with their one slack per row);
+* the converged SQP chains the intervals from the measured state (each node the previous
+  interval's end: the continuity defects are zero at every iterate, and the sensitivities
+  are taken along the ``nu m`` move directions only); line search (Armijo, backtracking)
+  on the L1 merit function, cost + ``soft_penalty`` * violations (hard bounds: a weight
+  above the QP's row multipliers), with the QP's predicted decrease;
+* converged when the QP step moves no scaled input by more than ``100 tol``
+  (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2); otherwise
+  (``max_iter``, the deadline, a failed QP or Newton solve) the IPOPT collocation solve of
+  the same problem is the fallback, and ``StepSolution.status`` says why
+  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``).
+
+Measured (``benchmarks/bench_sqp.py``, P2D study, whole charges / the servo run): the
+same closed loop as IPOPT collocation within max |dU| 1.2e-4 A/m^2 (IV), 1.6e-4 (V); on
+VI within 7e-8 A/m^2 of IPOPT with hard bounds (IPOPT's soft problem stops up to 0.0095
+A/m^2 from VI's flat optimum: its convergence test is relative to the 1e6 slack
+multipliers).
 
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
 shifted guess, whose first node is the model's prediction of the next state) runs right
 after the feedback, i.e. after the input is known, inside the same ``solve`` call; the
 *feedback* at the next sample is the QP with the measured state entering linearly
-(initial-value embedding: ``dx0 = x0 - s_0``). ``StepSolution.solve_time`` is the
+(initial-value embedding: ``dx0 = x0 - s_0``); this linearization is the genuine
+multiple-shooting one: the intervals at the shifted nodes are independent (mapped), the
+defects ``x_end_i - s_{i+1}`` and ``dx0`` enter the condensed QP linearly. Measured
+deviation from the converged SQP's closed loop (P2D IV and V charges): max |dI| 0.91
+A/m^2, SOC within 0.093 %, plant
+V_max within 0.03 mV. ``StepSolution.solve_time`` is the
 feedback delay only; ``SQPStepSolution.preparation_time`` the preparation. The first
 sample, and any whose warm start is not the solution prepared last (after a fallback,
 a reset or a resume), is a converged SQP solve.
@@ -229,10 +245,11 @@ class SQPTranscription(Transcription):
             max_slack=float(viol.max()) if viol.size else 0.0, w=it.pack(), **kw)
 
     # -- the converged SQP ----------------------------------------------------------------
-    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray,
-                   ) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
-        """The chained intervals from ``x0`` under ``Us`` and their linearization."""
-        fn = self.fns.linearize
+    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray, values_only: bool
+                   = False) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
+        """The chained intervals from ``x0`` under ``Us`` and their linearization (not
+        with ``values_only``)."""
+        fn = self.fns.simulate if values_only else self.fns.linearize
         out = dict(zip(fn.name_out(), fn(Kg, x0, Us), strict=True))
         prep = {k: np.asarray(v) for k, v in out.items()}
         it = Iterate(np.asarray(Us, dtype=float).copy(), prep["S"], prep["K"])
@@ -273,7 +290,8 @@ class SQPTranscription(Transcription):
                 Kg = it.K + alpha * np.einsum("kij,j->ki", prep["dK"].reshape(
                     self.lay.nk, self.lay.p, nU), dUs)
                 try:
-                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us)
+                    # the last step (below the tolerance) needs no derivatives
+                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us, values_only=small)
                     phi, _ = num.merit(ev_t, trial, u_prev, v_set, bias, backoff, nu_pen)
                     # a step below the tolerance is taken whole: its merit change is
                     # rounding (the Newton solves' 1e-10)
