@@ -5,6 +5,9 @@ loop (study plant, controller model, state map) is run with
 
 * ``collocation``: direct Radau collocation + IPOPT (the study's default),
 * ``sqp``: the converged Gauss-Newton SQP (``transcription="sqp"``),
+* (VI only) ``coll-hard``: IPOPT collocation with hard output bounds (inactive there):
+  IPOPT's soft problem stops up to 1e-2 A/m^2 from VI's flat optimum (its convergence
+  test is relative to the 1e6 slack multipliers), the hard one does not;
 * ``rti``: real-time iterations (``rti=True``; the step time is the feedback delay, the
   preparation done after the feedback is reported beside it);
 
@@ -80,7 +83,10 @@ def closed_loops(study: P2DStudy, cells: tuple, quick: bool) -> None:
     for form in ("IV", "V", "VI"):
         n = round((300.0 if quick else VI_DURATION_S) / study.dt) if form == "VI" else (
             10 if quick else round(study.t_max / study.dt))
-        runs = {name: loop(study, cells, form, n, **ch) for name, ch in VARIANTS.items()}
+        variants = dict(VARIANTS)
+        if form == "VI":  # the flat servo optimum: IPOPT's hard-bound solve as well
+            variants["coll-hard"] = {"transcription": "collocation", "soft_constraints": False}
+        runs = {name: loop(study, cells, form, n, **ch) for name, ch in variants.items()}
         ref, t_ref, _ = runs["collocation"]
         s_ref = stats(ref.solve_time)
         for name, (res, wall, prep) in runs.items():
@@ -94,6 +100,11 @@ def closed_loops(study: P2DStudy, cells: tuple, quick: bool) -> None:
             if name == "rti" and prep.size:
                 print(f"{'':16s} RTI preparation (after the feedback): median "
                       f"{1e3 * np.nanmedian(prep):.2f} ms, max {1e3 * np.nanmax(prep):.2f} ms")
+        if "coll-hard" in runs:
+            hard = runs["coll-hard"][0]
+            k = min(hard.n_steps, runs["sqp"][0].n_steps)
+            print(f"{'':16s} max |dU| sqp vs IPOPT collocation with hard bounds: "
+                  f"{np.max(np.abs(runs['sqp'][0].u[:k] - hard.u[:k])):.2e} A/m^2")
         conv, rti = runs["sqp"][0], runs["rti"][0]
         k = min(conv.n_steps, rti.n_steps)
         soc_c, soc_r = conv.output("SOC")[:k], rti.output("SOC")[:k]

@@ -228,7 +228,7 @@ class NMPCConfig:
             raise ConfigurationError("constraint_substeps must be an integer >= 1, got "
                                      f"{self.constraint_substeps!r}")
         if self.transcription not in ("shooting", "collocation", "sqp"):
-            raise ConfigurationError("transcription must be 'shooting', 'collocation' or "
+            raise ConfigurationError("transcription must be 'shooting' or 'collocation' or "
                                      f"'sqp', got {self.transcription!r}")
         if not isinstance(self.rti, bool | np.bool_):
             raise ConfigurationError(f"rti must be True or False, got {self.rti!r}")

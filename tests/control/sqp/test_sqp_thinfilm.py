@@ -76,7 +76,9 @@ def test_backoff_tightens_the_bounds(tf_model, tf_x0z0):
     j = tf_model.output_index("z")
     assert np.max(sol.y_con[:, j]) == pytest.approx(0.40 - b, abs=1e-6)
     tr = NMPC(tf_model, cfg).transcription
-    with pytest.raises(ValueError, match="backoff must be 1 finite value"):
+    # the rows are the base class's (the back-off interface): one upper row per point
+    assert np.all(tr.bound_rows.side == 1) and tr.bound_rows.point[0] == (0, 0)
+    with pytest.raises(ValueError, match="backoff of 'z' must be finite and >= 0"):
         tr.solve(*tf_x0z0, np.array([0.0]), np.full((3, 1), 0.9), backoff=np.array([-1.0]))
 
 
@@ -119,7 +121,7 @@ def test_config_errors():
         dataclasses.replace(BASE, rti=True)
     with pytest.raises(ConfigurationError, match="rti must be True or False"):
         dataclasses.replace(BASE, transcription="sqp", rti=1)
-    with pytest.raises(ConfigurationError, match="'shooting', 'collocation' or 'sqp'"):
+    with pytest.raises(ConfigurationError, match="'shooting' or 'collocation' or 'sqp'"):
         dataclasses.replace(BASE, transcription="rti")
     with pytest.raises(ConfigurationError, match="multiple of constraint_substeps"):
         dataclasses.replace(BASE, transcription="sqp", constraint_substeps=2)

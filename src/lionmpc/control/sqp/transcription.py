@@ -140,6 +140,12 @@ class SQPTranscription(Transcription):
         self._guess_F = make_integrator(model, grid, cfg.integrator,
                                         name=f"{model.name}_sqp_guess")
         self._prepared: _Prepared | None = None
+        # the QP's bound rows, in the base class's terms (for the back-off interface)
+        lay = self.lay
+        keys = [(i, j, b, "ub" if sgn > 0 else "lb") for i, j, b, sgn in lay.rows]
+        lo = [problem.y_lb[b] if sgn < 0 else -np.inf for _i, _j, b, sgn in lay.rows]
+        hi = [problem.y_ub[b] if sgn > 0 else np.inf for _i, _j, b, sgn in lay.rows]
+        self._set_constraints(lo, hi, 0, keys)
         self._u_slice = slice(0, self.lay.nu * self.lay.m)
         self._slack_slice = slice(0, 0)
 
@@ -332,20 +338,16 @@ class SQPTranscription(Transcription):
     ) -> StepSolution:
         """Solve the NMPC problem (see :meth:`Transcription.solve`).
 
-        Args:
-            backoff: tightening of each bounded output's bounds, shape (n_bounded,), >= 0
-                [output units]: the bounds become ``[y_LB + b, y_UB - b]``; default 0.
+        ``backoff`` (shape (n_bounded,), >= 0, output units) tightens the bounds of every
+        QP row to ``[y_LB + b, y_UB - b]`` (a parameter of ``feedback``: no rebuild; the
+        IPOPT fallback gets the same back-off).
         """
         t0 = time.perf_counter()
         x0 = np.ravel(np.asarray(x0, dtype=float))
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
         v_set = np.asarray(v_set, dtype=float)
         bias = self._bias(y_bias)
-        nb = len(self.problem.bounded_outputs)
-        bo = np.zeros(nb) if backoff is None else np.ravel(np.asarray(backoff, dtype=float))
-        if bo.shape != (nb,) or not np.all(np.isfinite(bo)) or np.any(bo < 0):
-            raise ValueError(f"backoff must be {nb} finite value(s) >= 0 (one per bounded "
-                             f"output {list(self.problem.bounded_outputs)}), got {bo.tolist()}")
+        bo = self.check_backoff(backoff)
         prepared = self._prepared
         self._prepared = None
         if self.config.rti and prepared is not None and warm is not None \
@@ -385,16 +387,11 @@ class SQPTranscription(Transcription):
                 success=False, status=f"{status}; no time left for the fallback",
                 iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
                 max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
-        if np.any(bo > 0):  # the collocation NLP has no back-off parameter: tighten here
-            return SQPStepSolution(
-                U=np.full((cfg.p, self.lay.nu), np.nan), y_pred=np.full((cfg.p, ny), np.nan),
-                success=False, status=f"{status}; the IPOPT fallback cannot apply a back-off",
-                iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
-                max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
         hint = None if warm is None else StepSolution(
             U=warm.U, y_pred=warm.y_pred, success=True, status="", iterations=0,
             solve_time=0.0, objective=np.nan, max_slack=0.0)
-        fsol = self._fallback.solve(x0, z0, u_prev, v_set, warm=hint, y_bias=bias)
+        fsol = self._fallback.solve(x0, z0, u_prev, v_set, warm=hint, y_bias=bias,
+                                    backoff=bo)
         it = self.num.from_collocation(fsol, self._d_ne) if fsol.success else None
         sol = SQPStepSolution(
             U=fsol.U, y_pred=fsol.y_pred, t_con=fsol.t_con, y_con=fsol.y_con,
