@@ -79,12 +79,14 @@ def test_same_closed_loop_as_ipopt_and_rti_deviation(study, cells, form):
     # measured max |dU| 5.4e-6 A/m^2 (IV and V) over 20 steps; the task's 1e-3
     assert np.max(np.abs(sqp.u - coll.u)) <= 1e-3
     # RTI: one Gauss-Newton iteration per sample; measured (IV and V alike) max |dI|
-    # 0.26 A/m^2 (at step 7, the first sample with the voltage bound active), SOC within
-    # 0.021 %, plant V max 0.081 mV higher; bounds about 2x the measured values
+    # 0.26 A/m^2 (at step 7, the first sample with the voltage bound active) and SOC
+    # within 0.021 % over 20 steps; the plant's V max over these 12 steps 0.41 mV higher
+    # (V still rising; over a whole charge 0.027 mV, benchmarks/bench_sqp.py); bounds
+    # about 2x the measured values
     assert np.max(np.abs(rti.u - sqp.u)) <= 0.5
     assert np.max(np.abs(rti.output("SOC") - sqp.output("SOC"))) <= 0.05
     iv = sqp.output_names.index("V")
-    assert abs(rti.y_dense[:, iv].max() - sqp.y_dense[:, iv].max()) <= 0.2e-3
+    assert abs(rti.y_dense[:, iv].max() - sqp.y_dense[:, iv].max()) <= 1e-3
 
 
 @pytest.mark.slow

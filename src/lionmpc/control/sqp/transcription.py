@@ -352,7 +352,7 @@ class SQPTranscription(Transcription):
         self._prepared = None
         if self.config.rti and prepared is not None and warm is not None \
                 and prepared.source is warm:
-            sol = self._rti_feedback(prepared, x0, u_prev, v_set, bias, bo, t0)
+            sol = self._rti_feedback(prepared, x0, z0, u_prev, v_set, bias, bo, t0)
         else:
             sol = self._converged(x0, z0, u_prev, v_set, warm, bias, bo, t0)
         if self.config.rti and sol.success:
@@ -405,15 +405,15 @@ class SQPTranscription(Transcription):
         return sol
 
     # -- real-time iterations -------------------------------------------------------------
-    def _rti_feedback(self, prepared: _Prepared, x0: np.ndarray, u_prev: np.ndarray,
-                      v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray,
+    def _rti_feedback(self, prepared: _Prepared, x0: np.ndarray, z0: np.ndarray,
+                      u_prev: np.ndarray, v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray,
                       t0: float) -> SQPStepSolution:
         """The feedback: the QP of the prepared linearization at the measured state."""
         it, prep = prepared.it, prepared.prep
         qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, bo)
         lay = self.lay
         if qp is None:
-            return self._fall_back(f"rti: {status}", 1, x0, np.zeros(lay.nz), u_prev, v_set,
+            return self._fall_back(f"rti: {status}", 1, x0, z0, u_prev, v_set,
                                    prepared.source, bias, bo, t0, tq, 0)
         dUs = qp["x"][: lay.nu * lay.m]
         new = self._expand(prep, it, dUs, x0, 1.0)
