@@ -30,6 +30,13 @@ VI within 7e-8 A/m^2 of IPOPT with hard bounds (IPOPT's soft problem stops up to
 A/m^2 from VI's flat optimum: its convergence test is relative to the 1e6 slack
 multipliers).
 
+Step times (same process, loaded machine: ratios only): the converged SQP's median step
+0.50 / 0.53 / 0.57 of IPOPT collocation's on IV / V / VI (whole loop 0.57 / 0.55 / 0.62);
+against the horizon the fitted exponent is 0.6-0.7 (collocation 1.5-1.7). Not the default
+[decision]: on the thin film it is as fast as collocation, not faster (ratio 0.8-1.07
+over runs), and the study keeps IPOPT collocation until the quiet re-run confirms the P2D
+ratios.
+
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
 shifted guess, whose first node is the model's prediction of the next state) runs right
