@@ -140,3 +140,19 @@ def test_functions_are_casadi_and_generate(tf_model, tmp_path, monkeypatch):
         f.generate(f"{name}.c", {"with_header": True})
         text = (tmp_path / f"{name}.c").read_text()
         assert f"int {f.name()}(" in text  # the entry point, with the Newton solves inside
+
+
+@pytest.mark.parametrize("rti", [False, True])
+def test_output_correction_as_collocation(tf_model, tf_plant_model, tf_x0z0, rti):
+    # the plant differs (W + 10 %): "prediction" output correction keeps its z at the
+    # bound; the SQP takes the same bias (a parameter of its QP) as IPOPT collocation
+    cfg = dataclasses.replace(BOUNDED, u_bounds=(0, 2), output_correction="prediction")
+    plant = Simulator(tf_plant_model, 100.0)
+    ref = run_closed_loop(NMPC(tf_model, dataclasses.replace(cfg, transcription="collocation")),
+                          plant, *tf_x0z0, 20)
+    res = run_closed_loop(NMPC(tf_model, dataclasses.replace(cfg, transcription="sqp",
+                                                             rti=rti)), plant, *tf_x0z0, 20)
+    assert not res.fallback.any()
+    # measured max |dU| 5.7e-7 (converged), 8.8e-5 (RTI); plant z max 0.4 - 2.4e-8 in both
+    assert np.max(np.abs(res.u - ref.u)) < (1e-3 if rti else 1e-5)
+    assert res.output("z").max() <= 0.40 + 1e-6
