@@ -1,0 +1,459 @@
+"""``transcription="sqp"``: multiple shooting with Newton-eliminated collocation and a
+condensed Gauss-Newton SQP (dense QP by qpOASES), with real-time iterations.
+
+The problem is the one of the other transcriptions (same Radau discretization as
+:mod:`lionmpc.control.collocation`, same constraint points, same exact L1 soft bounds);
+only the solver differs:
+
+* per interval the collocation unknowns are solved by Newton's method for the interval's
+  start state and input (:mod:`lionmpc.control.sqp.functions`), the sensitivities by the
+  implicit function theorem (one sparse QR of dR/dK per interval and linearization);
+* Gauss-Newton Hessian (every cost here is least squares: tracking ``Q``, moves ``R``; the
+  L1 penalty is linear in the slacks: no exact or BFGS Hessian is needed), one slack per
+  bound row, condensed onto the m free moves (+ slacks): a dense QP, qpOASES
+  (``ca.conic``; HPIPM measured in ``benchmarks/bench_sqp.py``: it failed on these
+  QPs with their one slack per row);
+* the converged SQP chains the intervals from the measured state (each node the previous
+  interval's end: the continuity defects are zero at every iterate, and the sensitivities
+  are taken along the ``nu m`` move directions only); line search (Armijo, backtracking)
+  on the L1 merit function, cost + ``soft_penalty`` * violations (hard bounds: a weight
+  above the QP's row multipliers), with the QP's predicted decrease;
+* converged when the QP step moves no scaled input by more than ``100 tol``
+  (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2); otherwise
+  (``max_iter``, the deadline, a failed QP or Newton solve) the IPOPT collocation solve of
+  the same problem is the fallback, and ``StepSolution.status`` says why
+  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``).
+
+Measured (``benchmarks/bench_sqp.py``, P2D study, whole charges / the servo run): the
+same closed loop as IPOPT collocation within max |dU| 1.2e-4 A/m^2 (IV), 1.6e-4 (V); on
+VI within 7e-8 A/m^2 of IPOPT with hard bounds (IPOPT's soft problem stops up to 0.0095
+A/m^2 from VI's flat optimum: its convergence test is relative to the 1e6 slack
+multipliers).
+
+Step times (same process, loaded machine: ratios only): the converged SQP's median step
+0.50 / 0.53 / 0.57 of IPOPT collocation's on IV / V / VI (whole loop 0.57 / 0.55 / 0.62);
+against the horizon the fitted exponent is 0.6-0.7 (collocation 1.5-1.7). Not the default
+[decision]: on the thin film it is as fast as collocation, not faster (ratio 0.8-1.07
+over runs), and the study keeps IPOPT collocation until the quiet re-run confirms the P2D
+ratios.
+
+Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
+The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
+shifted guess, whose first node is the model's prediction of the next state) runs right
+after the feedback, i.e. after the input is known, inside the same ``solve`` call; the
+*feedback* at the next sample is the QP with the measured state entering linearly
+(initial-value embedding: ``dx0 = x0 - s_0``); this linearization is the genuine
+multiple-shooting one: the intervals at the shifted nodes are independent (mapped), the
+defects ``x_end_i - s_{i+1}`` and ``dx0`` enter the condensed QP linearly. Measured
+deviation from the converged SQP's closed loop (P2D IV and V charges): max |dI| 0.91
+A/m^2, SOC within 0.093 %, plant
+V_max within 0.03 mV. ``StepSolution.solve_time`` is the
+feedback delay only; ``SQPStepSolution.preparation_time`` the preparation. The first
+sample, and any whose warm start is not the solution prepared last (after a fallback,
+a reset or a resume), is a converged SQP solve.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.control.problem import NMPCConfig, ResolvedProblem
+from lionmpc.control.sqp.functions import SQPFunctions, build_functions
+from lionmpc.control.sqp.iterate import (
+    Evaluation,
+    IntervalFailure,
+    Iterate,
+    Numerics,
+    evaluation,
+    x_end_of,
+)
+from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
+from lionmpc.models.dae import DAEModel
+from lionmpc.models.simulator import make_integrator
+
+#: Armijo constant and the smallest step of the line search
+ARMIJO, ALPHA_MIN = 1e-4, 1e-3
+
+#: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
+QP_OPTIONS: dict[str, dict[str, Any]] = {
+    "qpoases": {"printLevel": "none", "error_on_fail": False},
+    "hpipm": {"error_on_fail": False, "hpipm.iter_max": 100},
+}
+
+
+@dataclass
+class SQPStepSolution(StepSolution):
+    """:class:`StepSolution` with the SQP's timings.
+
+    Attributes:
+        preparation_time: real-time iterations: wall time of the preparation for the next
+            sample done after this one's feedback [s] (0 for converged solves).
+        qp_time: wall time inside the QP solver over the step [s].
+        line_search: backtracking steps taken over the step.
+    """
+
+    preparation_time: float = 0.0
+    qp_time: float = 0.0
+    line_search: int = 0
+
+
+@dataclass
+class _Prepared:
+    """A linearization made by the preparation phase, for the feedback of the next
+    sample (``source`` is the solution it belongs to: the warm start it expects)."""
+
+    it: Iterate
+    prep: dict[str, np.ndarray]
+    source: StepSolution | None = None
+
+
+class SQPTranscription(Transcription):
+    """Structure-exploiting Gauss-Newton SQP over multiple shooting (see the module)."""
+
+    def __init__(self, model: DAEModel, problem: ResolvedProblem, qp_solver: str = "qpoases",
+                 newton: str = "fast_newton") -> None:
+        super().__init__(model, problem)
+        cfg = self.config
+        self.fns: SQPFunctions = build_functions(model, problem, newton)
+        self.lay = self.fns.layout
+        self.num = Numerics(self.fns, problem)
+        fb = self.fns.feedback
+        self._qp_solver = qp_solver
+        self._qp = ca.conic("sqp_qp", qp_solver,
+                            {"h": fb.sparsity_out("h"), "a": fb.sparsity_out("a")},
+                            QP_OPTIONS[qp_solver])
+        self._prep_names = self.fns.prepare.name_out()
+        self._t_con = problem.constraint_times()
+        self._con_cols = np.array([i * (self.lay.n + 1) + j for i, j in
+                                   problem.constraint_points()], dtype=int)
+        # the fallback: the IPOPT collocation solve of the same problem
+        from lionmpc.control.collocation import DirectCollocation
+
+        fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False,
+                                   solver="ipopt",
+                                   max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
+        self._fallback = DirectCollocation(model, fcfg.resolve(model))
+        d_ne = cfg.collocation_degree * cfg.collocation_elements
+        self._d_ne = d_ne
+        tau = np.asarray(ca.collocation_points(cfg.collocation_degree, "radau"))
+        h = cfg.dt / cfg.collocation_elements
+        grid = np.concatenate([e * h + h * tau for e in range(cfg.collocation_elements)])
+        self._guess_F = make_integrator(model, grid, cfg.integrator,
+                                        name=f"{model.name}_sqp_guess")
+        self._prepared: _Prepared | None = None
+        # the QP's bound rows, in the base class's terms (for the back-off interface)
+        lay = self.lay
+        keys = [(i, j, b, "ub" if sgn > 0 else "lb") for i, j, b, sgn in lay.rows]
+        lo = [problem.y_lb[b] if sgn < 0 else -np.inf for _i, _j, b, sgn in lay.rows]
+        hi = [problem.y_ub[b] if sgn > 0 else np.inf for _i, _j, b, sgn in lay.rows]
+        self._set_constraints(lo, hi, 0, keys)
+        self._u_slice = slice(0, self.lay.nu * self.lay.m)
+        self._slack_slice = slice(0, 0)
+
+    # -- exported Functions ---------------------------------------------------------------
+    def functions(self) -> dict[str, ca.Function]:
+        """The step as CasADi Functions (MX/SX only; ``rootfinder`` is ``fast_newton``,
+        code-generable): ``prepare`` (Newton solves, linearization and condensing of all
+        intervals), ``feedback`` (the QP's data, affine in the sample's state, setpoint,
+        bias and back-off), ``qp`` (the ``ca.conic``), ``evaluate`` (nonlinear values
+        only) and ``rootfinder`` (one interval's Newton solve)."""
+        return {**self.fns.as_dict(), "qp": self._qp}
+
+    # -- pieces ---------------------------------------------------------------------------
+    def _prepare(self, it: Iterate) -> tuple[dict[str, np.ndarray], Evaluation]:
+        out = self.fns.prepare(it.K, it.S, it.Us)
+        prep = {k: np.asarray(v) for k, v in zip(self._prep_names, out, strict=True)}
+        return prep, evaluation(prep, it)
+
+    def _solve_qp(self, prep: dict, it: Iterate, x0: np.ndarray, u_prev: np.ndarray,
+                  v_set: np.ndarray, bias: np.ndarray, backoff: np.ndarray,
+                  ) -> tuple[dict[str, np.ndarray] | None, str, float]:
+        """The condensed QP at the sample's data: (solution or None, status, wall time)."""
+        fb = self.fns.feedback
+        args = [prep[k] for k in ("rho0", "Jx", "Ju", "yb0", "Yx", "Yu")]
+        qd = fb(*args, it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff)
+        q = dict(zip(fb.name_out(), qd, strict=True))
+        t0 = time.perf_counter()
+        try:
+            sol = self._qp(h=q["h"], g=q["g"], a=q["a"], lba=q["lba"], uba=q["uba"],
+                           lbx=q["lbx"], ubx=q["ubx"])
+            stats = self._qp.stats()
+        except RuntimeError as exc:
+            return None, f"QP failed: {str(exc).strip().splitlines()[-1][:120]}", \
+                time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
+        if not stats.get("success", False):
+            return None, f"QP failed: {stats.get('return_status', 'unknown')}", elapsed
+        res = {k: np.asarray(v).ravel() for k, v in sol.items()}
+        res["rho"] = np.asarray(q["rho"]).ravel()
+        x = res["x"]
+        if not np.all(np.isfinite(x)):
+            return None, "QP failed: non-finite step", elapsed
+        return res, "ok", elapsed
+
+    def _expand(self, prep: dict, it: Iterate, dUs: np.ndarray, x0: np.ndarray,
+                alpha: float) -> Iterate:
+        """The iterate after a step ``alpha`` (dUs and the condensed node steps)."""
+        lay = self.lay
+        dx0 = np.ravel(x0) - it.S[:, 0]
+        new = it.copy()
+        new.Us = it.Us + alpha * dUs.reshape(lay.nu, lay.m, order="F")
+        new.S[:, 0] = np.ravel(x0) if alpha == 1.0 else it.S[:, 0] + alpha * dx0
+        if lay.p > 1:
+            dS = prep["Tx"] @ dx0 + prep["Tu"] @ dUs + prep["t"].ravel()
+            new.S[:, 1:] = it.S[:, 1:] + alpha * dS.reshape(lay.nx, lay.p - 1, order="F")
+        return new
+
+    def _initial(self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray,
+                 warm: StepSolution | None) -> Iterate:
+        """Warm start: the previous iterate shifted; cold: a simulation of the held input."""
+        lay = self.lay
+        if warm is not None and warm.w is not None and warm.w.size == Iterate.size(lay):
+            return self.num.shifted(Iterate.unpack(np.asarray(warm.w), lay), x0)
+        if warm is not None and warm.U is not None:
+            U = np.vstack([warm.U[1:], warm.U[-1:]])
+        else:
+            U = np.tile(np.ravel(u_prev), (lay.p, 1))
+        U = np.clip(U, self.problem.u_lb, self.problem.u_ub)
+        return self._simulated(x0, z0, U)
+
+    def _simulated(self, x0: np.ndarray, z0: np.ndarray, U: np.ndarray) -> Iterate:
+        """Iterate from an IDAS simulation of the plan ``U`` (p, nu) on the collocation
+        grid (constant states if that simulation fails)."""
+        lay, d_ne = self.lay, self._d_ne
+        nx, nz = lay.nx, lay.nz
+        Us = (U[: lay.m] / self.problem.u_scale).T
+        S = np.zeros((nx, lay.p))
+        K = np.zeros((lay.nk, lay.p))
+        x, z = np.ravel(x0), np.ravel(z0)
+        for i in range(lay.p):
+            S[:, i] = x
+            try:
+                res = self._guess_F(x0=x, z0=z, p=U[i])
+                Xi = np.asarray(res["xf"]).reshape(nx, d_ne, order="F")
+                Zi = np.asarray(res["zf"]).reshape(nz, d_ne, order="F")
+            except RuntimeError:
+                Xi, Zi = np.tile(x[:, None], d_ne), np.tile(z[:, None], d_ne)
+            K[:, i] = np.concatenate([Xi.ravel(order="F"), Zi.ravel(order="F"), Zi[:, 0]])
+            x, z = Xi[:, -1], Zi[:, -1]
+        return Iterate(Us, S, K)
+
+    def _solution(self, it: Iterate, ev: Evaluation, u_prev: np.ndarray, v_set: np.ndarray,
+                  bias: np.ndarray, backoff: np.ndarray, **kw: Any) -> SQPStepSolution:
+        """A StepSolution at an evaluated iterate (predictions from the Newton solves)."""
+        lay = self.lay
+        it = Iterate(it.Us, it.S, ev.K)
+        _, obj = self.num.merit(ev, it, u_prev, v_set, bias, backoff, 0.0)
+        viol = self.num.violations(ev, bias, backoff)
+        cols = np.arange(lay.p) * (lay.n + 1) + lay.n
+        return SQPStepSolution(
+            U=expand_plan(self.num.plan(it.Us)[: lay.m], lay.p), y_pred=ev.Y[:, cols].T,
+            t_con=self._t_con, y_con=ev.Y[:, self._con_cols].T, objective=obj,
+            max_slack=float(viol.max()) if viol.size else 0.0, w=it.pack(), **kw)
+
+    # -- the converged SQP ----------------------------------------------------------------
+    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray, values_only: bool
+                   = False) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
+        """The chained intervals from ``x0`` under ``Us`` and their linearization (not
+        with ``values_only``)."""
+        fn = self.fns.simulate if values_only else self.fns.linearize
+        out = dict(zip(fn.name_out(), fn(Kg, x0, Us), strict=True))
+        prep = {k: np.asarray(v) for k, v in out.items()}
+        it = Iterate(np.asarray(Us, dtype=float).copy(), prep["S"], prep["K"])
+        return it, prep, evaluation(prep, it)
+
+    def _sqp(self, it: Iterate, x0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+             bias: np.ndarray, backoff: np.ndarray, t_start: float,
+             ) -> tuple[Iterate, Evaluation | None, str, int, bool, float, int]:
+        """Gauss-Newton SQP with line search from the moves of ``it`` (its collocation
+        unknowns as Newton guesses), the nodes chained from ``x0``.
+
+        Returns (iterate, its evaluation, status, iterations, converged, QP time,
+        backtracking steps)."""
+        cfg, num = self.config, self.num
+        nu_pen, t_qp, n_ls = 0.0, 0.0, 0
+        tol = 100.0 * cfg.tol
+        nU = self.lay.nu * self.lay.m
+        try:
+            it, prep, ev = self._linearize(it.K, x0, it.Us)
+        except (IntervalFailure, RuntimeError) as exc:
+            return it, None, f"sqp: {exc}", 0, False, t_qp, n_ls
+        for k in range(1, cfg.max_iter + 1):
+            qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
+            t_qp += tq
+            if qp is None:
+                return it, ev, f"sqp: {status} at iteration {k}", k, False, t_qp, n_ls
+            dUs = qp["x"][:nU]
+            rho_new = qp["rho"] + prep["Ju"] @ dUs
+            if not num.soft:  # hard rows: the merit's weight above their multipliers
+                nu_pen = max(nu_pen, 1.1 * float(np.max(np.abs(qp["lam_a"]), initial=0.0)))
+            phi0, _ = num.merit(ev, it, u_prev, v_set, bias, backoff, nu_pen)
+            decrease = max(phi0 - self._model_value(qp, rho_new), 0.0)
+            small = float(np.max(np.abs(dUs), initial=0.0)) <= tol
+            alpha = 1.0
+            while True:
+                Us = it.Us + alpha * dUs.reshape(self.lay.nu, self.lay.m, order="F")
+                # Newton guesses predicted to first order (one iteration or two each)
+                Kg = it.K + alpha * np.einsum("kij,j->ki", prep["dK"].reshape(
+                    self.lay.nk, self.lay.p, nU), dUs)
+                try:
+                    # the last step (below the tolerance) needs no derivatives
+                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us, values_only=small)
+                    phi, _ = num.merit(ev_t, trial, u_prev, v_set, bias, backoff, nu_pen)
+                    # a step below the tolerance is taken whole: its merit change is
+                    # rounding (the Newton solves' 1e-10)
+                    ok = small or phi <= phi0 - ARMIJO * alpha * decrease + 1e-10 * abs(phi0)
+                except (IntervalFailure, RuntimeError):
+                    ok, trial = False, None
+                if ok or alpha <= ALPHA_MIN:
+                    break
+                alpha *= 0.5
+                n_ls += 1
+            if trial is None:
+                return it, ev, f"sqp: Newton failed along the step at iteration {k}", k, \
+                    False, t_qp, n_ls
+            it, prep, ev = trial, prep_t, ev_t
+            if small:
+                return it, ev, f"sqp: converged in {k} iteration(s)", k, True, t_qp, n_ls
+            if time.perf_counter() - t_start > cfg.deadline:
+                return it, ev, f"sqp: deadline reached after {k} iteration(s)", k, False, \
+                    t_qp, n_ls
+        return it, ev, f"sqp: not converged in max_iter = {cfg.max_iter} iteration(s)", \
+            cfg.max_iter, False, t_qp, n_ls
+
+    def _model_value(self, qp: dict, rho_new: np.ndarray) -> float:
+        """The QP model of the merit function at the step (the linearized defects and,
+        hard, bound rows are met by the QP's step)."""
+        cfg = self.config
+        val = cfg.cost_scale * float(rho_new @ rho_new)
+        if self.num.soft:
+            nU = self.lay.nu * self.lay.m
+            val += cfg.cost_scale * cfg.soft_penalty * float(np.sum(qp["x"][nU:]))
+        return val
+
+    # -- the interface --------------------------------------------------------------------
+    def solve(
+        self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+        warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
+        backoff: np.ndarray | None = None,
+    ) -> StepSolution:
+        """Solve the NMPC problem (see :meth:`Transcription.solve`).
+
+        ``backoff`` (shape (n_bounded,), >= 0, output units) tightens the bounds of every
+        QP row to ``[y_LB + b, y_UB - b]`` (a parameter of ``feedback``: no rebuild; the
+        IPOPT fallback gets the same back-off).
+        """
+        t0 = time.perf_counter()
+        x0 = np.ravel(np.asarray(x0, dtype=float))
+        u_prev = np.ravel(np.asarray(u_prev, dtype=float))
+        v_set = np.asarray(v_set, dtype=float)
+        bias = self._bias(y_bias)
+        bo = self.check_backoff(backoff)
+        prepared = self._prepared
+        self._prepared = None
+        if self.config.rti and prepared is not None and warm is not None \
+                and prepared.source is warm:
+            sol = self._rti_feedback(prepared, x0, z0, u_prev, v_set, bias, bo, t0)
+        else:
+            sol = self._converged(x0, z0, u_prev, v_set, warm, bias, bo, t0)
+        if self.config.rti and sol.success:
+            t1 = time.perf_counter()
+            self._prepare_next(sol, x0, u_prev, v_set, bias, bo)
+            sol.preparation_time = time.perf_counter() - t1
+        return sol
+
+    def _converged(self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray,
+                   v_set: np.ndarray, warm: StepSolution | None, bias: np.ndarray,
+                   bo: np.ndarray, t0: float) -> SQPStepSolution:
+        it = self._initial(x0, z0, u_prev, warm)
+        it, ev, status, k, conv, t_qp, n_ls = self._sqp(it, x0, u_prev, v_set, bias, bo, t0)
+        if conv and ev is not None:
+            return self._solution(it, ev, u_prev, v_set, bias, bo, success=True,
+                                  status=status, iterations=k,
+                                  solve_time=time.perf_counter() - t0, qp_time=t_qp,
+                                  line_search=n_ls)
+        return self._fall_back(status, k, x0, z0, u_prev, v_set, warm, bias, bo, t0, t_qp,
+                               n_ls)
+
+    def _fall_back(self, status: str, k: int, x0: np.ndarray, z0: np.ndarray,
+                   u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
+                   bias: np.ndarray, bo: np.ndarray, t0: float, t_qp: float,
+                   n_ls: int) -> SQPStepSolution:
+        """The IPOPT collocation solve of the same problem, its solution in SQP form."""
+        cfg = self.config
+        ny = self.lay.ny
+        if time.perf_counter() - t0 > cfg.deadline:
+            return SQPStepSolution(
+                U=np.full((cfg.p, self.lay.nu), np.nan), y_pred=np.full((cfg.p, ny), np.nan),
+                success=False, status=f"{status}; no time left for the fallback",
+                iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
+                max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
+        hint = None if warm is None else StepSolution(
+            U=warm.U, y_pred=warm.y_pred, success=True, status="", iterations=0,
+            solve_time=0.0, objective=np.nan, max_slack=0.0)
+        fsol = self._fallback.solve(x0, z0, u_prev, v_set, warm=hint, y_bias=bias,
+                                    backoff=bo)
+        it = self.num.from_collocation(fsol, self._d_ne) if fsol.success else None
+        sol = SQPStepSolution(
+            U=fsol.U, y_pred=fsol.y_pred, t_con=fsol.t_con, y_con=fsol.y_con,
+            success=fsol.success, status=f"{status}; fallback ipopt: {fsol.status}",
+            iterations=k + fsol.iterations, solve_time=time.perf_counter() - t0,
+            objective=fsol.objective, max_slack=fsol.max_slack, qp_time=t_qp,
+            line_search=n_ls)
+        if it is not None:
+            it.S[:, 0] = x0
+            sol.w = it.pack()
+        return sol
+
+    # -- real-time iterations -------------------------------------------------------------
+    def _rti_feedback(self, prepared: _Prepared, x0: np.ndarray, z0: np.ndarray,
+                      u_prev: np.ndarray, v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray,
+                      t0: float) -> SQPStepSolution:
+        """The feedback: the QP of the prepared linearization at the measured state."""
+        it, prep = prepared.it, prepared.prep
+        qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, bo)
+        lay = self.lay
+        if qp is None:
+            return self._fall_back(f"rti: {status}", 1, x0, z0, u_prev, v_set,
+                                   prepared.source, bias, bo, t0, tq, 0)
+        dUs = qp["x"][: lay.nu * lay.m]
+        new = self._expand(prep, it, dUs, x0, 1.0)
+        t_fb = time.perf_counter() - t0
+        U = expand_plan(self.num.plan(new.Us)[: lay.m], lay.p)
+        sol = SQPStepSolution(U=U, y_pred=np.full((lay.p, lay.ny), np.nan), success=True,
+                              status="rti: one iteration", iterations=1, solve_time=t_fb,
+                              objective=np.nan, max_slack=np.nan, w=new.pack(), qp_time=tq)
+        return sol
+
+    def _prepare_next(self, sol: SQPStepSolution, x0: np.ndarray, u_prev: np.ndarray,
+                      v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray) -> None:
+        """Preparation (after the feedback): the nonlinear predictions of the new plan
+        (for ``y_pred``/``y_con``), then the linearization at the shifted iterate."""
+        lay = self.lay
+        it = Iterate.unpack(np.asarray(sol.w), lay)
+        try:
+            if sol.status.startswith("rti"):
+                ev = self.num.evaluate(it)
+                it.K = ev.K
+                full = self._solution(it, ev, u_prev, v_set, bias, bo, success=True,
+                                      status=sol.status, iterations=1,
+                                      solve_time=sol.solve_time)
+                sol.y_pred, sol.y_con, sol.t_con = full.y_pred, full.y_con, full.t_con
+                sol.objective, sol.max_slack, sol.w = full.objective, full.max_slack, full.w
+            nxt = self.num.shifted(it, x0)
+            # the first node is the model's prediction of the next state
+            nxt.S[:, 0] = self._predicted_state(it)
+            prep, ev_n = self._prepare(nxt)
+            nxt.K = ev_n.K
+            self._prepared = _Prepared(nxt, prep, sol)
+        except (IntervalFailure, RuntimeError):
+            self._prepared = None
+
+    def _predicted_state(self, it: Iterate) -> np.ndarray:
+        return x_end_of(it.K[:, :1], self.lay).ravel()
