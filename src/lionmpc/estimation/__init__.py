@@ -1,6 +1,6 @@
 """State estimation: plant-to-model state maps (full state feedback), the estimator
-protocol, an extended Kalman filter and a moving horizon estimator (output feedback), bias removal on augmented models
-and an observability monitor."""
+protocol, an extended Kalman filter and a moving horizon estimator (output feedback),
+bias removal on augmented models and an observability monitor."""
 
 from lionmpc.estimation.augment import (
     AugmentedEstimator,
