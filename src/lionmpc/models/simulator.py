@@ -61,9 +61,16 @@ class IntegratorOptions:
         finite_elements: number of fixed steps per interval for ``"collocation"``
             (1..1000).
         degree: collocation degree (stages) for ``"collocation"`` (1..9).
-        jit: compile the DAE residual and its Jacobians to machine code with the
-            system C compiler (CasADi JIT, ``gcc``): about 1.5-2x faster IDAS steps on
-            the P2D model, at about 1 s of compilation per integrator built.
+        jit: compile the integrator's residual and Jacobian functions to machine code
+            with ``compiler`` (CasADi JIT), kept in the disk cache of
+            :mod:`lionmpc.codegen` (``cache_dir``): same results to round-off, about
+            2.5x faster P2D simulations; the first build of an integrator compiles
+            (~6 s for the P2D model), later builds in any process load it (~0.1 s).
+            Without a working compiler the integrator runs uncompiled (the reason is
+            logged to ``lionmpc.codegen``).
+        compiler: the C compiler of ``jit`` (a name on ``PATH`` or a path).
+        cache_dir: the cache folder of ``jit`` (None: ``$LIONMPC_CACHE_DIR``, else
+            ``~/.cache/lionmpc``).
         extra: further CasADi integrator options, passed through unchanged.
     """
 
@@ -74,6 +81,8 @@ class IntegratorOptions:
     finite_elements: int = 4
     degree: int = 3
     jit: bool = False
+    compiler: str = "gcc"
+    cache_dir: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -95,11 +104,18 @@ class IntegratorOptions:
                                  f"[{lo}, {hi}], got {v!r}")
         if not isinstance(self.jit, bool):
             raise ValueError(f"IntegratorOptions.jit must be True or False, got {self.jit!r}")
+        if not isinstance(self.compiler, str) or not self.compiler:
+            raise ValueError(f"IntegratorOptions.compiler must be a non-empty string, "
+                             f"got {self.compiler!r}")
+        if self.cache_dir is not None and not isinstance(self.cache_dir, str):
+            raise ValueError(f"IntegratorOptions.cache_dir must be a path string or None, "
+                             f"got {self.cache_dir!r}")
         if not isinstance(self.extra, dict):
             raise ValueError(f"IntegratorOptions.extra must be a dict, got {self.extra!r}")
 
     def casadi_options(self) -> dict[str, Any]:
-        """The option dict for ``casadi.integrator``."""
+        """The option dict for ``casadi.integrator`` (without the JIT options:
+        :func:`build_integrator` adds them through the cache)."""
         if self.method == "idas":
             opts: dict[str, Any] = {
                 "abstol": self.abstol,
@@ -115,11 +131,21 @@ class IntegratorOptions:
                 "rootfinder": "newton",
                 "rootfinder_options": {"abstol": 1e-10, "max_iter": 50, "error_on_fail": False},
             }
-        if self.jit:
-            opts.update({"jit": True, "compiler": "shell",
-                         "jit_options": {"flags": ["-O2"], "verbose": False}})
         opts.update(self.extra)
         return opts
+
+
+def build_integrator(name: str, dae: dict[str, Any], tf: float | np.ndarray,
+                     options: IntegratorOptions, plugin: str | None = None) -> ca.Function:
+    """``casadi.integrator(name, plugin or options.method, dae, 0, tf, ...)``; with
+    ``options.jit`` compiled through the disk cache (:mod:`lionmpc.codegen.integrators`)."""
+    plugin = plugin or options.method
+    if options.jit:
+        from lionmpc.codegen.integrators import cached_integrator
+
+        return cached_integrator(name, plugin, dae, 0.0, tf, options.casadi_options(),
+                                 options.compiler, options.cache_dir)
+    return ca.integrator(name, plugin, dae, 0.0, tf, options.casadi_options())
 
 
 def make_integrator(
@@ -138,9 +164,7 @@ def make_integrator(
             or np.any(np.diff(tout) <= 0)):
         raise ValueError("grid must be dt > 0 or an increasing array of times > 0 [s]")
     tf = float(tout[0]) if tout.size == 1 else tout
-    return ca.integrator(
-        name, options.method, model.integrator_dae(), 0.0, tf, options.casadi_options()
-    )
+    return build_integrator(name, model.integrator_dae(), tf, options)
 
 
 class Simulator:

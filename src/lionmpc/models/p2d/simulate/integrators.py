@@ -14,7 +14,7 @@ import numpy as np
 
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.p2d.model import P2DCell
-from lionmpc.models.simulator import IntegratorOptions
+from lionmpc.models.simulator import IntegratorOptions, build_integrator
 
 
 class _Buffered:
@@ -75,8 +75,8 @@ def _integrator(cell: P2DCell, dae: DAEModel, k: int, options: IntegratorOptions
               "alg": dae.alg}
         grid = np.arange(1, k + 1) / k
         tf = float(grid[0]) if k == 1 else grid
-        F = _ChunkIntegrator(ca.integrator(f"{dae.name}_chunk{k}", "idas", dd, 0.0, tf,
-                                           options.casadi_options()))
+        F = _ChunkIntegrator(build_integrator(f"{dae.name}_chunk{k}", dd, tf, options,
+                                              plugin="idas"))
         cell._cache[key] = F
     return F
 
