@@ -1,0 +1,136 @@
+"""Compiled against uncompiled P2D simulation, with the accuracy of each variant.
+
+Run: ``python benchmarks/bench_compiled_simulation.py [--repeats N] [--pybamm]``.
+
+Variants (N = 3 per region, full radial solid model, n_r = 10, Table AIII cell):
+
+* ``idas``: the protocols' default (IDAS, tolerance 1e-5), CasADi's virtual machine;
+* ``idas+jit``: the same IDAS with its residual and Jacobian functions compiled
+  (``IntegratorOptions(jit=True)``, through the disk cache of ``lionmpc.codegen``;
+  compilation happens in the warm-up, which is not timed);
+* ``radau E``: (30 s plant step only) the code-generated Radau IIA stepper, degree 3,
+  ``E`` finite elements per 30 s, compiled (``lionmpc.codegen.radau_step``).
+
+Workloads: full 63 A/m^2 (3C) charge SOC 0 % -> 4.2 V (``simulate_cc``, output every
+10 s), CC-CV to C/20, one 30 s plant step from a mid-charge state. Printed: median, p95
+and max [ms] and the ratio of medians against ``idas``; the accuracy of every variant
+against IDAS at tolerance 1e-10 on the same model (max |dV|) and against the converged
+PyBaMM DFN reference of tests/data (V RMS / max from t = 30 s). ``--pybamm`` also times
+PyBaMM's DFN (IDAKLU, default mesh, solve only, in this process) and prints the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from lionmpc.codegen.cache import FunctionCache
+from lionmpc.codegen.radau import radau_step
+from lionmpc.models.p2d import P2DCell, P2DDiscretization, simulate_cc, simulate_cccv
+from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+from lionmpc.models.simulator import IntegratorOptions, Simulator
+
+REF = IntegratorOptions(abstol=1e-10, reltol=1e-10, max_num_steps=200000)
+DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
+
+
+def _stats(fun: Callable[[], object], repeats: int) -> dict[str, float]:
+    fun()  # warm-up: builds (and compiles) the integrators
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fun()
+        ts.append(time.perf_counter() - t0)
+    return {"median": statistics.median(ts), "p95": float(np.percentile(ts, 95)),
+            "max": max(ts)}
+
+
+def _pybamm_error(sol) -> tuple[float, float]:
+    import pandas as pd
+
+    ref = pd.read_csv(DATA / "pybamm_charge_63.csv")
+    t_ref = ref["Time [s]"].to_numpy()
+    t = t_ref[(t_ref >= 30.0) & (t_ref <= min(t_ref[-1], sol.t[-1]))]
+    dv = np.interp(t, sol.t, sol.V) - np.interp(t, t_ref, ref["Cell voltage [V]"])
+    return 1e3 * float(np.sqrt(np.mean(dv ** 2))), 1e3 * float(np.max(np.abs(dv)))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--pybamm", action="store_true", help="also time PyBaMM's DFN")
+    ap.add_argument("--elements", type=int, nargs="*", default=[1, 2],
+                    help="Radau finite elements per 30 s step to time")
+    args = ap.parse_args(argv)
+    cell = P2DCell(discretization=P2DDiscretization(n_p=3, n_s=3, n_n=3, solid="full",
+                                                    n_r=10))
+    dae = cell.dae
+    variants = {"idas": DEFAULT_OPTIONS,
+                "idas+jit": dataclasses.replace(DEFAULT_OPTIONS, jit=True)}
+    if not FunctionCache().available:
+        print("no working C compiler: the compiled variants run uncompiled")
+    rows: dict[str, dict[str, dict[str, float]]] = {}
+    ref_cc = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=REF)
+    x, z = simulate_cc(cell, 63.0, 0.0, t_max=300.0).final_state
+    z = dae.consistent_algebraic(x, [63.0], z)
+    x_ref, z_ref = Simulator(dae, 30.0, REF).step(x, z, [63.0])
+    v_ref = dae.evaluate_outputs(x_ref, z_ref, [63.0])["V"]
+    for name, opts in variants.items():
+        rows[name] = {
+            "3C charge": _stats(lambda o=opts: simulate_cc(cell, 63.0, 0.0, v_max=4.2,
+                                                           options=o), args.repeats),
+            "CC-CV to C/20": _stats(lambda o=opts: simulate_cccv(
+                cell, 63.0, 4.2, 0.0, i_cut=63.0 / 20, options=o),
+                max(3, args.repeats // 4)),
+        }
+        sim = Simulator(dae, 30.0, opts)
+        rows[name]["30 s step"] = _stats(lambda s=sim: s.step(x, z, [63.0]), 5 * args.repeats)
+        sol = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=opts)
+        t = ref_cc.t[ref_cc.t <= sol.t[-1]]
+        dv_idas = 1e3 * float(np.max(np.abs(np.interp(t, sol.t, sol.V)
+                                            - np.interp(t, ref_cc.t, ref_cc.V))))
+        rms, mx = _pybamm_error(sol)
+        xs, zs = sim.step(x, z, [63.0])
+        dv_step = 1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])["V"] - v_ref)
+        print(f"[{name}] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
+              f"vs PyBaMM reference RMS {rms:.3f} / max {mx:.3f} mV; 30 s step |dV| vs "
+              f"IDAS 1e-10 {dv_step:.5f} mV")
+    cache = FunctionCache()
+    for e in args.elements:
+        step = cache.compile(radau_step(dae, 30.0, e, 3, name=f"bench_radau{e}"), ())
+        xs, zs, res = step(x, z, 63.0)
+        dv = 1e3 * abs(dae.evaluate_outputs(np.asarray(xs).ravel(), np.asarray(zs).ravel(),
+                                            [63.0])["V"] - v_ref)
+        rows[f"radau {e}"] = {"30 s step": _stats(lambda s=step: s(x, z, 63.0),
+                                                  5 * args.repeats)}
+        print(f"[radau {e}] accuracy: 30 s step |dV| vs IDAS 1e-10 {dv:.5f} mV "
+              f"(collocation residual {float(res):.1e})")
+    base = rows["idas"]
+    print(f"\n{'variant':12s} {'workload':15s} {'median':>9s} {'p95':>9s} {'max':>9s} "
+          f"{'idas/this':>10s}   [ms; machine loaded by other jobs: compare ratios]")
+    for name, r in rows.items():
+        for wl, s in r.items():
+            print(f"{name:12s} {wl:15s} {1e3 * s['median']:9.3f} {1e3 * s['p95']:9.3f} "
+                  f"{1e3 * s['max']:9.3f} {base[wl]['median'] / s['median']:10.2f}")
+    if args.pybamm:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import pybamm_reference as pr
+
+        full = pr.time_full_charge(None, max(3, args.repeats // 4))
+        stepping = pr.time_stepping(None)
+        for wl, p in (("3C charge", full), ("30 s step", stepping)):
+            for name, r in rows.items():
+                if wl in r:
+                    print(f"PyBaMM DFN default mesh {wl}: {1e3 * p['median_s']:.2f} ms; "
+                          f"PyBaMM/{name} {p['median_s'] / r[wl]['median']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+"""``lionmpc codegen``."""
+
+from __future__ import annotations
+
+import json
+
+from lionmpc.cli import main
+
+
+def test_codegen_plant_writes_sources_and_summary(tmp_path, capsys):
+    out = tmp_path / "cg"
+    code = main(["codegen", "--out", str(out), "--n-points", "1", "--elements", "1",
+                 "--degree", "2", "--name", "tiny"])
+    assert code == 0
+    info = json.loads((out / "export.json").read_text())
+    assert info["functions"] == ["tiny_plant"]
+    assert info["work"]["tiny_plant"]["sz_w"] > 0
+    hdr = (out / "tiny.h").read_text()
+    assert "int lionmpc_tiny_plant(const double* const in[], double* const out[]);" in hdr
+    assert (out / "main.c").exists() and (out / "tiny_casadi.c").exists()
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_codegen_bad_usage_exits_2(tmp_path, capsys):
+    assert main(["codegen", "--out", str(tmp_path), "--dt", "0"]) == 2
+    assert "--dt" in capsys.readouterr().err
+    assert main(["codegen", "--out", str(tmp_path), "--elements", "0"]) == 2
+    assert "--elements" in capsys.readouterr().err
+
+
+def test_codegen_nmpc_without_the_sqp_package_is_a_usage_error(tmp_path, capsys):
+    assert main(["codegen", "--what", "nmpc", "--out", str(tmp_path)]) == 2
+    assert "lionmpc.control.sqp" in capsys.readouterr().err
