@@ -134,3 +134,42 @@ def test_arguments_checked():
         FunctionCache(flags="-O2")
     with pytest.raises(TypeError, match=r"casadi\.Function"):
         FunctionCache(compiler="/nonexistent/cc").compile("f")
+
+
+@needs_gcc
+def test_function_without_codegen_is_a_clear_error(tmp_path):
+    z, p = ca.SX.sym("z"), ca.SX.sym("p")
+    rf = ca.rootfinder("rf", "newton", ca.Function("g", [z, p], [z ** 3 - p]))
+    from lionmpc.codegen.cache import CompileError
+
+    with pytest.raises(CompileError, match="cannot generate C code for Newton"):
+        FunctionCache(tmp_path).compile(rf, ())
+
+
+@needs_gcc
+@pytest.mark.slow
+def test_two_processes_compiling_at_once_leave_a_valid_entry(tmp_path):
+    """Atomic writes: two processes build the same library concurrently; both get a
+    working function and the entry in the cache is valid (checksum matches)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, casadi as ca\n"
+            "from lionmpc.codegen.cache import FunctionCache\n"
+            "x = ca.SX.sym('x', 3)\n"
+            "f = ca.Function('race_fun', [x], [ca.sin(x) * ca.sumsqr(x)])\n"
+            "c = FunctionCache(sys.argv[1])\n"
+            "g = c.compile(f)\n"
+            "print(float(g([1, 2, 3])[0]))\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)],
+                              stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    expected = float(np.sin(1.0) * 14.0)
+    assert all(abs(float(o) - expected) < 1e-12 for o in outs)
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("race_fun", [x], [ca.sin(x) * ca.sumsqr(x)])
+    c = FunctionCache(tmp_path)
+    c.compile(f)
+    assert c.hits == 1 and c.compilations == 0  # the entry left behind is valid
+    assert not list(tmp_path.glob(".*.tmp"))  # no temporary files left

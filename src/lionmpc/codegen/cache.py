@@ -27,6 +27,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -223,6 +224,11 @@ class FunctionCache:
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=self.cache_dir, prefix=".build-") as tmp:
             src = generate_c(derivative_functions(f, derivatives), lib.stem, Path(tmp))
+            unsupported = sorted(set(re.findall(
+                r"#error Code generation not supported for (\w+)", src.read_text())))
+            if unsupported:
+                raise CompileError(f"{f.name()}: CasADi cannot generate C code for "
+                                   f"{', '.join(unsupported)} (use e.g. fast_newton)")
             out = Path(tmp) / lib.name
             self._run_compiler(src, out)
             data = out.read_bytes()
@@ -276,7 +282,12 @@ class FunctionCache:
                 self._note(f"cached function {blob.name} is corrupted (checksum mismatch or "
                            "missing metadata): rebuilt")
         self.cache_dir.mkdir(parents=True, exist_ok=True)
-        fun = build(self.jit_options())
+        try:
+            fun = build(self.jit_options())
+        except RuntimeError as err:  # CasADi's JIT compilation failed
+            self._note(f"JIT compilation of {name} failed ({' '.join(str(err).split())[:300]})"
+                       ": it runs uncompiled")
+            return build({})
         data = fun.serialize().encode()
         info = {"function": name, "sha256": hashlib.sha256(data).hexdigest(),
                 "compiler": self.compiler, "flags": list(self.flags), "casadi": ca.__version__,

@@ -17,7 +17,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.codegen.cache import FunctionCache
+from lionmpc.codegen.cache import CompileError, FunctionCache
 
 
 @functools.lru_cache(maxsize=8)
@@ -42,3 +42,29 @@ def cached_integrator(name: str, plugin: str, dae: dict[str, ca.SX], t0: float,
                          repr(sorted(options.items(), key=lambda kv: kv[0]))])
     return cache.serialized(name, material, lambda jit: ca.integrator(
         name, plugin, dae, t0, tf, {**options, **jit}))
+
+
+def compiled_initializer(model: Any, compiler: str = "gcc", cache_dir: str | None = None
+                         ) -> ca.Function | None:
+    """Compiled consistent initialization ``(z_guess, x, u) -> (z, |g(x, z, u)|_inf)``:
+    plain Newton (CasADi ``fast_newton``, 1e-12, at most 20 iterations; the caller falls
+    back to :meth:`DAEModel.consistent_algebraic` when the residual is too large); None
+    without a compiler or algebraic states."""
+    cache = function_cache(cache_dir, compiler)
+    if not cache.available or model.nz == 0:
+        return None
+    xu = ca.vertcat(model.x, model.u)
+    g = ca.Function("g", [model.z, xu], [model.alg])
+    rf = ca.rootfinder(f"{model.name}_init_rf", "fast_newton", g,
+                       {"abstol": 1e-12, "max_iter": 20, "error_on_fail": False})
+    zg = ca.MX.sym("z", model.nz)
+    xs, us = ca.MX.sym("x", model.nx), ca.MX.sym("u", model.nu)
+    z = rf(zg, ca.vertcat(xs, us))
+    res = ca.norm_inf(g(z, ca.vertcat(xs, us)))
+    f = ca.Function(f"{model.name}_init", [zg, xs, us], [z, res], ["z_guess", "x", "u"],
+                    ["z", "residual"])
+    try:
+        return cache.compile(f, ())
+    except CompileError as err:
+        cache.messages.append(f"consistent initialization runs uncompiled: {err}")
+        return None

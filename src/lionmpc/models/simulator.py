@@ -194,6 +194,23 @@ class Simulator:
         self.t_sub = self.dt * np.arange(1, self.substeps + 1) / self.substeps
         grid = self.t_sub if self.substeps > 1 else self.dt
         self._F = make_integrator(model, grid, self.options, name=f"{model.name}_plant")
+        self._init = None
+        if self.options.jit:  # compiled consistent initialization (None: no compiler)
+            from lionmpc.codegen.integrators import compiled_initializer
+
+            self._init = compiled_initializer(model, self.options.compiler,
+                                              self.options.cache_dir)
+
+    def _consistent(self, x: Any, u: np.ndarray, z: Any) -> np.ndarray:
+        """``z`` consistent with ``(x, u)``: the compiled Newton if there is one and it
+        converged (|g|_inf <= 1e-8, the tolerance of ``consistent_algebraic``), else
+        :meth:`DAEModel.consistent_algebraic` (with its line-search fallback)."""
+        if self._init is not None:
+            zc, res = self._init(np.ravel(z), np.ravel(x), u)
+            zc, res = np.asarray(zc).ravel(), float(res)
+            if math.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(zc)):
+                return zc
+        return self.model.consistent_algebraic(x, u, z)
 
     def step(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
         """Advance one interval from ``(x, z)`` under input ``u``.
@@ -213,7 +230,7 @@ class Simulator:
         """
         u = np.ravel(np.asarray(u, dtype=float))
         try:
-            z = self.model.consistent_algebraic(x, u, z)
+            z = self._consistent(x, u, z)
         except ConsistencyError as err:
             raise SimulationError(str(err)) from err
         try:
