@@ -8,6 +8,9 @@ Variants (N = 3 per region, full radial solid model, n_r = 10, Table AIII cell):
 * ``idas+jit``: the same IDAS with its residual and Jacobian functions compiled
   (``IntegratorOptions(jit=True)``, through the disk cache of ``lionmpc.codegen``;
   compilation happens in the warm-up, which is not timed);
+* ``jit,no calc_ic``: (30 s plant step only) ``idas+jit`` without IDAS's own
+  consistent initialization (``extra={"calc_ic": False}``; the Simulator makes z
+  consistent before every step anyway);
 * ``radau E``: (30 s plant step only) the code-generated Radau IIA stepper, degree 3,
   ``E`` finite elements per 30 s, compiled (``lionmpc.codegen.radau_step``).
 
@@ -41,15 +44,20 @@ REF = IntegratorOptions(abstol=1e-10, reltol=1e-10, max_num_steps=200000)
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 
 
-def _stats(fun: Callable[[], object], repeats: int) -> dict[str, float]:
-    fun()  # warm-up: builds (and compiles) the integrators
-    ts = []
+def _interleaved(funs: dict[str, Callable[[], object]], repeats: int
+                 ) -> dict[str, dict[str, float]]:
+    """Median, p95, max [s] of each function; the functions are called in turn in every
+    repeat, so that the load of the machine affects all alike (fair ratios)."""
+    for fun in funs.values():
+        fun()  # warm-up: builds (and compiles) the integrators
+    ts: dict[str, list[float]] = {k: [] for k in funs}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fun()
-        ts.append(time.perf_counter() - t0)
-    return {"median": statistics.median(ts), "p95": float(np.percentile(ts, 95)),
-            "max": max(ts)}
+        for k, fun in funs.items():
+            t0 = time.perf_counter()
+            fun()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: {"median": statistics.median(v), "p95": float(np.percentile(v, 95)),
+                "max": max(v)} for k, v in ts.items()}
 
 
 def _pybamm_error(sol) -> tuple[float, float]:
@@ -76,22 +84,19 @@ def main(argv: list[str] | None = None) -> None:
                 "idas+jit": dataclasses.replace(DEFAULT_OPTIONS, jit=True)}
     if not FunctionCache().available:
         print("no working C compiler: the compiled variants run uncompiled")
-    rows: dict[str, dict[str, dict[str, float]]] = {}
     ref_cc = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=REF)
     x, z = simulate_cc(cell, 63.0, 0.0, t_max=300.0).final_state
     z = dae.consistent_algebraic(x, [63.0], z)
     x_ref, z_ref = Simulator(dae, 30.0, REF).step(x, z, [63.0])
     v_ref = dae.evaluate_outputs(x_ref, z_ref, [63.0])["V"]
+    i_cut = cell.params.one_c_current / 20.0
+    charge, cccv, steps = {}, {}, {}
     for name, opts in variants.items():
-        rows[name] = {
-            "3C charge": _stats(lambda o=opts: simulate_cc(cell, 63.0, 0.0, v_max=4.2,
-                                                           options=o), args.repeats),
-            "CC-CV to C/20": _stats(lambda o=opts: simulate_cccv(
-                cell, 63.0, 4.2, 0.0, i_cut=63.0 / 20, options=o),
-                max(3, args.repeats // 4)),
-        }
+        charge[name] = lambda o=opts: simulate_cc(cell, 63.0, 0.0, v_max=4.2, options=o)
+        cccv[name] = lambda o=opts: simulate_cccv(cell, 63.0, 4.2, 0.0, i_cut=i_cut,
+                                                  options=o)
         sim = Simulator(dae, 30.0, opts)
-        rows[name]["30 s step"] = _stats(lambda s=sim: s.step(x, z, [63.0]), 5 * args.repeats)
+        steps[name] = lambda s=sim: s.step(x, z, [63.0])
         sol = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=opts)
         t = ref_cc.t[ref_cc.t <= sol.t[-1]]
         dv_idas = 1e3 * float(np.max(np.abs(np.interp(t, sol.t, sol.V)
@@ -102,22 +107,34 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{name}] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
               f"vs PyBaMM reference RMS {rms:.3f} / max {mx:.3f} mV; 30 s step |dV| vs "
               f"IDAS 1e-10 {dv_step:.5f} mV")
+    no_ic = dataclasses.replace(variants["idas+jit"], extra={**DEFAULT_OPTIONS.extra,
+                                                              "calc_ic": False})
+    sim = Simulator(dae, 30.0, no_ic)
+    steps["jit,no calc_ic"] = lambda s=sim: s.step(x, z, [63.0])
+    xs, zs = sim.step(x, z, [63.0])
+    print(f"[jit,no calc_ic] accuracy: 30 s step |dV| vs IDAS 1e-10 "
+          f"{1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])['V'] - v_ref):.5f} mV")
     cache = FunctionCache()
     for e in args.elements:
         step = cache.compile(radau_step(dae, 30.0, e, 3, name=f"bench_radau{e}"), ())
         xs, zs, res = step(x, z, 63.0)
         dv = 1e3 * abs(dae.evaluate_outputs(np.asarray(xs).ravel(), np.asarray(zs).ravel(),
                                             [63.0])["V"] - v_ref)
-        rows[f"radau {e}"] = {"30 s step": _stats(lambda s=step: s(x, z, 63.0),
-                                                  5 * args.repeats)}
+        steps[f"radau {e}"] = lambda s=step: s(x, z, 63.0)
         print(f"[radau {e}] accuracy: 30 s step |dV| vs IDAS 1e-10 {dv:.5f} mV "
               f"(collocation residual {float(res):.1e})")
+    rows: dict[str, dict[str, dict[str, float]]] = {k: {} for k in steps}
+    for wl, funs, n in (("3C charge", charge, args.repeats),
+                        ("CC-CV to C/20", cccv, max(3, args.repeats // 4)),
+                        ("30 s step", steps, 5 * args.repeats)):
+        for k, st in _interleaved(funs, n).items():
+            rows[k][wl] = st
     base = rows["idas"]
-    print(f"\n{'variant':12s} {'workload':15s} {'median':>9s} {'p95':>9s} {'max':>9s} "
+    print(f"\n{'variant':15s} {'workload':15s} {'median':>9s} {'p95':>9s} {'max':>9s} "
           f"{'idas/this':>10s}   [ms; machine loaded by other jobs: compare ratios]")
     for name, r in rows.items():
         for wl, s in r.items():
-            print(f"{name:12s} {wl:15s} {1e3 * s['median']:9.3f} {1e3 * s['p95']:9.3f} "
+            print(f"{name:15s} {wl:15s} {1e3 * s['median']:9.3f} {1e3 * s['p95']:9.3f} "
                   f"{1e3 * s['max']:9.3f} {base[wl]['median'] / s['median']:10.2f}")
     if args.pybamm:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
