@@ -28,6 +28,12 @@ def test_codegen_bad_usage_exits_2(tmp_path, capsys):
     assert "--elements" in capsys.readouterr().err
 
 
-def test_codegen_nmpc_without_the_sqp_package_is_a_usage_error(tmp_path, capsys):
-    assert main(["codegen", "--what", "nmpc", "--out", str(tmp_path)]) == 2
-    assert "lionmpc.control.sqp" in capsys.readouterr().err
+def test_codegen_nmpc_writes_feedback_and_preparation(tmp_path, capsys):
+    out = tmp_path / "nmpc"
+    assert main(["codegen", "--what", "nmpc", "--formulation", "IV", "--out", str(out),
+                 "--name", "ctl"]) == 0
+    info = json.loads((out / "export.json").read_text())
+    assert info["functions"][0] == "nmpc_feedback" and len(info["functions"]) == 2
+    hdr = (out / "ctl.h").read_text()
+    assert "int lionmpc_nmpc_feedback(const double* const in[], double* const out[]);" in hdr
+    assert "#define LIONMPC_NMPC_FEEDBACK_OUT_NNZ_0 1  /* u */" in hdr

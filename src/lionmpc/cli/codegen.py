@@ -5,8 +5,11 @@ Radau IIA stepper :func:`lionmpc.codegen.radau_step` over ``--dt`` seconds
 (``--elements`` finite elements of ``--degree`` stages), inputs ``x0`` (differential
 state), ``z0`` (algebraic guess), ``u`` (current density [A/m^2], > 0 charges),
 outputs ``xf``, ``zf`` and ``residual`` (the largest collocation residual: the step is
-valid when it is below 1e-8). ``--what nmpc`` exports the NMPC step of
-``lionmpc.control.sqp`` (its ``functions()``) when that package is installed.
+valid when it is below 1e-8). ``--what nmpc`` exports the real-time-iteration NMPC
+step of the paper study's ``--formulation`` (``transcription="sqp"``, ``rti=True``, on
+the study's controller model; :mod:`lionmpc.codegen.nmpc`): ``nmpc_feedback`` (the
+prepared linearization and the sample's state -> the input to apply, by a ``qrqp`` QP;
+status 1 when the QP failed) and the ``prepare`` function of the next sample.
 
 Writes into ``--out``: ``NAME_casadi.c/.h`` (CasADi's code), ``NAME.h`` / ``NAME.c``
 (the API: ``lionmpc_<f>_init``, ``lionmpc_<f>(in, out)`` returning the status,
@@ -34,7 +37,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser("codegen", help="export a plant or NMPC step as C code",
                               description=__doc__.split("\n\n")[0])
     p.add_argument("--what", choices=("plant", "nmpc"), default="plant",
-                   help="the P2D plant step (Radau IIA) or the NMPC step (lionmpc.control.sqp)")
+                   help="the P2D plant step (Radau IIA) or the NMPC RTI step (sqp)")
+    p.add_argument("--formulation", choices=("IV", "V", "VI"), default="V",
+                   help="--what nmpc: the paper study's formulation")
     p.add_argument("--params", type=str, default="paper",
                    help="parameter set: a lionmpc JSON file or a shipped set's name")
     p.add_argument("--dt", type=float, default=30.0, help="plant step length [s] (0.01..3600)")
@@ -54,12 +59,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def _functions(args: argparse.Namespace) -> list:
     if args.what == "nmpc":
-        try:
-            from lionmpc.control import sqp  # type: ignore[attr-defined]
-        except ImportError:
-            raise ValueError("--what nmpc needs lionmpc.control.sqp (the code-generable "
-                             "NMPC step), which this installation does not have") from None
-        return list(sqp.functions())
+        return _nmpc_functions(args)
     from lionmpc.cli.simulate import load_cell_parameters
     from lionmpc.codegen.radau import radau_step
     from lionmpc.models.p2d import P2DCell, P2DDiscretization
@@ -74,6 +74,21 @@ def _functions(args: argparse.Namespace) -> list:
                    P2DDiscretization(n_p=n, n_s=n, n_n=n, solid="full"))
     return [radau_step(cell.dae, args.dt, args.elements, args.degree,
                        name=f"{args.name}_plant")]
+
+
+def _nmpc_functions(args: argparse.Namespace) -> list:
+    """The RTI feedback and preparation of the paper study's Formulation ``--formulation``
+    (``transcription="sqp"``, ``rti=True``) on its controller model."""
+    import dataclasses
+
+    from lionmpc.codegen.nmpc import nmpc_functions
+    from lionmpc.control import NMPC
+    from lionmpc.studies.p2d import P2DStudy
+
+    study = P2DStudy()
+    _, model_cell = study.cells()
+    cfg = dataclasses.replace(study.config(args.formulation), transcription="sqp", rti=True)
+    return nmpc_functions(NMPC(model_cell.dae, cfg).transcription)
 
 
 def run(args: argparse.Namespace) -> int:
