@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from lionmpc.cli import main
 
 
@@ -28,6 +30,7 @@ def test_codegen_bad_usage_exits_2(tmp_path, capsys):
     assert "--elements" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_codegen_nmpc_writes_feedback_and_preparation(tmp_path, capsys):
     out = tmp_path / "nmpc"
     assert main(["codegen", "--what", "nmpc", "--formulation", "IV", "--out", str(out),

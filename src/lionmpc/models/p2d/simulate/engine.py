@@ -39,6 +39,7 @@ from lionmpc.models.p2d.simulate.events import (
     first_fired,
 )
 from lionmpc.models.p2d.simulate.integrators import (
+    _consistent,
     _integrator,
     _outputs_map,
 )
@@ -100,6 +101,7 @@ class _Integration:
         self.events = events
         self.names = dae.output_names
         self.tol = np.array([ev[2] for ev in events])
+        self.consistent = _consistent(ctx.cell, dae, ctx.options)
 
     def call(self, k: int, x: np.ndarray, z: np.ndarray, h: float
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -184,7 +186,7 @@ class _Integration:
 
         def g_at(frac: float, z_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
             xf = x_a + frac * (x_b - x_a)
-            zf = self.dae.consistent_algebraic(xf, self.uu, z_guess)
+            zf = self.consistent(xf, self.uu, z_guess)
             return xf, zf, float(np.max(self.g(self.output(xf, zf))[which]))
 
         try:
@@ -325,7 +327,7 @@ def run_segment(
     rec = ctx.rec
     run = _Integration(ctx, dae, u, events)
     try:
-        z = dae.consistent_algebraic(x, run.uu, z)
+        z = run.consistent(x, run.uu, z)
     except ConsistencyError as err:
         return x, z, t0, f"domain: no consistent state at the new input ({err})"
     n_out = max(1, math.ceil(duration / dt_out - 1e-9))

@@ -90,3 +90,35 @@ def _outputs_map(cell: P2DCell, dae: DAEModel, k: int) -> _OutputsMap:
     return f
 
 
+
+
+class _Consistent:
+    """Consistent initialization ``(x, u, z_guess) -> z`` of one DAE: with
+    ``options.jit`` a compiled plain Newton (:func:`lionmpc.codegen.integrators.
+    compiled_initializer`; residual <= 1e-8 accepted), falling back to
+    :meth:`DAEModel.consistent_algebraic` (which raises ``ConsistencyError``)."""
+
+    def __init__(self, dae: DAEModel, options: IntegratorOptions) -> None:
+        self.dae = dae
+        self.f = None
+        if options.jit:
+            from lionmpc.codegen.integrators import compiled_initializer
+
+            self.f = compiled_initializer(dae, options.compiler, options.cache_dir)
+
+    def __call__(self, x: Any, u: Any, z_guess: Any) -> np.ndarray:
+        if self.f is not None:
+            z, res = self.f(np.ravel(z_guess), np.ravel(x), np.ravel(u))
+            z, res = np.asarray(z).ravel(), float(res)
+            if np.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(z)):
+                return z
+        return self.dae.consistent_algebraic(x, u, z_guess)
+
+
+def _consistent(cell: P2DCell, dae: DAEModel, options: IntegratorOptions) -> _Consistent:
+    key = ("consistent", dae.name, options.jit, options.compiler, options.cache_dir)
+    f = cell._cache.get(key)
+    if f is None:
+        f = _Consistent(dae, options)
+        cell._cache[key] = f
+    return f
