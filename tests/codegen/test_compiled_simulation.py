@@ -93,3 +93,11 @@ def test_compiled_idas_charge_equals_uncompiled_and_tight_idas(cell, tmp_path):
     again = P2DCell(discretization=cell.discretization)
     simulate_cc(again, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=jit)
     assert cache.compilations == n_compiled and cache.hits >= 1
+
+
+def test_protocol_with_jit_but_no_compiler_equals_uncompiled(cell, tmp_path):
+    bad = dataclasses.replace(DEFAULT_OPTIONS, jit=True, compiler=str(tmp_path / "no-cc"),
+                              cache_dir=str(tmp_path))
+    a = simulate_cc(cell, 63.0, 0.0, t_max=120.0, options=bad)
+    b = simulate_cc(cell, 63.0, 0.0, t_max=120.0)
+    assert a.reason == b.reason and np.array_equal(a.V, b.V)
