@@ -145,7 +145,8 @@ def main(argv: list[str] | None = None) -> None:
         for wl, p in (("3C charge", full), ("30 s step", stepping)):
             for name, r in rows.items():
                 if wl in r:
-                    print(f"PyBaMM DFN default mesh {wl}: {1e3 * p['median_s']:.2f} ms; "
+                    print(f"PyBaMM DFN (IDAKLU, default mesh, CasADi functions not JIT) "
+                          f"{wl}: {1e3 * p['median_s']:.2f} ms; "
                           f"PyBaMM/{name} {p['median_s'] / r[wl]['median']:.2f}")
 
 
