@@ -6,25 +6,41 @@ The problem is the one of the other transcriptions (same Radau discretization as
 only the solver differs:
 
 * per interval the collocation unknowns are solved by Newton's method for the interval's
-  node state and input (:mod:`lionmpc.control.sqp.functions`); the p intervals are
-  independent given the nodes (multiple shooting), and their linearizations (implicit
-  function theorem) are condensed onto the m free moves;
+  start state and input (:mod:`lionmpc.control.sqp.functions`), the sensitivities by the
+  implicit function theorem (one sparse QR of dR/dK per interval and linearization);
 * Gauss-Newton Hessian (every cost here is least squares: tracking ``Q``, moves ``R``; the
-  L1 penalty is linear in the slacks), one slack per bound row in the QP;
-* line search on the L1 merit function (cost + penalty + ``nu`` * |continuity defects|,
-  ``nu`` above the defects' multipliers) with Armijo's rule on the QP's predicted decrease;
-* converged when a full step moves no scaled input by more than ``100 tol`` and leaves no
-  defect above ``100 tol`` (``NMPCConfig.tol``, 1e-8: 1e-6, i.e. 6e-5 A/m^2 at
-  ``u_scale`` 63 A/m^2). Otherwise (``max_iter``, the deadline, a failed QP or Newton
-  solve) the IPOPT collocation solve of the same problem is the fallback, and
-  ``StepSolution.status`` says why (``"sqp: ...; fallback ipopt: <IPOPT status>"``).
+  L1 penalty is linear in the slacks: no exact or BFGS Hessian is needed), one slack per
+  bound row, condensed onto the m free moves (+ slacks): a dense QP, qpOASES
+  (``ca.conic``; HPIPM measured in ``benchmarks/bench_sqp.py``: it failed on these
+  QPs with their one slack per row);
+* the converged SQP chains the intervals from the measured state (each node the previous
+  interval's end: the continuity defects are zero at every iterate, and the sensitivities
+  are taken along the ``nu m`` move directions only); line search (Armijo, backtracking)
+  on the L1 merit function, cost + ``soft_penalty`` * violations (hard bounds: a weight
+  above the QP's row multipliers), with the QP's predicted decrease;
+* converged when the QP step moves no scaled input by more than ``100 tol``
+  (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2); otherwise
+  (``max_iter``, the deadline, a failed QP or Newton solve) the IPOPT collocation solve of
+  the same problem is the fallback, and ``StepSolution.status`` says why
+  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``).
+
+Measured (``benchmarks/bench_sqp.py``, P2D study, whole charges / the servo run): the
+same closed loop as IPOPT collocation within max |dU| 1.2e-4 A/m^2 (IV), 1.6e-4 (V); on
+VI within 7e-8 A/m^2 of IPOPT with hard bounds (IPOPT's soft problem stops up to 0.0095
+A/m^2 from VI's flat optimum: its convergence test is relative to the 1e6 slack
+multipliers).
 
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
 shifted guess, whose first node is the model's prediction of the next state) runs right
 after the feedback, i.e. after the input is known, inside the same ``solve`` call; the
 *feedback* at the next sample is the QP with the measured state entering linearly
-(initial-value embedding: ``dx0 = x0 - s_0``). ``StepSolution.solve_time`` is the
+(initial-value embedding: ``dx0 = x0 - s_0``); this linearization is the genuine
+multiple-shooting one: the intervals at the shifted nodes are independent (mapped), the
+defects ``x_end_i - s_{i+1}`` and ``dx0`` enter the condensed QP linearly. Measured
+deviation from the converged SQP's closed loop (P2D IV and V charges): max |dI| 0.91
+A/m^2, SOC within 0.093 %, plant
+V_max within 0.03 mV. ``StepSolution.solve_time`` is the
 feedback delay only; ``SQPStepSolution.preparation_time`` the preparation. The first
 sample, and any whose warm start is not the solution prepared last (after a fallback,
 a reset or a resume), is a converged SQP solve.
@@ -124,6 +140,12 @@ class SQPTranscription(Transcription):
         self._guess_F = make_integrator(model, grid, cfg.integrator,
                                         name=f"{model.name}_sqp_guess")
         self._prepared: _Prepared | None = None
+        # the QP's bound rows, in the base class's terms (for the back-off interface)
+        lay = self.lay
+        keys = [(i, j, b, "ub" if sgn > 0 else "lb") for i, j, b, sgn in lay.rows]
+        lo = [problem.y_lb[b] if sgn < 0 else -np.inf for _i, _j, b, sgn in lay.rows]
+        hi = [problem.y_ub[b] if sgn > 0 else np.inf for _i, _j, b, sgn in lay.rows]
+        self._set_constraints(lo, hi, 0, keys)
         self._u_slice = slice(0, self.lay.nu * self.lay.m)
         self._slack_slice = slice(0, 0)
 
@@ -229,10 +251,11 @@ class SQPTranscription(Transcription):
             max_slack=float(viol.max()) if viol.size else 0.0, w=it.pack(), **kw)
 
     # -- the converged SQP ----------------------------------------------------------------
-    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray,
-                   ) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
-        """The chained intervals from ``x0`` under ``Us`` and their linearization."""
-        fn = self.fns.linearize
+    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray, values_only: bool
+                   = False) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
+        """The chained intervals from ``x0`` under ``Us`` and their linearization (not
+        with ``values_only``)."""
+        fn = self.fns.simulate if values_only else self.fns.linearize
         out = dict(zip(fn.name_out(), fn(Kg, x0, Us), strict=True))
         prep = {k: np.asarray(v) for k, v in out.items()}
         it = Iterate(np.asarray(Us, dtype=float).copy(), prep["S"], prep["K"])
@@ -273,7 +296,8 @@ class SQPTranscription(Transcription):
                 Kg = it.K + alpha * np.einsum("kij,j->ki", prep["dK"].reshape(
                     self.lay.nk, self.lay.p, nU), dUs)
                 try:
-                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us)
+                    # the last step (below the tolerance) needs no derivatives
+                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us, values_only=small)
                     phi, _ = num.merit(ev_t, trial, u_prev, v_set, bias, backoff, nu_pen)
                     # a step below the tolerance is taken whole: its merit change is
                     # rounding (the Newton solves' 1e-10)
@@ -314,25 +338,21 @@ class SQPTranscription(Transcription):
     ) -> StepSolution:
         """Solve the NMPC problem (see :meth:`Transcription.solve`).
 
-        Args:
-            backoff: tightening of each bounded output's bounds, shape (n_bounded,), >= 0
-                [output units]: the bounds become ``[y_LB + b, y_UB - b]``; default 0.
+        ``backoff`` (shape (n_bounded,), >= 0, output units) tightens the bounds of every
+        QP row to ``[y_LB + b, y_UB - b]`` (a parameter of ``feedback``: no rebuild; the
+        IPOPT fallback gets the same back-off).
         """
         t0 = time.perf_counter()
         x0 = np.ravel(np.asarray(x0, dtype=float))
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
         v_set = np.asarray(v_set, dtype=float)
         bias = self._bias(y_bias)
-        nb = len(self.problem.bounded_outputs)
-        bo = np.zeros(nb) if backoff is None else np.ravel(np.asarray(backoff, dtype=float))
-        if bo.shape != (nb,) or not np.all(np.isfinite(bo)) or np.any(bo < 0):
-            raise ValueError(f"backoff must be {nb} finite value(s) >= 0 (one per bounded "
-                             f"output {list(self.problem.bounded_outputs)}), got {bo.tolist()}")
+        bo = self.check_backoff(backoff)
         prepared = self._prepared
         self._prepared = None
         if self.config.rti and prepared is not None and warm is not None \
                 and prepared.source is warm:
-            sol = self._rti_feedback(prepared, x0, u_prev, v_set, bias, bo, t0)
+            sol = self._rti_feedback(prepared, x0, z0, u_prev, v_set, bias, bo, t0)
         else:
             sol = self._converged(x0, z0, u_prev, v_set, warm, bias, bo, t0)
         if self.config.rti and sol.success:
@@ -367,16 +387,11 @@ class SQPTranscription(Transcription):
                 success=False, status=f"{status}; no time left for the fallback",
                 iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
                 max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
-        if np.any(bo > 0):  # the collocation NLP has no back-off parameter: tighten here
-            return SQPStepSolution(
-                U=np.full((cfg.p, self.lay.nu), np.nan), y_pred=np.full((cfg.p, ny), np.nan),
-                success=False, status=f"{status}; the IPOPT fallback cannot apply a back-off",
-                iterations=k, solve_time=time.perf_counter() - t0, objective=np.nan,
-                max_slack=np.nan, qp_time=t_qp, line_search=n_ls)
         hint = None if warm is None else StepSolution(
             U=warm.U, y_pred=warm.y_pred, success=True, status="", iterations=0,
             solve_time=0.0, objective=np.nan, max_slack=0.0)
-        fsol = self._fallback.solve(x0, z0, u_prev, v_set, warm=hint, y_bias=bias)
+        fsol = self._fallback.solve(x0, z0, u_prev, v_set, warm=hint, y_bias=bias,
+                                    backoff=bo)
         it = self.num.from_collocation(fsol, self._d_ne) if fsol.success else None
         sol = SQPStepSolution(
             U=fsol.U, y_pred=fsol.y_pred, t_con=fsol.t_con, y_con=fsol.y_con,
@@ -390,15 +405,15 @@ class SQPTranscription(Transcription):
         return sol
 
     # -- real-time iterations -------------------------------------------------------------
-    def _rti_feedback(self, prepared: _Prepared, x0: np.ndarray, u_prev: np.ndarray,
-                      v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray,
+    def _rti_feedback(self, prepared: _Prepared, x0: np.ndarray, z0: np.ndarray,
+                      u_prev: np.ndarray, v_set: np.ndarray, bias: np.ndarray, bo: np.ndarray,
                       t0: float) -> SQPStepSolution:
         """The feedback: the QP of the prepared linearization at the measured state."""
         it, prep = prepared.it, prepared.prep
         qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, bo)
         lay = self.lay
         if qp is None:
-            return self._fall_back(f"rti: {status}", 1, x0, np.zeros(lay.nz), u_prev, v_set,
+            return self._fall_back(f"rti: {status}", 1, x0, z0, u_prev, v_set,
                                    prepared.source, bias, bo, t0, tq, 0)
         dUs = qp["x"][: lay.nu * lay.m]
         new = self._expand(prep, it, dUs, x0, 1.0)
