@@ -4,6 +4,7 @@ inputs on a closed loop (the issue's acceptance test)."""
 
 from __future__ import annotations
 
+import inspect
 import shutil
 
 import numpy as np
@@ -26,12 +27,16 @@ def _record_rti(ctrl: NMPC) -> list[tuple[list[np.ndarray], float]]:
     the input the Python feedback computed (qpOASES)."""
     tr = ctrl.transcription
     calls: list[tuple[list[np.ndarray], float]] = []
-    inner = tr._rti_feedback
+    inner = tr._rti_feedback  # private: the only place the prepared data and x0 meet
+    sig = inspect.signature(inner)
 
-    def spy(prepared, x0, u_prev, v_set, bias, bo, t0):
-        sol = inner(prepared, x0, u_prev, v_set, bias, bo, t0)
-        calls.append((feedback_arguments(tr, prepared, x0, u_prev, v_set, bias, bo),
-                      float(sol.U[0, 0])))
+    def spy(*args, **kwargs):
+        sol = inner(*args, **kwargs)
+        a = sig.bind(*args, **kwargs).arguments
+        if sol.status.startswith("rti"):  # a feedback, not its fallback
+            calls.append((feedback_arguments(tr, a["prepared"], a["x0"], a["u_prev"],
+                                             a["v_set"], a["bias"], a["bo"]),
+                          float(sol.U[0, 0])))
         return sol
 
     tr._rti_feedback = spy
