@@ -108,3 +108,22 @@ def test_header_documents_sizes(tmp_path):
     exe = compile_harness(res)
     status, out = run_harness(exe, [np.arange(4.0)])
     assert status == 0 and out.tolist() == [0.0, 2.0, 4.0, 6.0, 6.0]
+
+
+@needs_gcc
+@pytest.mark.slow
+def test_p2d_plant_step_in_c_equals_python(tmp_path):
+    """The P2D plant step (coarse discretization to keep gcc short) in C == Python."""
+    from lionmpc.models.p2d import P2DCell, P2DDiscretization
+
+    cell = P2DCell(discretization=P2DDiscretization(n_p=1, n_s=1, n_n=1, solid="full",
+                                                    n_r=3))
+    x0, z0 = cell.initial_state(20.0)
+    z0 = cell.dae.consistent_algebraic(x0, [30.0], z0)
+    step = radau_step(cell.dae, 30.0, elements=1, degree=3, name="p2d_step")
+    res = export_c([step], tmp_path, name="p2d")
+    status, out = run_harness(compile_harness(res), [x0, z0, [30.0]])
+    xf, zf, r = (np.asarray(v).ravel() for v in step(x0, z0, 30.0))
+    assert status == 0 and float(r[0]) < 1e-9
+    # same generated arithmetic, Newton iterates identical: 1e-12 relative
+    assert _rel(out, np.concatenate([xf, zf, r])) < 1e-12
