@@ -63,9 +63,11 @@ class IntegratorOptions:
         degree: collocation degree (stages) for ``"collocation"`` (1..9).
         jit: compile the integrator's residual and Jacobian functions to machine code
             with ``compiler`` (CasADi JIT), kept in the disk cache of
-            :mod:`lionmpc.codegen` (``cache_dir``): same results to round-off, about
-            2.5x faster P2D simulations; the first build of an integrator compiles
-            (~6 s for the P2D model), later builds in any process load it (~0.1 s).
+            :mod:`lionmpc.codegen` (``cache_dir``), and the consistent initialization
+            too: same results to round-off; P2D protocols about 2x faster, a 30 s
+            plant step 4-6x (docs/codegen.md). The first build of an integrator
+            compiles (~6 s for the P2D model), later builds in any process load it
+            (~0.1-0.3 s).
             Without a working compiler the integrator runs uncompiled (the reason is
             logged to ``lionmpc.codegen``).
         compiler: the C compiler of ``jit`` (a name on ``PATH`` or a path).
