@@ -18,7 +18,7 @@ processes compiling the same function at once both end with a valid library.
 Without a working C compiler (checked once, up front, by compiling a one-line C file)
 :meth:`FunctionCache.compile` returns the function unchanged and records why in
 :attr:`FunctionCache.messages` (and the ``lionmpc.codegen`` log): everything still
-runs, in CasADi's virtual machine (1.5-4x slower on the P2D model, docs/codegen.md).
+runs, in CasADi's virtual machine (P2D simulations 2-6x slower, docs/codegen.md).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ LOG = logging.getLogger("lionmpc.codegen")
 CACHE_ENV = "LIONMPC_CACHE_DIR"
 #: Derivative functions that can be generated next to a function, by CasADi's name prefix.
 DERIVATIVES = ("jacobian", "forward", "reverse")
-#: Default compiler flags (``-O2``; ``-O3`` and ``-march=native`` gave no gain on P2D).
+#: Default compiler flags (``-O2``: portable; other flags were not measured).
 DEFAULT_FLAGS = ("-O2",)
 #: Longest compilation allowed [s] before the compiler counts as failed.
 COMPILE_TIMEOUT = 600.0
