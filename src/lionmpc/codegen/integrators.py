@@ -17,13 +17,19 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.codegen.cache import CompileError, FunctionCache
+from lionmpc.codegen.cache import CompileError, FunctionCache, default_cache_dir
+
+
+def function_cache(cache_dir: str | None, compiler: str) -> FunctionCache:
+    """One :class:`FunctionCache` per (folder, compiler) and process: the compiler is
+    probed once, not at every integrator build (``cache_dir=None``: the default folder
+    as ``$LIONMPC_CACHE_DIR`` names it now)."""
+    return _function_cache(str(default_cache_dir()) if cache_dir is None else cache_dir,
+                           compiler)
 
 
 @functools.lru_cache(maxsize=8)
-def function_cache(cache_dir: str | None, compiler: str) -> FunctionCache:
-    """One :class:`FunctionCache` per (folder, compiler) and process: the compiler is
-    probed once, not at every integrator build."""
+def _function_cache(cache_dir: str, compiler: str) -> FunctionCache:
     return FunctionCache(cache_dir, compiler)
 
 
