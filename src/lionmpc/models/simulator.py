@@ -65,7 +65,7 @@ class IntegratorOptions:
             with ``compiler`` (CasADi JIT), kept in the disk cache of
             :mod:`lionmpc.codegen` (``cache_dir``), and the consistent initialization
             too: same results to round-off; P2D protocols about 2x faster, a 30 s
-            plant step 4-6x (docs/codegen.md). The first build of an integrator
+            plant step 2-6x (docs/codegen.md). The first build of an integrator
             compiles (~6 s for the P2D model), later builds in any process load it
             (~0.1-0.3 s).
             Without a working compiler the integrator runs uncompiled (the reason is
