@@ -192,7 +192,8 @@ class P2DParameters:
                 )
             cs0, csmax = getattr(self, f"cs0_{r}"), getattr(self, f"cs_max_{r}")
             check_range(f"P2DParameters.cs0_{r}", cs0, 0, csmax, lo_open=True,
-                        hi_open=True, unit="mol.m-3 (0 < cs0 < cs_max)")
+                        hi_open=True,
+                        unit=f"mol.m-3 (0 < cs0_{r} < cs_max_{r} = {csmax:g})")
         if not self.v_min < self.v_max:
             raise ValueError(f"P2DParameters: v_min must be < v_max, got v_min = "
                              f"{self.v_min:g} V, v_max = {self.v_max:g} V")
