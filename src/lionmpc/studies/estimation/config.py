@@ -1,0 +1,163 @@
+"""Settings of the estimation study: :class:`EstimationStudy`.
+
+The cells are the P2D study's (:class:`~lionmpc.studies.p2d.P2DStudy`): plant Table
+AIII (``"paper"``), estimator and controller model Table AIV (``"paper-controller"``,
+``Ds_p`` and ``k_p`` mismatched). Decisions (docs/estimation.md):
+
+* **Start.** The plant is a rested cell at ``soc0 = 35 %``; every estimator starts 30
+  SOC points wrong in both directions, ``soc_guesses = (5, 65)`` [%].
+* **Measurement.** The cell voltage only, with ``v_noise = 2 mV`` (std) of Gaussian
+  noise; the filters use ``R_v = v_noise^2``.
+* **Initial covariance along the SOC direction** [decision]: ``P0 = sigma_soc^2 d d' +
+  p0_floor I`` with ``d = dx_rest/dSOC`` (the rested state's change per SOC point) and
+  ``sigma_soc = 30`` points; ``Q_w = q_soc d d' + q_floor I``. A diagonal ``P0`` (the
+  output-feedback study's ``voltage_ekf``, ``P0 = 1e-2``) spreads the uncertainty over
+  33 independent collocation states, and the EKF is then 20 SOC points off after
+  17 min from a 5 % guess; along ``d`` it is within 1 point after 8-10 min.
+* **Open loop.** The estimator watches the plant under a fixed current profile
+  (``open_profile``: 1C pulses of 10 min with 2 min rests), not in the loop.
+* **Closed loop.** Formulation V (SOC tracking, V <= 4.2 V, eta_plating >= 0) at the
+  study's ``I_max`` (63 A/m^2) and in its stress case (``P2DStudy.stress``, 168 A/m^2),
+  stopped at ``soc_stop = 95 %`` (the time to 95 % is the compared quantity), with full
+  state feedback and with each estimator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from lionmpc.studies.p2d import P2DStudy
+
+#: the issue's targets (issue 11): SOC error after 10 min and at the end [SOC points],
+#: plant plating overpotential floor [V], plant voltage ceiling [V], time to 95 % SOC
+#: relative to full state feedback [-]
+TARGETS = {"soc_err_10min": 2.0, "soc_err_end": 1.0, "eta_min_V": -2e-3, "V_max_V": 4.205,
+           "t95_rel": 0.10}
+
+#: when the SOC error "after 10 min" is measured from [s]
+T_SETTLE_S = 600.0
+
+
+@dataclass(frozen=True)
+class EstimationStudy:
+    """Settings of ``lionmpc reproduce estimation``.
+
+    Attributes:
+        soc0: the plant's start SOC (rested) [%].
+        soc_guesses: the estimators' initial SOC [%] (each gives a run).
+        v_noise: voltage measurement noise (std) [V].
+        estimators: estimator kinds (``"ekf"``, ``"mhe"``; a kind whose module is not
+            installed is reported and skipped, see :func:`~.estimators.available`).
+        bias: bias-removal kinds per estimator (``"none"`` and the kinds of
+            :mod:`lionmpc.estimation.augment`).
+        sigma_soc: initial standard deviation of the estimate along the SOC direction
+            [SOC points].
+        q_soc: process noise along the SOC direction [SOC points^2 per interval].
+        p0_floor, q_floor: diagonal floors of ``P0`` and ``Q_w`` [model units^2].
+        mhe_N: the MHE's horizon [samples].
+        open_profile: the open-loop current profile: (duration [s], current as a
+            multiple of the plant's 1C current) segments, repeated until ``t_open``.
+        t_open: length of the open-loop runs [s].
+        charges: ``"base"`` (the study's I_max) and/or ``"stress"`` (stress_I_max).
+        t_charge: longest closed-loop charge [s].
+        soc_stop: a charge stops once the plant SOC reaches this [%].
+        seed: seed of the measurement noise (the same for every run).
+        t_settle: the "SOC error after 10 min" is the largest error from this time on [s].
+        p2d: the cells, discretization and NMPC settings (``P2DStudy``; its ``soc0``,
+            ``soc_stop`` and ``t_max`` are set from this study).
+    """
+
+    soc0: float = 35.0
+    soc_guesses: tuple[float, ...] = (5.0, 65.0)
+    v_noise: float = 2e-3
+    estimators: tuple[str, ...] = ("ekf", "mhe")
+    bias: tuple[str, ...] = ("none",)
+    sigma_soc: float = 30.0
+    q_soc: float = 1e-2
+    p0_floor: float = 1e-8
+    q_floor: float = 1e-10
+    mhe_N: int = 10
+    open_profile: tuple[tuple[float, float], ...] = ((600.0, 1.0), (120.0, 0.0))
+    t_open: float = 1800.0
+    charges: tuple[str, ...] = ("base", "stress")
+    t_charge: float = 2400.0
+    soc_stop: float = 95.0
+    seed: int = 0
+    t_settle: float = T_SETTLE_S
+    p2d: P2DStudy = dataclasses.field(default_factory=P2DStudy)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.soc0) and 0.0 < self.soc0 < 100.0):
+            raise ValueError(f"EstimationStudy.soc0 must be in (0, 100) %, got {self.soc0!r}")
+        if not self.soc_guesses or any(not (np.isfinite(g) and 0.0 <= g <= 100.0)
+                                       for g in self.soc_guesses):
+            raise ValueError("EstimationStudy.soc_guesses must be one or more SOCs in "
+                             f"[0, 100] %, got {self.soc_guesses!r}")
+        for name in ("v_noise", "sigma_soc", "q_soc", "p0_floor", "t_open", "t_charge",
+                     "t_settle"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"EstimationStudy.{name} must be finite and > 0, got {v!r}")
+        if not (np.isfinite(self.q_floor) and self.q_floor >= 0):
+            raise ValueError(f"EstimationStudy.q_floor must be >= 0, got {self.q_floor!r}")
+        if not self.estimators or not set(self.estimators) <= {"ekf", "mhe"}:
+            raise ValueError("EstimationStudy.estimators must name one or more of 'ekf', "
+                             f"'mhe', got {self.estimators!r}")
+        if not self.bias:
+            raise ValueError("EstimationStudy.bias must name one or more bias-removal kinds "
+                             "('none' for none)")
+        if not set(self.charges) <= {"base", "stress"}:
+            raise ValueError("EstimationStudy.charges must be 'base' and/or 'stress', got "
+                             f"{self.charges!r}")
+        if self.mhe_N < 1:
+            raise ValueError(f"EstimationStudy.mhe_N must be >= 1 sample, got {self.mhe_N}")
+        if not self.open_profile or any(d <= 0 or not np.isfinite(c) or c < 0
+                                        for d, c in self.open_profile):
+            raise ValueError("EstimationStudy.open_profile must be (duration [s] > 0, "
+                             f"C-rate >= 0) segments, got {self.open_profile!r}")
+        if not 0.0 < self.soc_stop <= 100.0:
+            raise ValueError(f"EstimationStudy.soc_stop must be in (0, 100] %, got "
+                             f"{self.soc_stop!r}")
+        if self.soc_stop <= self.soc0:
+            raise ValueError(f"EstimationStudy.soc_stop ({self.soc_stop:g} %) must be above "
+                             f"soc0 ({self.soc0:g} %)")
+        object.__setattr__(self, "p2d", dataclasses.replace(
+            self.p2d, soc0=float(self.soc0), soc_stop=float(self.soc_stop),
+            t_max=float(self.t_charge)))
+
+    @classmethod
+    def quick(cls, **changes: object) -> EstimationStudy:
+        """Smoke-test settings (``--quick``): the EKF alone, one guess (5 %), a 4 min
+        open-loop run, 3-step charges at 63 A/m^2 only, the "after 10 min" SOC error
+        taken from 2 min on. The numbers are not the study's."""
+        base: dict[str, object] = {"soc_guesses": (5.0,), "estimators": ("ekf",),
+                                   "t_open": 240.0, "charges": ("base",), "t_charge": 90.0,
+                                   "t_settle": 120.0}
+        base.update(changes)
+        return cls(**base)  # type: ignore[arg-type]
+
+    def open_current(self, t: float) -> float:
+        """The open-loop profile's current at time ``t`` [A/m^2] (held over a sample)."""
+        one_c = float(self.p2d.plant.params.one_c_current)
+        period = sum(d for d, _ in self.open_profile)
+        s = t % period
+        for d, c in self.open_profile:
+            if s < d:
+                return c * one_c
+            s -= d
+        return self.open_profile[-1][1] * one_c
+
+    def charge_study(self, case: str) -> P2DStudy:
+        """The P2D settings of the charge ``case`` (``"base"`` or ``"stress"``)."""
+        return self.p2d.stress() if case == "stress" else self.p2d
+
+    def settings(self) -> dict[str, object]:
+        """The settings as plain data (for the summary JSON)."""
+        out: dict[str, object] = {f.name: getattr(self, f.name)
+                                  for f in dataclasses.fields(self) if f.name != "p2d"}
+        out["p2d"] = self.p2d.settings()
+        out["targets"] = dict(TARGETS)
+        return out

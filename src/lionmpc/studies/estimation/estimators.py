@@ -1,0 +1,163 @@
+"""The study's estimators by name, and a recorder of what they report each sample.
+
+``make_estimator(kind, bias, ...)`` builds ``"ekf"``
+(:class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) or ``"mhe"``
+(:class:`lionmpc.estimation.mhe.MovingHorizonEstimator`), on the controller's model,
+measuring the cell voltage, from a rested cell at the guessed SOC, with the SOC-direction
+covariances of :mod:`.config`; ``bias`` other than ``"none"`` wraps it with
+:mod:`lionmpc.estimation.augment`. A kind whose module is not installed is not
+:func:`available` (the study skips it and says so).
+
+:class:`Tracked` forwards the closed loop's calls to the estimator and keeps its
+:meth:`diagnostics` per sample (innovation, NIS, estimated parameters, ...).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.models.p2d import P2DCell
+from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+from lionmpc.studies.estimation.config import EstimationStudy
+
+#: the module and class of each estimator kind
+KINDS = {"ekf": ("lionmpc.estimation.ekf", "ExtendedKalmanFilter"),
+         "mhe": ("lionmpc.estimation.mhe", "MovingHorizonEstimator")}
+NO_BIAS = "none"
+AUGMENT = "lionmpc.estimation.augment"
+
+
+def _module(name: str) -> Any:
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        return None
+
+
+def available(kind: str) -> bool:
+    """Whether the estimator ``kind`` can be built here."""
+    mod = _module(KINDS[kind][0])
+    return mod is not None and hasattr(mod, KINDS[kind][1])
+
+
+def bias_kinds() -> tuple[str, ...]:
+    """The bias-removal kinds that can be built here: ``"none"`` and those of
+    :mod:`lionmpc.estimation.augment` (its ``KINDS``, when that module exists)."""
+    mod = _module(AUGMENT)
+    return (NO_BIAS, *tuple(getattr(mod, "KINDS", ()))) if mod is not None else (NO_BIAS,)
+
+
+def soc_direction(cell: P2DCell, soc: float, step: float = 1.0) -> np.ndarray:
+    """``d = dx_rest/dSOC`` [model units per SOC point]: the change of the rested
+    state per SOC point at ``soc`` (central difference, one-sided at the ends)."""
+    lo, hi = max(soc - step, 0.0), min(soc + step, 100.0)
+    return (cell.initial_state(hi)[0] - cell.initial_state(lo)[0]) / (hi - lo)
+
+
+def covariances(cell: P2DCell, soc_guess: float, study: EstimationStudy
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``(P0, Q_w)`` along the SOC direction (see :mod:`.config`)."""
+    d = soc_direction(cell, soc_guess)
+    eye = np.eye(d.size)
+    P0 = study.sigma_soc**2 * np.outer(d, d) + study.p0_floor * eye
+    Q_w = study.q_soc * np.outer(d, d) + study.q_floor * eye
+    return P0, Q_w
+
+
+def domain_bounds(cell: P2DCell) -> tuple[np.ndarray, np.ndarray]:
+    """The model's domain as bounds of ``x``: stoichiometries in [1e-4, 1 - 1e-4],
+    electrolyte ``c / c0`` in [1e-3, 10] (as :func:`~lionmpc.studies.p2d.runs.voltage_ekf`)."""
+    nx = cell.dae.nx
+    lb, ub = np.full(nx, 1e-4), np.full(nx, 1 - 1e-4)
+    xs = cell.layout.x_slices()
+    for key in ("c_p", "c_s", "c_n"):
+        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
+    return lb, ub
+
+
+def make_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,
+                   soc_guess: float) -> Any:
+    """The estimator ``kind`` with bias removal ``bias`` (see the module docstring);
+    ``ValueError`` naming the kind when it is unknown or not installed."""
+    if kind not in KINDS:
+        raise ValueError(f"estimator kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if not available(kind):
+        raise ValueError(f"estimator kind {kind!r} is not available ({KINDS[kind][0]} "
+                         "is not installed in this version)")
+    if bias not in bias_kinds():
+        raise ValueError(f"bias removal must be one of {', '.join(bias_kinds())}, got "
+                         f"{bias!r}")
+    cls = getattr(_module(KINDS[kind][0]), KINDS[kind][1])
+    P0, Q_w = covariances(model_cell, soc_guess, study)
+    x0, z0 = model_cell.initial_state(soc_guess)
+    lb, ub = domain_bounds(model_cell)
+    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": study.v_noise**2, "x0": x0, "z0": z0,
+                              "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
+    if kind == "mhe":
+        kwargs["N"] = study.mhe_N
+    if bias == NO_BIAS:
+        return cls(model_cell.dae, study.p2d.dt, ["V"], **_accepted(cls, kwargs))
+    mod = _module(AUGMENT)
+    build = mod.make_bias_free  # the augment module's builder (biasfree branch)
+    return build(bias, cls, model_cell, study.p2d.dt, ["V"], **kwargs)
+
+
+def _accepted(fn: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The keyword arguments ``fn`` takes (all of them when it takes ``**kwargs``)."""
+    params = inspect.signature(fn).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return kwargs
+    return {k: v for k, v in kwargs.items() if k in params}
+
+
+class Tracked:
+    """An estimator whose :meth:`diagnostics` are kept after every :meth:`observe`
+    (``rows``: one dict per sample); everything else is forwarded. The SOC standard
+    deviation of the estimate, ``sqrt(g P g')`` with ``g = dSOC/dx``, is added as
+    ``"SOC std [%]"`` where the estimator has a ``covariance``."""
+
+    def __init__(self, inner: Any, model_cell: P2DCell) -> None:
+        self.inner = inner
+        self.rows: list[dict[str, float]] = []
+        dae = model_cell.dae
+        g = ca.Function("dsoc_dx", [dae.x, dae.z, dae.u],
+                        [ca.jacobian(dae.outputs["SOC"], dae.x)])
+        self._g = g
+        self._nx = dae.nx
+
+    def observe(self, y_outputs: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray]:
+        x, z = self.inner.observe(y_outputs, u_prev)
+        row: dict[str, float] = {}
+        diag = getattr(self.inner, "diagnostics", None)
+        if callable(diag):
+            row.update({str(k): v for k, v in diag().items()})
+        else:  # an estimator without diagnostics(): its innovation history (the EKF's)
+            innov = getattr(self.inner, "innovations", None)
+            row["innovation V"] = float(innov[-1][0]) if innov else float("nan")
+            row["NIS"] = float("nan")
+        P = getattr(self.inner, "covariance", None)
+        if P is None:
+            P = getattr(self.inner, "P", None)
+        if P is not None:
+            P = np.asarray(P, dtype=float)
+            g = np.asarray(self._g(x[: self._nx], z, np.ravel(u_prev))).ravel()
+            if P.shape == (g.size, g.size):
+                row["SOC std [%]"] = float(np.sqrt(max(g @ P @ g, 0.0)))
+        self.rows.append(row)
+        return x, z
+
+    def get_state(self) -> dict[str, Any]:
+        return self.inner.get_state()
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.inner.set_state(state)
+
+    def __getattr__(self, name: str) -> Any:  # covariance, diagnostics, ... of the inner
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)

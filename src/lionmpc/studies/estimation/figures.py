@@ -1,0 +1,137 @@
+"""Figures of the estimation study (Matplotlib PNG, Agg backend), from the runs' tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lionmpc.studies.estimation.runs import (
+    COL_ETA,
+    COL_ETA_HAT,
+    COL_I,
+    COL_INNOV,
+    COL_NIS,
+    COL_SOC,
+    COL_SOC_HAT,
+    COL_T,
+    COL_UPDATE,
+    COL_V,
+    STATE,
+    EstimationRun,
+)
+
+#: diagnostics columns that are not estimated parameters
+_NOT_PARAMETERS = (COL_INNOV, COL_NIS, COL_UPDATE)
+
+
+def parameter_columns(run: EstimationRun) -> list[str]:
+    """The per-sample columns of estimated parameters/disturbances (``Estimator ...``
+    columns other than innovation, NIS, update time, SOC std and counters)."""
+    return [c for c in run.steps.columns if c.startswith("Estimator ")
+            and c not in _NOT_PARAMETERS and "innovation" not in c and "SOC std" not in c
+            and "skipped" not in c]
+
+
+def _save(fig, path: Path) -> None:
+    from lionmpc.plotting import pyplot
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    pyplot().close(fig)
+
+
+def plot_estimates(runs: list[EstimationRun], path: Path, title: str) -> None:
+    """Estimated vs plant SOC, SOC error, estimated vs plant eta_plating, voltage
+    innovation and NIS per sample, runs overlaid."""
+    from lionmpc.plotting import pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(5, 1, figsize=(7.5, 11), sharex=True)
+    for i, r in enumerate(runs):
+        s, c = r.steps, f"C{i % 10}"
+        t = s[COL_T].to_numpy(dtype=float) / 60.0
+        if i == 0 or r.mode == "charge":
+            ax[0].plot(t, s[COL_SOC], color="k" if r.mode == "open" else c, lw=1.2,
+                       label="plant" if r.mode == "open" else f"{r.name} plant")
+        ax[0].plot(t, s[COL_SOC_HAT], "--", color=c, label=f"{r.name} estimate")
+        ax[1].plot(t, s[COL_SOC_HAT] - s[COL_SOC], color=c, label=r.name)
+        ax[2].plot(t, s[COL_ETA] * 1e3, color=c, lw=1.2)
+        ax[2].plot(t, s[COL_ETA_HAT] * 1e3, "--", color=c)
+        if COL_INNOV in s:
+            ax[3].plot(t, s[COL_INNOV] * 1e3, color=c)
+        if COL_NIS in s:
+            ax[4].semilogy(t, np.maximum(s[COL_NIS].to_numpy(dtype=float), 1e-6), ".-",
+                           color=c, ms=3)
+    for lim in (2.0, -2.0):
+        ax[1].axhline(lim, ls=":", color="gray", lw=0.8)
+    ax[1].set_ylim(-10, 10)
+    ax[4].axhline(1.0, ls=":", color="gray", lw=0.8)
+    ax[0].set_ylabel("SOC [%]")
+    ax[1].set_ylabel("SOC error [points]\n(clipped to +-10)")
+    ax[2].set_ylabel("eta_plating [mV]\n(plant solid, est. dashed)")
+    ax[3].set_ylabel("innovation V [mV]")
+    ax[4].set_ylabel("NIS [-]")
+    ax[4].set_xlabel("Time [min]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=6, ncol=2)
+    ax[0].set_title(title)
+    _save(fig, path)
+
+
+def plot_parameters(runs: list[EstimationRun], path: Path) -> bool:
+    """The estimated parameters/disturbances per sample (one panel each); False (no
+    file) when no run estimates any."""
+    cols = list(dict.fromkeys(c for r in runs for c in parameter_columns(r)))
+    if not cols:
+        return False
+    from lionmpc.plotting import pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(len(cols), 1, figsize=(7.5, 2.2 * len(cols) + 1), sharex=True,
+                           squeeze=False)
+    for j, col in enumerate(cols):
+        for i, r in enumerate(runs):
+            if col in r.steps:
+                ax[j, 0].plot(r.steps[COL_T] / 60.0, r.steps[col], color=f"C{i % 10}",
+                              label=r.name)
+        ax[j, 0].set_ylabel(col.removeprefix("Estimator "), fontsize=8)
+        ax[j, 0].grid(alpha=0.3)
+    ax[0, 0].legend(fontsize=6)
+    ax[-1, 0].set_xlabel("Time [min]")
+    _save(fig, path)
+    return True
+
+
+def plot_charges(runs: list[EstimationRun], path: Path, title: str, V_max: float) -> None:
+    """Current, plant voltage, plant (solid) and estimated (dashed) SOC, and plant
+    eta_plating on the dense trajectory, charges overlaid."""
+    from lionmpc.plotting import margin_axis, pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(4, 1, figsize=(7.5, 9.5), sharex=True)
+    for i, r in enumerate(runs):
+        c, d = f"C{i % 10}", r.dense
+        t = d[COL_T].to_numpy(dtype=float) / 60.0
+        lw = 2.0 if r.estimator == STATE else 1.0
+        ax[0].plot(t, d[COL_I], color=c, lw=lw, label=r.name)
+        ax[1].plot(t, d[COL_V], color=c, lw=lw)
+        ax[2].plot(t, d[COL_SOC], color=c, lw=lw)
+        if r.estimator != STATE:
+            ax[2].plot(r.steps[COL_T] / 60.0, r.steps[COL_SOC_HAT], "--", color=c, lw=0.8)
+        ax[3].plot(t, d[COL_ETA] * 1e3, color=c, lw=lw)
+    ax[1].axhline(V_max, ls="--", color="k", lw=0.8)
+    margin_axis(ax[3], np.concatenate([r.dense[COL_ETA].to_numpy(dtype=float)
+                                       for r in runs]), 0.0, scale=1e3)
+    ax[0].set_ylabel("Current density [A.m-2]")
+    ax[1].set_ylabel("Cell voltage [V]")
+    ax[2].set_ylabel("SOC [%] (estimate dashed)")
+    ax[3].set_ylabel("Plating overpotential [mV]")
+    ax[3].set_xlabel("Time [min]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=6)
+    ax[0].set_title(title)
+    _save(fig, path)

@@ -1,0 +1,142 @@
+"""``lionmpc reproduce estimation``: the whole study into a folder.
+
+Writes, into ``out``: per run ``<run>.csv`` (per sample: plant and estimated SOC,
+plating overpotential and voltage, estimator diagnostics) and ``<run>-dense.csv`` (the
+plant between samples), ``<run>.json`` for the charges (outcome, loop summary),
+figures (``estimation-open.png``, ``estimation-parameters.png`` when parameters are
+estimated, ``charge-<I>A.png`` and ``charge-<I>A-estimates.png`` per charge current),
+``estimation-summary.md`` (the summary table against the issue's targets) and
+``estimation-summary.json`` (the same numbers).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from lionmpc._validation import frame_to_csv
+from lionmpc.runtime import InterruptGuard, RunInterrupted
+from lionmpc.studies._report import markdown_table, write_text
+from lionmpc.studies.estimation.config import EstimationStudy
+from lionmpc.studies.estimation.estimators import available, bias_kinds
+from lionmpc.studies.estimation.figures import plot_charges, plot_estimates, plot_parameters
+from lionmpc.studies.estimation.runs import STATE, EstimationRun, run_charge, run_open_loop
+from lionmpc.studies.estimation.summary import summary_rows, summary_table, targets_text
+from lionmpc.studies.p2d.reproduce import _jsonable
+
+STEM = "estimation-summary"
+
+
+def _write(out: Path, run: EstimationRun) -> None:
+    frame_to_csv(run.steps, out / f"{run.name}.csv")
+    frame_to_csv(run.dense, out / f"{run.name}-dense.csv")
+    if run.closed_loop is not None:
+        write_text(out / f"{run.name}.json",
+                   json.dumps(_jsonable(run.closed_loop.sidecar()), indent=1) + "\n")
+
+
+def plan(study: EstimationStudy) -> tuple[list[tuple[str, str]], list[str]]:
+    """The (estimator, bias) pairs that run and notes on what is skipped (a kind whose
+    module is not in this version)."""
+    pairs, notes = [], []
+    have_bias = bias_kinds()
+    for kind in study.estimators:
+        if not available(kind):
+            notes.append(f"estimator {kind!r}: not available in this version (skipped)")
+            continue
+        for b in study.bias:
+            if b not in have_bias:
+                notes.append(f"bias removal {b!r}: not available in this version "
+                             f"(skipped; available: {', '.join(have_bias)})")
+                continue
+            pairs.append((kind, b))
+    return pairs, list(dict.fromkeys(notes))
+
+
+def reproduce_estimation(out: str | Path, progress: Any = False,
+                         study: EstimationStudy | None = None) -> dict[str, Any]:
+    """Run the study (see the module docstring) into ``out``. Returns ``{"runs": the
+    summary rows, "health": [RunHealth], "notes": [...]}``; raises RunInterrupted on
+    SIGINT/SIGTERM after writing the runs completed so far and a summary marked
+    interrupted."""
+    study = study or EstimationStudy()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cells = study.p2d.cells()
+    pairs, notes = plan(study)
+    runs: list[EstimationRun] = []
+    with InterruptGuard() as guard:
+        def add(run: EstimationRun) -> None:
+            _write(out, run)
+            runs.append(run)
+            if guard.requested or run.health.signal_name:
+                sig = guard.requested or run.health.signal_name
+                _summary(out, study, runs, notes, status=f"INTERRUPTED by {sig}")
+                raise RunInterrupted(sig, f"estimation: interrupted by {sig} during "
+                                     f"{run.name}")
+
+        for kind, b in pairs:
+            for g in study.soc_guesses:
+                add(run_open_loop(study, kind, b, g, cells, guard))
+        for case in study.charges:
+            add(run_charge(study, case, STATE, "none", float("nan"), cells, guard, progress))
+            for kind, b in pairs:
+                for g in study.soc_guesses:
+                    add(run_charge(study, case, kind, b, g, cells, guard, progress))
+    rows = _summary(out, study, runs, notes)
+    _figures(out, study, runs)
+    return {"runs": rows, "health": [r.health for r in runs], "notes": notes}
+
+
+def _figures(out: Path, study: EstimationStudy, runs: list[EstimationRun]) -> None:
+    opened = [r for r in runs if r.mode == "open"]
+    if opened:
+        plot_estimates(opened, out / "estimation-open.png",
+                       f"Open loop: plant at {study.soc0:g} % under 1C pulses, "
+                       f"{study.v_noise * 1e3:g} mV voltage noise")
+    plot_parameters([r for r in runs if r.estimator != STATE], out /
+                    "estimation-parameters.png")
+    for case in study.charges:
+        group = [r for r in runs if r.mode == "charge" and r.case == case]
+        if not group:
+            continue
+        i_max = group[0].I_max
+        plot_charges(group, out / f"charge-{i_max:.0f}A.png",
+                     f"Formulation V at {i_max:.0f} A/m2: state feedback and output "
+                     "feedback", float(study.p2d.V_max))
+        est = [r for r in group if r.estimator != STATE]
+        if est:
+            plot_estimates(est, out / f"charge-{i_max:.0f}A-estimates.png",
+                           f"Formulation V at {i_max:.0f} A/m2: the estimators in the loop")
+
+
+def _summary(out: Path, study: EstimationStudy, runs: list[EstimationRun],
+             notes: list[str], status: str = "complete") -> list[dict[str, Any]]:
+    rows = summary_rows(runs, study.t_settle)
+    p2d = study.p2d
+    head = "# Estimation study" + ("" if status == "complete" else f" - {status}") + "\n\n"
+    text = (head
+            + f"Plant {p2d.plant.describe()}; estimator and controller model "
+              f"{p2d.model.describe()}.\n\n"
+            + f"Plant start: rested at {study.soc0:g} % SOC; initial estimates "
+              f"{', '.join(f'{g:g} %' for g in study.soc_guesses)}; voltage noise "
+              f"{study.v_noise * 1e3:g} mV (std, seed {study.seed}); sampling {p2d.dt:g} s. "
+              "Charges: Formulation V to "
+              f"{study.soc_stop:g} % SOC at {float(p2d.I_max):.0f} and "
+              f"{float(p2d.stress_I_max):.0f} A/m2 (the stress case with the one-step "
+              "output correction).\n\n"
+            + targets_text() + "\n"
+            + "## Summary (every number from the run's CSV files)\n\n"
+            + summary_table(rows)
+            + "\n## How each run ended\n\n"
+            + markdown_table(["run", "samples", "outcome", "detail"],
+                             [[r.name, r.health.n_steps, r.health.outcome, r.health.detail]
+                              for r in runs])
+            + ("\n## Not run\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+               if notes else ""))
+    write_text(out / f"{STEM}.md", text)
+    write_text(out / f"{STEM}.json", json.dumps(_jsonable(
+        {"status": status, "study": study.settings(), "runs": rows, "notes": notes}),
+        indent=1) + "\n")
+    return rows
