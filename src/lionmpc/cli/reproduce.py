@@ -50,9 +50,10 @@ runs are loaded (not recomputed), the killed or interrupted run continues from i
 last completed step, the remaining runs (and the cheap CC-CV runs) run normally.
 """
 
-#: the studies of ``reproduce all`` (``cccv`` is part of ``p2d``; alone it is extra)
+#: the studies of ``reproduce all`` (``cccv`` is part of ``p2d``; alone it is extra;
+#: ``estimation`` takes ~15 min, too long for ``all``)
 STUDIES = ("thinfilm", "p2d-model", "p2d")
-EXTRA = ("cccv",)
+EXTRA = ("cccv", "estimation")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -61,7 +62,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("study", nargs="?", default="all", choices=("all", *STUDIES, *EXTRA),
                    help="which study (default: all = thinfilm, p2d-model, p2d; 'cccv' runs "
-                        "only the NMPC-against-CC-CV comparison, which p2d includes)")
+                        "only the NMPC-against-CC-CV comparison, which p2d includes; "
+                        "'estimation' the output-feedback study (EKF/MHE, not in all))")
     # str, not Path: Path("") is ".", which would hide an empty --out from the check
     p.add_argument("--out", default="results", help="output folder (created if needed)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -113,8 +115,10 @@ def _cells(args: argparse.Namespace, studies: tuple[str, ...]) -> dict[str, Any]
     other = [s for s in studies if s not in CELL_STUDIES]
     if other:
         which = "'all' includes " if args.study == "all" else ""
+        own = ("the paper's cells, Tables AIII/AIV" if other[0] == "estimation" else
+               "the paper's thin film, Table II")
         raise ValueError(f"{given[0]}: {which}the {other[0]} study, which runs its own cell "
-                         f"(the paper's thin film, Table II) and takes no P2D parameter set; "
+                         f"({own}) and takes no P2D parameter set; "
                          f"{given[0]} applies to {', '.join(CELL_STUDIES)} (run them one "
                          "by one)")
     from lionmpc.studies.p2d import CellSet
@@ -169,6 +173,11 @@ def _run_study(name: str, out: Path, progress: Any, quick: bool,
 
         return reproduce_thinfilm(out / name, progress=False)
     cells = cells or {}
+    if name == "estimation":
+        from lionmpc.studies.estimation import EstimationStudy, reproduce_estimation
+
+        study = EstimationStudy.quick() if quick else EstimationStudy()
+        return reproduce_estimation(out / name, progress=progress, study=study)
     if name == "p2d-model":
         from lionmpc.studies.p2d_model import reproduce_p2d_model
 
@@ -245,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
 
 #: studies whose folder gets its own report.html (p2d-model has no runs: it is in the
 #: index of ``reproduce all``)
-REPORTED = ("thinfilm", "p2d", "cccv")
+REPORTED = ("thinfilm", "p2d", "cccv", "estimation")
 
 
 def _report(writer: Any, folder: Path, code: int, stdout: Any, terminal: Any) -> int:

@@ -76,14 +76,22 @@ def reproduce_estimation(out: str | Path, progress: Any = False,
                 raise RunInterrupted(sig, f"estimation: interrupted by {sig} during "
                                      f"{run.name}")
 
-        for kind, b in pairs:
-            for g in study.soc_guesses:
-                add(run_open_loop(study, kind, b, g, cells, guard))
-        for case in study.charges:
-            add(run_charge(study, case, STATE, "none", float("nan"), cells, guard, progress))
+        try:
             for kind, b in pairs:
                 for g in study.soc_guesses:
-                    add(run_charge(study, case, kind, b, g, cells, guard, progress))
+                    add(run_open_loop(study, kind, b, g, cells, guard))
+            for case in study.charges:
+                add(run_charge(study, case, STATE, "none", float("nan"), cells, guard,
+                               progress))
+                for kind, b in pairs:
+                    for g in study.soc_guesses:
+                        add(run_charge(study, case, kind, b, g, cells, guard, progress))
+        except RunInterrupted:
+            raise
+        except Exception as err:  # the completed runs' summary, marked failed; re-raised
+            _summary(out, study, runs, notes, status=f"FAILED ({type(err).__name__}: "
+                     f"{' '.join(str(err).split())[:300]})")
+            raise
     rows = _summary(out, study, runs, notes)
     _figures(out, study, runs)
     return {"runs": rows, "health": [r.health for r in runs], "notes": notes}

@@ -1,0 +1,180 @@
+"""``lionmpc reproduce estimation --quick`` end to end: the files, the SOC columns, the
+summary's numbers recomputed here from the CSV files (independent code), and the plant's
+dense data; slow: the EKF from both wrong guesses and a closed-loop charge against the
+issue's targets."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lionmpc.cli import main
+from lionmpc.studies.estimation import EstimationStudy, run_charge, run_open_loop
+from lionmpc.studies.estimation.summary import state_reference, summary_rows
+
+QUICK = EstimationStudy.quick()
+SOC, SOC_HAT = "Plant State of charge [%]", "Estimated State of charge [%]"
+V, ETA, T = "Plant Cell voltage [V]", "Plant Lithium plating overpotential [V]", "Time [s]"
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("estimation")
+    code = main(["reproduce", "estimation", "--quick", "--out", str(out), "--no-progress"])
+    folder = out / "estimation"
+    return code, folder, json.loads((folder / "estimation-summary.json").read_text())
+
+
+def _md_rows(md: str) -> dict[str, dict[str, str]]:
+    lines = md.split("## Summary", 1)[1].splitlines()
+    block = [ln for ln in lines if ln.startswith("|")]
+    end = next((i for i in range(1, len(block)) if block[i].startswith("| run | samples")),
+               len(block))
+    block = block[:end]
+    head = [c.strip() for c in block[0].strip("|").split("|")]
+    return {r[0]: dict(zip(head, r, strict=True)) for r in
+            ([c.strip() for c in row.strip("|").split("|")] for row in block[2:])}
+
+
+def test_the_quick_study_writes_every_file(quick):
+    code, folder, summary = quick
+    assert code == 0
+    names = [r["run"] for r in summary["runs"]]
+    assert names == ["open-ekf-none-guess05", "charge63-state", "charge63-ekf-none-guess05"]
+    for name in names:
+        assert (folder / f"{name}.csv").stat().st_size > 0
+        assert (folder / f"{name}-dense.csv").stat().st_size > 0
+    for f in ("estimation-summary.md", "estimation-open.png", "charge-63A.png",
+              "charge-63A-estimates.png", "report.html"):
+        assert (folder / f).stat().st_size > 0, f
+    assert summary["status"] == "complete"
+    assert summary["study"]["soc0"] == 35.0 and summary["study"]["soc_guesses"] == [5.0]
+
+
+def test_every_per_sample_table_has_plant_and_estimated_soc(quick):
+    _, folder, summary = quick
+    for row in summary["runs"]:
+        df = pd.read_csv(folder / f"{row['run']}.csv")
+        assert {SOC, SOC_HAT, "Estimated Lithium plating overpotential [V]", ETA} <= set(df)
+        assert np.all(np.isfinite(df[SOC_HAT]))
+        if row["estimator"] != "state":
+            assert "Estimator update time [s]" in df and "Estimator innovation V [V]" in df
+
+
+def _first_crossing(t, y, level):
+    for i, v in enumerate(y):
+        if v >= level:
+            return float(t[0]) if i == 0 else float(
+                t[i - 1] + (level - y[i - 1]) * (t[i] - t[i - 1]) / (v - y[i - 1]))
+    return math.nan
+
+
+def _num(cell: str) -> float:
+    cell = cell.replace("(n/a)", "").strip()
+    return math.nan if cell in ("n/a", "-") else float(cell)
+
+
+def test_the_summary_is_what_the_csv_files_give(quick):
+    _, folder, summary = quick
+    md = _md_rows((folder / "estimation-summary.md").read_text())
+    t_settle = summary["study"]["t_settle"]
+    ref = None
+    for row in summary["runs"]:
+        steps = pd.read_csv(folder / f"{row['run']}.csv")
+        dense = pd.read_csv(folder / f"{row['run']}-dense.csv")
+        err = [abs(a - b) for a, b in zip(steps[SOC_HAT], steps[SOC], strict=True)]
+        late = [e for e, t in zip(err, steps[T], strict=True) if t >= t_settle]
+        t95 = _first_crossing(dense[T].tolist(), dense[SOC].tolist(), 95.0)
+        want = {"soc_err_0": err[0], "soc_err_10min": max(late) if late else math.nan,
+                "soc_err_end": err[-1], "t95_s": t95, "eta_min_V": min(dense[ETA]),
+                "V_max_V": max(dense[V])}
+        if row["run"] == "charge63-state":
+            ref = t95
+        for key, v in want.items():
+            got = row[key] if row[key] is not None else math.nan
+            assert (math.isnan(v) and math.isnan(got)) or got == pytest.approx(v, rel=1e-12,
+                                                                                abs=1e-12), \
+                (row["run"], key)
+        m = md[row["run"]]
+        assert _num(m["min eta_plating [mV]"]) == pytest.approx(want["eta_min_V"] * 1e3,
+                                                               abs=0.006)
+        assert _num(m["max V [V]"]) == pytest.approx(want["V_max_V"], abs=6e-5)
+        if row["estimator"] != "state":
+            assert _num(m["SOC err end [pt]"]) == pytest.approx(err[-1], abs=0.006)
+            late_md = _num(m["SOC err >= 10 min [pt]"])
+            assert (math.isnan(late_md) and not late) or late_md == pytest.approx(
+                want["soc_err_10min"], abs=0.006)
+            # the quick charges end near 40 % SOC: no t95, and a failed target says so
+            assert (row["verdict"] == "FAIL") == (
+                not (want["soc_err_10min"] <= 2.0 and err[-1] <= 1.0)
+                or row["mode"] == "charge"), row["run"]
+    assert ref is not None and math.isnan(ref)  # 3 steps from 35 %: 95 % never reached
+
+
+def test_the_plant_dense_data_are_the_samples_and_the_points_between(quick):
+    _, folder, summary = quick
+    for row in summary["runs"]:
+        steps = pd.read_csv(folder / f"{row['run']}.csv")
+        dense = pd.read_csv(folder / f"{row['run']}-dense.csv")
+        n, sub = len(steps), summary["study"]["p2d"]["substeps"]
+        assert len(dense) == n * (sub + 1)  # right limit at t_k + substeps points
+        first = dense.groupby("Step [-]").head(1).reset_index(drop=True)
+        # the dense right limit at t_k is the per-sample plant value (same integrator)
+        np.testing.assert_allclose(first[V], steps[V], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(first[T], steps[T], rtol=0, atol=0)
+        assert dense[T].iloc[-1] == pytest.approx(n * 30.0)
+        if row["mode"] == "charge":  # Formulation V kept the plant's bounds, between samples
+            assert dense[V].max() <= 4.2 + 1e-6 and dense[ETA].min() >= 0.0
+
+
+def test_state_feedback_estimates_are_the_plant_and_the_ekf_moves_towards_it(quick):
+    _, folder, _ = quick
+    state = pd.read_csv(folder / "charge63-state.csv")
+    # the plant's state mapped onto the model: exact at rest (measured 7e-15 points); under
+    # current the 10 -> 4 point radial interpolation is not volume-preserving: measured
+    # 0.004 points after 2 steps at 63 A/m2, bound 0.05
+    err_map = np.abs(state[SOC_HAT] - state[SOC]).to_numpy()
+    assert err_map[0] < 1e-9 and np.max(err_map) < 0.05
+    ekf = pd.read_csv(folder / "open-ekf-none-guess05.csv")
+    err = np.abs(ekf[SOC_HAT] - ekf[SOC]).to_numpy()
+    # from 30 points off; measured 22.7 after the first update, 11.3 after 4 min
+    assert err[0] < 30.0 and err[-1] < 0.7 * err[0]
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(ValueError, match=r"soc_guesses must be one or more SOCs"):
+        EstimationStudy(soc_guesses=(120.0,))
+    with pytest.raises(ValueError, match=r"estimators must name one or more of 'ekf', 'mhe'"):
+        EstimationStudy(estimators=("ukf",))
+    with pytest.raises(ValueError, match=r"soc_stop \(30 %\) must be above soc0"):
+        EstimationStudy(soc_stop=30.0)
+
+
+@pytest.mark.slow
+def test_ekf_from_both_wrong_guesses_meets_the_soc_targets_open_loop():
+    study = EstimationStudy(t_open=1200.0)
+    cells = study.p2d.cells()
+    for guess in (5.0, 65.0):
+        run = run_open_loop(study, "ekf", "none", guess, cells)
+        [row] = summary_rows([run])
+        # measured 0.8 / 0.8 (guess 5) and 0.8 / 0.8 points (guess 65) on Table AIV's
+        # model of the Table AIII plant: the targets (2 and 1 points) hold with margin
+        assert row["soc_err_0"] > 5.0  # it did start wrong
+        assert row["soc_err_10min"] <= 2.0 and row["soc_err_end"] <= 1.0, row
+
+
+@pytest.mark.slow
+def test_formulation_v_with_the_ekf_keeps_the_bounds_and_the_charge_time():
+    study = EstimationStudy()
+    cells = study.p2d.cells()
+    state = run_charge(study, "base", "state", "none", float("nan"), cells)
+    ekf = run_charge(study, "base", "ekf", "none", 5.0, cells)
+    ref = state_reference([state, ekf])["base"]
+    [_, row] = summary_rows([state, ekf])
+    # measured: t95 976 s against 925 s (5.5 %), eta_min +63 mV, V_max 4.180 V
+    assert np.isfinite(ref) and row["t95_rel"] <= 0.10
+    assert row["eta_min_V"] >= -2e-3 and row["V_max_V"] <= 4.205
