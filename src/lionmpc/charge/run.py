@@ -146,7 +146,7 @@ def resolved_settings(cfg: ChargeConfig, plant: Any, model: Any) -> dict[str, An
     }
     if not cfg.from_run:
         out["soc0"] = cfg.soc0 if cfg.soc0 is not None else 0.0
-    if cfg.feedback == "ekf":
+    if cfg.feedback != "state":
         out["soc_guess"] = cfg.soc_guess if cfg.soc_guess is not None else out.get("soc0")
     if not out["v_min"] < out["v_max"]:
         raise ValueError(f"the voltage window [{out['v_min']}, {out['v_max']}] V is empty "
@@ -216,13 +216,15 @@ def _estimator(cfg: ChargeConfig, plant: Any, plant_cell: Any, model_cell: Any,
 
             return PyBaMMStateMap(plant, model_cell)
         return P2DStateMap(plant_cell, model_cell)
-    from lionmpc.studies.p2d.runs import voltage_ekf
+    from lionmpc.studies.estimation.estimators import make_estimator
 
     guess = res.get("soc_guess")
     if guess is None:  # a start from an earlier run: the plant's SOC there
         guess = res["soc_start"]
-    r_v = max(cfg.noise_v, 1e-3) ** 2  # a filter needs R_v > 0; 1 mV floor
-    return voltage_ekf(model_cell, cfg.dt, guess, R_v=r_v)
+    # the estimation study's set-up (covariances along the SOC direction); a filter needs
+    # R_v > 0: 1 mV floor
+    return make_estimator(cfg.feedback, getattr(cfg, "bias", "none"), model_cell, cfg.dt,
+                          guess, v_noise=max(cfg.noise_v, 1e-3))
 
 
 def summarize(run: Any, res: Any, resolved: dict[str, Any], cfg: ChargeConfig
@@ -305,7 +307,7 @@ def run_charge(cfg: ChargeConfig, out: str | Path, progress: bool | IO[str] = Fa
     resolved_options = {k: v for k, v in res_set.items() if k != "soc_start"}
     (folder / "config.toml").write_text(dumps_config(cfg, resolved_options), encoding="utf-8")
     monitor = LoopMonitor(steps, res_set["soc_stop"], guard, progress, "charge")
-    noise = {"V": cfg.noise_v} if cfg.feedback == "ekf" and cfg.noise_v > 0 else None
+    noise = {"V": cfg.noise_v} if cfg.feedback != "state" and cfg.noise_v > 0 else None
     try:
         res = run_closed_loop(ctrl, plant, x0, z0, steps, u0=0.0, stop=monitor,
                               estimator=estimator, measurement_noise=noise, seed=cfg.seed,

@@ -40,6 +40,11 @@ TARGETS = {"soc_err_10min": 2.0, "soc_err_end": 1.0, "eta_min_V": -2e-3, "V_max_
 #: when the SOC error "after 10 min" is measured from [s]
 T_SETTLE_S = 600.0
 
+#: the estimators' defaults: initial std along the SOC direction [SOC points], process
+#: noise along it [points^2 per interval], diagonal floors of P0 and Q_w [model units^2],
+#: MHE horizon [samples]
+SIGMA_SOC, Q_SOC, P0_FLOOR, Q_FLOOR, MHE_N = 30.0, 1e-2, 1e-8, 1e-10, 10
+
 
 @dataclass(frozen=True)
 class EstimationStudy:
@@ -75,11 +80,11 @@ class EstimationStudy:
     v_noise: float = 2e-3
     estimators: tuple[str, ...] = ("ekf", "mhe")
     bias: tuple[str, ...] = ("none",)
-    sigma_soc: float = 30.0
-    q_soc: float = 1e-2
-    p0_floor: float = 1e-8
-    q_floor: float = 1e-10
-    mhe_N: int = 10
+    sigma_soc: float = SIGMA_SOC
+    q_soc: float = Q_SOC
+    p0_floor: float = P0_FLOOR
+    q_floor: float = Q_FLOOR
+    mhe_N: int = MHE_N
     open_profile: tuple[tuple[float, float], ...] = ((600.0, 1.0), (120.0, 0.0))
     t_open: float = 1800.0
     charges: tuple[str, ...] = ("base", "stress")

@@ -23,7 +23,14 @@ import numpy as np
 
 from lionmpc.models.p2d import P2DCell
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
-from lionmpc.studies.estimation.config import EstimationStudy
+from lionmpc.studies.estimation.config import (
+    MHE_N,
+    P0_FLOOR,
+    Q_FLOOR,
+    Q_SOC,
+    SIGMA_SOC,
+    EstimationStudy,
+)
 
 #: the module and class of each estimator kind
 KINDS = {"ekf": ("lionmpc.estimation.ekf", "ExtendedKalmanFilter"),
@@ -59,14 +66,15 @@ def soc_direction(cell: P2DCell, soc: float, step: float = 1.0) -> np.ndarray:
     return (cell.initial_state(hi)[0] - cell.initial_state(lo)[0]) / (hi - lo)
 
 
-def covariances(cell: P2DCell, soc_guess: float, study: EstimationStudy
+def covariances(cell: P2DCell, soc_guess: float, sigma_soc: float = SIGMA_SOC,
+                q_soc: float = Q_SOC, p0_floor: float = P0_FLOOR, q_floor: float = Q_FLOOR
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(P0, Q_w)`` along the SOC direction (see :mod:`.config`)."""
+    """``(P0, Q_w)`` along the SOC direction ``d`` at the guess (see :mod:`.config`):
+    ``P0 = sigma_soc^2 d d' + p0_floor I``, ``Q_w = q_soc d d' + q_floor I``."""
     d = soc_direction(cell, soc_guess)
     eye = np.eye(d.size)
-    P0 = study.sigma_soc**2 * np.outer(d, d) + study.p0_floor * eye
-    Q_w = study.q_soc * np.outer(d, d) + study.q_floor * eye
-    return P0, Q_w
+    return (sigma_soc**2 * np.outer(d, d) + p0_floor * eye,
+            q_soc * np.outer(d, d) + q_floor * eye)
 
 
 def domain_bounds(cell: P2DCell) -> tuple[np.ndarray, np.ndarray]:
@@ -80,10 +88,14 @@ def domain_bounds(cell: P2DCell) -> tuple[np.ndarray, np.ndarray]:
     return lb, ub
 
 
-def make_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,
-                   soc_guess: float) -> Any:
-    """The estimator ``kind`` with bias removal ``bias`` (see the module docstring);
-    ``ValueError`` naming the kind when it is unknown or not installed."""
+def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_guess: float,
+                   v_noise: float, sigma_soc: float = SIGMA_SOC, q_soc: float = Q_SOC,
+                   p0_floor: float = P0_FLOOR, q_floor: float = Q_FLOOR,
+                   mhe_N: int = MHE_N) -> Any:
+    """The estimator ``kind`` with bias removal ``bias`` on ``model_cell``'s DAE sampled
+    every ``dt`` [s], measuring the voltage (``R_v = v_noise^2`` [V^2]), from a rested
+    cell at ``soc_guess`` [%], with :func:`covariances`; ``ValueError`` naming the kind
+    when it is unknown or not installed."""
     if kind not in KINDS:
         raise ValueError(f"estimator kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if not available(kind):
@@ -92,19 +104,29 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationS
     if bias not in bias_kinds():
         raise ValueError(f"bias removal must be one of {', '.join(bias_kinds())}, got "
                          f"{bias!r}")
+    if not (np.isfinite(v_noise) and v_noise > 0):
+        raise ValueError(f"v_noise must be > 0 V (the filter's R_v), got {v_noise!r}")
     cls = getattr(_module(KINDS[kind][0]), KINDS[kind][1])
-    P0, Q_w = covariances(model_cell, soc_guess, study)
+    P0, Q_w = covariances(model_cell, soc_guess, sigma_soc, q_soc, p0_floor, q_floor)
     x0, z0 = model_cell.initial_state(soc_guess)
     lb, ub = domain_bounds(model_cell)
-    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": study.v_noise**2, "x0": x0, "z0": z0,
+    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": v_noise**2, "x0": x0, "z0": z0,
                               "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
     if kind == "mhe":
-        kwargs["N"] = study.mhe_N
+        kwargs["N"] = int(mhe_N)
     if bias == NO_BIAS:
-        return cls(model_cell.dae, study.p2d.dt, ["V"], **_accepted(cls, kwargs))
+        return cls(model_cell.dae, float(dt), ["V"], **_accepted(cls, kwargs))
     mod = _module(AUGMENT)
     build = mod.make_bias_free  # the augment module's builder (biasfree branch)
-    return build(bias, cls, model_cell, study.p2d.dt, ["V"], **kwargs)
+    return build(bias, cls, model_cell, float(dt), ["V"], **kwargs)
+
+
+def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,
+                    soc_guess: float) -> Any:
+    """:func:`make_estimator` with the settings of ``study``."""
+    return make_estimator(kind, bias, model_cell, study.p2d.dt, soc_guess, study.v_noise,
+                          study.sigma_soc, study.q_soc, study.p0_floor, study.q_floor,
+                          study.mhe_N)
 
 
 def _accepted(fn: Any, kwargs: dict[str, Any]) -> dict[str, Any]:

@@ -27,7 +27,7 @@ from lionmpc.models.simulator import Simulator
 from lionmpc.studies._health import OUTCOME_COMPLETED, OUTCOME_FAILED, RunHealth
 from lionmpc.studies._report import dense_frame
 from lionmpc.studies.estimation.config import EstimationStudy
-from lionmpc.studies.estimation.estimators import Tracked, make_estimator
+from lionmpc.studies.estimation.estimators import Tracked, study_estimator
 from lionmpc.studies.p2d.runs import LoopMonitor, _closed_loop, from_closed_loop
 
 COL_T = "Time [s]"
@@ -148,7 +148,7 @@ def run_open_loop(study: EstimationStudy, kind: str, bias: str, soc_guess: float
     plant_cell, model_cell = cells
     p2d = study.p2d
     name = run_name("open", "open", kind, bias, soc_guess, np.nan)
-    est = _Timed(make_estimator(kind, bias, model_cell, study, soc_guess), model_cell)
+    est = _Timed(study_estimator(kind, bias, model_cell, study, soc_guess), model_cell)
     plant = Simulator(plant_cell.dae, p2d.dt, DEFAULT_OPTIONS, substeps=p2d.substeps)
     dae = plant_cell.dae
     h, names, labels = dae.output_function, tuple(dae.output_names), dict(dae.output_labels)
@@ -232,7 +232,7 @@ def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_gues
         res = _closed_loop(ctrl, plant, x0, z0, steps, monitor, estimator=est)
         rows, times = None, None
     else:
-        est = _Timed(make_estimator(kind, bias, model_cell, study, soc_guess), model_cell)
+        est = _Timed(study_estimator(kind, bias, model_cell, study, soc_guess), model_cell)
         res = _closed_loop(ctrl, plant, x0, z0, steps, monitor, estimator=est,
                            measurement_noise={"V": study.v_noise}, seed=study.seed)
         rows, times = est.rows, est.times
