@@ -8,6 +8,11 @@ covariances of :mod:`.config`; ``bias`` other than ``"none"`` wraps it with
 :mod:`lionmpc.estimation.augment`. A kind whose module is not installed is not
 :func:`available` (the study skips it and says so).
 
+:mod:`lionmpc.estimation.augment` gives the bias removal: ``"parameters"`` (joint
+estimation of ``Ds_p`` and ``k_p`` as log factors) or ``"disturbance"`` (a voltage bias
+state), the inner estimator running on the augmented model and the controller getting
+the physical state.
+
 :class:`Tracked` forwards the closed loop's calls to the estimator and keeps its
 :meth:`diagnostics` per sample (innovation, NIS, estimated parameters, ...).
 """
@@ -54,9 +59,10 @@ def available(kind: str) -> bool:
 
 def bias_kinds() -> tuple[str, ...]:
     """The bias-removal kinds that can be built here: ``"none"`` and those of
-    :mod:`lionmpc.estimation.augment` (its ``KINDS``, when that module exists)."""
+    :mod:`lionmpc.estimation.augment` (its ``BIAS_KINDS``, when that module exists)."""
     mod = _module(AUGMENT)
-    return (NO_BIAS, *tuple(getattr(mod, "KINDS", ()))) if mod is not None else (NO_BIAS,)
+    kinds = tuple(getattr(mod, "BIAS_KINDS", ())) if mod is not None else ()
+    return (NO_BIAS, *kinds)
 
 
 def soc_direction(cell: P2DCell, soc: float, step: float = 1.0) -> np.ndarray:
@@ -94,8 +100,9 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
                    mhe_N: int = MHE_N) -> Any:
     """The estimator ``kind`` with bias removal ``bias`` on ``model_cell``'s DAE sampled
     every ``dt`` [s], measuring the voltage (``R_v = v_noise^2`` [V^2]), from a rested
-    cell at ``soc_guess`` [%], with :func:`covariances`; ``ValueError`` naming the kind
-    when it is unknown or not installed."""
+    cell at ``soc_guess`` [%], with :func:`covariances` (plus :data:`EXTRA_PRIORS` for
+    the extra states of a bias removal); ``ValueError`` naming the kind when it is
+    unknown or not installed."""
     if kind not in KINDS:
         raise ValueError(f"estimator kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if not available(kind):
@@ -110,15 +117,47 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
     P0, Q_w = covariances(model_cell, soc_guess, sigma_soc, q_soc, p0_floor, q_floor)
     x0, z0 = model_cell.initial_state(soc_guess)
     lb, ub = domain_bounds(model_cell)
+    dae, aug = model_cell.dae, None
+    if bias != NO_BIAS:  # the extra states: random walks with their own prior and bounds
+        aug, (p0_e, q_e, lo_e, hi_e) = _augmentation(bias, model_cell)
+        ne = aug.n_extra
+        P0 = np.block([[P0, np.zeros((P0.shape[0], ne))],
+                       [np.zeros((ne, P0.shape[0])), p0_e * np.eye(ne)]])
+        Q_w = np.block([[Q_w, np.zeros((Q_w.shape[0], ne))],
+                        [np.zeros((ne, Q_w.shape[0])), q_e * np.eye(ne)]])
+        x0, lb, ub = aug.augment(x0), np.r_[lb, np.full(ne, lo_e)], np.r_[ub, np.full(ne, hi_e)]
+        dae = aug.dae
     kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": v_noise**2, "x0": x0, "z0": z0,
                               "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
     if kind == "mhe":
         kwargs["N"] = int(mhe_N)
-    if bias == NO_BIAS:
-        return cls(model_cell.dae, float(dt), ["V"], **_accepted(cls, kwargs))
+    inner = cls(dae, float(dt), ["V"], **_accepted(cls, kwargs))
+    if aug is None:
+        return inner
+    return _module(AUGMENT).AugmentedEstimator(inner, aug)
+
+
+#: the extra states' priors [decision: those of
+#: lionmpc.estimation.augment.p2d_voltage_estimator]: parameters as log factors with a
+#: 30 % prior std, a 0.1 % random walk per interval, factors within [0.1, 10]; a voltage
+#: bias with a 50 mV prior std, a 0.1 mV walk per interval, within +-0.5 V
+PARAMETERS = ("Ds_p", "k_p")
+EXTRA_PRIORS = {"parameters": (0.3**2, 1e-3**2, float(np.log(0.1)), float(np.log(10.0))),
+                "disturbance": (0.05**2, 1e-4**2, -0.5, 0.5)}
+
+
+def _augmentation(bias: str, model_cell: P2DCell) -> tuple[Any, tuple[float, ...]]:
+    """The augmented model of ``bias`` and its extra states' (prior variance, walk
+    variance, lower, upper bound)."""
     mod = _module(AUGMENT)
-    build = mod.make_bias_free  # the augment module's builder (biasfree branch)
-    return build(bias, cls, model_cell, float(dt), ["V"], **kwargs)
+    if bias == "parameters":
+        aug = mod.parameter_augmentation(model_cell, PARAMETERS)
+    elif bias == "disturbance":
+        aug = mod.output_disturbance(model_cell.dae, ("V",))
+    else:
+        raise ValueError(f"bias removal {bias!r} has no set-up in the study (known: "
+                         f"{', '.join(EXTRA_PRIORS)})")
+    return aug, EXTRA_PRIORS[bias]
 
 
 def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,
