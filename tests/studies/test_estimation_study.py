@@ -62,7 +62,8 @@ def test_every_per_sample_table_has_plant_and_estimated_soc(quick):
         assert {SOC, SOC_HAT, "Estimated Lithium plating overpotential [V]", ETA} <= set(df)
         assert np.all(np.isfinite(df[SOC_HAT]))
         if row["estimator"] != "state":
-            assert "Estimator update time [s]" in df and "Estimator innovation V [V]" in df
+            assert {"Estimator update time [s]", "Estimator innovation V",
+                    "Estimator NIS"} <= set(df)
 
 
 def _first_crossing(t, y, level):

@@ -190,6 +190,8 @@ class Tracked:
                         [ca.jacobian(dae.outputs["SOC"], dae.x)])
         self._g = g
         self._nx = dae.nx
+        #: labels of the estimated parameters/disturbances (bias removal), else empty
+        self.parameter_labels: list[str] = list(getattr(inner, "parameters", None) or {})
 
     def observe(self, y_outputs: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray]:
         x, z = self.inner.observe(y_outputs, u_prev)

@@ -15,22 +15,15 @@ from lionmpc.studies.estimation.runs import (
     COL_SOC,
     COL_SOC_HAT,
     COL_T,
-    COL_UPDATE,
     COL_V,
     STATE,
     EstimationRun,
 )
 
-#: diagnostics columns that are not estimated parameters
-_NOT_PARAMETERS = (COL_INNOV, COL_NIS, COL_UPDATE)
-
 
 def parameter_columns(run: EstimationRun) -> list[str]:
-    """The per-sample columns of estimated parameters/disturbances (``Estimator ...``
-    columns other than innovation, NIS, update time, SOC std and counters)."""
-    return [c for c in run.steps.columns if c.startswith("Estimator ")
-            and c not in _NOT_PARAMETERS and "innovation" not in c and "SOC std" not in c
-            and "skipped" not in c]
+    """The per-sample columns of the run's estimated parameters/disturbances."""
+    return [c for c in run.parameters if c in run.steps]
 
 
 def _save(fig, path: Path) -> None:

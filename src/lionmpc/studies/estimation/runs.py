@@ -6,7 +6,8 @@ Every run is an :class:`EstimationRun`: its per-sample table ``steps`` (the CSV
 ``u_k`` applied) beside what the estimator made of it, evaluated on the estimator's
 model at the estimate with the same input (``Estimated State of charge [%]``,
 ``Estimated Lithium plating overpotential [V]``, ``Estimated Cell voltage [V]``), the
-estimator's own diagnostics (``Estimator ...``: innovation, NIS, SOC std, parameters)
+estimator's own diagnostics (``Estimator <key>`` as the closed loop writes them:
+``innovation V`` [V], ``NIS`` [-], parameters; plus ``SOC std [%]``)
 and its update time; ``dense`` (``<run>-dense.csv``) is the plant's dense trajectory,
 the data the bounds are checked on.
 """
@@ -39,8 +40,10 @@ COL_V = "Plant Cell voltage [V]"
 COL_V_HAT = "Estimated Cell voltage [V]"
 COL_I = "Applied current density [A.m-2]"
 COL_UPDATE = "Estimator update time [s]"
-COL_NIS = "Estimator NIS [-]"
-COL_INNOV = "Estimator innovation V [V]"
+#: the loop's names of the estimator's diagnostics (``Estimator <key>``, keys of
+#: :mod:`lionmpc.estimation.base`: the innovation in V, the NIS dimensionless)
+COL_NIS = "Estimator NIS"
+COL_INNOV = "Estimator innovation V"
 STATE = "state"
 
 
@@ -58,6 +61,7 @@ class EstimationRun:
         steps: per-sample table (pandas); dense: the plant's dense trajectory.
         health: how it ended; closed_loop: the ClosedLoopResult of a charge.
         I_max: the charge's current limit [A/m^2] (NaN in open loop).
+        parameters: the per-sample columns of estimated parameters/disturbances.
     """
 
     name: str
@@ -71,7 +75,7 @@ class EstimationRun:
     health: RunHealth
     closed_loop: Any = None
     I_max: float = float("nan")
-    notes: list[str] = field(default_factory=list)
+    parameters: list[str] = field(default_factory=list)
 
 
 def run_name(mode: str, case: str, estimator: str, bias: str, guess: float,
@@ -114,14 +118,8 @@ def estimate_columns(model_cell: P2DCell, x_hat: np.ndarray, u: np.ndarray,
 
 
 def _column(key: str) -> str:
-    """The table column of a diagnostics key (units added where known)."""
-    if "[" in key:
-        return f"Estimator {key}"
-    if key.startswith("innovation"):
-        return f"Estimator {key} [V]"
-    if key == "NIS":
-        return COL_NIS
-    return f"Estimator {key} [-]"
+    """The table column of a diagnostics key (as the closed loop names it)."""
+    return f"Estimator {key}"
 
 
 class _Timed(Tracked):
@@ -209,7 +207,7 @@ def run_open_loop(study: EstimationStudy, kind: str, bias: str, soc_guess: float
                        controller=False)
     return EstimationRun(name=name, mode="open", case="open", estimator=kind, bias=bias,
                          soc_guess=float(soc_guess), steps=pd.DataFrame(cols), dense=dense,
-                         health=health)
+                         health=health, parameters=[_column(p) for p in est.parameter_labels])
 
 
 def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_guess: float,
@@ -230,12 +228,12 @@ def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_gues
     if kind == STATE:
         est: Any = P2DStateMap(plant_cell, model_cell)
         res = _closed_loop(ctrl, plant, x0, z0, steps, monitor, estimator=est)
-        rows, times = None, None
+        rows, times, params = None, None, []
     else:
         est = _Timed(study_estimator(kind, bias, model_cell, study, soc_guess), model_cell)
         res = _closed_loop(ctrl, plant, x0, z0, steps, monitor, estimator=est,
                            measurement_noise={"V": study.v_noise}, seed=study.seed)
-        rows, times = est.rows, est.times
+        rows, times, params = est.rows, est.times, est.parameter_labels
     run = from_closed_loop(name, res, monitor.health(name, res, p2d.dt))
     frame = res.to_frame()
     if res.n_steps:
@@ -246,4 +244,4 @@ def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_gues
     return EstimationRun(name=name, mode="charge", case=case, estimator=kind, bias=bias,
                          soc_guess=float("nan") if kind == STATE else float(soc_guess),
                          steps=frame, dense=run.frame, health=run.health, closed_loop=res,
-                         I_max=I_max)
+                         I_max=I_max, parameters=[_column(p) for p in params])
