@@ -34,9 +34,13 @@ Decisions:
   earlier run folder (``start.from_run``), which must be of the same plant cell and
   discretization (checked).
 * **Feedback.** ``"state"``: the plant state mapped onto the controller's cell (same
-  through-plane points); ``"ekf"``: an extended Kalman filter on the controller's model
-  from the measured voltage, with noise ``feedback.noise_v`` [V] (std) added to the
-  measurement, starting from ``feedback.soc_guess`` (default: the true start SOC).
+  through-plane points); ``"ekf"``: an extended Kalman filter, ``"mhe"``: a moving
+  horizon estimator (10 samples), each on the controller's model from the measured
+  voltage, with noise ``feedback.noise_v`` [V] (std) added to the measurement, starting
+  from ``feedback.soc_guess`` (default: the true start SOC), set up as in the
+  estimation study (:func:`lionmpc.studies.estimation.estimators.make_estimator`:
+  initial covariance along the SOC direction, 30 points std). With output feedback the
+  controller backs its output bounds off by the estimate's covariance.
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ from pathlib import Path
 from typing import Any
 
 OBJECTIVES = ("soc", "voltage", "min-time")
-FEEDBACKS = ("state", "ekf")
+FEEDBACKS = ("state", "ekf", "mhe")
 TRANSCRIPTIONS = ("collocation", "shooting")
 SOLVERS = ("ipopt", "sqpmethod")
 
@@ -143,11 +147,12 @@ OPTIONS: tuple[Option, ...] = (
            "(default 0 %; not with --from-run)", "%", lo=0.0, hi=100.0),
     Option("start", "from_run", str, "", "start from the end state of this earlier "
            "'lionmpc charge' run folder"),
-    Option("feedback", "feedback", str, "state", "'state' (full state feedback) or 'ekf' "
-           "(extended Kalman filter on the measured voltage)", choices=FEEDBACKS),
+    Option("feedback", "feedback", str, "state", "'state' (full state feedback), 'ekf' "
+           "(extended Kalman filter on the measured voltage) or 'mhe' (moving horizon "
+           "estimator, 10 samples, on the measured voltage)", choices=FEEDBACKS),
     Option("feedback", "noise_v", float, 0.0, "measurement noise on the voltage (std)", "V",
            lo=0.0, hi=0.1),
-    Option("feedback", "soc_guess", float, None, "the EKF's initial SOC estimate "
+    Option("feedback", "soc_guess", float, None, "the estimator's initial SOC estimate "
            "(default: the true start SOC)", "%", lo=0.0, hi=100.0),
     Option("feedback", "seed", int, 0, "seed of the measurement noise", lo=0, hi=2**31 - 1),
     Option("run", "t_max", float, 5400.0, "longest charge", "s", lo=1.0, hi=1e6),
@@ -256,7 +261,8 @@ class ChargeConfig:
                              f"{o['v_max'].where} = {self.v_max}")
         if self.feedback == "state" and (self.noise_v > 0 or self.soc_guess is not None):
             raise ValueError(f"{o['noise_v'].flag} and {o['soc_guess'].flag} apply to "
-                             f"{o['feedback'].flag} ekf (state feedback measures no voltage)")
+                             f"{o['feedback'].flag} ekf or mhe (state feedback measures no "
+                             "voltage)")
         parse_mismatch(self.plant_mismatch)  # syntax checked before anything runs
 
     def replace(self, **changes: Any) -> ChargeConfig:
