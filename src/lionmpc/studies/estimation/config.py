@@ -8,12 +8,19 @@ AIII (``"paper"``), estimator and controller model Table AIV (``"paper-controlle
   SOC points wrong in both directions, ``soc_guesses = (5, 65)`` [%].
 * **Measurement.** The cell voltage only, with ``v_noise = 2 mV`` (std) of Gaussian
   noise; the filters use ``R_v = v_noise^2``.
-* **Initial covariance along the SOC direction** [decision]: ``P0 = sigma_soc^2 d d' +
-  p0_floor I`` with ``d = dx_rest/dSOC`` (the rested state's change per SOC point) and
-  ``sigma_soc = 30`` points; ``Q_w = q_soc d d' + q_floor I``. A diagonal ``P0`` (the
-  output-feedback study's ``voltage_ekf``, ``P0 = 1e-2``) spreads the uncertainty over
-  33 independent collocation states, and the EKF is then 20 SOC points off after
-  17 min from a 5 % guess; along ``d`` it is within 1 point after 8-10 min.
+* **Covariances** [decision, measured]: ``P0 = p0_floor I + sigma_soc^2 d d'`` with
+  ``d = dx_rest/dSOC`` (:func:`~lionmpc.estimation.observability.p2d_soc_direction`),
+  ``sigma_soc = 30`` points, ``p0_floor = 1e-2``; ``Q_w = q_floor I + q_soc d d'`` with
+  ``q_floor = 1e-6``, ``q_soc = 0``: the set-up of the bias removal
+  (:func:`lionmpc.estimation.augment.p2d_voltage_estimator`), for every estimator and
+  bias removal alike, so that they differ only in what is compared. Measured on the
+  open-loop run (15 min from a 5 % guess, plant at 35 %; SOC error from 10 min on / at
+  the end, points): EKF 1.11 / 0.73, EKF + parameters 0.47 / 0.27, EKF + disturbance
+  0.98 / 0.84. A covariance along ``d`` alone (``p0_floor = 1e-8``, ``q_soc = 1e-2``)
+  gave the plain EKF 0.97 / 0.89 but froze the joint parameter estimation (21 / 17
+  points: the log factors took the whole innovation); a diagonal ``P0`` alone (the
+  output-feedback study's ``voltage_ekf``, ``1e-2``) left the EKF 20 points off after
+  17 min.
 * **Open loop.** The estimator watches the plant under a fixed current profile
   (``open_profile``: 1C pulses of 10 min with 2 min rests), not in the loop.
 * **Closed loop.** Formulation V (SOC tracking, V <= 4.2 V, eta_plating >= 0) at the
@@ -43,7 +50,7 @@ T_SETTLE_S = 600.0
 #: the estimators' defaults: initial std along the SOC direction [SOC points], process
 #: noise along it [points^2 per interval], diagonal floors of P0 and Q_w [model units^2],
 #: MHE horizon [samples]
-SIGMA_SOC, Q_SOC, P0_FLOOR, Q_FLOOR, MHE_N = 30.0, 1e-2, 1e-8, 1e-10, 10
+SIGMA_SOC, Q_SOC, P0_FLOOR, Q_FLOOR, MHE_N = 30.0, 0.0, 1e-2, 1e-6, 10
 
 
 @dataclass(frozen=True)
@@ -52,7 +59,12 @@ class EstimationStudy:
 
     Attributes:
         soc0: the plant's start SOC (rested) [%].
-        soc_guesses: the estimators' initial SOC [%] (each gives a run).
+        soc_guesses: the estimators' initial SOC [%] in the open-loop runs (each gives
+            a run).
+        charge_guesses: the same for the charges [decision: 5 % only, the guess below
+            the plant, with which the controller believes the cell emptier than it is
+            and charges harder: the safety-relevant direction; both guesses converged
+            to the same estimate within 5-10 min in every run measured].
         v_noise: voltage measurement noise (std) [V].
         estimators: estimator kinds (``"ekf"``, ``"mhe"``; a kind whose module is not
             installed is reported and skipped, see :func:`~.estimators.available`).
@@ -61,7 +73,8 @@ class EstimationStudy:
         sigma_soc: initial standard deviation of the estimate along the SOC direction
             [SOC points].
         q_soc: process noise along the SOC direction [SOC points^2 per interval].
-        p0_floor, q_floor: diagonal floors of ``P0`` and ``Q_w`` [model units^2].
+        p0_floor, q_floor: diagonal parts of ``P0`` and ``Q_w`` [model units^2, > 0: the
+            MHE needs them positive definite].
         mhe_N: the MHE's horizon [samples].
         open_profile: the open-loop current profile: (duration [s], current as a
             multiple of the plant's 1C current) segments, repeated until ``t_open``.
@@ -71,27 +84,32 @@ class EstimationStudy:
         soc_stop: a charge stops once the plant SOC reaches this [%].
         seed: seed of the measurement noise (the same for every run).
         t_settle: the "SOC error after 10 min" is the largest error from this time on [s].
+        modes: ``"open"`` and/or ``"charge"``: which runs to make.
+        state_feedback: make the full-state-feedback charges (the t95 reference).
         p2d: the cells, discretization and NMPC settings (``P2DStudy``; its ``soc0``,
             ``soc_stop`` and ``t_max`` are set from this study).
     """
 
     soc0: float = 35.0
     soc_guesses: tuple[float, ...] = (5.0, 65.0)
+    charge_guesses: tuple[float, ...] = (5.0,)
     v_noise: float = 2e-3
     estimators: tuple[str, ...] = ("ekf", "mhe")
-    bias: tuple[str, ...] = ("none",)
+    bias: tuple[str, ...] = ("none", "parameters")
     sigma_soc: float = SIGMA_SOC
     q_soc: float = Q_SOC
     p0_floor: float = P0_FLOOR
     q_floor: float = Q_FLOOR
     mhe_N: int = MHE_N
     open_profile: tuple[tuple[float, float], ...] = ((600.0, 1.0), (120.0, 0.0))
-    t_open: float = 1800.0
+    t_open: float = 1200.0
     charges: tuple[str, ...] = ("base", "stress")
     t_charge: float = 2400.0
     soc_stop: float = 95.0
     seed: int = 0
     t_settle: float = T_SETTLE_S
+    modes: tuple[str, ...] = ("open", "charge")
+    state_feedback: bool = True
     p2d: P2DStudy = dataclasses.field(default_factory=P2DStudy)
 
     def __post_init__(self) -> None:
@@ -101,19 +119,26 @@ class EstimationStudy:
                                        for g in self.soc_guesses):
             raise ValueError("EstimationStudy.soc_guesses must be one or more SOCs in "
                              f"[0, 100] %, got {self.soc_guesses!r}")
-        for name in ("v_noise", "sigma_soc", "q_soc", "p0_floor", "t_open", "t_charge",
+        for name in ("v_noise", "sigma_soc", "p0_floor", "q_floor", "t_open", "t_charge",
                      "t_settle"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"EstimationStudy.{name} must be finite and > 0, got {v!r}")
-        if not (np.isfinite(self.q_floor) and self.q_floor >= 0):
-            raise ValueError(f"EstimationStudy.q_floor must be >= 0, got {self.q_floor!r}")
+        if not (np.isfinite(self.q_soc) and self.q_soc >= 0):
+            raise ValueError(f"EstimationStudy.q_soc must be >= 0, got {self.q_soc!r}")
         if not self.estimators or not set(self.estimators) <= {"ekf", "mhe"}:
             raise ValueError("EstimationStudy.estimators must name one or more of 'ekf', "
                              f"'mhe', got {self.estimators!r}")
         if not self.bias:
             raise ValueError("EstimationStudy.bias must name one or more bias-removal kinds "
                              "('none' for none)")
+        if not self.charge_guesses or any(not (np.isfinite(g) and 0.0 <= g <= 100.0)
+                                          for g in self.charge_guesses):
+            raise ValueError("EstimationStudy.charge_guesses must be one or more SOCs in "
+                             f"[0, 100] %, got {self.charge_guesses!r}")
+        if not self.modes or not set(self.modes) <= {"open", "charge"}:
+            raise ValueError("EstimationStudy.modes must be 'open' and/or 'charge', got "
+                             f"{self.modes!r}")
         if not set(self.charges) <= {"base", "stress"}:
             raise ValueError("EstimationStudy.charges must be 'base' and/or 'stress', got "
                              f"{self.charges!r}")
@@ -135,10 +160,11 @@ class EstimationStudy:
 
     @classmethod
     def quick(cls, **changes: object) -> EstimationStudy:
-        """Smoke-test settings (``--quick``): the EKF alone, one guess (5 %), a 4 min
-        open-loop run, 3-step charges at 63 A/m^2 only, the "after 10 min" SOC error
-        taken from 2 min on. The numbers are not the study's."""
+        """Smoke-test settings (``--quick``): the EKF alone without bias removal, one
+        guess (5 %), a 4 min open-loop run, 3-step charges at 63 A/m^2 only, the "after
+        10 min" SOC error taken from 2 min on. The numbers are not the study's."""
         base: dict[str, object] = {"soc_guesses": (5.0,), "estimators": ("ekf",),
+                                   "bias": ("none",),
                                    "t_open": 240.0, "charges": ("base",), "t_charge": 90.0,
                                    "t_settle": 120.0}
         base.update(changes)

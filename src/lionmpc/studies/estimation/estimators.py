@@ -65,19 +65,15 @@ def bias_kinds() -> tuple[str, ...]:
     return (NO_BIAS, *kinds)
 
 
-def soc_direction(cell: P2DCell, soc: float, step: float = 1.0) -> np.ndarray:
-    """``d = dx_rest/dSOC`` [model units per SOC point]: the change of the rested
-    state per SOC point at ``soc`` (central difference, one-sided at the ends)."""
-    lo, hi = max(soc - step, 0.0), min(soc + step, 100.0)
-    return (cell.initial_state(hi)[0] - cell.initial_state(lo)[0]) / (hi - lo)
-
-
 def covariances(cell: P2DCell, soc_guess: float, sigma_soc: float = SIGMA_SOC,
                 q_soc: float = Q_SOC, p0_floor: float = P0_FLOOR, q_floor: float = Q_FLOOR
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(P0, Q_w)`` along the SOC direction ``d`` at the guess (see :mod:`.config`):
+    """``(P0, Q_w)`` along the SOC direction ``d`` at the guess (see :mod:`.config`;
+    ``d`` from :func:`lionmpc.estimation.observability.p2d_soc_direction`):
     ``P0 = sigma_soc^2 d d' + p0_floor I``, ``Q_w = q_soc d d' + q_floor I``."""
-    d = soc_direction(cell, soc_guess)
+    from lionmpc.estimation.observability import p2d_soc_direction
+
+    d = p2d_soc_direction(cell, soc_guess)
     eye = np.eye(d.size)
     return (sigma_soc**2 * np.outer(d, d) + p0_floor * eye,
             q_soc * np.outer(d, d) + q_floor * eye)
@@ -100,8 +96,10 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
                    mhe_N: int = MHE_N) -> Any:
     """The estimator ``kind`` with bias removal ``bias`` on ``model_cell``'s DAE sampled
     every ``dt`` [s], measuring the voltage (``R_v = v_noise^2`` [V^2]), from a rested
-    cell at ``soc_guess`` [%], with :func:`covariances` (plus :data:`EXTRA_PRIORS` for
-    the extra states of a bias removal); ``ValueError`` naming the kind when it is
+    cell at ``soc_guess`` [%], with :func:`covariances` (plus :func:`_augmentation`'s
+    priors for the extra states of a bias removal) and the conserved lithium inventory
+    as a pseudo-measurement, behind :class:`lionmpc.estimation.augment.AugmentedEstimator`
+    (which hands out the physical state); ``ValueError`` naming the kind when it is
     unknown or not installed."""
     if kind not in KINDS:
         raise ValueError(f"estimator kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -117,47 +115,61 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
     P0, Q_w = covariances(model_cell, soc_guess, sigma_soc, q_soc, p0_floor, q_floor)
     x0, z0 = model_cell.initial_state(soc_guess)
     lb, ub = domain_bounds(model_cell)
-    dae, aug = model_cell.dae, None
+    mod = _module(AUGMENT)
     if bias != NO_BIAS:  # the extra states: random walks with their own prior and bounds
         aug, (p0_e, q_e, lo_e, hi_e) = _augmentation(bias, model_cell)
-        ne = aug.n_extra
-        P0 = np.block([[P0, np.zeros((P0.shape[0], ne))],
-                       [np.zeros((ne, P0.shape[0])), p0_e * np.eye(ne)]])
-        Q_w = np.block([[Q_w, np.zeros((Q_w.shape[0], ne))],
-                        [np.zeros((ne, Q_w.shape[0])), q_e * np.eye(ne)]])
+        ne, n = aug.n_extra, P0.shape[0]
+        P0 = np.block([[P0, np.zeros((n, ne))], [np.zeros((ne, n)), p0_e * np.eye(ne)]])
+        Q_w = np.block([[Q_w, np.zeros((n, ne))], [np.zeros((ne, n)), q_e * np.eye(ne)]])
         x0, lb, ub = aug.augment(x0), np.r_[lb, np.full(ne, lo_e)], np.r_[ub, np.full(ne, hi_e)]
-        dae = aug.dae
-    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": v_noise**2, "x0": x0, "z0": z0,
+    else:  # no extra states: the plain estimator behind the same interface
+        base = model_cell.dae
+        aug = mod.AugmentedModel(dae=base, base_nx=base.nx, kind="none", labels=(),
+                                 to_physical=lambda e: np.zeros(0), nominal_extra=np.zeros(0))
+    # the conserved lithium inventory as a pseudo-measurement (the bias removal's set-up:
+    # with an independent P0 per state a 30-point error otherwise leaves a wrong
+    # inventory, a lower negative and a higher positive stoichiometry, for tens of min)
+    measured, R = ["V"], [float(v_noise) ** 2]
+    pseudo: dict[str, float] = {}
+    inv_std = _augment_default("inventory_std")
+    if inv_std is not None:
+        xg, zg = model_cell.initial_state(soc_guess)
+        n_li = model_cell.dae.evaluate_outputs(xg, zg, [0.0])["n_Li_solid"]
+        measured.append("n_Li_solid")
+        R.append((inv_std * n_li) ** 2)
+        pseudo["n_Li_solid"] = n_li
+    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": np.diag(R), "x0": x0, "z0": z0,
                               "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
     if kind == "mhe":
         kwargs["N"] = int(mhe_N)
-    inner = cls(dae, float(dt), ["V"], **_accepted(cls, kwargs))
-    if aug is None:
-        return inner
-    return _module(AUGMENT).AugmentedEstimator(inner, aug)
+    inner = cls(aug.dae, float(dt), measured, **_accepted(cls, kwargs))
+    return mod.AugmentedEstimator(inner, aug, pseudo_measurements=pseudo)
 
 
-#: the extra states' priors [decision: those of
-#: lionmpc.estimation.augment.p2d_voltage_estimator]: parameters as log factors with a
-#: 30 % prior std, a 0.1 % random walk per interval, factors within [0.1, 10]; a voltage
-#: bias with a 50 mV prior std, a 0.1 mV walk per interval, within +-0.5 V
-PARAMETERS = ("Ds_p", "k_p")
-EXTRA_PRIORS = {"parameters": (0.3**2, 1e-3**2, float(np.log(0.1)), float(np.log(10.0))),
-                "disturbance": (0.05**2, 1e-4**2, -0.5, 0.5)}
+def _augment_default(name: str) -> Any:
+    """A default of :func:`lionmpc.estimation.augment.p2d_voltage_estimator` (the bias
+    removal's own measured choice; read from it, not copied)."""
+    fn = _module(AUGMENT).p2d_voltage_estimator
+    return inspect.signature(fn).parameters[name].default
 
 
 def _augmentation(bias: str, model_cell: P2DCell) -> tuple[Any, tuple[float, ...]]:
     """The augmented model of ``bias`` and its extra states' (prior variance, walk
-    variance, lower, upper bound)."""
-    mod = _module(AUGMENT)
+    variance, lower, upper bound) [decision: those of
+    :func:`lionmpc.estimation.augment.p2d_voltage_estimator`: log factors of its
+    ``parameters`` (``Ds_p``, ``k_p``) with its ``parameter_std``/``parameter_walk``,
+    factors in [0.1, 10]; a voltage bias with its ``bias_std``/``bias_walk``, within
+    +-0.5 V]."""
+    mod, d = _module(AUGMENT), _augment_default
     if bias == "parameters":
-        aug = mod.parameter_augmentation(model_cell, PARAMETERS)
-    elif bias == "disturbance":
+        aug = mod.parameter_augmentation(model_cell, d("parameters"))
+        return aug, (d("parameter_std") ** 2, d("parameter_walk") ** 2,
+                     float(np.log(0.1)), float(np.log(10.0)))
+    if bias == "disturbance":
         aug = mod.output_disturbance(model_cell.dae, ("V",))
-    else:
-        raise ValueError(f"bias removal {bias!r} has no set-up in the study (known: "
-                         f"{', '.join(EXTRA_PRIORS)})")
-    return aug, EXTRA_PRIORS[bias]
+        return aug, (d("bias_std") ** 2, d("bias_walk") ** 2, -0.5, 0.5)
+    raise ValueError(f"bias removal {bias!r} has no set-up in the study (known: "
+                     "parameters, disturbance)")
 
 
 def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,

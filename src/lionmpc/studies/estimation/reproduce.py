@@ -77,14 +77,15 @@ def reproduce_estimation(out: str | Path, progress: Any = False,
                                      f"{run.name}")
 
         try:
-            for kind, b in pairs:
+            for kind, b in pairs if "open" in study.modes else ():
                 for g in study.soc_guesses:
                     add(run_open_loop(study, kind, b, g, cells, guard))
-            for case in study.charges:
-                add(run_charge(study, case, STATE, "none", float("nan"), cells, guard,
-                               progress))
+            for case in study.charges if "charge" in study.modes else ():
+                if study.state_feedback:
+                    add(run_charge(study, case, STATE, "none", float("nan"), cells, guard,
+                                   progress))
                 for kind, b in pairs:
-                    for g in study.soc_guesses:
+                    for g in study.charge_guesses:
                         add(run_charge(study, case, kind, b, g, cells, guard, progress))
         except RunInterrupted:
             raise
@@ -128,7 +129,8 @@ def _summary(out: Path, study: EstimationStudy, runs: list[EstimationRun],
             + f"Plant {p2d.plant.describe()}; estimator and controller model "
               f"{p2d.model.describe()}.\n\n"
             + f"Plant start: rested at {study.soc0:g} % SOC; initial estimates "
-              f"{', '.join(f'{g:g} %' for g in study.soc_guesses)}; voltage noise "
+              f"{', '.join(f'{g:g} %' for g in study.soc_guesses)} (open loop), "
+              f"{', '.join(f'{g:g} %' for g in study.charge_guesses)} (charges); voltage noise "
               f"{study.v_noise * 1e3:g} mV (std, seed {study.seed}); sampling {p2d.dt:g} s. "
               "Charges: Formulation V to "
               f"{study.soc_stop:g} % SOC at {float(p2d.I_max):.0f} and "
@@ -147,4 +149,62 @@ def _summary(out: Path, study: EstimationStudy, runs: list[EstimationRun],
     write_text(out / f"{STEM}.json", json.dumps(_jsonable(
         {"status": status, "study": study.settings(), "runs": rows, "notes": notes}),
         indent=1) + "\n")
+    return rows
+
+
+def load_runs(folder: str | Path, study: EstimationStudy | None = None
+              ) -> list[EstimationRun]:
+    """The runs whose files are in ``folder`` (``<run>.csv`` and ``<run>-dense.csv`` with
+    the study's run names, e.g. made by separate processes into one folder), in the
+    study's order: open loop, then per charge case state feedback and the estimators.
+    Identity from the name; a charge's outcome from its ``<run>.json``."""
+    import pandas as pd
+
+    from lionmpc.studies._health import RunHealth
+
+    study = study or EstimationStudy()
+    folder = Path(folder)
+    cases = {f"charge{float(study.charge_study(c).I_max):.0f}": c for c in ("base", "stress")}
+    runs = []
+    for path in sorted(folder.glob("*-dense.csv")):
+        name = path.name.removesuffix("-dense.csv")
+        parts = name.split("-")
+        head = parts[0]
+        if (head != "open" and head not in cases) or not (folder / f"{name}.csv").exists():
+            continue
+        mode, case = ("open", "open") if head == "open" else ("charge", cases[head])
+        est, bias, guess = (STATE, "none", float("nan")) if parts[1:] == [STATE] else (
+            parts[1], parts[2], float(parts[3].removeprefix("guess")))
+        steps = pd.read_csv(folder / f"{name}.csv")
+        side = folder / f"{name}.json"
+        outcome, detail = "completed", f"{len(steps)} samples"
+        if side.exists():
+            data = json.loads(side.read_text())
+            outcome = {"stop condition": "stop condition", "completed": "completed"}.get(
+                data.get("outcome"), "failed")
+            detail = str(data.get("stop_reason") or detail)
+        health = RunHealth(name=name, n_steps=len(steps), failed_steps=0, fallback_steps=0,
+                           fallback_time_s=0.0, outcome=outcome, detail=detail,
+                           controller=mode == "charge")
+        I_max = float(study.charge_study(case).I_max) if mode == "charge" else float("nan")
+        params = [c for c in steps.columns if c.startswith("Estimator ") and "[" in c
+                  and not c.startswith(("Estimator std", "Estimator SOC std",
+                                        "Estimator update", "Estimator solve"))]
+        runs.append(EstimationRun(name=name, mode=mode, case=case, estimator=est, bias=bias,
+                                  soc_guess=guess, steps=steps, dense=pd.read_csv(path),
+                                  health=health, I_max=I_max, parameters=params))
+    order = {"open": 0, "base": 1, "stress": 2}
+    runs.sort(key=lambda r: (order[r.case], r.estimator != STATE, r.estimator, r.bias,
+                             r.soc_guess))
+    return runs
+
+
+def summarize_folder(folder: str | Path, study: EstimationStudy | None = None
+                     ) -> list[dict[str, Any]]:
+    """Write the summary and figures of the runs in ``folder`` (:func:`load_runs`);
+    returns the summary rows."""
+    study = study or EstimationStudy()
+    runs = load_runs(folder, study)
+    rows = _summary(Path(folder), study, runs, [])
+    _figures(Path(folder), study, runs)
     return rows
