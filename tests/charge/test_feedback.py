@@ -28,3 +28,16 @@ def test_charge_with_mhe_feedback_runs_from_a_wrong_guess(tmp_path):
     assert dense["Plant Cell voltage [V]"].max() <= 4.2 + 1e-3
     with pytest.raises(ValueError, match="apply to --feedback ekf or mhe"):
         ChargeConfig(feedback="state", soc_guess=40.0)
+
+
+def test_bias_choices_are_the_bias_removals_and_need_an_estimator():
+    from lionmpc.charge.config import BIASES
+    from lionmpc.estimation.augment import BIAS_KINDS
+
+    assert BIASES == ("none", *BIAS_KINDS)
+    assert ChargeConfig(feedback="ekf", bias="parameters").bias == "parameters"
+    with pytest.raises(ValueError, match=r"--bias apply to --feedback ekf or mhe"):
+        ChargeConfig(bias="disturbance")
+    with pytest.raises(ValueError, match=r"--bias \(feedback.bias\) must be one of none, "
+                                         "parameters, disturbance"):
+        ChargeConfig(feedback="ekf", bias="offset")

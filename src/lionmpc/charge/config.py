@@ -40,7 +40,10 @@ Decisions:
   from ``feedback.soc_guess`` (default: the true start SOC), set up as in the
   estimation study (:func:`lionmpc.studies.estimation.estimators.make_estimator`:
   initial covariance along the SOC direction, 30 points std). With output feedback the
-  controller backs its output bounds off by the estimate's covariance.
+  controller backs its output bounds off by the estimate's covariance. ``feedback.bias``
+  removes the model-plant bias of the estimate: ``"parameters"`` (joint estimation of
+  the controller cell's ``Ds_p`` and ``k_p``) or ``"disturbance"`` (a voltage bias),
+  :mod:`lionmpc.estimation.augment`.
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ from typing import Any
 
 OBJECTIVES = ("soc", "voltage", "min-time")
 FEEDBACKS = ("state", "ekf", "mhe")
+#: bias removal of an output-feedback estimator (``lionmpc.estimation.augment.BIAS_KINDS``)
+BIASES = ("none", "parameters", "disturbance")
 TRANSCRIPTIONS = ("collocation", "shooting")
 SOLVERS = ("ipopt", "sqpmethod")
 
@@ -154,6 +159,9 @@ OPTIONS: tuple[Option, ...] = (
            lo=0.0, hi=0.1),
     Option("feedback", "soc_guess", float, None, "the estimator's initial SOC estimate "
            "(default: the true start SOC)", "%", lo=0.0, hi=100.0),
+    Option("feedback", "bias", str, "none", "bias removal of the estimator: 'none', "
+           "'parameters' (joint estimation of Ds_p and k_p) or 'disturbance' (a voltage "
+           "bias state)", choices=BIASES),
     Option("feedback", "seed", int, 0, "seed of the measurement noise", lo=0, hi=2**31 - 1),
     Option("run", "t_max", float, 5400.0, "longest charge", "s", lo=1.0, hi=1e6),
     Option("run", "soc_stop", float, None, "stop once the plant SOC reaches this (default: "
@@ -234,6 +242,7 @@ class ChargeConfig:
     feedback: str = "state"
     noise_v: float = 0.0
     soc_guess: float | None = None
+    bias: str = "none"
     seed: int = 0
     t_max: float = 5400.0
     soc_stop: float | None = None
@@ -259,8 +268,10 @@ class ChargeConfig:
         if self.v_min is not None and self.v_max is not None and not self.v_min < self.v_max:
             raise ValueError(f"{o['v_min'].where} = {self.v_min} must be < "
                              f"{o['v_max'].where} = {self.v_max}")
-        if self.feedback == "state" and (self.noise_v > 0 or self.soc_guess is not None):
-            raise ValueError(f"{o['noise_v'].flag} and {o['soc_guess'].flag} apply to "
+        if self.feedback == "state" and (self.noise_v > 0 or self.soc_guess is not None
+                                         or self.bias != "none"):
+            raise ValueError(f"{o['noise_v'].flag}, {o['soc_guess'].flag} and "
+                             f"{o['bias'].flag} apply to "
                              f"{o['feedback'].flag} ekf or mhe (state feedback measures no "
                              "voltage)")
         parse_mismatch(self.plant_mismatch)  # syntax checked before anything runs

@@ -223,7 +223,7 @@ def _estimator(cfg: ChargeConfig, plant: Any, plant_cell: Any, model_cell: Any,
         guess = res["soc_start"]
     # the estimation study's set-up (covariances along the SOC direction); a filter needs
     # R_v > 0: 1 mV floor
-    return make_estimator(cfg.feedback, getattr(cfg, "bias", "none"), model_cell, cfg.dt,
+    return make_estimator(cfg.feedback, cfg.bias, model_cell, cfg.dt,
                           guess, v_noise=max(cfg.noise_v, 1e-3))
 
 
