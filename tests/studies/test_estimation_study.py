@@ -162,8 +162,9 @@ def test_ekf_from_both_wrong_guesses_meets_the_soc_targets_open_loop():
     for guess in (5.0, 65.0):
         run = run_open_loop(study, "ekf", "none", guess, cells)
         [row] = summary_rows([run])
-        # measured 0.8 / 0.8 (guess 5) and 0.8 / 0.8 points (guess 65) on Table AIV's
-        # model of the Table AIII plant: the targets (2 and 1 points) hold with margin
+        # measured (from 10 min on / at the end) 1.11 / 0.79 (guess 5) and 0.76 / 0.74
+        # points (guess 65) on Table AIV's model of the Table AIII plant: within the
+        # targets (2 and 1 points)
         assert row["soc_err_0"] > 5.0  # it did start wrong
         assert row["soc_err_10min"] <= 2.0 and row["soc_err_end"] <= 1.0, row
 
@@ -176,6 +177,7 @@ def test_formulation_v_with_the_ekf_keeps_the_bounds_and_the_charge_time():
     ekf = run_charge(study, "base", "ekf", "none", 5.0, cells)
     ref = state_reference([state, ekf])["base"]
     [_, row] = summary_rows([state, ekf])
-    # measured: t95 976 s against 925 s (5.5 %), eta_min +63 mV, V_max 4.180 V
+    # measured (with the back-off of the bounds): t95 991 s against 925 s (7.2 %),
+    # eta_min +62.6 mV, V_max 4.1754 V
     assert np.isfinite(ref) and row["t95_rel"] <= 0.10
     assert row["eta_min_V"] >= -2e-3 and row["V_max_V"] <= 4.205
