@@ -10,6 +10,7 @@ estimator update per sample; ratios against the state-feedback run's NMPC solve.
 estimators alone (no NMPC) are timed by ``benchmarks/bench_estimators.py``.
 
     python benchmarks/bench_output_feedback.py [--steps 20] [--estimators ekf mhe]
+        [--bias none|parameters|disturbance]
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None,
                     help="closed-loop steps (default: until 95 %% SOC, ~33 steps)")
     ap.add_argument("--estimators", nargs="+", default=["ekf", "mhe"])
+    ap.add_argument("--bias", default="none", help="bias removal of the estimators "
+                    "(none, parameters, disturbance)")
     args = ap.parse_args()
     changes = {"t_charge": 30.0 * args.steps} if args.steps else {}
     study = EstimationStudy(**changes)
@@ -52,7 +55,7 @@ def main() -> None:
         if not available(kind):
             print(f"{kind:10s} not available in this version")
             continue
-        s = run_charge(study, "base", kind, "none", 5.0, cells).steps
+        s = run_charge(study, "base", kind, args.bias, 5.0, cells).steps
         upd = s[COL_UPDATE].to_numpy(dtype=float)
         tot = upd + s[SOLVE].to_numpy(dtype=float)
         u, t = _stats(upd), _stats(tot)

@@ -34,7 +34,7 @@ def test_bias_choices_are_the_bias_removals_and_need_an_estimator():
     from lionmpc.charge.config import BIASES
     from lionmpc.estimation.augment import BIAS_KINDS
 
-    assert BIASES == ("none", *BIAS_KINDS)
+    assert tuple(BIASES) == ("none", *BIAS_KINDS)
     assert ChargeConfig(feedback="ekf", bias="parameters").bias == "parameters"
     with pytest.raises(ValueError, match=r"--bias apply to --feedback ekf or mhe"):
         ChargeConfig(bias="disturbance")

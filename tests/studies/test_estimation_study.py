@@ -181,3 +181,26 @@ def test_formulation_v_with_the_ekf_keeps_the_bounds_and_the_charge_time():
     # eta_min +62.6 mV, V_max 4.1754 V
     assert np.isfinite(ref) and row["t95_rel"] <= 0.10
     assert row["eta_min_V"] >= -2e-3 and row["V_max_V"] <= 4.205
+
+
+def test_a_folder_of_runs_gives_the_same_summary_again(quick, tmp_path):
+    import shutil
+
+    from lionmpc.studies.estimation.reproduce import summarize_folder
+
+    _, folder, summary = quick
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for f in folder.glob("*"):
+        if f.suffix in (".csv", ".json") and not f.name.startswith("estimation-summary"):
+            shutil.copy(f, copy / f.name)
+    rows = summarize_folder(copy, QUICK)
+    assert [r["run"] for r in rows] == [r["run"] for r in summary["runs"]]
+    for new, old in zip(rows, summary["runs"], strict=True):
+        for key in ("soc_err_0", "soc_err_10min", "soc_err_end", "eta_min_V", "V_max_V",
+                    "verdict"):
+            a, b = new[key], old[key]
+            assert (b is None and math.isnan(a)) or a == b, (new["run"], key)
+    assert (copy / "estimation-summary.md").read_text().split("## Summary")[1].split(
+        "## How")[0] == (folder / "estimation-summary.md").read_text().split(
+        "## Summary")[1].split("## How")[0]
