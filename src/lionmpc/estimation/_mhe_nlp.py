@@ -28,6 +28,29 @@ def inv_factor(P: np.ndarray) -> np.ndarray:
 
 
 
+def kalman_update(P: np.ndarray, C: np.ndarray, R: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF's covariance update (Joseph form) with output Jacobian ``C``: returns
+    the updated ``P`` and the innovation covariance ``S = C P C' + R``."""
+    S = C @ P @ C.T + R
+    K = np.linalg.solve(S, C @ P).T
+    IKC = np.eye(P.shape[0]) - K @ C
+    return IKC @ P @ IKC.T + K @ R @ K.T, S
+
+
+def riccati(P0: np.ndarray, A: list[np.ndarray], Cs: list[np.ndarray], Q: np.ndarray,
+            R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF recursion from ``P0`` (prior at the window start) through the window:
+    update with ``C_0``, then predict with ``A_j`` and update with ``C_j``. Returns the
+    covariance at the window end and the innovation covariance of its last sample."""
+    P, S = P0.copy(), None
+    for j, Cj in enumerate(Cs):
+        if j > 0:
+            P = A[j - 1] @ P @ A[j - 1].T + Q
+        P, S = kalman_update(P, Cj, R)
+    return 0.5 * (P + P.T), S
+
+
 class WindowNLP:
     """The window NLP of an estimator (built once for its ``N``), with the helpers that
     work on its decision vector ``w``: ``[x_0, z_0, block_1, ..., block_{N-1}]``, block
@@ -188,8 +211,11 @@ class WindowNLP:
             return held
         xu = np.concatenate([x, u])
         V0 = np.concatenate([np.tile(x, K), np.tile(zc, K)])
-        V = np.asarray(self._interval_solve(V0, xu)).ravel()
-        r = np.asarray(self._interval_res(V, xu)).ravel()
+        try:
+            V = np.asarray(self._interval_solve(V0, xu)).ravel()
+            r = np.asarray(self._interval_res(V, xu)).ravel()
+        except Exception:  # try IDAS below
+            V = r = np.full(1, np.nan)
         if np.all(np.isfinite(V)) and np.max(np.abs(r)) < 1e-8:
             return (V[:nx * K].reshape(nx, K, order="F"),
                     V[nx * K:].reshape(nz, K, order="F"))
@@ -239,9 +265,11 @@ class WindowNLP:
         one sample if the window slid, interval ``n - 1`` (the newest) from the
         prediction ``Xc_new, Zc_new``, masked intervals held at the prediction."""
         nx, nz, K, N = self.nx, self.nz, self.K, self.N
-        if w_prev is None:  # first sample
-            w = np.empty(self.nw)
-            w[:nx], w[nx:nx + nz] = np.clip(x_pred, self.x_lb, self.x_ub), z_pred
+        held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
+                               np.tile(z_pred, K), np.zeros(nx)])
+        if w_prev is None:  # first sample (or no usable previous solution)
+            w = np.concatenate([np.clip(x_pred, self.x_lb, self.x_ub), z_pred,
+                                np.tile(held, N - 1)])
         else:
             w = w_prev.copy()
             if slide and N > 1:  # drop the oldest sample
@@ -256,8 +284,6 @@ class WindowNLP:
                                           ).ravel(order="F"), Zc_new.ravel(order="F"),
                                   np.zeros(nx)])
             w[self.block(n - 1)] = blk
-        held = np.concatenate([np.tile(np.clip(x_pred, self.x_lb, self.x_ub), K),
-                               np.tile(z_pred, K), np.zeros(nx)])
         for i in range(n, N):  # masked intervals: held at the newest state
             w[self.block(i)] = held
         return w

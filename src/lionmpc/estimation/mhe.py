@@ -70,8 +70,10 @@ Decisions [decision]:
 * **Failures**: a solve that does not converge (IPOPT status other than solved /
   solved to acceptable level, an exception, non-finite values) is not used: the sample
   falls back to an EKF predict + update from the previous estimate and covariance; the
-  reason is kept in :attr:`statuses`, the count in :attr:`failed_solves`. :meth:`observe`
-  never raises (arguments are checked when the estimator is built).
+  reason is kept in :attr:`statuses`, the count in :attr:`failed_solves`. Any other
+  error inside a sample is handled alike (the sample's data stay in the window, the
+  next arrival update starts from the prior). :meth:`observe` never raises once the
+  estimator is built, except for measurements or inputs of the wrong size.
 """
 
 from __future__ import annotations
@@ -83,7 +85,7 @@ from typing import Any
 
 import numpy as np
 
-from lionmpc.estimation._mhe_nlp import WindowNLP
+from lionmpc.estimation._mhe_nlp import WindowNLP, kalman_update, riccati
 from lionmpc.estimation.ekf import ExtendedKalmanFilter, _cov
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import IntegratorOptions
@@ -126,9 +128,10 @@ class MovingHorizonEstimator:
         model, dt, measured, Q_w, R_v, x0, z0, P0, options, x_lb, x_ub: as for
             :class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter` (``Q_w``, ``R_v`` and
             ``P0`` must be positive definite here). ``options`` are the integrator
-            options of the arrival-cost EKF, of its fallback and of the prediction
-            (initial guess) of each new interval; ``x_lb``/``x_ub`` are bounds of the NLP
-            on the differential states at every collocation node.
+            options of the EKF steps after a failed solve (the fallback and the next
+            arrival update) and of the IDAS prediction used when Newton's method on the
+            collocation equations fails; ``x_lb``/``x_ub`` are bounds of the NLP on the
+            differential states at every collocation node (``x0`` must lie within).
         N: window length [samples] (measurements; ``N - 1`` intervals), 1..1000.
             ``N = 1`` is an iterated EKF update (a nonlinear MAP update at each sample).
         collocation_degree: Radau degree per element (1..9); default the controller's.
@@ -228,40 +231,27 @@ class MovingHorizonEstimator:
         self._last: dict[str, Any] = {}
 
     # ----- helpers ----------------------------------------------------------------------
-    def _riccati(self, A: list[np.ndarray], Cs: list[np.ndarray]
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """EKF recursion from ``P_bar`` through the window: (P at the window end, the
-        innovation covariance S of the last sample)."""
-        P, I = self.P_bar.copy(), np.eye(self.nx)
-        S = Cs[0] @ P @ Cs[0].T + self.R_v
-        for j, Cj in enumerate(Cs):
-            if j > 0:
-                P = A[j - 1] @ P @ A[j - 1].T + self.Q_w
-            S = Cj @ P @ Cj.T + self.R_v
-            Kg = np.linalg.solve(S, Cj @ P).T
-            IKC = I - Kg @ Cj
-            P = IKC @ P @ IKC.T + Kg @ self.R_v @ Kg.T
-        return 0.5 * (P + P.T), S
-
     def _arrival_update(self) -> str:
         """Move ``x_bar, P_bar`` from the leaving sample to the next one: an EKF step
         (update with the leaving sample, predict over the first interval) linearized at
         the previous window's solution, whose estimate of the new start sample is the
         new ``x_bar``; after a fallback sample (no solution), an IDAS EKF step from the
-        leaving sample's estimate. Returns "" or a failure note."""
-        Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(self._w))
-        if self._lin is not None:
-            A, Cs = self._lin
-            P, C = self.P_bar, Cs[0]
-            S = C @ P @ C.T + self.R_v
-            Kg = np.linalg.solve(S, C @ P).T
-            IKC = np.eye(self.nx) - Kg @ C
-            P = IKC @ P @ IKC.T + Kg @ self.R_v @ Kg.T
-            P = A[0] @ P @ A[0].T + self.Q_w
-            self.x_bar, self.P_bar = np.clip(Xs[:, 1], self.x_lb, self.x_ub), 0.5 * (P + P.T)
-            return ""
+        leaving sample's estimate (from ``x_bar`` itself if there is no trajectory, after
+        an unforeseen error). Returns "" or a failure note."""
+        if self._w is not None:
+            Xs, Zs = (np.asarray(m) for m in self._nlp.traj_fn(self._w))
+            if self._lin is not None:
+                A, Cs = self._lin
+                P = kalman_update(self.P_bar, Cs[0], self.R_v)[0]
+                P = A[0] @ P @ A[0].T + self.Q_w
+                self.x_bar = np.clip(Xs[:, 1], self.x_lb, self.x_ub)
+                self.P_bar = 0.5 * (P + P.T)
+                return ""
+            x_start, z_start, x_next = Xs[:, 0], Zs[:, 0], Xs[:, 1]
+        else:
+            x_start, z_start, x_next = self.x_bar, self.z, self.x
         ekf = self._ekf
-        ekf.x, ekf.z, ekf.P = Xs[:, 0].copy(), Zs[:, 0].copy(), self.P_bar.copy()
+        ekf.x, ekf.z, ekf.P = x_start.copy(), z_start.copy(), self.P_bar.copy()
         try:
             ekf.update(self._Y[0], self._U[0])
             ekf.predict(self._U[1])
@@ -270,8 +260,7 @@ class MovingHorizonEstimator:
             self.x_bar, self.P_bar = ekf.x.copy(), 0.5 * (ekf.P + ekf.P.T)
             note = ""
         except Exception as err:  # keep the previous solution's estimate
-            self.x_bar = np.clip(Xs[:, 1] if Xs.shape[1] > 1 else Xs[:, 0], self.x_lb,
-                                 self.x_ub)
+            self.x_bar = np.clip(x_next, self.x_lb, self.x_ub)
             self.P_bar = self.P_bar + self.Q_w
             note = f"arrival update failed ({' '.join(str(err).split())[:120]})"
         ekf.innovations.clear()
@@ -292,6 +281,28 @@ class MovingHorizonEstimator:
         if u.size != self.nu:
             raise ValueError(f"u_prev must hold {self.nu} value(s), got {u.size}")
         y = y_all[self._idx]
+        Y0, U0, n_innov = self._Y, self._U, len(self.innovations)
+        try:
+            return self._observe(y, u)
+        except Exception as exc:  # anything unforeseen: recorded, EKF step, data kept
+            self._Y = np.vstack([Y0, y])[-self.N:]
+            self._U = np.vstack([U0, u])[-self.N:]
+            del self.innovations[n_innov:]
+            self.innovations.append(np.full(self.ny, np.nan))
+            self.failed_solves += 1
+            S = self._fallback(y, u)
+            self._w, self._lin, self._lam = None, None, None
+            status = f"fallback (EKF): {type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+            self.statuses.append(status)
+            self.iterations.append(0)
+            self.solve_times.append(float("nan"))
+            self._last = {"innovation": self.innovations[-1], "S": S, "iterations": 0,
+                          "solve_time": float("nan"), "status": status,
+                          "objective": float("nan"), "window": self._Y.shape[0]}
+            self._started = True
+            return self.x.copy(), self.z.copy()
+
+    def _observe(self, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         notes = []
         # the prediction of this sample from the previous estimate (= the new interval's
         # initial guess); the first sample has no interval
@@ -351,7 +362,7 @@ class MovingHorizonEstimator:
                 if not (np.all(np.isfinite(w)) and np.all(np.isfinite(Xs))):
                     raise RuntimeError("non-finite solution")
                 A, Cs = self._nlp.linearize(w, self._U, n, Xs, Zs)
-                P, S = self._riccati(A, Cs)
+                P, S = riccati(self.P_bar, A, Cs, self.Q_w, self.R_v)
                 if not np.all(np.isfinite(P)):
                     raise RuntimeError("non-finite covariance")
                 self._w, self._lin = w, (A, Cs)
