@@ -74,25 +74,32 @@ def plot_estimates(runs: list[EstimationRun], path: Path, title: str) -> None:
     _save(fig, path)
 
 
-def plot_parameters(runs: list[EstimationRun], path: Path) -> bool:
-    """The estimated parameters/disturbances per sample (one panel each); False (no
-    file) when no run estimates any."""
+def plot_parameters(runs: list[EstimationRun], path: Path,
+                    reference: dict[str, tuple[float, float]] | None = None) -> bool:
+    """The estimated parameters/disturbances per sample (one panel each; ``reference``:
+    column -> (plant value, model value), drawn as black dashed and gray dotted lines);
+    False (no file) when no run estimates any."""
     cols = list(dict.fromkeys(c for r in runs for c in parameter_columns(r)))
     if not cols:
         return False
     from lionmpc.plotting import pyplot
 
     plt = pyplot()
-    fig, ax = plt.subplots(len(cols), 1, figsize=(7.5, 2.2 * len(cols) + 1), sharex=True,
+    fig, ax = plt.subplots(len(cols), 1, figsize=(7.5, 2.6 * len(cols) + 1), sharex=True,
                            squeeze=False)
+    with_cols = [r for r in runs if parameter_columns(r)]
     for j, col in enumerate(cols):
-        for i, r in enumerate(runs):
+        for i, r in enumerate(with_cols):
             if col in r.steps:
                 ax[j, 0].plot(r.steps[COL_T] / 60.0, r.steps[col], color=f"C{i % 10}",
                               label=r.name)
-        ax[j, 0].set_ylabel(col.removeprefix("Estimator "), fontsize=8)
+        if reference and col in reference:
+            plant, model = reference[col]
+            ax[j, 0].axhline(plant, ls="--", color="k", lw=1.0, label="plant")
+            ax[j, 0].axhline(model, ls=":", color="gray", lw=1.0, label="model (prior)")
+        ax[j, 0].set_ylabel(col.removeprefix("Estimator "), fontsize=7)
         ax[j, 0].grid(alpha=0.3)
-    ax[0, 0].legend(fontsize=6)
+    ax[0, 0].legend(fontsize=6, ncol=2)
     ax[-1, 0].set_xlabel("Time [min]")
     _save(fig, path)
     return True

@@ -105,7 +105,7 @@ def _figures(out: Path, study: EstimationStudy, runs: list[EstimationRun]) -> No
                        f"Open loop: plant at {study.soc0:g} % under 1C pulses, "
                        f"{study.v_noise * 1e3:g} mV voltage noise")
     plot_parameters([r for r in runs if r.estimator != STATE], out /
-                    "estimation-parameters.png")
+                    "estimation-parameters.png", _reference(study))
     for case in study.charges:
         group = [r for r in runs if r.mode == "charge" and r.case == case]
         if not group:
@@ -118,6 +118,23 @@ def _figures(out: Path, study: EstimationStudy, runs: list[EstimationRun]) -> No
         if est:
             plot_estimates(est, out / f"charge-{i_max:.0f}A-estimates.png",
                            f"Formulation V at {i_max:.0f} A/m2: the estimators in the loop")
+
+
+def _reference(study: EstimationStudy) -> dict[str, tuple[float, float]]:
+    """Column -> (plant value, model value) of the parameters a bias removal estimates
+    (their labels as :func:`lionmpc.models.p2d.symbolic.parameter_label` writes them)."""
+    try:
+        from lionmpc.estimation.augment import p2d_voltage_estimator
+        from lionmpc.models.p2d.symbolic import parameter_label
+    except ImportError:
+        return {}
+    import inspect
+
+    names = inspect.signature(p2d_voltage_estimator).parameters["parameters"].default
+    plant, model = study.p2d.plant.params, study.p2d.model.params
+    return {f"Estimator {parameter_label(model, n)}": (float(getattr(plant, n)),
+                                                       float(getattr(model, n)))
+            for n in names}
 
 
 def _summary(out: Path, study: EstimationStudy, runs: list[EstimationRun],
