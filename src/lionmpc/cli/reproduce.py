@@ -40,6 +40,10 @@ on stderr; the other studies still run); 130 / 143 interrupted by SIGINT / SIGTE
 (completed runs are kept on disk, the interrupted study's summary is headed
 "INTERRUPTED (incomplete)", "done" is never printed).
 
+estimation (not part of all): output feedback on the paper's cells, EKF and MHE with
+and without bias removal, open loop and Formulation V charges beside state feedback
+(docs/estimation.md); it keeps no run records (--resume runs it again).
+
 Solver and integrator diagnostics go to <out>/log.txt; one line at the end says how
 many there were. Progress bars stay on the terminal.
 
