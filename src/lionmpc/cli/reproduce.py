@@ -55,7 +55,7 @@ last completed step, the remaining runs (and the cheap CC-CV runs) run normally.
 """
 
 #: the studies of ``reproduce all`` (``cccv`` is part of ``p2d``; alone it is extra;
-#: ``estimation`` takes ~15 min, too long for ``all``)
+#: ``estimation`` takes ~6 min, too long for ``all``)
 STUDIES = ("thinfilm", "p2d-model", "p2d")
 EXTRA = ("cccv", "estimation")
 
