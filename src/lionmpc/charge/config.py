@@ -34,9 +34,16 @@ Decisions:
   earlier run folder (``start.from_run``), which must be of the same plant cell and
   discretization (checked).
 * **Feedback.** ``"state"``: the plant state mapped onto the controller's cell (same
-  through-plane points); ``"ekf"``: an extended Kalman filter on the controller's model
-  from the measured voltage, with noise ``feedback.noise_v`` [V] (std) added to the
-  measurement, starting from ``feedback.soc_guess`` (default: the true start SOC).
+  through-plane points); ``"ekf"``: an extended Kalman filter, ``"mhe"``: a moving
+  horizon estimator (10 samples), each on the controller's model from the measured
+  voltage, with noise ``feedback.noise_v`` [V] (std) added to the measurement, starting
+  from ``feedback.soc_guess`` (default: the true start SOC), set up as in the
+  estimation study (:func:`lionmpc.studies.estimation.estimators.make_estimator`:
+  initial covariance along the SOC direction, 30 points std). With output feedback the
+  controller backs its output bounds off by the estimate's covariance. ``feedback.bias``
+  removes the model-plant bias of the estimate: ``"parameters"`` (joint estimation of
+  the controller cell's ``Ds_p`` and ``k_p``) or ``"disturbance"`` (a voltage bias),
+  :mod:`lionmpc.estimation.augment`.
 """
 
 from __future__ import annotations
@@ -52,7 +59,9 @@ from pathlib import Path
 from typing import Any
 
 OBJECTIVES = ("soc", "voltage", "min-time")
-FEEDBACKS = ("state", "ekf")
+FEEDBACKS = ("state", "ekf", "mhe")
+#: bias removal of an output-feedback estimator (``lionmpc.estimation.augment.BIAS_KINDS``)
+BIASES = ("none", "parameters", "disturbance")
 TRANSCRIPTIONS = ("collocation", "shooting")
 SOLVERS = ("ipopt", "sqpmethod")
 
@@ -143,12 +152,16 @@ OPTIONS: tuple[Option, ...] = (
            "(default 0 %; not with --from-run)", "%", lo=0.0, hi=100.0),
     Option("start", "from_run", str, "", "start from the end state of this earlier "
            "'lionmpc charge' run folder"),
-    Option("feedback", "feedback", str, "state", "'state' (full state feedback) or 'ekf' "
-           "(extended Kalman filter on the measured voltage)", choices=FEEDBACKS),
+    Option("feedback", "feedback", str, "state", "'state' (full state feedback), 'ekf' "
+           "(extended Kalman filter on the measured voltage) or 'mhe' (moving horizon "
+           "estimator, 10 samples, on the measured voltage)", choices=FEEDBACKS),
     Option("feedback", "noise_v", float, 0.0, "measurement noise on the voltage (std)", "V",
            lo=0.0, hi=0.1),
-    Option("feedback", "soc_guess", float, None, "the EKF's initial SOC estimate "
+    Option("feedback", "soc_guess", float, None, "the estimator's initial SOC estimate "
            "(default: the true start SOC)", "%", lo=0.0, hi=100.0),
+    Option("feedback", "bias", str, "none", "bias removal of the estimator: 'none', "
+           "'parameters' (joint estimation of Ds_p and k_p) or 'disturbance' (a voltage "
+           "bias state)", choices=BIASES),
     Option("feedback", "seed", int, 0, "seed of the measurement noise", lo=0, hi=2**31 - 1),
     Option("run", "t_max", float, 5400.0, "longest charge", "s", lo=1.0, hi=1e6),
     Option("run", "soc_stop", float, None, "stop once the plant SOC reaches this (default: "
@@ -229,6 +242,7 @@ class ChargeConfig:
     feedback: str = "state"
     noise_v: float = 0.0
     soc_guess: float | None = None
+    bias: str = "none"
     seed: int = 0
     t_max: float = 5400.0
     soc_stop: float | None = None
@@ -254,9 +268,12 @@ class ChargeConfig:
         if self.v_min is not None and self.v_max is not None and not self.v_min < self.v_max:
             raise ValueError(f"{o['v_min'].where} = {self.v_min} must be < "
                              f"{o['v_max'].where} = {self.v_max}")
-        if self.feedback == "state" and (self.noise_v > 0 or self.soc_guess is not None):
-            raise ValueError(f"{o['noise_v'].flag} and {o['soc_guess'].flag} apply to "
-                             f"{o['feedback'].flag} ekf (state feedback measures no voltage)")
+        if self.feedback == "state" and (self.noise_v > 0 or self.soc_guess is not None
+                                         or self.bias != "none"):
+            raise ValueError(f"{o['noise_v'].flag}, {o['soc_guess'].flag} and "
+                             f"{o['bias'].flag} apply to "
+                             f"{o['feedback'].flag} ekf or mhe (state feedback measures no "
+                             "voltage)")
         parse_mismatch(self.plant_mismatch)  # syntax checked before anything runs
 
     def replace(self, **changes: Any) -> ChargeConfig:

@@ -1,0 +1,238 @@
+"""The study's estimators by name, and a recorder of what they report each sample.
+
+``make_estimator(kind, bias, ...)`` builds ``"ekf"``
+(:class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) or ``"mhe"``
+(:class:`lionmpc.estimation.mhe.MovingHorizonEstimator`), on the controller's model,
+measuring the cell voltage, from a rested cell at the guessed SOC, with the SOC-direction
+covariances of :mod:`.config`; ``bias`` other than ``"none"`` wraps it with
+:mod:`lionmpc.estimation.augment`. A kind whose module is not installed is not
+:func:`available` (the study skips it and says so).
+
+:mod:`lionmpc.estimation.augment` gives the bias removal: ``"parameters"`` (joint
+estimation of ``Ds_p`` and ``k_p`` as log factors) or ``"disturbance"`` (a voltage bias
+state), the inner estimator running on the augmented model and the controller getting
+the physical state.
+
+:class:`Tracked` forwards the closed loop's calls to the estimator and keeps its
+:meth:`diagnostics` per sample (innovation, NIS, estimated parameters, ...).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.models.p2d import P2DCell
+from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
+from lionmpc.studies.estimation.config import (
+    MHE_N,
+    P0_FLOOR,
+    Q_FLOOR,
+    Q_SOC,
+    SIGMA_SOC,
+    EstimationStudy,
+)
+
+#: the module and class of each estimator kind
+KINDS = {"ekf": ("lionmpc.estimation.ekf", "ExtendedKalmanFilter"),
+         "mhe": ("lionmpc.estimation.mhe", "MovingHorizonEstimator")}
+NO_BIAS = "none"
+AUGMENT = "lionmpc.estimation.augment"
+
+
+def _module(name: str) -> Any:
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        return None
+
+
+def available(kind: str) -> bool:
+    """Whether the estimator ``kind`` can be built here."""
+    mod = _module(KINDS[kind][0])
+    return mod is not None and hasattr(mod, KINDS[kind][1])
+
+
+def bias_kinds() -> tuple[str, ...]:
+    """The bias-removal kinds that can be built here: ``"none"`` and those of
+    :mod:`lionmpc.estimation.augment` (its ``BIAS_KINDS``, when that module exists)."""
+    mod = _module(AUGMENT)
+    kinds = tuple(getattr(mod, "BIAS_KINDS", ())) if mod is not None else ()
+    return (NO_BIAS, *kinds)
+
+
+def covariances(cell: P2DCell, soc_guess: float, sigma_soc: float = SIGMA_SOC,
+                q_soc: float = Q_SOC, p0_floor: float = P0_FLOOR, q_floor: float = Q_FLOOR
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``(P0, Q_w)`` along the SOC direction ``d`` at the guess (see :mod:`.config`;
+    ``d`` from :func:`lionmpc.estimation.observability.p2d_soc_direction`):
+    ``P0 = sigma_soc^2 d d' + p0_floor I``, ``Q_w = q_soc d d' + q_floor I``."""
+    from lionmpc.estimation.observability import p2d_soc_direction
+
+    d = p2d_soc_direction(cell, soc_guess)
+    eye = np.eye(d.size)
+    return (sigma_soc**2 * np.outer(d, d) + p0_floor * eye,
+            q_soc * np.outer(d, d) + q_floor * eye)
+
+
+def domain_bounds(cell: P2DCell) -> tuple[np.ndarray, np.ndarray]:
+    """The model's domain as bounds of ``x``: stoichiometries in [1e-4, 1 - 1e-4],
+    electrolyte ``c / c0`` in [1e-3, 10] (as :func:`~lionmpc.studies.p2d.runs.voltage_ekf`)."""
+    nx = cell.dae.nx
+    lb, ub = np.full(nx, 1e-4), np.full(nx, 1 - 1e-4)
+    xs = cell.layout.x_slices()
+    for key in ("c_p", "c_s", "c_n"):
+        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
+    return lb, ub
+
+
+def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_guess: float,
+                   v_noise: float, sigma_soc: float = SIGMA_SOC, q_soc: float = Q_SOC,
+                   p0_floor: float = P0_FLOOR, q_floor: float = Q_FLOOR,
+                   mhe_N: int = MHE_N) -> Any:
+    """The estimator ``kind`` with bias removal ``bias`` on ``model_cell``'s DAE sampled
+    every ``dt`` [s], measuring the voltage (``R_v = v_noise^2`` [V^2]), from a rested
+    cell at ``soc_guess`` [%], with :func:`covariances` (plus :func:`_augmentation`'s
+    priors for the extra states of a bias removal) and the conserved lithium inventory
+    as a pseudo-measurement, behind :class:`lionmpc.estimation.augment.AugmentedEstimator`
+    (which hands out the physical state); ``ValueError`` naming the kind when it is
+    unknown or not installed."""
+    if kind not in KINDS:
+        raise ValueError(f"estimator kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if not available(kind):
+        raise ValueError(f"estimator kind {kind!r} is not available ({KINDS[kind][0]} "
+                         "is not installed in this version)")
+    if bias not in bias_kinds():
+        raise ValueError(f"bias removal must be one of {', '.join(bias_kinds())}, got "
+                         f"{bias!r}")
+    if not (np.isfinite(v_noise) and v_noise > 0):
+        raise ValueError(f"v_noise must be > 0 V (the filter's R_v), got {v_noise!r}")
+    cls = getattr(_module(KINDS[kind][0]), KINDS[kind][1])
+    P0, Q_w = covariances(model_cell, soc_guess, sigma_soc, q_soc, p0_floor, q_floor)
+    x0, z0 = model_cell.initial_state(soc_guess)
+    lb, ub = domain_bounds(model_cell)
+    mod = _module(AUGMENT)
+    if bias != NO_BIAS:  # the extra states: random walks with their own prior and bounds
+        aug, (p0_e, q_e, lo_e, hi_e) = _augmentation(bias, model_cell)
+        ne, n = aug.n_extra, P0.shape[0]
+        P0 = np.block([[P0, np.zeros((n, ne))], [np.zeros((ne, n)), p0_e * np.eye(ne)]])
+        Q_w = np.block([[Q_w, np.zeros((n, ne))], [np.zeros((ne, n)), q_e * np.eye(ne)]])
+        x0, lb, ub = aug.augment(x0), np.r_[lb, np.full(ne, lo_e)], np.r_[ub, np.full(ne, hi_e)]
+    else:  # no extra states: the plain estimator behind the same interface
+        base = model_cell.dae
+        aug = mod.AugmentedModel(dae=base, base_nx=base.nx, kind="none", labels=(),
+                                 to_physical=lambda e: np.zeros(0), nominal_extra=np.zeros(0))
+    # the conserved lithium inventory as a pseudo-measurement (the bias removal's set-up:
+    # with an independent P0 per state a 30-point error otherwise leaves a wrong
+    # inventory, a lower negative and a higher positive stoichiometry, for tens of min)
+    measured, R = ["V"], [float(v_noise) ** 2]
+    pseudo: dict[str, float] = {}
+    inv_std = _augment_default("inventory_std")
+    if inv_std is not None:
+        xg, zg = model_cell.initial_state(soc_guess)
+        n_li = model_cell.dae.evaluate_outputs(xg, zg, [0.0])["n_Li_solid"]
+        measured.append("n_Li_solid")
+        R.append((inv_std * n_li) ** 2)
+        pseudo["n_Li_solid"] = n_li
+    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": np.diag(R), "x0": x0, "z0": z0,
+                              "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
+    if kind == "mhe":
+        kwargs["N"] = int(mhe_N)
+    inner = cls(aug.dae, float(dt), measured, **_accepted(cls, kwargs))
+    return mod.AugmentedEstimator(inner, aug, pseudo_measurements=pseudo)
+
+
+def _augment_default(name: str) -> Any:
+    """A default of :func:`lionmpc.estimation.augment.p2d_voltage_estimator` (the bias
+    removal's own measured choice; read from it, not copied)."""
+    fn = _module(AUGMENT).p2d_voltage_estimator
+    return inspect.signature(fn).parameters[name].default
+
+
+def _augmentation(bias: str, model_cell: P2DCell) -> tuple[Any, tuple[float, ...]]:
+    """The augmented model of ``bias`` and its extra states' (prior variance, walk
+    variance, lower, upper bound) [decision: those of
+    :func:`lionmpc.estimation.augment.p2d_voltage_estimator`: log factors of its
+    ``parameters`` (``Ds_p``, ``k_p``) with its ``parameter_std``/``parameter_walk``,
+    factors in [0.1, 10]; a voltage bias with its ``bias_std``/``bias_walk``, within
+    +-0.5 V]."""
+    mod, d = _module(AUGMENT), _augment_default
+    if bias == "parameters":
+        aug = mod.parameter_augmentation(model_cell, d("parameters"))
+        return aug, (d("parameter_std") ** 2, d("parameter_walk") ** 2,
+                     float(np.log(0.1)), float(np.log(10.0)))
+    if bias == "disturbance":
+        aug = mod.output_disturbance(model_cell.dae, ("V",))
+        return aug, (d("bias_std") ** 2, d("bias_walk") ** 2, -0.5, 0.5)
+    raise ValueError(f"bias removal {bias!r} has no set-up in the study (known: "
+                     "parameters, disturbance)")
+
+
+def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,
+                    soc_guess: float) -> Any:
+    """:func:`make_estimator` with the settings of ``study``."""
+    return make_estimator(kind, bias, model_cell, study.p2d.dt, soc_guess, study.v_noise,
+                          study.sigma_soc, study.q_soc, study.p0_floor, study.q_floor,
+                          study.mhe_N)
+
+
+def _accepted(fn: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The keyword arguments ``fn`` takes (all of them when it takes ``**kwargs``)."""
+    params = inspect.signature(fn).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return kwargs
+    return {k: v for k, v in kwargs.items() if k in params}
+
+
+class Tracked:
+    """An estimator whose :meth:`diagnostics` are kept after every :meth:`observe`
+    (``rows``: one dict per sample); everything else is forwarded. The SOC standard
+    deviation of the estimate, ``sqrt(g P g')`` with ``g = dSOC/dx``, is added as
+    ``"SOC std [%]"`` where the estimator has a ``covariance``."""
+
+    def __init__(self, inner: Any, model_cell: P2DCell) -> None:
+        self.inner = inner
+        self.rows: list[dict[str, float]] = []
+        dae = model_cell.dae
+        g = ca.Function("dsoc_dx", [dae.x, dae.z, dae.u],
+                        [ca.jacobian(dae.outputs["SOC"], dae.x)])
+        self._g = g
+        self._nx = dae.nx
+        #: labels of the estimated parameters/disturbances (bias removal), else empty
+        self.parameter_labels: list[str] = list(getattr(inner, "parameters", None) or {})
+
+    def observe(self, y_outputs: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray]:
+        x, z = self.inner.observe(y_outputs, u_prev)
+        row: dict[str, float] = {}
+        diag = getattr(self.inner, "diagnostics", None)
+        if callable(diag):
+            row.update({str(k): v for k, v in diag().items()})
+        else:  # an estimator without diagnostics(): its innovation history (the EKF's)
+            innov = getattr(self.inner, "innovations", None)
+            row["innovation V"] = float(innov[-1][0]) if innov else float("nan")
+            row["NIS"] = float("nan")
+        P = getattr(self.inner, "covariance", None)
+        if P is None:
+            P = getattr(self.inner, "P", None)
+        if P is not None:
+            P = np.asarray(P, dtype=float)
+            g = np.asarray(self._g(x[: self._nx], z, np.ravel(u_prev))).ravel()
+            if P.shape == (g.size, g.size):
+                row["SOC std [%]"] = float(np.sqrt(max(g @ P @ g, 0.0)))
+        self.rows.append(row)
+        return x, z
+
+    def get_state(self) -> dict[str, Any]:
+        return self.inner.get_state()
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.inner.set_state(state)
+
+    def __getattr__(self, name: str) -> Any:  # covariance, diagnostics, ... of the inner
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
