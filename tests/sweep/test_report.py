@@ -1,0 +1,227 @@
+"""The sweep report and the study's answer, on synthetic datasets whose answer is known
+by construction (no closed loop runs here)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+from html.parser import HTMLParser
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lionmpc.sweep.report import (
+    COMPLETE,
+    ETA,
+    SAFE,
+    STATUS_OK,
+    T95,
+    VMAX,
+    WORST_ETA,
+    WORST_T95,
+    SafetyBounds,
+    safe_tunings,
+    study_answer,
+    write_sweep_report,
+)
+
+pytest.importorskip("pyarrow")
+
+P, M, DT = "tuning.p", "tuning.m", "tuning.dt"
+DS, KP = "mismatch.Ds_p [%]", "mismatch.k_p [%]"
+TUNINGS = [(p, m, dt) for p in (2, 4) for m in (1, 2) for dt in (10.0, 30.0)]
+PLANTS = list(itertools.product((-30.0, 0.0, 30.0), (-30.0, 30.0)))
+
+# The known answer [construction]: each tuning's plating margin (V) on its nominal plant,
+# lowered by up to 0.4 mV by the mismatch (worst at Ds_p = -30 %, k_p = -30 %).
+MARGIN = {(2, 1, 10.0): 0.0050, (2, 1, 30.0): 0.0040, (2, 2, 10.0): 0.00055,
+          (2, 2, 30.0): -0.0030, (4, 1, 10.0): 0.0020, (4, 1, 30.0): 0.0010,
+          (4, 2, 10.0): 0.0030, (4, 2, 30.0): 0.0025}
+# (2, 2, 10): worst margin 0.55 - 0.4 - 0.2 = -0.05 mV (eta()), inside the 0.1 mV tolerance
+FAILS = {(4, 1, 10.0): (30.0, 30.0)}           # one failed plant: not safe
+OVERVOLT = {(4, 2, 10.0): 4.2005}                # V 0.5 mV above 4.2 V: not safe
+
+
+def eta(t: tuple, ds: float, kp: float) -> float:
+    return MARGIN[t] - 0.0004 * ((30.0 - ds) / 60.0 + (30.0 - kp) / 60.0) / 2.0 - (
+        0.0002 if t == (2, 2, 10.0) and ds == -30.0 and kp == -30.0 else 0.0)
+
+
+def t95(t: tuple, ds: float, kp: float) -> float:
+    """Faster with p and m, slower with dt; the slowest plant is Ds_p = -30 %."""
+    p, m, dt = t
+    return 1800.0 - 60.0 * p - 30.0 * m + 5.0 * dt - 2.0 * ds + 0.5 * kp
+
+
+def synthetic_frame() -> pd.DataFrame:
+    rows = []
+    for i, (t, (ds, kp)) in enumerate(itertools.product(TUNINGS, PLANTS)):
+        failed = FAILS.get(t) == (ds, kp)
+        rows.append({
+            "id": f"run-{i:04d}", "status": "failed" if failed else STATUS_OK,
+            "reason": "plant: IDAS failed at t = 120 s" if failed else "",
+            P: t[0], M: t[1], DT: t[2], DS: ds, KP: kp,
+            "Time to 80 % SOC [s]": np.nan if failed else 0.8 * t95(t, ds, kp),
+            T95: np.nan if failed else t95(t, ds, kp),
+            "Time to 99 % SOC [s]": np.nan,
+            ETA: np.nan if failed else eta(t, ds, kp),
+            VMAX: np.nan if failed else OVERVOLT.get(t, 4.19) - 0.001 * (ds == 0.0),
+            "Bound violations": 0, "Failed steps": 0, "Step time median [s]": 0.2,
+            "Wall time [s]": 30.0})
+    return pd.DataFrame(rows)
+
+
+def test_safe_tunings_known_answer():
+    tab = safe_tunings(synthetic_frame())
+    assert len(tab) == len(TUNINGS)
+    key = {(r[P], r[M], r[DT]): r for _, r in tab.iterrows()}
+    # by construction: (2,2,30) plates by 3 mV; (4,1,10) has a failed plant; (4,2,10)
+    # exceeds 4.2 V by 0.5 mV (> the 0.1 mV tolerance); (2,2,10) misses eta >= 0 by
+    # 0.05 mV, inside the tolerance: safe.
+    unsafe = {(2, 2, 30.0), (4, 1, 10.0), (4, 2, 10.0)}
+    assert {t for t, r in key.items() if not r[SAFE]} == unsafe
+    assert key[(2, 2, 10.0)][WORST_ETA] == pytest.approx(-0.00005, abs=1e-12)
+    assert "failed" in key[(4, 1, 10.0)]["Why not safe"]
+    assert "V > 4.2 V" in key[(4, 2, 10.0)]["Why not safe"]
+    assert bool(tab[COMPLETE].all())
+    # the fastest safe tuning: the smallest worst-case t95, i.e. the largest 60 p + 30 m
+    # - 5 dt among the safe ones: (4, 2, 30) (1800 - 240 - 60 + 150 + 60 + 15 = 1725 s)
+    ans = study_answer(tab)
+    best = ans["fastest safe"][0]
+    assert (best["p"], best["m"], best["dt"]) == (4, 2, 30.0)
+    assert best[WORST_T95] == pytest.approx(t95((4, 2, 30.0), -30.0, 30.0))
+    assert ans["safe"] == len(TUNINGS) - len(unsafe)
+    # with the tolerance at 0, the 0.05 mV miss is a violation
+    strict = safe_tunings(synthetic_frame(), SafetyBounds(tol=0.0))
+    assert not strict[(strict[P] == 2) & (strict[M] == 2) & (strict[DT] == 10.0)][SAFE].item()
+
+
+def test_partial_dataset_is_safe_so_far_not_proven():
+    frame = synthetic_frame()
+    drop = (frame[P] == 4) & (frame[M] == 2) & (frame[DT] == 30.0) & (frame[DS] == -30.0)
+    tab = safe_tunings(frame[~drop], n_plants=len(PLANTS))
+    row = tab[(tab[P] == 4) & (tab[M] == 2) & (tab[DT] == 30.0)].iloc[0]
+    assert row[SAFE] and not row[COMPLETE] and row["Plants run"] == len(PLANTS) - 2
+    ans = study_answer(tab)
+    assert (4, 2, 30.0) not in {(r["p"], r["m"], r["dt"]) for r in ans["fastest safe"]}
+    assert ans["fastest safe so far"][0]["p"] == 4 and ans["safe so far"] == 1
+
+
+def test_never_reaching_95_percent_is_the_slowest():
+    frame = synthetic_frame()
+    sel = (frame[P] == 4) & (frame[M] == 2) & (frame[DT] == 30.0) & (frame[DS] == 0.0)
+    frame.loc[sel, T95] = np.nan
+    tab = safe_tunings(frame)
+    row = tab[(tab[P] == 4) & (tab[M] == 2) & (tab[DT] == 30.0)].iloc[0]
+    assert row[SAFE] and np.isinf(row[WORST_T95])
+    # the next fastest safe: (2, 2, 10) with 1800 - 120 - 60 + 50 + 60 + 15 = 1745 s
+    best = study_answer(tab)["fastest safe"][0]
+    assert (best["p"], best["m"], best["dt"]) == (2, 2, 10.0)
+    assert best[WORST_T95] == pytest.approx(1745.0)
+
+
+def test_safe_tunings_refuses_a_frame_without_its_columns():
+    with pytest.raises(ValueError, match="lacks the columns"):
+        safe_tunings(synthetic_frame().drop(columns=[VMAX]))
+    with pytest.raises(ValueError, match="tol"):
+        SafetyBounds(tol=-1.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.permutations(range(len(TUNINGS) * len(PLANTS))),
+       st.floats(min_value=-0.004, max_value=0.006))
+def test_safe_means_every_plant_within_bounds(order, eta_min):
+    """Invariant: a tuning is safe iff each of its rows finished with eta >= eta_min - tol
+    and V <= V_max + tol (checked row by row here), whatever the row order."""
+    frame = synthetic_frame().iloc[list(order)]
+    b = SafetyBounds(eta_min=eta_min)
+    tab = safe_tunings(frame, b)
+    for _, r in tab.iterrows():
+        rows = frame[(frame[P] == r[P]) & (frame[M] == r[M]) & (frame[DT] == r[DT])]
+        expect = all(s == STATUS_OK and e >= eta_min - b.tol and v <= 4.2 + b.tol
+                     for s, e, v in zip(rows["status"], rows[ETA], rows[VMAX], strict=True))
+        assert bool(r[SAFE]) == expect
+
+
+class _Tables(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: dict[str, list[list[str]]] = {}
+        self._cls: str | None = None
+        self._row: list[str] | None = None
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag: str, attrs: Any) -> None:
+        if tag == "table":
+            self._cls = dict(attrs).get("class", "")
+            self.tables.setdefault(self._cls, [])
+        elif tag == "tr":
+            self._row = []
+        elif tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._row is not None and self._cell is not None:
+            self._row.append("".join(self._cell).strip())
+            self._cell = None
+        elif tag == "tr" and self._row is not None and self._cls is not None:
+            self.tables[self._cls].append(self._row)
+            self._row = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def _figures(html: str) -> dict[str, dict[str, Any]]:
+    pat = re.compile(r"<script type='application/json' class='plotly-figure' id='[^']+' "
+                     r"data-name='([^']+)'>(.*?)</script>", re.S)
+    return {name: json.loads(body) for name, body in pat.findall(html)}
+
+
+def test_report_html_holds_the_heatmaps_data_and_the_safe_region(tmp_path):
+    frame = synthetic_frame()
+    (tmp_path / "results").mkdir()
+    frame.to_parquet(tmp_path / "results" / "part-0.parquet", index=False)
+    path = write_sweep_report(tmp_path)
+    assert path == tmp_path / "report.html"
+    html = path.read_text(encoding="utf-8")
+    assert "<script src=" not in html  # self-contained
+    figs = _figures(html)
+    # time to 95 % over p x m, one panel per dt: the worst plant's time [min]
+    hm = figs["heatmap-t95"]["data"]
+    assert [tr["meta"]["facet_value"] for tr in hm] == [10.0, 30.0]
+    for tr in hm:
+        dt = tr["meta"]["facet_value"]
+        assert tr["x"] == [1.0, 2.0] and tr["y"] == [2.0, 4.0]
+        for i, p in enumerate(tr["y"]):
+            for j, m in enumerate(tr["x"]):
+                t = (int(p), int(m), dt)
+                worst = max(t95(t, ds, kp) for ds, kp in PLANTS if FAILS.get(t) != (ds, kp))
+                assert tr["z"][i][j] == pytest.approx(worst / 60.0, rel=1e-12)
+    # min eta_plating over the mismatch grid, worst over the tunings [mV]
+    mm = figs["heatmap-eta-mismatch"]["data"][0]
+    assert mm["x"] == [-30.0, 0.0, 30.0] and mm["y"] == [-30.0, 30.0]
+    for i, kp in enumerate(mm["y"]):
+        for j, ds in enumerate(mm["x"]):
+            worst = min(eta(t, ds, kp) for t in TUNINGS if FAILS.get(t) != (ds, kp))
+            assert mm["z"][i][j] == pytest.approx(1e3 * worst, rel=1e-12)
+    assert "heatmap-eta-mismatch-best" in figs and "scatter-eta" in figs
+    # the safe-region table: one row per tuning, Safe as constructed
+    tabs = _Tables()
+    tabs.feed(html)
+    rows = tabs.tables["safe-region"]
+    head, body = rows[0], rows[1:]
+    assert len(body) == len(TUNINGS)
+    col = {h: i for i, h in enumerate(head)}
+    safe = {(int(r[col["p"]]), int(r[col["m"]]), float(r[col["dt"]])): r[col["Safe"]] == "True"
+            for r in body}
+    assert {t for t, s in safe.items() if not s} == {(2, 2, 30.0), (4, 1, 10.0), (4, 2, 10.0)}
+    # the failed point with its reason
+    failed = tabs.tables["failed"]
+    assert len(failed) == 2 and "IDAS failed" in failed[1][-1]
