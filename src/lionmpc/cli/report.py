@@ -8,6 +8,8 @@ What DIR is decides the report [decision]:
 * the output folder of ``lionmpc reproduce all`` (sub-folders ``thinfilm``,
   ``p2d-model``, ``p2d`` or ``cccv``): the index report, every paper figure and table
   beside the paper's values;
+* the output folder of ``lionmpc sweep`` (a ``results/`` Parquet dataset): the sweep
+  report (:mod:`lionmpc.sweep.report`: heatmaps, safe region, worst and failed runs);
 * any other folder with several runs (a study's ``--out``, e.g. ``results/p2d``): the
   study report, its runs side by side.
 
@@ -37,8 +39,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def kind_of(path: Path) -> str:
-    """``"run"``, ``"study"`` or ``"index"`` for ``path`` (ValueError naming it else)."""
+    """``"run"``, ``"study"``, ``"index"`` or ``"sweep"`` for ``path`` (ValueError naming
+    it else)."""
     from lionmpc.report.data import find_runs, is_record_folder
+    from lionmpc.sweep.report import is_sweep_folder
 
     if path.is_file():
         return "run"
@@ -48,6 +52,8 @@ def kind_of(path: Path) -> str:
         return "run"
     if any((path / n).is_dir() for n in STUDY_FOLDERS):
         return "index"
+    if is_sweep_folder(path):
+        return "sweep"
     n = len(find_runs(path))
     if n == 0:
         raise ValueError(f"DIR {str(path)!r} holds no run (no run record, no <run>.csv "
@@ -76,12 +82,13 @@ def _out_path(src: Path, out: str | None) -> Path:
 def run(args: argparse.Namespace) -> int:
     """Write the report; returns the exit code."""
     from lionmpc.report import write_index_report, write_run_report, write_study_report
+    from lionmpc.sweep.report import write_sweep_report
 
     src = Path(args.dir).expanduser()
     kind = kind_of(src)
     path = _out_path(src, args.out)
     writer = {"run": write_run_report, "study": write_study_report,
-              "index": write_index_report}[kind]
+              "index": write_index_report, "sweep": write_sweep_report}[kind]
     try:
         written = writer(src, path)
     except FileNotFoundError as err:  # a file the folder should hold: a bad DIR
