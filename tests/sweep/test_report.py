@@ -32,7 +32,7 @@ from lionmpc.sweep.report import (
 
 pytest.importorskip("pyarrow")
 
-P, M, DT = "tuning.p", "tuning.m", "tuning.dt"
+P, M, DT = "tuning.p", "tuning.m", "tuning.dt [s]"
 DS, KP = "mismatch.Ds_p [%]", "mismatch.k_p [%]"
 TUNINGS = [(p, m, dt) for p in (2, 4) for m in (1, 2) for dt in (10.0, 30.0)]
 PLANTS = list(itertools.product((-30.0, 0.0, 30.0), (-30.0, 30.0)))
@@ -63,7 +63,7 @@ def synthetic_frame() -> pd.DataFrame:
     for i, (t, (ds, kp)) in enumerate(itertools.product(TUNINGS, PLANTS)):
         failed = FAILS.get(t) == (ds, kp)
         rows.append({
-            "id": f"run-{i:04d}", "status": "failed" if failed else STATUS_OK,
+            "id": f"run-{i:04d}", "point": i, "status": "failed" if failed else STATUS_OK,
             "reason": "plant: IDAS failed at t = 120 s" if failed else "",
             P: t[0], M: t[1], DT: t[2], DS: ds, KP: kp,
             "Time to 80 % SOC [s]": np.nan if failed else 0.8 * t95(t, ds, kp),
@@ -72,7 +72,7 @@ def synthetic_frame() -> pd.DataFrame:
             ETA: np.nan if failed else eta(t, ds, kp),
             VMAX: np.nan if failed else OVERVOLT.get(t, 4.19) - 0.001 * (ds == 0.0),
             "Bound violations": 0, "Failed steps": 0, "Step time median [s]": 0.2,
-            "Wall time [s]": 30.0})
+            "Wall time [s]": 30.0, "worker": "local"})
     return pd.DataFrame(rows)
 
 
@@ -93,7 +93,7 @@ def test_safe_tunings_known_answer():
     # - 5 dt among the safe ones: (4, 2, 30) (1800 - 240 - 60 + 150 + 60 + 15 = 1725 s)
     ans = study_answer(tab)
     best = ans["fastest safe"][0]
-    assert (best["p"], best["m"], best["dt"]) == (4, 2, 30.0)
+    assert (best[P], best[M], best[DT]) == (4, 2, 30.0)
     assert best[WORST_T95] == pytest.approx(t95((4, 2, 30.0), -30.0, 30.0))
     assert ans["safe"] == len(TUNINGS) - len(unsafe)
     # with the tolerance at 0, the 0.05 mV miss is a violation
@@ -108,8 +108,8 @@ def test_partial_dataset_is_safe_so_far_not_proven():
     row = tab[(tab[P] == 4) & (tab[M] == 2) & (tab[DT] == 30.0)].iloc[0]
     assert row[SAFE] and not row[COMPLETE] and row["Plants run"] == len(PLANTS) - 2
     ans = study_answer(tab)
-    assert (4, 2, 30.0) not in {(r["p"], r["m"], r["dt"]) for r in ans["fastest safe"]}
-    assert ans["fastest safe so far"][0]["p"] == 4 and ans["safe so far"] == 1
+    assert (4, 2, 30.0) not in {(r[P], r[M], r[DT]) for r in ans["fastest safe"]}
+    assert ans["fastest safe so far"][0][P] == 4 and ans["safe so far"] == 1
 
 
 def test_never_reaching_95_percent_is_the_slowest():
@@ -121,7 +121,7 @@ def test_never_reaching_95_percent_is_the_slowest():
     assert row[SAFE] and np.isinf(row[WORST_T95])
     # the next fastest safe: (2, 2, 10) with 1800 - 120 - 60 + 50 + 60 + 15 = 1745 s
     best = study_answer(tab)["fastest safe"][0]
-    assert (best["p"], best["m"], best["dt"]) == (2, 2, 10.0)
+    assert (best[P], best[M], best[DT]) == (2, 2, 10.0)
     assert best[WORST_T95] == pytest.approx(1745.0)
 
 
@@ -187,7 +187,9 @@ def _figures(html: str) -> dict[str, dict[str, Any]]:
 def test_report_html_holds_the_heatmaps_data_and_the_safe_region(tmp_path):
     frame = synthetic_frame()
     (tmp_path / "results").mkdir()
-    frame.to_parquet(tmp_path / "results" / "part-0.parquet", index=False)
+    for i in range(len(frame)):  # one row per file, as the sweep writes them
+        frame.iloc[[i]].to_parquet(tmp_path / "results" / f"part-{frame['id'][i]}.parquet",
+                                   index=False)
     path = write_sweep_report(tmp_path)
     assert path == tmp_path / "report.html"
     html = path.read_text(encoding="utf-8")
@@ -219,9 +221,9 @@ def test_report_html_holds_the_heatmaps_data_and_the_safe_region(tmp_path):
     head, body = rows[0], rows[1:]
     assert len(body) == len(TUNINGS)
     col = {h: i for i, h in enumerate(head)}
-    safe = {(int(r[col["p"]]), int(r[col["m"]]), float(r[col["dt"]])): r[col["Safe"]] == "True"
+    safe = {(int(r[col["p"]]), int(r[col["m"]]), float(r[col["dt [s]"]])): r[col["Safe"]] == "True"
             for r in body}
     assert {t for t, s in safe.items() if not s} == {(2, 2, 30.0), (4, 1, 10.0), (4, 2, 10.0)}
     # the failed point with its reason
     failed = tabs.tables["failed"]
-    assert len(failed) == 2 and "IDAS failed" in failed[1][-1]
+    assert len(failed) == 2 and "IDAS failed" in failed[1][failed[0].index("reason")]

@@ -49,12 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``lionmpc`` argument parser with its subcommands."""
     parser = argparse.ArgumentParser(prog="lionmpc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    from lionmpc.cli import charge, report, reproduce, simulate
+    from lionmpc.cli import charge, report, reproduce, simulate, sweep
 
     charge.add_parser(sub)
     reproduce.add_parser(sub)
     simulate.add_parser(sub)
     report.add_parser(sub)
+    sweep.add_parser(sub)
     return parser
 
 

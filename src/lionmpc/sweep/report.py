@@ -9,14 +9,16 @@ A *tuning* is one combination of the axes that are not plant mismatch (every axi
 not under ``mismatch.``: p, m, dt, weights, ...); its *plants* are the rows with the
 same tuning and different mismatch values.
 
-The safe region [decision]: a tuning is *safe* when every one of its plants finished
-(status ok) with ``eta_plating >= eta_min - tol`` and ``V <= V_max + tol`` on the
-plant's dense trajectory. ``tol`` is 0.1 mV by default: the bounds are enforced in
-the controller's model (IPOPT's constraint tolerance 1e-8 on scaled outputs), and a
-miss of less than 0.1 mV is below the plant integrator's own error on these outputs
-(IDAS, reltol 1e-6 on states of order 1 to 1e4) - a tuning that misses by more is
-not called safe. A failed plant makes its tuning not safe (nothing is proven about
-it). A tuning with fewer plants than the sweep asks for (a partial, resumable
+The safe region [decision]: a tuning is *safe* when every one of its plants ran its
+course with a healthy controller (status ``completed``) with
+``eta_plating >= eta_min - tol`` and ``V <= V_max + tol`` on the plant's dense
+trajectory. ``tol`` is 0.1 mV by default: the plant's IDAS runs at reltol = abstol =
+1e-5 (``lionmpc.models.p2d`` DEFAULT_OPTIONS), about 0.04 mV on 4.2 V, so a smaller
+miss cannot be told from the integrator's error, and a larger one is a violation.
+A ``failed`` plant makes its tuning not safe (nothing is proven about it), and so does
+a ``degraded`` one (the controller failed on more than 5 % of the steps: the
+fallback, not the tuning, drove the cell). ``stopped`` rows (interrupted) are points
+still to run. A tuning with fewer plants than the sweep has (a partial, resumable
 dataset) is "safe so far": reported apart, never as proven.
 
 The fastest safe tuning [decision]: the smallest WORST-CASE time to 95 % SOC over the
@@ -35,26 +37,31 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from lionmpc.report.figures import COLORS, plotly_modules
 from lionmpc.report.html import Page, esc, table, versions_section
+from lionmpc.sweep.report_figures import heatmap_figure, num_text, scatter_figure, short_name
+from lionmpc.sweep.schema import RESULTS_DIR
 
 T95 = "Time to 95 % SOC [s]"
 T80 = "Time to 80 % SOC [s]"
 T99 = "Time to 99 % SOC [s]"
-ETA = "Minimum plating overpotential [V]"
-VMAX = "Maximum voltage [V]"
-#: the status of a closed loop that finished (its metrics are valid)
-STATUS_OK = "ok"
-#: the axis sections that are plant mismatch (everything else is part of a tuning)
-MISMATCH_PREFIX = "mismatch."
-#: sections of a sweep's axis columns (the charge configuration's and the mismatch)
+ETA = "Min lithium plating overpotential [V]"
+VMAX = "Max cell voltage [V]"
+#: the status of a closed loop that ran its course with a healthy controller
+STATUS_OK = "completed"
+#: ran its course, but the controller failed on > 5 % of the steps (metrics valid)
+STATUS_DEGRADED = "degraded"
+#: interrupted before it ran its course: not a result (a resumed sweep runs it again)
+STATUS_STOPPED = "stopped"
+#: the axis sections that are the plant (mismatch grids, random draws): everything
+#: else is part of a tuning
+PLANT_PREFIXES = ("mismatch.", "random.")
+#: sections of a sweep's axis columns (the charge configuration's and the plant's)
 AXIS_SECTIONS = ("cell.", "objective.", "constraints.", "tuning.", "start.", "feedback.",
-                 "run.", MISMATCH_PREFIX)
+                 "run.", *PLANT_PREFIXES)
 #: the safe region's tolerance on both bounds [V] (module docstring)
 TOL = 1e-4
-#: the resolved sweep file and the per-run folders in a sweep's output folder
-SWEEP_FILE = "sweep.toml"
-RUNS_DIR = "runs"
+#: where the report writes the charge configuration of its worst and failed points
+CONFIGS_DIR = "configs"
 
 # the safe-region table's columns
 PLANTS = "Plants run"
@@ -98,22 +105,31 @@ def axis_columns(frame: pd.DataFrame) -> list[str]:
 
 def mismatch_columns(frame: pd.DataFrame) -> list[str]:
     """The axis columns that are plant mismatch."""
-    return [c for c in axis_columns(frame) if str(c).startswith(MISMATCH_PREFIX)]
+    return [c for c in axis_columns(frame) if str(c).startswith(PLANT_PREFIXES)]
 
 
 def tuning_columns(frame: pd.DataFrame) -> list[str]:
     """The axis columns that make a tuning (every axis that is not mismatch)."""
-    return [c for c in axis_columns(frame) if not str(c).startswith(MISMATCH_PREFIX)]
+    return [c for c in axis_columns(frame) if not str(c).startswith(PLANT_PREFIXES)]
+
+
+def tuning_axis(cols: Sequence[str], key: str) -> str | None:
+    """The column of tuning option ``key`` among ``cols`` (``"dt"`` -> ``"tuning.dt [s]"``),
+    None when the sweep does not vary it."""
+    for c in cols:
+        if str(c).split(" [")[0] == f"tuning.{key}":
+            return str(c)
+    return None
 
 
 def is_ok(frame: pd.DataFrame) -> pd.Series:
-    """Rows whose closed loop finished (metrics valid)."""
-    return frame["status"].astype(str) == STATUS_OK
+    """Rows whose closed loop ran its course (metrics valid): completed or degraded."""
+    return frame["status"].astype(str).isin((STATUS_OK, STATUS_DEGRADED))
 
 
-def _short(col: str) -> str:
-    """``"tuning.dt"`` -> ``"dt"``, ``"mismatch.Ds_p [%]"`` -> ``"Ds_p [%]"``."""
-    return str(col).split(".", 1)[1] if "." in str(col) else str(col)
+def final_rows(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows that are results (``"stopped"`` rows are points still to run)."""
+    return frame[frame["status"].astype(str) != STATUS_STOPPED]
 
 
 def safe_tunings(frame: pd.DataFrame, bounds: SafetyBounds | None = None,
@@ -138,6 +154,7 @@ def safe_tunings(frame: pd.DataFrame, bounds: SafetyBounds | None = None,
     missing = [c for c in ("status", ETA, VMAX, T95) if c not in frame.columns]
     if missing:
         raise ValueError(f"safe_tunings: the frame lacks the columns {missing}")
+    frame = final_rows(frame)
     tcols = tuning_columns(frame)
     mcols = mismatch_columns(frame)
     if n_plants is None:
@@ -150,6 +167,7 @@ def safe_tunings(frame: pd.DataFrame, bounds: SafetyBounds | None = None,
         key = key if isinstance(key, tuple) else (key,)
         ok = is_ok(g)
         good = g[ok]
+        n_degraded = int((g["status"].astype(str) == STATUS_DEGRADED).sum())
         t95 = good[T95].astype(float).fillna(np.inf).to_numpy()
         eta = good[ETA].astype(float).to_numpy()
         vmax = good[VMAX].astype(float).to_numpy()
@@ -164,6 +182,8 @@ def safe_tunings(frame: pd.DataFrame, bounds: SafetyBounds | None = None,
         why = []
         if row[FAILED]:
             why.append(f"{row[FAILED]} plant(s) failed")
+        if n_degraded:
+            why.append(f"controller degraded (> 5 % failed steps) in {n_degraded} plant(s)")
         n_eta = int(np.sum(~(eta >= b.eta_min - b.tol)))  # NaN counts as a violation
         if n_eta:
             why.append(f"eta_plating < {b.eta_min:g} V in {n_eta} plant(s) "
@@ -190,7 +210,7 @@ def study_answer(table_: pd.DataFrame, n_best: int = 5) -> dict[str, Any]:
     tcols = [c for c in table_.columns if str(c).startswith(AXIS_SECTIONS)]
 
     def describe(rows: pd.DataFrame) -> list[dict[str, Any]]:
-        return [{**{_short(c): r[c] for c in tcols}, WORST_T95: r[WORST_T95],
+        return [{**{c: r[c] for c in tcols}, WORST_T95: r[WORST_T95],
                  WORST_ETA: r[WORST_ETA], WORST_V: r[WORST_V], PLANTS: r[PLANTS]}
                 for _, r in rows.head(n_best).iterrows()]
 
@@ -200,181 +220,160 @@ def study_answer(table_: pd.DataFrame, n_best: int = 5) -> dict[str, Any]:
 
 def tuning_label(row: Mapping[str, Any], cols: Sequence[str]) -> str:
     """``"p=4, m=1, dt=30"`` of a tuning row."""
-    return ", ".join(f"{_short(c).split(' [')[0]}={_num(row[c])}" for c in cols)
-
-
-def _num(v: Any) -> str:
-    if isinstance(v, float | np.floating) and float(v).is_integer():
-        return str(int(v))
-    return f"{v:g}" if isinstance(v, float | np.floating) else str(v)
-
-
-def _json_list(values: Any) -> list[Any]:
-    out = []
-    for v in np.asarray(values, dtype=object).ravel():
-        if isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool):
-            out.append(float(v) if np.isfinite(float(v)) else None)
-        else:
-            out.append(str(v))
-    return out
-
-
-def pivot(frame: pd.DataFrame, x: str, y: str, value: str, how: str
-          ) -> tuple[list[Any], list[Any], list[list[float | None]]]:
-    """``(x values, y values, z[y][x])`` of ``value`` over ``x`` and ``y``, aggregated
-    with ``how`` ("min", "max", "median") over the other columns; missing cells None."""
-    vals = frame[value].astype(float).replace([np.inf, -np.inf], np.nan)
-    tab = (frame.assign(_v=vals).groupby([y, x], dropna=False)["_v"].agg(how)
-           .unstack(x))
-    xs = sorted(frame[x].dropna().unique())
-    ys = sorted(frame[y].dropna().unique())
-    tab = tab.reindex(index=ys, columns=xs)
-    z = [[None if not np.isfinite(v) else float(v) for v in row] for row in tab.to_numpy(float)]
-    return _json_list(xs), _json_list(ys), z
-
-
-def heatmap_figure(frame: pd.DataFrame, x: str, y: str, value: str, how: str, title: str,
-                   facet: str | None = None, scale: float = 1.0, unit: str = "",
-                   reverse: bool = False) -> Any:
-    """Heatmaps of ``value * scale`` over ``x`` and ``y``, one panel per ``facet`` value.
-
-    Each trace's ``meta`` = {"column", "agg", "facet", "facet_value", "scale"}: the
-    z values are ``pivot(rows of the panel, x, y, column, agg) * scale`` (tests and readers
-    can check them against the dataset)."""
-    go, make_subplots = plotly_modules()
-    facets = sorted(frame[facet].dropna().unique()) if facet else [None]
-    fig = make_subplots(rows=1, cols=len(facets), horizontal_spacing=0.06,
-                        subplot_titles=[f"{_short(facet)} = {_num(f)}" if facet else ""
-                                        for f in facets])
-    for i, f in enumerate(facets):
-        part = frame if facet is None else frame[frame[facet] == f]
-        xs, ys, z = pivot(part, x, y, value, how)
-        zs = [[None if v is None else v * scale for v in row] for row in z]
-        text = [["" if v is None else f"{v:.4g}" for v in row] for row in zs]
-        fig.add_trace(go.Heatmap(
-            x=xs, y=ys, z=zs, text=text, texttemplate="%{text}", coloraxis="coloraxis",
-            hovertemplate=(f"{_short(x)}=%{{x}}<br>{_short(y)}=%{{y}}<br>"
-                           f"{how} {esc(value)}: %{{z:.4g}} {unit}<extra></extra>"),
-            meta={"column": value, "agg": how, "facet": facet,
-                  "facet_value": None if f is None else _json_list([f])[0], "scale": scale}),
-            row=1, col=i + 1)
-        fig.update_xaxes(title_text=_short(x), type="category", row=1, col=i + 1)
-        fig.update_yaxes(title_text=_short(y) if i == 0 else None, type="category",
-                         row=1, col=i + 1)
-    fig.update_layout(title={"text": title, "font": {"size": 13}},
-                      coloraxis={"colorscale": "Viridis_r" if reverse else "Viridis",
-                                 "colorbar": {"title": unit}},
-                      height=360, margin={"t": 70, "l": 60, "r": 20, "b": 40})
-    return fig
-
-
-def scatter_figure(frame: pd.DataFrame, x: str, y: str, color: str | None, title: str,
-                   y_scale: float = 1.0, y_title: str = "", hline: float | None = None
-                   ) -> Any:
-    """Points ``y * y_scale`` against ``x``, one trace per ``color`` value; each trace's
-    ``meta`` = {"x", "y", "color", "color_value", "scale"}, hover names the row id."""
-    go, _ = plotly_modules()
-    fig = go.Figure()
-    groups = frame.groupby(color, sort=True) if color else [(None, frame)]
-    for i, (c, g) in enumerate(groups):
-        c = c[0] if isinstance(c, tuple) else c
-        yv = g[y].astype(float).replace([np.inf, -np.inf], np.nan) * y_scale
-        fig.add_trace(go.Scatter(
-            x=_json_list(g[x]), y=_json_list(yv), mode="markers",
-            name=f"{_short(color)} = {_num(c)}" if color else _short(y),
-            text=[str(v) for v in g["id"]], hovertemplate="%{text}: %{x}, %{y:.4g}",
-            marker={"color": COLORS[i % len(COLORS)], "size": 7, "opacity": 0.75},
-            meta={"x": x, "y": y, "color": color,
-                  "color_value": None if c is None else _json_list([c])[0],
-                  "scale": y_scale}))
-    if hline is not None:
-        fig.add_hline(y=hline, line={"dash": "dash", "color": "black", "width": 1},
-                      annotation_text=f"bound {hline:g}", annotation_font_size=9)
-    fig.update_xaxes(title_text=_short(x))
-    fig.update_yaxes(title_text=y_title or y)
-    fig.update_layout(title={"text": title, "font": {"size": 13}}, height=360,
-                      margin={"t": 60, "l": 60, "r": 20, "b": 40},
-                      legend={"orientation": "h", "y": 1.02, "yanchor": "bottom"})
-    return fig
+    return ", ".join(f"{short_name(c).split(' [')[0]}={num_text(row[c])}" for c in cols)
 
 
 def load_results(folder: str | Path) -> pd.DataFrame:
     """The rows of a sweep's results folder (``DIR/results/``, a Parquet dataset);
     FileNotFoundError naming the folder when there is none."""
-    path = Path(folder) / "results"
-    if not path.is_dir() or not any(path.rglob("*.parquet")):
-        raise FileNotFoundError(f"{folder}: no sweep results (no Parquet files under "
-                                f"{path})")
-    return pd.read_parquet(path)
+    from lionmpc.sweep.schema import read_results
+
+    frame = read_results(folder)
+    if not len(frame):
+        raise FileNotFoundError(f"{folder}: no sweep results (no Parquet rows under "
+                                f"{Path(folder) / RESULTS_DIR})")
+    return frame
 
 
 def is_sweep_folder(path: str | Path) -> bool:
-    """Whether ``path`` is a sweep's output folder (a ``results/`` Parquet dataset)."""
-    p = Path(path) / "results"
-    return p.is_dir() and any(p.rglob("*.parquet"))
+    """Whether ``path`` is a sweep's output folder (row files under ``results/``)."""
+    from lionmpc.sweep.schema import part_files
+
+    return bool(part_files(path))
 
 
 def _sweep_file(folder: Path) -> dict[str, Any]:
-    """The resolved sweep file of ``folder`` (``sweep.toml``), {} when absent."""
+    """The sweep file kept in ``folder`` (``sweep.toml``), {} when absent or unreadable."""
     import tomllib
 
-    path = folder / SWEEP_FILE
-    if not path.exists():
+    from lionmpc.sweep.schema import SPEC_FILE
+
+    try:
+        return tomllib.loads((folder / SPEC_FILE).read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError):
         return {}
-    with path.open("rb") as fh:
-        return tomllib.load(fh)
 
 
-def bounds_of(spec: Mapping[str, Any]) -> tuple[SafetyBounds, str]:
-    """The safe region's bounds from a resolved sweep file's base configuration
-    (``[base.constraints] v_max`` / ``eta_min``), and a note of where they came from."""
-    cons = dict(spec.get("base", {}).get("constraints", {}))
-    v_max = cons.get("v_max")
-    eta_min = cons.get("eta_min")
+def points_of(folder: Path) -> dict[str, dict[str, Any]]:
+    """The sweep's points (id -> resolved charge configuration, ``sweep.json``); {} when
+    the folder has no readable points file."""
+    from lionmpc.sweep.schema import POINTS_FILE
+
+    try:
+        data = json.loads((folder / POINTS_FILE).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return {}
+    pts = data.get("points", data) if isinstance(data, dict) else {}
+    if isinstance(pts, list):  # [{"id": ..., "config": {...}}, ...]
+        pts = {str(p.get("id")): p.get("config", p) for p in pts if isinstance(p, dict)}
+    return {str(k): dict(v) for k, v in pts.items() if isinstance(v, dict)}
+
+
+def bounds_of(folder: Path, points: Mapping[str, Mapping[str, Any]]) -> tuple[SafetyBounds, str]:
+    """The safe region's bounds: ``v_max`` and ``eta_min`` of the points' charge
+    configurations (the smallest v_max and largest eta_min when they differ), ``v_max``
+    else from the plant cell's upper cut-off; and a note of what was assumed."""
+    cfgs = [_flat(c) for c in points.values()]
+    v = [float(c["v_max"]) for c in cfgs if c.get("v_max") is not None]
+    e = [float(c["eta_min"]) for c in cfgs if c.get("eta_min") is not None]
     note = []
-    if v_max is None:
-        v_max = 4.2
-        note.append("V_max = 4.2 V (not in the sweep file: the paper cell's cut-off)")
-    if eta_min is None:
+    if v:
+        v_max = min(v)
+    else:
+        v_max = _plant_v_max(cfgs[0]) if cfgs else None
+        if v_max is None:
+            v_max = 4.2
+            note.append("V_max = 4.2 V assumed (no v_max in the sweep's points and the "
+                        "plant's cut-off could not be read)")
+    if e:
+        eta_min = max(e)
+    else:
         eta_min = 0.0
-        note.append("eta_min = 0 V (not in the sweep file)")
-    return SafetyBounds(eta_min=float(eta_min), v_max=float(v_max)), "; ".join(note)
+        note.append("eta_min = 0 V (the points have no plating bound: the no-plating "
+                    "condition is checked)")
+    return SafetyBounds(eta_min=eta_min, v_max=v_max), "; ".join(note)
 
 
-def expected_plants(spec: Mapping[str, Any], frame: pd.DataFrame) -> int:
-    """How many plants (mismatch combinations) each tuning has in the sweep: from the
-    dataset (the distinct mismatch combinations recorded; 1 without mismatch axes)."""
+def _flat(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """A charge configuration as ``{key: value}`` (sections flattened)."""
+    out: dict[str, Any] = {}
+    for k, v in cfg.items():
+        if isinstance(v, Mapping):
+            out.update(v)
+        else:
+            out[k] = v
+    return out
+
+
+def _plant_v_max(cfg: Mapping[str, Any]) -> float | None:
+    from lionmpc.charge import ChargeConfig
+    from lionmpc.charge.run import resolve_cells
+
+    try:
+        plant, _ = resolve_cells(ChargeConfig(**{k: v for k, v in cfg.items()
+                                                if k in ChargeConfig.__dataclass_fields__}))
+        return float(plant.v_max)
+    except Exception:  # an unreadable cell: the caller says what it assumed
+        return None
+
+
+def expected_plants(points: Mapping[str, Any], frame: pd.DataFrame) -> int:
+    """How many plants (mismatch combinations) each tuning has: the distinct plant
+    combinations recorded in the dataset (1 without plant axes)."""
     mcols = mismatch_columns(frame)
     return int(frame[mcols].drop_duplicates().shape[0]) if mcols else 1
 
 
-def expected_total(spec: Mapping[str, Any]) -> int | None:
-    """How many closed loops the sweep has (None when the sweep file is not known)."""
-    return None
+def write_point_config(folder: Path, run_id: str, cfg: Mapping[str, Any] | None) -> Path | None:
+    """Write ``folder/configs/<id>.toml`` (the point's charge configuration, so that
+    ``lionmpc charge --config`` repeats it); its path, None without a configuration."""
+    if not cfg:
+        return None
+    from lionmpc.charge import ChargeConfig, dumps_config
+
+    flat = _flat(cfg)
+    try:
+        text = dumps_config(ChargeConfig(**{k: v for k, v in flat.items()
+                                            if k in ChargeConfig.__dataclass_fields__}))
+    except (TypeError, ValueError):
+        return None
+    path = folder / CONFIGS_DIR / f"{run_id}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    return path
 
 
-def run_config_path(folder: Path, run_id: Any) -> Path:
-    """Where the sweep keeps the configuration of closed loop ``run_id``."""
-    return folder / RUNS_DIR / str(run_id) / "config.toml"
+def _config_cell(folder: Path, run_id: str, points: Mapping[str, Any]) -> str:
+    from lionmpc.sweep.schema import TRAJECTORIES_DIR
+
+    cfg = write_point_config(folder, run_id, points.get(run_id))
+    links = []
+    if cfg is not None:
+        rel = cfg.relative_to(folder).as_posix()
+        links.append(f"<a href='{esc(rel)}'>{esc(rel)}</a>")
+    traj = folder / TRAJECTORIES_DIR / f"{run_id}.parquet"
+    if traj.exists():
+        rel = traj.relative_to(folder).as_posix()
+        links.append(f"<a href='{esc(rel)}'>{esc(rel)}</a>")
+    return " ".join(links) or "-"
 
 
 def _worst_rows(frame: pd.DataFrame, folder: Path, col: str, ascending: bool, n: int,
-                cols: Sequence[str]) -> str:
+                cols: Sequence[str], points: Mapping[str, Any]) -> str:
     rows = frame[is_ok(frame)].sort_values(col, ascending=ascending).head(n)
     out = []
     for _, r in rows.iterrows():
-        cfg = run_config_path(folder, r["id"])
-        link = (f"<a href='{esc(cfg.relative_to(folder).as_posix())}'>{esc(r['id'])}</a>"
-                if cfg.exists() else esc(r["id"]))
-        cells = "".join(f"<td class=num>{esc(_num(r[c]))}</td>" for c in cols)
-        out.append(f"<tr><td>{link}</td>{cells}<td class=num>{1e3 * float(r[ETA]):.3f}</td>"
+        cells = "".join(f"<td class=num>{esc(num_text(r[c]))}</td>" for c in cols)
+        out.append(f"<tr><td>{esc(r['id'])}</td>{cells}"
+                   f"<td class=num>{1e3 * float(r[ETA]):.3f}</td>"
                    f"<td class=num>{float(r[VMAX]):.5f}</td>"
                    f"<td class=num>{esc(_fmt_t(r[T95]))}</td>"
-                   f"<td>{esc(cfg.relative_to(folder).as_posix())}</td></tr>")
+                   f"<td>{_config_cell(folder, str(r['id']), points)}</td></tr>")
     head = "".join(f"<th>{esc(h)}</th>" for h in
-                   ["id", *[_short(c) for c in cols], "min eta_plating [mV]", "max V [V]",
-                    "t95 [s]", "configuration"])
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(out)}</tbody></table>"
+                   ["id", *[short_name(c) for c in cols], "min eta_plating [mV]", "max V [V]",
+                    "t95 [s]", "configuration / trajectory"])
+    return (f"<table class='worst'><thead><tr>{head}</tr></thead>"
+            f"<tbody>{''.join(out)}</tbody></table>")
 
 
 def _fmt_t(v: Any) -> str:
@@ -397,7 +396,7 @@ def _answer_html(ans: Mapping[str, Any], bounds: SafetyBounds, n_plants: int) ->
             continue
         names = [k for k in rows[0] if k not in (WORST_T95, WORST_ETA, WORST_V, PLANTS)]
         parts.append(f"<h3>{esc(what)}</h3>" + table(
-            [*names, "worst t95 [s]", "worst min eta_plating [mV]", "worst max V [V]",
+            [*map(short_name, names), "worst t95 [s]", "worst min eta_plating [mV]", "worst max V [V]",
              "plants"],
             [[*[r[k] for k in names], _fmt_t(r[WORST_T95]), 1e3 * r[WORST_ETA], r[WORST_V],
               r[PLANTS]] for r in rows]))
@@ -409,11 +408,12 @@ def _answer_html(ans: Mapping[str, Any], bounds: SafetyBounds, n_plants: int) ->
 def _tuning_heatmaps(page: Page, tab: pd.DataFrame, tcols: Sequence[str]) -> None:
     if len(tcols) < 2:
         return
-    x, y = ("tuning.m", "tuning.p") if {"tuning.m", "tuning.p"} <= set(tcols) else tcols[:2]
+    p, m, dt = (tuning_axis(tcols, k) for k in ("p", "m", "dt"))
+    x, y = (m, p) if p and m else tcols[:2]
     rest = [c for c in tcols if c not in (x, y)]
-    facet = "tuning.dt" if "tuning.dt" in rest else (rest[0] if rest else None)
+    facet = dt if dt in rest else (rest[0] if rest else None)
     note = ("" if len(rest) <= 1 else
-            f" (other axes {[_short(c) for c in rest if c != facet]}: the best over them)")
+            f" (other axes {[short_name(c) for c in rest if c != facet]}: the best over them)")
     page.figure(heatmap_figure(tab, x, y, WORST_T95, "min",
                                f"Worst-case time to 95 % SOC over the plants [min]{note}",
                                facet=facet, scale=1 / 60, unit="min", reverse=True),
@@ -450,18 +450,19 @@ def write_sweep_report(folder: str | Path, path: str | Path | None = None,
     folder = Path(folder)
     frame = load_results(folder)
     spec = _sweep_file(folder)
+    points = points_of(folder)
     note = ""
     if bounds is None:
-        bounds, note = bounds_of(spec)
+        bounds, note = bounds_of(folder, points)
     tcols, mcols = tuning_columns(frame), mismatch_columns(frame)
-    n_plants = expected_plants(spec, frame)
+    n_plants = expected_plants(points, frame)
     tab = safe_tunings(frame, bounds, n_plants=n_plants)
     ans = study_answer(tab)
     proven = tab[tab[SAFE] & tab[COMPLETE]]
     best = proven.iloc[0].to_dict() if len(proven) else None
     ok = is_ok(frame)
     page = Page(f"Sweep report: {spec.get('name', folder.name)}")
-    total = expected_total(spec)
+    total = len(points) or None
     page.add(f"<p class='note'>Folder: {esc(folder)}; {len(frame)} closed loops recorded"
              f"{'' if total is None else f' of {total}'} ({int(ok.sum())} finished, "
              f"{int((~ok).sum())} failed); {len(tab)} tunings x {n_plants} plants. Axes: "
@@ -480,7 +481,7 @@ def write_sweep_report(folder: str | Path, path: str | Path | None = None,
     shown[WORST_ETA] = shown[WORST_ETA] * 1e3
     for c in (WORST_T95, MEDIAN_T95):
         shown[c] = [_fmt_t(v) for v in shown[c]]
-    page.add(table([*[_short(c) for c in tcols], PLANTS, FAILED,
+    page.add(table([*[short_name(c) for c in tcols], PLANTS, FAILED,
                     "Worst min eta_plating [mV]", WORST_V, WORST_T95, MEDIAN_T95, SAFE,
                     COMPLETE, WHY], _rows(shown), cls="safe-region"))
     page.heading("Heatmaps", anchor="heatmaps")
@@ -489,8 +490,9 @@ def write_sweep_report(folder: str | Path, path: str | Path | None = None,
     page.heading("Scatter plots", anchor="scatter")
     good = frame[ok]
     if len(good) and tcols:
-        x = "tuning.p" if "tuning.p" in tcols else tcols[0]
-        color = "tuning.dt" if "tuning.dt" in tcols and x != "tuning.dt" else None
+        x = tuning_axis(tcols, "p") or tcols[0]
+        dt = tuning_axis(tcols, "dt")
+        color = dt if dt and x != dt else None
         page.figure(scatter_figure(good, x, T95, color, "Time to 95 % SOC of every closed "
                                    "loop against the tuning", 1 / 60,
                                    "Time to 95 % SOC [min]"), "scatter-t95")
@@ -501,14 +503,23 @@ def write_sweep_report(folder: str | Path, path: str | Path | None = None,
                                    hline=1e3 * bounds.eta_min), "scatter-eta")
     page.heading("Worst runs", anchor="worst")
     acols = axis_columns(frame)
-    page.add("<h3>Lowest plating margin</h3>" + _worst_rows(frame, folder, ETA, True, 10, acols))
-    page.add("<h3>Highest voltage</h3>" + _worst_rows(frame, folder, VMAX, False, 10, acols))
+    page.add("<h3>Lowest plating margin</h3>" + _worst_rows(frame, folder, ETA, True, 10, acols,
+                                                            points))
+    page.add("<h3>Highest voltage</h3>" + _worst_rows(frame, folder, VMAX, False, 10,
+                                                        acols, points))
     page.heading("Failed points", anchor="failed")
     bad = frame[~ok]
     if len(bad):
-        page.add(table(["id", "status", *[_short(c) for c in acols], "reason"],
-                       [[r["id"], r["status"], *[r[c] for c in acols], r["reason"]]
-                        for _, r in bad.iterrows()], cls="failed"))
+        head = "".join(f"<th>{esc(h)}</th>" for h in
+                       ["id", "status", *[short_name(c) for c in acols], "reason",
+                        "configuration"])
+        body = "".join(
+            f"<tr><td>{esc(r['id'])}</td><td>{esc(r['status'])}</td>"
+            + "".join(f"<td class=num>{esc(num_text(r[c]))}</td>" for c in acols)
+            + f"<td>{esc(r['reason'])}</td><td>{_config_cell(folder, str(r['id']), points)}"
+            "</td></tr>" for _, r in bad.iterrows())
+        page.add(f"<table class='failed'><thead><tr>{head}</tr></thead><tbody>{body}"
+                 "</tbody></table>")
     else:
         page.para("None: every recorded closed loop finished.", "good")
     if spec:
