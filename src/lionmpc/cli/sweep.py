@@ -89,8 +89,6 @@ def run(args: argparse.Namespace) -> int:
     """Check everything, run the sweep, write summary.csv and report.html."""
     from lionmpc.cli._output import check_output_dir
     from lionmpc.runtime import InterruptGuard, exit_code_for
-    from lionmpc.sweep import load_spec, run_sweep
-    from lionmpc.sweep.report import write_sweep_report
 
     if args.scheduler is not None and args.workers is not None:
         raise ValueError("--workers sizes the local cluster; it cannot be given with "
@@ -100,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.file).expanduser()
     if not path.is_file():
         raise ValueError(f"FILE {str(path)!r} is not a file")
+    from lionmpc.sweep import load_spec, run_sweep
+    from lionmpc.sweep.report import write_sweep_report
+
     spec = load_spec(path)  # the whole file checked before anything runs
     out = check_output_dir(args.out)
     progress = _Progress(not args.quiet)

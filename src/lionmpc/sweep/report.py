@@ -396,8 +396,8 @@ def _answer_html(ans: Mapping[str, Any], bounds: SafetyBounds, n_plants: int) ->
             continue
         names = [k for k in rows[0] if k not in (WORST_T95, WORST_ETA, WORST_V, PLANTS)]
         parts.append(f"<h3>{esc(what)}</h3>" + table(
-            [*map(short_name, names), "worst t95 [s]", "worst min eta_plating [mV]", "worst max V [V]",
-             "plants"],
+            [*map(short_name, names), "worst t95 [s]", "worst min eta_plating [mV]",
+             "worst max V [V]", "plants"],
             [[*[r[k] for k in names], _fmt_t(r[WORST_T95]), 1e3 * r[WORST_ETA], r[WORST_V],
               r[PLANTS]] for r in rows]))
     if not ans["safe"] and not ans["safe so far"]:
