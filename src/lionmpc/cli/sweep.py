@@ -61,34 +61,84 @@ def _positive_int(text: str) -> int:
 
 
 class _Progress:
-    """The core's progress hook -> a tqdm bar (nothing with ``--quiet``)."""
+    """The core's progress hook (:class:`lionmpc.sweep.execute.SweepProgress`) -> a tqdm
+    bar on stderr (none with ``--quiet``); stops the sweep at the next finished point
+    when a signal arrived (the interrupt handler also stops it at once)."""
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
         self.bar: Any = None
+        self.failed = 0
+        self.dashboard_said = False
 
-    def __call__(self, done: int, total: int, failed: int = 0) -> None:
+    def __call__(self, state: Any) -> None:
         if not self.enabled:
             return
+        if not self.dashboard_said:
+            self.dashboard_said = True
+            if state.dashboard is None and state.total:
+                self.write("lionmpc sweep: no Dask dashboard (it needs bokeh: "
+                           "pip install 'bokeh>=3.1')")
         if self.bar is None:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="loop", desc="sweep", file=sys.stderr,
-                            dynamic_ncols=True)
-        self.bar.total = total
-        self.bar.n = done
-        self.bar.set_postfix(failed=failed, refresh=False)
+            self.bar = tqdm(total=state.total, unit="loop", desc="sweep", file=sys.stderr,
+                            dynamic_ncols=True, initial=0)
+        if state.row is not None:
+            self.failed += state.row.get("status") == "failed"
+            self.bar.set_postfix(failed=self.failed, resumed=state.resumed, refresh=False)
+        self.bar.n = state.done
         self.bar.refresh()
+
+    def write(self, text: str) -> None:
+        """A log line that does not break the bar."""
+        if self.bar is not None:
+            self.bar.write(text, file=sys.stderr)
+        else:
+            print(text, file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
 
 
+class _RaiseOnSignal:
+    """SIGINT / SIGTERM raise :class:`RunInterrupted` in the main thread: the sweep's
+    wait for the next finished point is left at once, the pending points are cancelled
+    and the Dask cluster is closed (every finished row is already on disk)."""
+
+    def __enter__(self) -> _RaiseOnSignal:
+        import signal
+        import threading
+
+        self.previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    @staticmethod
+    def _handler(signum: int, frame: Any) -> None:
+        import signal
+
+        from lionmpc.runtime import RunInterrupted
+
+        name = signal.Signals(signum).name
+        # a second signal while the cluster closes is ignored: the first one decides
+        signal.signal(signum, signal.SIG_IGN)
+        raise RunInterrupted(name)
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, prev in self.previous.items():
+            signal.signal(sig, prev if prev is not None else signal.SIG_DFL)
+
+
 def run(args: argparse.Namespace) -> int:
     """Check everything, run the sweep, write summary.csv and report.html."""
     from lionmpc.cli._output import check_output_dir
-    from lionmpc.runtime import InterruptGuard, exit_code_for
+    from lionmpc.runtime import RunInterrupted
 
     if args.scheduler is not None and args.workers is not None:
         raise ValueError("--workers sizes the local cluster; it cannot be given with "
@@ -98,37 +148,76 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.file).expanduser()
     if not path.is_file():
         raise ValueError(f"FILE {str(path)!r} is not a file")
-    from lionmpc.sweep import load_spec, run_sweep
-    from lionmpc.sweep.report import write_sweep_report
+    _check_extra()
+    from lionmpc.sweep.execute import describe, run_sweep
+    from lionmpc.sweep.schema import part_files
+    from lionmpc.sweep.spec import load_spec
 
     spec = load_spec(path)  # the whole file checked before anything runs
+    n_points = len(spec.points().points)
     out = check_output_dir(args.out)
+    if args.no_resume and part_files(out):
+        raise ValueError(f"--no-resume: --out {str(out)!r} already holds sweep rows "
+                         "(leave --no-resume out to continue that sweep, or choose "
+                         "another folder)")
     progress = _Progress(not args.quiet)
-
-    def dashboard(link: str) -> None:
-        if not args.quiet:
-            print(f"lionmpc sweep: Dask dashboard {link}", file=sys.stderr)
-
+    signal_name = None
+    result = None
     try:
-        with InterruptGuard() as guard:
-            result = run_sweep(spec, out, scheduler=args.scheduler, n_workers=args.workers,
-                               resume=not args.no_resume, progress=progress,
-                               dashboard=dashboard, guard=guard)
+        with _RaiseOnSignal():
+            result = run_sweep(spec, out, scheduler=args.scheduler,
+                               n_workers=args.workers, resume=not args.no_resume,
+                               progress=progress, log=None if args.quiet else progress.write)
+    except RunInterrupted as err:
+        signal_name = err.signal_name
+    except KeyboardInterrupt:  # raised before the handler was installed
+        signal_name = "SIGINT"
     finally:
         progress.close()
-    frame = result.frame()
+    return _finish(out, result, signal_name, n_points, args.quiet, describe)
+
+
+def _check_extra() -> None:
+    missing = []
+    for mod, pkg in (("distributed", "dask[distributed]"), ("pyarrow", "pyarrow")):
+        try:
+            __import__(mod)
+        except ImportError:
+            missing.append(pkg)
+    if missing:
+        raise ValueError(f"lionmpc sweep needs {' and '.join(missing)}: pip install "
+                         "'lionmpc[sweep]'")
+
+
+def _finish(out: Path, result: Any, signal_name: str | None, n_points: int, quiet: bool,
+            describe: Any) -> int:
+    """summary.csv and report.html of what is on disk; the exit code."""
+    from lionmpc.runtime import exit_code_for
+    from lionmpc.sweep.report import write_sweep_report
+    from lionmpc.sweep.schema import FINAL_STATUSES, read_results
+
+    frame = read_results(out)
     frame.to_csv(out / "summary.csv", index=False)
     report = write_sweep_report(out) if len(frame) else None
-    if not args.quiet:
-        print(f"lionmpc sweep: {result.describe()}", file=sys.stdout)
+    final = int(frame["status"].isin(FINAL_STATUSES).sum()) if len(frame) else 0
+    if not quiet:
+        if result is not None:
+            print(f"lionmpc sweep: {describe(result)}", file=sys.stdout)
+        print(f"summary: {out / 'summary.csv'}", file=sys.stdout)
         if report is not None:
             print(f"sweep report: {report}", file=sys.stdout)
-    if result.signal_name:
-        print(f"lionmpc sweep: interrupted by {result.signal_name}; {result.n_done} of "
-              f"{result.n_total} points kept in {out / 'results'}; the same command "
-              "resumes", file=sys.stderr)
-        return exit_code_for(result.signal_name)
-    if result.error:
-        print(f"lionmpc sweep: the sweep did not complete: {result.error}", file=sys.stderr)
+    if signal_name:
+        print(f"lionmpc sweep: interrupted by {signal_name}; {final} of {n_points} points "
+              f"done and kept in {out / 'results'}; the same command resumes the sweep",
+              file=sys.stderr)
+        return exit_code_for(signal_name)
+    if final < n_points:
+        print(f"lionmpc sweep: the sweep did not complete: {n_points - final} of "
+              f"{n_points} points have no result", file=sys.stderr)
+        return 1
+    n_failed = int((frame["status"] == "failed").sum())
+    if n_failed == n_points:
+        print(f"lionmpc sweep: every point failed (reasons in {out / 'summary.csv'})",
+              file=sys.stderr)
         return 1
     return 0

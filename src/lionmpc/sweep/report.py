@@ -255,25 +255,25 @@ def _sweep_file(folder: Path) -> dict[str, Any]:
 
 
 def points_of(folder: Path) -> dict[str, dict[str, Any]]:
-    """The sweep's points (id -> resolved charge configuration, ``sweep.json``); {} when
-    the folder has no readable points file."""
+    """The sweep's points from ``sweep.json``: id -> {"index", "axes" (axis column ->
+    value), "config" (the resolved charge configuration)}; {} when the folder has no
+    readable points file (a dataset copied without it)."""
     from lionmpc.sweep.schema import POINTS_FILE
 
     try:
         data = json.loads((folder / POINTS_FILE).read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return {}
-    pts = data.get("points", data) if isinstance(data, dict) else {}
-    if isinstance(pts, list):  # [{"id": ..., "config": {...}}, ...]
-        pts = {str(p.get("id")): p.get("config", p) for p in pts if isinstance(p, dict)}
-    return {str(k): dict(v) for k, v in pts.items() if isinstance(v, dict)}
+    pts = data.get("points", {}) if isinstance(data, dict) else {}
+    return {str(k): dict(v) for k, v in pts.items()
+            if isinstance(v, dict) and isinstance(v.get("config"), dict)}
 
 
 def bounds_of(folder: Path, points: Mapping[str, Mapping[str, Any]]) -> tuple[SafetyBounds, str]:
     """The safe region's bounds: ``v_max`` and ``eta_min`` of the points' charge
     configurations (the smallest v_max and largest eta_min when they differ), ``v_max``
     else from the plant cell's upper cut-off; and a note of what was assumed."""
-    cfgs = [_flat(c) for c in points.values()]
+    cfgs = [dict(p["config"]) for p in points.values()]
     v = [float(c["v_max"]) for c in cfgs if c.get("v_max") is not None]
     e = [float(c["eta_min"]) for c in cfgs if c.get("eta_min") is not None]
     note = []
@@ -294,17 +294,6 @@ def bounds_of(folder: Path, points: Mapping[str, Mapping[str, Any]]) -> tuple[Sa
     return SafetyBounds(eta_min=eta_min, v_max=v_max), "; ".join(note)
 
 
-def _flat(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """A charge configuration as ``{key: value}`` (sections flattened)."""
-    out: dict[str, Any] = {}
-    for k, v in cfg.items():
-        if isinstance(v, Mapping):
-            out.update(v)
-        else:
-            out[k] = v
-    return out
-
-
 def _plant_v_max(cfg: Mapping[str, Any]) -> float | None:
     from lionmpc.charge import ChargeConfig
     from lionmpc.charge.run import resolve_cells
@@ -317,11 +306,19 @@ def _plant_v_max(cfg: Mapping[str, Any]) -> float | None:
         return None
 
 
-def expected_plants(points: Mapping[str, Any], frame: pd.DataFrame) -> int:
-    """How many plants (mismatch combinations) each tuning has: the distinct plant
-    combinations recorded in the dataset (1 without plant axes)."""
+def expected_plants(points: Mapping[str, Mapping[str, Any]], frame: pd.DataFrame) -> int:
+    """How many plants (mismatch combinations) each tuning has: the most any tuning has
+    among the sweep's points (``sweep.json``), else the distinct plant combinations
+    recorded in the dataset; 1 without plant axes."""
     mcols = mismatch_columns(frame)
-    return int(frame[mcols].drop_duplicates().shape[0]) if mcols else 1
+    if not mcols:
+        return 1
+    if points:
+        axes = pd.DataFrame([p.get("axes", {}) for p in points.values()])
+        tcols = tuning_columns(axes)
+        if len(axes) and not set(mcols) - set(axes.columns):
+            return int(axes.groupby(tcols).size().max()) if tcols else len(axes)
+    return int(frame[mcols].drop_duplicates().shape[0])
 
 
 def write_point_config(folder: Path, run_id: str, cfg: Mapping[str, Any] | None) -> Path | None:
@@ -331,9 +328,8 @@ def write_point_config(folder: Path, run_id: str, cfg: Mapping[str, Any] | None)
         return None
     from lionmpc.charge import ChargeConfig, dumps_config
 
-    flat = _flat(cfg)
     try:
-        text = dumps_config(ChargeConfig(**{k: v for k, v in flat.items()
+        text = dumps_config(ChargeConfig(**{k: v for k, v in cfg.items()
                                             if k in ChargeConfig.__dataclass_fields__}))
     except (TypeError, ValueError):
         return None
@@ -346,7 +342,7 @@ def write_point_config(folder: Path, run_id: str, cfg: Mapping[str, Any] | None)
 def _config_cell(folder: Path, run_id: str, points: Mapping[str, Any]) -> str:
     from lionmpc.sweep.schema import TRAJECTORIES_DIR
 
-    cfg = write_point_config(folder, run_id, points.get(run_id))
+    cfg = write_point_config(folder, run_id, points.get(run_id, {}).get("config"))
     links = []
     if cfg is not None:
         rel = cfg.relative_to(folder).as_posix()
