@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lionmpc.sweep.report import ETA, STATUS_OK, T95, VMAX
+from lionmpc.sweep.safety import ETA, STATUS_OK, T95, VMAX
 
 P, M, DT = "tuning.p", "tuning.m", "tuning.dt [s]"
 DS, KP = "mismatch.Ds_p [%]", "mismatch.k_p [%]"

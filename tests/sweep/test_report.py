@@ -26,7 +26,8 @@ from sweep_synthetic import (
     write_dataset,
 )
 
-from lionmpc.sweep.report import (
+from lionmpc.sweep.report import write_sweep_report
+from lionmpc.sweep.safety import (
     COMPLETE,
     ETA,
     SAFE,
@@ -38,7 +39,6 @@ from lionmpc.sweep.report import (
     SafetyBounds,
     safe_tunings,
     study_answer,
-    write_sweep_report,
 )
 
 pytest.importorskip("pyarrow")
