@@ -188,6 +188,14 @@ def test_report_html_holds_the_heatmaps_data_and_the_safe_region(tmp_path):
     safe = {(int(r[col["p"]]), int(r[col["m"]]), float(r[col["dt [s]"]])): r[col["Safe"]] == "True"
             for r in body}
     assert {t for t, s in safe.items() if not s} == {(2, 2, 30.0), (4, 1, 10.0), (4, 2, 10.0)}
+    # the answer: the fastest safe tuning first, (4, 2, 30) by construction
+    best = tabs.tables["fastest-safe"]
+    assert best[0][:3] == ["p", "m", "dt [s]"] and best[1][:3] == ["4", "2", "30"]
+    # the unsafe tunings closest to the bounds: (4, 2, 10) exceeds 4.2 V by 0.5 mV,
+    # (2, 2, 30) plates by 3.4 mV (the one with a failed plant is left out)
+    close = tabs.tables["closest"]
+    assert [r[:3] for r in close[1:]] == [["4", "2", "10"], ["2", "2", "30"]]
+    assert float(close[1][3]) == pytest.approx(0.5, rel=1e-9)
     # the failed point with its reason
     failed = tabs.tables["failed"]
     assert len(failed) == 2 and "IDAS failed" in failed[1][failed[0].index("reason")]

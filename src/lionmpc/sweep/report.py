@@ -220,7 +220,7 @@ def _answer_html(ans: Mapping[str, Any], bounds: SafetyBounds, n_plants: int) ->
             [*map(short_name, names), "worst t95 [s]", "worst min eta_plating [mV]",
              "worst max V [V]", "plants"],
             [[*[r[k] for k in names], _fmt_t(r[WORST_T95]), 1e3 * r[WORST_ETA], r[WORST_V],
-              r[PLANTS]] for r in rows]))
+              r[PLANTS]] for r in rows], cls=key.replace(" ", "-")))
     if not ans["safe"] and not ans["safe so far"]:
         parts.append("<p class='bad'>No tuning of the sweep is safe.</p>")
     close = ans.get("closest")
@@ -232,7 +232,8 @@ def _answer_html(ans: Mapping[str, Any], bounds: SafetyBounds, n_plants: int) ->
                          [*map(short_name, names), "worst excess [mV]", "worst t95 [s]",
                           "worst min eta_plating [mV]", "worst max V [V]", "plants"],
                          [[*[r[k] for k in names], 1e3 * r["excess"], _fmt_t(r[WORST_T95]),
-                           1e3 * r[WORST_ETA], r[WORST_V], r[PLANTS]] for r in close]))
+                           1e3 * r[WORST_ETA], r[WORST_V], r[PLANTS]] for r in close],
+                         cls="closest"))
     return "".join(parts)
 
 
