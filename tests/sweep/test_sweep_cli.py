@@ -88,7 +88,7 @@ def test_end_to_end_run_resume_and_no_resume(tmp_path, capsys):
     spec.write_text(TINY.format(t_max=90.0, p="[1, 2]"), encoding="utf-8")
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", "--quiet"]) == 0
-    for name in ("sweep.toml", "sweep.json", "summary.csv", "report.html"):
+    for name in ("sweep.toml", "sweep.json", "summary.csv", "report.html", "log.txt"):
         assert (out / name).is_file(), name
     rows = read_results(out)
     assert len(rows) == 2 and set(rows["tuning.p"]) == {1, 2}

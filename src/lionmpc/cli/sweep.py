@@ -102,6 +102,71 @@ class _Progress:
             self.bar.close()
 
 
+class _StderrToLog:
+    """The OS-level stderr (fd 2) of this process AND of the Dask workers it starts
+    (they inherit it) appended to ``path``: the solver and integrator messages of every
+    closed loop go to ``DIR/log.txt``, the terminal keeps the progress bar and the
+    command's own lines (:attr:`terminal`). ``echo`` (``--verbose``): the messages are
+    copied to the terminal too (a thread reading a pipe)."""
+
+    def __init__(self, path: Path, echo: bool) -> None:
+        self.path = path
+        self.echo = echo
+
+    def __enter__(self) -> _StderrToLog:
+        import os
+
+        sys.stderr.flush()
+        self._saved = os.dup(2)
+        self.terminal = os.fdopen(os.dup(self._saved), "w", buffering=1, encoding="utf-8")
+        self._log = open(self.path, "ab")
+        self.start = self._log.tell()
+        self._thread = None
+        if self.echo:
+            import threading
+
+            r, w = os.pipe()
+            os.dup2(w, 2)
+            os.close(w)
+            self._thread = threading.Thread(target=self._tee, args=(r,), daemon=True)
+            self._thread.start()
+        else:
+            os.dup2(self._log.fileno(), 2)
+        self._old_stderr = sys.stderr
+        sys.stderr = self.terminal
+        return self
+
+    def _tee(self, fd: int) -> None:
+        import os
+
+        while chunk := os.read(fd, 65536):
+            self._log.write(chunk)
+            self._log.flush()
+            os.write(self._saved, chunk)
+        os.close(fd)
+
+    def __exit__(self, *exc: object) -> None:
+        import os
+
+        sys.stderr = self._old_stderr
+        os.dup2(self._saved, 2)  # closes the pipe's write end: the tee thread ends
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        os.close(self._saved)
+        self.terminal.close()
+        self._log.close()
+
+    def summary(self) -> str:
+        """``"N solver/integrator diagnostic line(s) in DIR/log.txt"`` ("" for none)."""
+        try:
+            with open(self.path, "rb") as fh:
+                fh.seek(self.start)
+                n = sum(1 for line in fh if line.strip())
+        except OSError:
+            return ""
+        return f"{n} solver/integrator diagnostic line(s) in {self.path}" if n else ""
+
+
 class _RaiseOnSignal:
     """SIGINT / SIGTERM raise :class:`RunInterrupted` in the main thread: the sweep's
     wait for the next finished point is left at once, the pending points are cancelled
@@ -164,16 +229,21 @@ def run(args: argparse.Namespace) -> int:
     signal_name = None
     result = None
     try:
-        with _RaiseOnSignal():
-            result = run_sweep(spec, out, scheduler=args.scheduler,
-                               n_workers=args.workers, resume=not args.no_resume,
-                               progress=progress, log=None if args.quiet else progress.write)
+        diag = _StderrToLog(out / "log.txt", echo=args.verbose)
+        with diag, _RaiseOnSignal():
+            try:
+                result = run_sweep(spec, out, scheduler=args.scheduler,
+                                   n_workers=args.workers, resume=not args.no_resume,
+                                   progress=progress,
+                                   log=None if args.quiet else progress.write)
+            finally:
+                progress.close()  # on the terminal stream, before it is closed
     except RunInterrupted as err:
         signal_name = err.signal_name
     except KeyboardInterrupt:  # raised before the handler was installed
         signal_name = "SIGINT"
-    finally:
-        progress.close()
+    if not args.quiet and diag.summary():
+        print(f"lionmpc sweep: {diag.summary()}", file=sys.stderr)
     return _finish(out, result, signal_name, n_points, args.quiet, describe)
 
 
