@@ -6,14 +6,17 @@ draws; as a product or zipped). Every closed loop runs on a Dask distributed wor
 (a local cluster of ``--workers`` processes, or the cluster at ``--scheduler``); each
 finished one appends its summary row to the Parquet dataset ``DIR/results/``.
 
-DIR then holds the resolved sweep file, ``results/`` (Parquet), ``summary.csv`` (the
-same rows) and ``report.html`` (``lionmpc.sweep.report``: heatmaps, the safe region of
-the tuning grid, the fastest safe tunings, worst and failed runs). A second run into
+DIR then holds the resolved sweep file (``sweep.toml``; ``sweep.json``: every point's
+charge configuration), ``results/`` (Parquet), ``summary.csv`` (the same rows),
+``log.txt`` (the workers' solver and integrator messages) and ``report.html``
+(``lionmpc.sweep.report``: heatmaps, the safe region of the tuning grid, the fastest
+safe tunings, worst and failed runs). A second run into
 the same DIR resumes: the points already in ``results/`` are skipped
 (``--no-resume`` refuses a DIR that holds results instead).
 
 Exit codes: 0 every point ran (some may have failed: their reasons are in the report
-and in ``summary.csv``); 1 the sweep could not complete (e.g. the cluster was lost);
+and in ``summary.csv``); 1 the sweep did not complete (points without a result, e.g.
+the cluster was lost) or every point failed;
 2 bad usage (one line naming the option or the sweep file's key); 130 / 143
 interrupted by SIGINT / SIGTERM: the finished points are kept, the sweep is NOT
 reported done, and the same command resumes it.
@@ -35,12 +38,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                               "into a Parquet dataset and report.html",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", help="TOML sweep file (docs/sweep.md)")
-    p.add_argument("--out", required=True, help="output folder (new, or a sweep's to resume)")
-    p.add_argument("--scheduler", default=None,
+    p.add_argument("file", metavar="FILE", help="TOML sweep file (docs/sweep.md)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (new, or a sweep's to resume)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="address of a running Dask scheduler, e.g. tcp://host:8786 "
                         "(default: a local cluster)")
-    p.add_argument("--workers", type=_positive_int, default=None,
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="worker processes of the local cluster (default: the CPU count); "
                         "not with --scheduler")
     p.add_argument("--no-resume", action="store_true",
