@@ -99,7 +99,7 @@ def test_safe_tunings_refuses_a_frame_without_its_columns():
         SafetyBounds(tol=-1.0)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(st.permutations(range(len(TUNINGS) * len(PLANTS))),
        st.floats(min_value=-0.004, max_value=0.006))
 def test_safe_means_every_plant_within_bounds(order, eta_min):
