@@ -149,3 +149,27 @@ def test_interrupted_sweep_exits_130_and_resumes(tmp_path):
     assert rc.returncode == 0, rc.stderr
     again = read_results(out)
     assert len(again) == 3 and done <= set(again["id"])
+
+
+def test_shipped_sweep_files_have_the_stated_points():
+    """examples/sweeps: small.toml is the dozen loops it says; stress-tuning.toml is the
+    study of issue 13 (p 2..8, m 1..p, dt 10/30/60 s, Ds_p and k_p +-30 %, >= 2,000)."""
+    from pathlib import Path
+
+    from lionmpc.sweep.spec import load_spec
+
+    root = Path(__file__).parents[2] / "examples" / "sweeps"
+    small = load_spec(root / "small.toml").points()
+    assert len(small.points) == 12 and not small.skipped
+    study = load_spec(root / "stress-tuning.toml")
+    pts = study.points()
+    axes = [dict(p.axes) for p in pts.points]
+    tunings = {(a["tuning.p"], a["tuning.m"], a["tuning.dt [s]"]) for a in axes}
+    assert tunings == {(p, m, dt) for p in range(2, 9) for m in range(1, p + 1)
+                       for dt in (10.0, 30.0, 60.0)}
+    plants = {(a["mismatch.Ds_p [%]"], a["mismatch.k_p [%]"]) for a in axes}
+    assert min(plants) == (-30.0, -30.0) and max(plants) == (30.0, 30.0)
+    assert len(pts.points) == len(tunings) * len(plants) >= 2000
+    base = study.base
+    assert (base.params, base.plant, base.i_max, base.eta_min, base.v_max) == (
+        "paper-controller", "paper", 168.0, 0.0, 4.2)
