@@ -199,3 +199,14 @@ def test_report_html_holds_the_heatmaps_data_and_the_safe_region(tmp_path):
     # the failed point with its reason
     failed = tabs.tables["failed"]
     assert len(failed) == 2 and "IDAS failed" in failed[1][failed[0].index("reason")]
+
+
+def test_bounds_are_the_points_strictest():
+    from lionmpc.sweep.report import bounds_of
+
+    pts = {"a": {"config": {"v_max": 4.2, "eta_min": 0.0}},
+           "b": {"config": {"v_max": 4.1, "eta_min": 0.01}}}
+    b, note = bounds_of(pts)
+    assert (b.v_max, b.eta_min) == (4.1, 0.01) and note.count("strictest") == 2
+    b, note = bounds_of({"a": {"config": {"v_max": 4.15, "eta_min": 0.002}}})
+    assert (b.v_max, b.eta_min, note) == (4.15, 0.002, "")

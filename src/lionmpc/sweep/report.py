@@ -94,7 +94,7 @@ def points_of(folder: Path) -> dict[str, dict[str, Any]]:
             if isinstance(v, dict) and isinstance(v.get("config"), dict)}
 
 
-def bounds_of(folder: Path, points: Mapping[str, Mapping[str, Any]]) -> tuple[SafetyBounds, str]:
+def bounds_of(points: Mapping[str, Mapping[str, Any]]) -> tuple[SafetyBounds, str]:
     """The safe region's bounds: ``v_max`` and ``eta_min`` of the points' charge
     configurations (the smallest v_max and largest eta_min when they differ), ``v_max``
     else from the plant cell's upper cut-off; and a note of what was assumed."""
@@ -104,6 +104,9 @@ def bounds_of(folder: Path, points: Mapping[str, Mapping[str, Any]]) -> tuple[Sa
     note = []
     if v:
         v_max = min(v)
+        if max(v) > v_max:
+            note.append(f"v_max differs between the points ({v_max:g} to {max(v):g} V): "
+                        f"the strictest, {v_max:g} V, is checked on every point")
     else:
         v_max = _plant_v_max(cfgs[0]) if cfgs else None
         if v_max is None:
@@ -112,6 +115,9 @@ def bounds_of(folder: Path, points: Mapping[str, Mapping[str, Any]]) -> tuple[Sa
                         "plant's cut-off could not be read)")
     if e:
         eta_min = max(e)
+        if min(e) < eta_min:
+            note.append(f"eta_min differs between the points ({min(e):g} to {eta_min:g} "
+                        f"V): the strictest, {eta_min:g} V, is checked on every point")
     else:
         eta_min = 0.0
         note.append("eta_min = 0 V (the points have no plating bound: the no-plating "
@@ -285,7 +291,7 @@ def write_sweep_report(folder: str | Path, path: str | Path | None = None,
     points = points_of(folder)
     note = ""
     if bounds is None:
-        bounds, note = bounds_of(folder, points)
+        bounds, note = bounds_of(points)
     tcols, mcols = tuning_columns(frame), mismatch_columns(frame)
     n_plants = expected_plants(points, frame)
     tab = safe_tunings(frame, bounds, n_plants=n_plants)
