@@ -234,8 +234,10 @@ def _answer_html(ans: Mapping[str, Any], bounds: SafetyBounds, n_plants: int) ->
         names = [k for k in close[0] if k not in (WORST_T95, WORST_ETA, WORST_V, PLANTS,
                                                    "excess")]
         parts.append("<h3>Unsafe tunings closest to the bounds (smallest worst excess "
-                     "over the plants)</h3>" + table(
-                         [*map(short_name, names), "worst excess [mV]", "worst t95 [s]",
+                     "over the plants; why each is not safe: the safe-region table)</h3>"
+                     + table(
+                         [*map(short_name, names), "worst excess [mV] (< 0: inside)",
+                          "worst t95 [s]",
                           "worst min eta_plating [mV]", "worst max V [V]", "plants"],
                          [[*[r[k] for k in names], 1e3 * r["excess"], _fmt_t(r[WORST_T95]),
                            1e3 * r[WORST_ETA], r[WORST_V], r[PLANTS]] for r in close],
