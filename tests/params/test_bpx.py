@@ -205,9 +205,26 @@ def test_thermodynamic_factor_travels_in_user_defined():
     assert q2.functions.tdf(c, p.T) == pytest.approx(1 - 0.38)
 
 
+def _same_document(a, b, path=""):
+    """Equal structure and strings; numbers to 1e-14 relative (the tabulated U_n is
+    evaluated by the installed numpy's atan/exp: one ulp apart between releases)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), path
+        for k in a:
+            _same_document(a[k], b[k], f"{path}/{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same_document(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and not isinstance(a, bool):
+        assert b == pytest.approx(a, rel=1e-14, abs=0.0), path
+    else:
+        assert a == b, path
+
+
 def test_committed_paper_export_is_current():
     doc = json.loads((DATA / "paper_bpx.json").read_text())
-    assert doc == json.loads(json.dumps(to_bpx(load_parameter_set("paper"))))
+    _same_document(doc, json.loads(json.dumps(to_bpx(load_parameter_set("paper")))))
 
 
 def test_bpx_to_set_to_bpx_gives_the_same_fields():

@@ -47,8 +47,9 @@ Decisions:
   repeat is skipped as ``"duplicate"``. A value that is wrong on its own (``p = 0``, an
   unknown key or parameter) is an error of the description.
 * **Point id** (:func:`point_id`): the first 12 hex digits of the SHA-256 of the
-  point's charge configuration (every option, canonical JSON): the same configuration
-  has the same id on every run and machine, whatever axis produced it.
+  point's charge configuration (canonical JSON of the options off their table
+  default, so an option added later with a behaviour-keeping default changes no id):
+  the same configuration has the same id on every run and machine, whatever axis produced it.
 """
 
 from __future__ import annotations
@@ -85,7 +86,10 @@ MAX_POINTS = 1_000_000
 
 def point_id(cfg: ChargeConfig) -> str:
     """The stable id of a point (see the module docstring)."""
-    values = {o.key: getattr(cfg, o.key) for o in OPTIONS}
+    # options at their table default are left out, so that a new option (added with a
+    # default that keeps the old behaviour) does not change the ids of existing sweeps
+    values = {o.key: getattr(cfg, o.key) for o in OPTIONS
+              if getattr(cfg, o.key) != o.default}
     text = json.dumps({"salt": ID_SALT, "config": values}, sort_keys=True,
                       separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:ID_LENGTH]
