@@ -25,3 +25,15 @@ def tf_plant_model(tf_params):
 @pytest.fixture(scope="session")
 def tf_x0z0(tf_model):
     return thin_film_initial_state(tf_model, 0.05)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """CI (``.ci/run``): with ``LIONMPC_CI_SKIPPED`` set, append the id of every skipped
+    test to that file, so the second stage (extras installed) reruns exactly the tests the
+    README's run skipped instead of the whole fast suite."""
+    import os
+
+    path = os.environ.get("LIONMPC_CI_SKIPPED")
+    if path and report.skipped and report.when in ("setup", "call"):
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(report.nodeid + "\n")
