@@ -53,15 +53,23 @@ class ExtendedKalmanFilter:
         options: integrator options of the prediction.
         x_lb, x_ub: bounds of the model's domain; corrected estimates are projected on
             them (a linearized update can jump out of, e.g., 0 < mole fraction < 1).
+        iterations: Gauss-Newton iterations of the update (``1``: the EKF's single
+            linearization at the prediction; ``> 1``: the iterated EKF, which
+            re-linearizes the output at each iterate, ``x_{i+1} = x^- + K_i (y - h(x_i)
+            - C_i (x^- - x_i))``, and stops early once the step is below ``1e-10``
+            in every state). The covariance update uses the last iterate's ``C``.
     """
 
     def __init__(
         self, model: DAEModel, dt: float, measured: Sequence[str], Q_w: Any, R_v: Any,
         x0: Any, z0: Any, P0: Any, options: IntegratorOptions | None = None,
-        x_lb: Any = -np.inf, x_ub: Any = np.inf,
+        x_lb: Any = -np.inf, x_ub: Any = np.inf, iterations: int = 1,
     ) -> None:
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
+        if int(iterations) != iterations or iterations < 1:
+            raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+        self.iterations = int(iterations)
         self.model, self.dt = model, float(dt)
         self.measured = tuple(measured)
         if not self.measured:
@@ -103,26 +111,47 @@ class ExtendedKalmanFilter:
         self.x, self.z = np.asarray(xf).ravel(), np.asarray(zf).ravel()
         self.P = A @ self.P @ A.T + self.Q_w
 
-    def update(self, y: Any, u: Any) -> None:
-        """Correct with measurements ``y`` (of :attr:`measured`) taken under input ``u``."""
-        u = np.ravel(np.asarray(u, dtype=float))
-        self.z = self.model.consistent_algebraic(self.x, u, self.z)
-        y_hat, hx, hz, gx, gz = (np.asarray(v) for v in self._meas_fn(self.x, self.z, u))
+    def _linearize(self, x: np.ndarray, z: np.ndarray, u: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """``(h(x), C)`` of the measured outputs at ``(x, z)``, the algebraic states
+        eliminated exactly."""
+        y_hat, hx, hz, gx, gz = (np.asarray(v) for v in self._meas_fn(x, z, u))
         C = hx - hz @ np.linalg.solve(gz, gx) if self.model.nz else hx
-        S = C @ self.P @ C.T + self.R_v
-        K = np.linalg.solve(S, C @ self.P).T
-        innov = np.ravel(y) - y_hat.ravel()
+        return y_hat.ravel(), C
+
+    def update(self, y: Any, u: Any) -> None:
+        """Correct with measurements ``y`` (of :attr:`measured`) taken under input ``u``
+        (:attr:`iterations` Gauss-Newton iterations; one is the plain EKF)."""
+        u = np.ravel(np.asarray(u, dtype=float))
+        y = np.ravel(np.asarray(y, dtype=float))
+        self.z = self.model.consistent_algebraic(self.x, u, self.z)
+        x_prior, xi, zi = self.x, self.x, self.z
+        y_hat, C = self._linearize(xi, zi, u)
+        innov = y - y_hat  # the prior's innovation (reported, NIS)
+        S0 = C @ self.P @ C.T + self.R_v
         self.innovations.append(innov)
-        self._last.update(innovation=innov, S=S, C=C)
-        x_new = np.clip(self.x + K @ innov, self.x_lb, self.x_ub)
-        try:
-            z_new = self.model.consistent_algebraic(x_new, u, self.z)
-        except ConsistencyError:  # the corrected state left the model's domain
-            self.skipped_updates += 1
-            return
-        self.x, self.z = x_new, z_new
-        I_KC = np.eye(self.model.nx) - K @ C
-        self.P = I_KC @ self.P @ I_KC.T + K @ self.R_v @ K.T  # Joseph form
+        self._last.update(innovation=innov, S=S0, C=C)
+        for i in range(self.iterations):
+            S = C @ self.P @ C.T + self.R_v
+            K = np.linalg.solve(S, C @ self.P).T
+            x_new = np.clip(x_prior + K @ (y - y_hat - C @ (x_prior - xi)),
+                            self.x_lb, self.x_ub)
+            try:
+                z_new = self.model.consistent_algebraic(x_new, u, zi)
+            except ConsistencyError:  # the corrected state left the model's domain
+                if i == 0:
+                    self.skipped_updates += 1
+                    return
+                break  # keep the last consistent iterate (its K, C)
+            step = np.max(np.abs(x_new - xi))
+            xi, zi, K_last, C_last = x_new, z_new, K, C
+            if i + 1 < self.iterations and step > 1e-10:
+                y_hat, C = self._linearize(xi, zi, u)
+            else:
+                break
+        self.x, self.z = xi, zi
+        I_KC = np.eye(self.model.nx) - K_last @ C_last
+        self.P = I_KC @ self.P @ I_KC.T + K_last @ self.R_v @ K_last.T  # Joseph form
 
     def observe(self, y_outputs: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray]:
         """One sample: predict over the interval that just ended (from the second

@@ -52,6 +52,9 @@ T_SETTLE_S = 600.0
 #: MHE horizon [samples]
 SIGMA_SOC, Q_SOC, P0_FLOOR, Q_FLOOR, MHE_N = 30.0, 0.0, 1e-2, 1e-6, 10
 
+#: Gauss-Newton iterations of the EKF's update (1: the plain EKF; see docs/estimation.md)
+EKF_ITERATIONS = 3
+
 
 @dataclass(frozen=True)
 class EstimationStudy:
@@ -76,6 +79,8 @@ class EstimationStudy:
         p0_floor, q_floor: diagonal parts of ``P0`` and ``Q_w`` [model units^2, > 0: the
             MHE needs them positive definite].
         mhe_N: the MHE's horizon [samples].
+        ekf_iterations: Gauss-Newton iterations of the EKF's update (``1``: the plain
+            EKF, ``> 1``: the iterated EKF; ``ExtendedKalmanFilter(iterations=)``).
         open_profile: the open-loop current profile: (duration [s], current as a
             multiple of the plant's 1C current) segments, repeated until ``t_open``.
         t_open: length of the open-loop runs [s].
@@ -101,6 +106,7 @@ class EstimationStudy:
     p0_floor: float = P0_FLOOR
     q_floor: float = Q_FLOOR
     mhe_N: int = MHE_N
+    ekf_iterations: int = EKF_ITERATIONS
     open_profile: tuple[tuple[float, float], ...] = ((600.0, 1.0), (120.0, 0.0))
     t_open: float = 1200.0
     charges: tuple[str, ...] = ("base", "stress")
@@ -142,6 +148,9 @@ class EstimationStudy:
         if not set(self.charges) <= {"base", "stress"}:
             raise ValueError("EstimationStudy.charges must be 'base' and/or 'stress', got "
                              f"{self.charges!r}")
+        if int(self.ekf_iterations) != self.ekf_iterations or self.ekf_iterations < 1:
+            raise ValueError("EstimationStudy.ekf_iterations must be an integer >= 1, got "
+                             f"{self.ekf_iterations!r}")
         if self.mhe_N < 1:
             raise ValueError(f"EstimationStudy.mhe_N must be >= 1 sample, got {self.mhe_N}")
         if not self.open_profile or any(d <= 0 or not np.isfinite(c) or c < 0

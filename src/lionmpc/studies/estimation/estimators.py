@@ -29,6 +29,7 @@ import numpy as np
 from lionmpc.models.p2d import P2DCell
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.studies.estimation.config import (
+    EKF_ITERATIONS,
     MHE_N,
     P0_FLOOR,
     Q_FLOOR,
@@ -93,7 +94,7 @@ def domain_bounds(cell: P2DCell) -> tuple[np.ndarray, np.ndarray]:
 def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_guess: float,
                    v_noise: float, sigma_soc: float = SIGMA_SOC, q_soc: float = Q_SOC,
                    p0_floor: float = P0_FLOOR, q_floor: float = Q_FLOOR,
-                   mhe_N: int = MHE_N) -> Any:
+                   mhe_N: int = MHE_N, ekf_iterations: int = EKF_ITERATIONS) -> Any:
     """The estimator ``kind`` with bias removal ``bias`` on ``model_cell``'s DAE sampled
     every ``dt`` [s], measuring the voltage (``R_v = v_noise^2`` [V^2]), from a rested
     cell at ``soc_guess`` [%], with :func:`covariances` (plus :func:`_augmentation`'s
@@ -142,6 +143,8 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
                               "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
     if kind == "mhe":
         kwargs["N"] = int(mhe_N)
+    else:
+        kwargs["iterations"] = int(ekf_iterations)
     inner = cls(aug.dae, float(dt), measured, **_accepted(cls, kwargs))
     return mod.AugmentedEstimator(inner, aug, pseudo_measurements=pseudo)
 
@@ -177,7 +180,7 @@ def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: Estimation
     """:func:`make_estimator` with the settings of ``study``."""
     return make_estimator(kind, bias, model_cell, study.p2d.dt, soc_guess, study.v_noise,
                           study.sigma_soc, study.q_soc, study.p0_floor, study.q_floor,
-                          study.mhe_N)
+                          study.mhe_N, study.ekf_iterations)
 
 
 def _accepted(fn: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
