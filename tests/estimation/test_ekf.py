@@ -60,3 +60,57 @@ def test_bad_covariance():
         ExtendedKalmanFilter(m, 1.0, ["x"], Q_w=1.0, R_v=-1.0, x0=[0], z0=[], P0=1.0)
     with pytest.raises(KeyError, match="unknown output 'y'"):
         ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1.0, R_v=1.0, x0=[0], z0=[], P0=1.0)
+
+
+def _cubic_model():
+    import casadi as ca
+
+    from lionmpc.models.dae import DAEModel
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    # a strongly nonlinear measurement (a cubic of the first state plus the second)
+    return DAEModel(x=x, z=ca.SX(0, 1), u=u, ode=ca.vertcat(-x[0] + u, -x[1]),
+                    alg=ca.SX(0, 1), outputs={"y": x[0] ** 3 + x[1]})
+
+
+def test_iterated_update_is_the_map_estimate():
+    from scipy.optimize import minimize
+
+    m = _cubic_model()
+    x0, P0, R = np.array([0.2, 0.1]), np.diag([0.5, 0.01]), 1e-4
+    y = 1.0  # the prior predicts 0.108: a large, nonlinear correction
+    one = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0)
+    ite = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0,
+                               iterations=30)
+    one.update([y], [0.0])
+    ite.update([y], [0.0])
+    # independent reference: the MAP estimate of the prior and the one measurement (the
+    # fixed point of the Gauss-Newton iteration), by scipy's BFGS at tight tolerance
+    Pi = np.linalg.inv(P0)
+
+    def cost(x):
+        return (x - x0) @ Pi @ (x - x0) + (y - x[0] ** 3 - x[1]) ** 2 / R
+
+    ref = minimize(cost, x0 + np.array([0.6, 0.0]), method="BFGS", options={"gtol": 1e-10}).x
+    # the single linearization at the prior overshoots (measured x1 = 3.29 against the
+    # MAP's 0.96; 2 and 3 iterations: 2.22, 1.54); 30 iterations reach the MAP within
+    # the optimizer's tolerance (measured 9e-7, bound 1e-5)
+    assert abs(one.x[0] - ref[0]) > 0.1
+    np.testing.assert_allclose(ite.x, ref, atol=1e-5)
+    # the reported innovation is the prior's, in both
+    assert ite.diagnostics()["innovation y"] == pytest.approx(y - 0.2**3 - 0.1, abs=1e-12)
+    assert one.diagnostics()["innovation y"] == ite.diagnostics()["innovation y"]
+
+
+def test_one_iteration_is_the_plain_ekf_and_bad_iterations_are_named():
+    m = _cubic_model()
+    kw = {"Q_w": 1e-6, "R_v": 1e-4, "x0": [0.2, 0.1], "z0": [], "P0": np.diag([0.5, 0.01])}
+    a = ExtendedKalmanFilter(m, 1.0, ["y"], **kw)
+    a.update([1.0], [0.0])
+    # the EKF's update written out: K = P C' / (C P C' + R) at the prior
+    P, C = np.diag([0.5, 0.01]), np.array([[3 * 0.2**2, 1.0]])
+    K = (P @ C.T) / (C @ P @ C.T + 1e-4)
+    np.testing.assert_allclose(a.x, np.array([0.2, 0.1]) + K.ravel() * (1.0 - 0.108),
+                               rtol=1e-12)
+    with pytest.raises(ValueError, match="iterations must be an integer >= 1"):
+        ExtendedKalmanFilter(m, 1.0, ["y"], iterations=0, **kw)

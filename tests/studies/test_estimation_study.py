@@ -1,7 +1,7 @@
 """``lionmpc reproduce estimation --quick`` end to end: the files, the SOC columns, the
 summary's numbers recomputed here from the CSV files (independent code), and the plant's
-dense data; slow: the EKF from both wrong guesses and a closed-loop charge against the
-issue's targets."""
+dense data; slow: the EKF from the high guess in open loop and the iterated EKF with
+parameter estimation in a closed-loop charge against the issue's targets."""
 
 from __future__ import annotations
 
@@ -132,7 +132,7 @@ def test_the_plant_dense_data_are_the_samples_and_the_points_between(quick):
             assert dense[V].max() <= 4.2 + 1e-6 and dense[ETA].min() >= 0.0
 
 
-def test_state_feedback_estimates_are_the_plant_and_the_ekf_moves_towards_it(quick):
+def test_state_feedback_estimates_are_the_plant_and_the_ekf_finds_the_soc(quick):
     _, folder, _ = quick
     state = pd.read_csv(folder / "charge63-state.csv")
     # the plant's state mapped onto the model: exact at rest (measured 7e-15 points); under
@@ -142,8 +142,10 @@ def test_state_feedback_estimates_are_the_plant_and_the_ekf_moves_towards_it(qui
     assert err_map[0] < 1e-9 and np.max(err_map) < 0.05
     ekf = pd.read_csv(folder / "open-ekf-none-guess05.csv")
     err = np.abs(ekf[SOC_HAT] - ekf[SOC]).to_numpy()
-    # from 30 points off; measured 22.7 after the first update, 11.3 after 4 min
-    assert err[0] < 30.0 and err[-1] < 0.7 * err[0]
+    # from 30 points off, the iterated update (3 Gauss-Newton iterations) reads the rested
+    # cell's SOC off the voltage: measured 2.24 points after the first update, at most
+    # 1.33 over the next 4 min (the plain EKF: 22.7 and 11.3); bounds 5 and 2 points
+    assert err[0] < 5.0 and np.max(err[1:]) < 2.0
 
 
 def test_bad_settings_are_named():
@@ -156,31 +158,36 @@ def test_bad_settings_are_named():
 
 
 @pytest.mark.slow
-def test_ekf_from_both_wrong_guesses_meets_the_soc_targets_open_loop():
-    study = EstimationStudy(t_open=1200.0)
-    cells = study.p2d.cells()
-    for guess in (5.0, 65.0):
-        run = run_open_loop(study, "ekf", "none", guess, cells)
-        [row] = summary_rows([run])
-        # measured (from 10 min on / at the end) 1.11 / 0.79 (guess 5) and 0.76 / 0.74
-        # points (guess 65) on Table AIV's model of the Table AIII plant: within the
-        # targets (2 and 1 points)
-        assert row["soc_err_0"] > 5.0  # it did start wrong
-        assert row["soc_err_10min"] <= 2.0 and row["soc_err_end"] <= 1.0, row
+def test_ekf_from_the_high_guess_meets_the_soc_targets_open_loop():
+    # one guess (65 %, the one the plain EKF was slowest from) and 12.5 min: the samples
+    # from 10 min on are the first pulse's end and the rest after it
+    study = EstimationStudy(t_open=750.0)
+    run = run_open_loop(study, "ekf", "none", 65.0, study.p2d.cells())
+    [row] = summary_rows([run])
+    # measured (from 10 min on / at 12.5 min) 0.69 / 0.44 points on Table AIV's model of
+    # the Table AIII plant (the study's 20 min run: 0.76 / 0.73); targets 2 and 1 points
+    assert row["soc_err_0"] > 1.0  # it did start wrong (measured 2.31 after the update)
+    assert row["soc_err_10min"] <= 2.0 and row["soc_err_end"] <= 1.0, row
 
 
 @pytest.mark.slow
-def test_formulation_v_with_the_ekf_keeps_the_bounds_and_the_charge_time():
+def test_formulation_v_with_the_iterated_ekf_and_parameters_meets_every_target():
+    # the charge that failed with the plain EKF update (2.53 points from 10 min on): the
+    # iterated update (the study's default, 3 Gauss-Newton iterations) against the
+    # state-feedback charge of the same current
     study = EstimationStudy()
+    assert study.ekf_iterations == 3
     cells = study.p2d.cells()
     state = run_charge(study, "base", "state", "none", float("nan"), cells)
-    ekf = run_charge(study, "base", "ekf", "none", 5.0, cells)
+    ekf = run_charge(study, "base", "ekf", "parameters", 5.0, cells)
     ref = state_reference([state, ekf])["base"]
     [_, row] = summary_rows([state, ekf])
-    # measured (with the back-off of the bounds): t95 991 s against 925 s (7.2 %),
-    # eta_min +62.6 mV, V_max 4.1754 V
+    # measured: SOC error 0.63 points from 10 min on, 0.07 at the end (targets 2 and 1),
+    # t95 within 10 % of state feedback, eta_min and V_max within their bounds
     assert np.isfinite(ref) and row["t95_rel"] <= 0.10
+    assert row["soc_err_10min"] <= 2.0 and row["soc_err_end"] <= 1.0, row
     assert row["eta_min_V"] >= -2e-3 and row["V_max_V"] <= 4.205
+    assert row["verdict"] == "pass"
 
 
 def test_a_folder_of_runs_gives_the_same_summary_again(quick, tmp_path):
