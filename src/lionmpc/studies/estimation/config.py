@@ -21,6 +21,11 @@ AIII (``"paper"``), estimator and controller model Table AIV (``"paper-controlle
   points: the log factors took the whole innovation); a diagonal ``P0`` alone (the
   output-feedback study's ``voltage_ekf``, ``1e-2``) left the EKF 20 points off after
   17 min.
+* **EKF update** [decision, measured]: ``ekf_iterations = 3`` Gauss-Newton iterations
+  (the iterated EKF). With the single linearization the EKF with parameter estimation
+  was 2.53 points off from 10 min on in the 63 A/m^2 charge (its first updates moved
+  the estimate only part of the way and pushed ``Ds_p`` to 0.43 of the model's); with
+  3 iterations 0.63 / 0.07 points (10: 0.64 / 0.07).
 * **Open loop.** The estimator watches the plant under a fixed current profile
   (``open_profile``: 1C pulses of 10 min with 2 min rests), not in the loop.
 * **Closed loop.** Formulation V (SOC tracking, V <= 4.2 V, eta_plating >= 0) at the
