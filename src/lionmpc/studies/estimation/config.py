@@ -21,6 +21,11 @@ AIII (``"paper"``), estimator and controller model Table AIV (``"paper-controlle
   points: the log factors took the whole innovation); a diagonal ``P0`` alone (the
   output-feedback study's ``voltage_ekf``, ``1e-2``) left the EKF 20 points off after
   17 min.
+* **EKF update** [decision, measured]: ``ekf_iterations = 3`` Gauss-Newton iterations
+  (the iterated EKF). With the single linearization the EKF with parameter estimation
+  was 2.53 points off from 10 min on in the 63 A/m^2 charge (its first updates moved
+  the estimate only part of the way and pushed ``Ds_p`` to 0.43 of the model's); with
+  3 iterations 0.63 / 0.07 points (10: 0.64 / 0.07).
 * **Open loop.** The estimator watches the plant under a fixed current profile
   (``open_profile``: 1C pulses of 10 min with 2 min rests), not in the loop.
 * **Closed loop.** Formulation V (SOC tracking, V <= 4.2 V, eta_plating >= 0) at the
@@ -52,6 +57,9 @@ T_SETTLE_S = 600.0
 #: MHE horizon [samples]
 SIGMA_SOC, Q_SOC, P0_FLOOR, Q_FLOOR, MHE_N = 30.0, 0.0, 1e-2, 1e-6, 10
 
+#: Gauss-Newton iterations of the EKF's update (1: the plain EKF; see docs/estimation.md)
+EKF_ITERATIONS = 3
+
 
 @dataclass(frozen=True)
 class EstimationStudy:
@@ -76,6 +84,8 @@ class EstimationStudy:
         p0_floor, q_floor: diagonal parts of ``P0`` and ``Q_w`` [model units^2, > 0: the
             MHE needs them positive definite].
         mhe_N: the MHE's horizon [samples].
+        ekf_iterations: Gauss-Newton iterations of the EKF's update (``1``: the plain
+            EKF, ``> 1``: the iterated EKF; ``ExtendedKalmanFilter(iterations=)``).
         open_profile: the open-loop current profile: (duration [s], current as a
             multiple of the plant's 1C current) segments, repeated until ``t_open``.
         t_open: length of the open-loop runs [s].
@@ -101,6 +111,7 @@ class EstimationStudy:
     p0_floor: float = P0_FLOOR
     q_floor: float = Q_FLOOR
     mhe_N: int = MHE_N
+    ekf_iterations: int = EKF_ITERATIONS
     open_profile: tuple[tuple[float, float], ...] = ((600.0, 1.0), (120.0, 0.0))
     t_open: float = 1200.0
     charges: tuple[str, ...] = ("base", "stress")
@@ -142,6 +153,9 @@ class EstimationStudy:
         if not set(self.charges) <= {"base", "stress"}:
             raise ValueError("EstimationStudy.charges must be 'base' and/or 'stress', got "
                              f"{self.charges!r}")
+        if int(self.ekf_iterations) != self.ekf_iterations or self.ekf_iterations < 1:
+            raise ValueError("EstimationStudy.ekf_iterations must be an integer >= 1, got "
+                             f"{self.ekf_iterations!r}")
         if self.mhe_N < 1:
             raise ValueError(f"EstimationStudy.mhe_N must be >= 1 sample, got {self.mhe_N}")
         if not self.open_profile or any(d <= 0 or not np.isfinite(c) or c < 0
