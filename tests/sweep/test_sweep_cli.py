@@ -32,6 +32,17 @@ def test_usage_errors_before_anything_runs(tmp_path, capsys):
     assert main(["sweep", str(tmp_path / "missing.toml"), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "missing.toml" in err
+    assert not out.exists()  # nothing was created for a refused command
+
+
+def test_unusable_out_is_a_usage_error(tmp_path, capsys):
+    # the file is read and --out checked after the extra's check (without dask and
+    # pyarrow that is the error; test_usage_errors_before_anything_runs covers the rest)
+    pytest.importorskip("distributed")
+    pytest.importorskip("pyarrow")
+    spec = tmp_path / "s.toml"
+    spec.write_text("", encoding="utf-8")
+    out = tmp_path / "out"
     afile = tmp_path / "a-file"
     afile.write_text("x", encoding="utf-8")
     assert main(["sweep", str(spec), "--out", str(afile)]) == 2
