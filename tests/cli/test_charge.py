@@ -148,9 +148,11 @@ def test_output_feedback_with_an_ekf_runs_and_keeps_the_bounds(tmp_path, capsys)
     model, (_, zg), u0 = cell.dae, cell.initial_state(50.0), np.zeros(1)
     soc_hat = [float(model.evaluate_outputs(x, model.consistent_algebraic(x, u0, zg), u0)
                      ["SOC"]) for x in res.x_hat]
-    # the first estimate is near the 50 % guess (one voltage update from it), far from
-    # the plant's 30 %: the controller works from the estimate
-    assert abs(soc_hat[0] - 30.0) > 5.0
+    # the controller works from the estimate, not the plant state: the first estimate
+    # (one iterated voltage update from the 50 % guess, along the SOC direction of the
+    # prior) is measured 1.16 points from the plant's 30 %; state feedback gives 0 and
+    # an estimator that ignored the voltage would stay near 50
+    assert 0.3 < abs(soc_hat[0] - 30.0) < 5.0
     dense = pd.read_csv(out / "charge-dense.csv")
     assert dense["Plant Cell voltage [V]"].max() <= 4.2 + 1e-3
 
