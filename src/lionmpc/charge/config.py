@@ -53,7 +53,7 @@ from typing import Any
 
 OBJECTIVES = ("soc", "voltage", "min-time")
 FEEDBACKS = ("state", "ekf")
-TRANSCRIPTIONS = ("collocation", "shooting")
+TRANSCRIPTIONS = ("collocation", "shooting", "sqp")
 SOLVERS = ("ipopt", "sqpmethod")
 
 

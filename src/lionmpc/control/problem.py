@@ -109,6 +109,12 @@ class NMPCConfig:
             linearization is prepared after the previous feedback and the feedback is the
             QP alone (``StepSolution.solve_time`` is that delay). Opt-in: its deviation
             from the converged optimum is stated in :mod:`lionmpc.control.sqp`.
+        jit: compile the transcription's CasADi Functions to machine code through the
+            disk cache :class:`lionmpc.codegen.FunctionCache` (``transcription="sqp"``
+            only; same results). Opt-in: the first build compiles for about a minute
+            (P2D, loaded machine), later runs load the cached libraries (0.1-0.3 s);
+            without a C compiler it runs uncompiled. Measured gain in
+            :mod:`lionmpc.control.sqp`.
         solver: NLP solver: ``"ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP; with
             qpOASES subproblems in single shooting). IPOPT is the default of both
             transcriptions because it is the robust one on the P2D: in single shooting
@@ -201,6 +207,7 @@ class NMPCConfig:
     soft_penalty: float = 1e4
     transcription: str = "shooting"
     rti: bool = False
+    jit: bool = False
     solver: str = "ipopt"
     integrator: IntegratorOptions = field(default_factory=IntegratorOptions)
     max_iter: int = 100
@@ -244,6 +251,11 @@ class NMPCConfig:
             raise ConfigurationError(f"rti must be True or False, got {self.rti!r}")
         if self.rti and self.transcription != "sqp":
             raise ConfigurationError("rti (real-time iterations) needs transcription='sqp', "
+                                     f"got transcription={self.transcription!r}")
+        if not isinstance(self.jit, bool | np.bool_):
+            raise ConfigurationError(f"jit must be True or False, got {self.jit!r}")
+        if self.jit and self.transcription != "sqp":
+            raise ConfigurationError("jit (compiled Functions) needs transcription='sqp', "
                                      f"got transcription={self.transcription!r}")
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "

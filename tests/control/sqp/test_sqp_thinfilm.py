@@ -125,6 +125,41 @@ def test_config_errors():
         dataclasses.replace(BASE, transcription="rti")
     with pytest.raises(ConfigurationError, match="multiple of constraint_substeps"):
         dataclasses.replace(BASE, transcription="sqp", constraint_substeps=2)
+    with pytest.raises(ConfigurationError, match=r"jit .* needs transcription='sqp'"):
+        dataclasses.replace(BASE, transcription="collocation", jit=True)
+    with pytest.raises(ConfigurationError, match="jit must be True or False"):
+        dataclasses.replace(BASE, transcription="sqp", jit="yes")
+
+
+@pytest.mark.slow
+def test_jit_same_closed_loop_and_cached(tf_model, tf_plant_model, tf_x0z0, tmp_path,
+                                         monkeypatch):
+    """``jit=True``: the Functions are compiled libraries (loaded from the disk cache the
+    second time) and the closed loop is the uncompiled one's (same arithmetic: measured
+    |dU| 0 here; 1e-12 allows the compiler's reordering of floating-point operations)."""
+    from lionmpc.codegen import FunctionCache
+
+    if not FunctionCache(tmp_path / "probe").available:
+        pytest.skip("no working C compiler")
+    monkeypatch.setenv("LIONMPC_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = dataclasses.replace(BOUNDED, transcription="sqp", rti=True,
+                              u_bounds=(0, 2), output_bounds={"z": (-np.inf, 0.46)})
+    plant = Simulator(tf_plant_model, 100.0)
+    ref = run_closed_loop(NMPC(tf_model, cfg), plant, *tf_x0z0, 6)
+    ctrl = NMPC(tf_model, dataclasses.replace(cfg, jit=True))
+    tr = ctrl.transcription
+    assert tr.jit_messages == []
+    for name in ("linearize", "simulate", "feedback", "prepare", "evaluate"):
+        assert getattr(tr.fns, name).class_name() == "External", name
+    libs = sorted(p.name for p in (tmp_path / "cache").glob("*.so"))
+    assert len(libs) == 5
+    res = run_closed_loop(ctrl, plant, *tf_x0z0, 6)
+    assert not res.fallback.any() and not ref.fallback.any()
+    np.testing.assert_allclose(res.u, ref.u, atol=1e-12, rtol=0)
+    # a second controller loads the five libraries: nothing compiled again
+    again = NMPC(tf_model, dataclasses.replace(cfg, jit=True)).transcription
+    assert sorted(p.name for p in (tmp_path / "cache").glob("*.so")) == libs
+    assert again.fns.linearize.class_name() == "External"
 
 
 def test_functions_are_casadi_and_generate(tf_model, tmp_path, monkeypatch):

@@ -36,6 +36,7 @@ line search over ``linearize``/``simulate``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -158,6 +159,31 @@ class SQPFunctions:
         return {"rootfinder": self.rootfinder, "evaluate": self.evaluate,
                 "prepare": self.prepare, "feedback": self.feedback,
                 "linearize": self.linearize, "simulate": self.simulate}
+
+
+#: the Functions a converged SQP calls, and those real-time iterations add
+SOLVE_FUNCTIONS = ("linearize", "simulate", "feedback")
+RTI_FUNCTIONS = ("prepare", "evaluate")
+
+
+def compiled(fns: SQPFunctions, names: tuple[str, ...], cache: Any = None,
+             ) -> tuple[SQPFunctions, list[str]]:
+    """``fns`` with the Functions ``names`` compiled by a
+    :class:`lionmpc.codegen.FunctionCache` (``cache``; None: the default cache folder),
+    no derivatives generated (the SQP evaluates them numerically only), and the cache's
+    messages (no compiler: the Functions stay uncompiled, said there).
+
+    A compiled Function is a ``casadi.external``: it cannot be code-generated again."""
+    from lionmpc.codegen.cache import CompileError, FunctionCache
+
+    fc = cache if cache is not None else FunctionCache()
+    out, notes = {}, []
+    for nm in names:
+        try:
+            out[nm] = fc.compile(getattr(fns, nm), ())
+        except CompileError as err:  # recorded, the Function runs uncompiled
+            notes.append(f"{nm}: compilation failed ({str(err)[:200]}): runs uncompiled")
+    return dataclasses.replace(fns, **out), [*fc.messages, *notes]
 
 
 def build_functions(model: DAEModel, problem: ResolvedProblem,

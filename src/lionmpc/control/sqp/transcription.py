@@ -64,7 +64,13 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
-from lionmpc.control.sqp.functions import SQPFunctions, build_functions
+from lionmpc.control.sqp.functions import (
+    RTI_FUNCTIONS,
+    SOLVE_FUNCTIONS,
+    SQPFunctions,
+    build_functions,
+    compiled,
+)
 from lionmpc.control.sqp.iterate import (
     Evaluation,
     IntervalFailure,
@@ -121,6 +127,11 @@ class SQPTranscription(Transcription):
         super().__init__(model, problem)
         cfg = self.config
         self.fns: SQPFunctions = build_functions(model, problem, newton)
+        #: what the compilation (``NMPCConfig.jit``) reported (no compiler, failures)
+        self.jit_messages: list[str] = []
+        if cfg.jit:
+            names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
+            self.fns, self.jit_messages = compiled(self.fns, names)
         self.lay = self.fns.layout
         self.num = Numerics(self.fns, problem)
         fb = self.fns.feedback
@@ -135,7 +146,7 @@ class SQPTranscription(Transcription):
         # the fallback: the IPOPT collocation solve of the same problem
         from lionmpc.control.collocation import DirectCollocation
 
-        fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False,
+        fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False, jit=False,
                                    solver="ipopt",
                                    max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
         self._fallback = DirectCollocation(model, fcfg.resolve(model))
