@@ -10,6 +10,10 @@ loop (study plant, controller model, state map) is run with
   test is relative to the 1e6 slack multipliers), the hard one does not;
 * ``rti``: real-time iterations (``rti=True``; the step time is the feedback delay, the
   preparation done after the feedback is reported beside it);
+* ``sqp-jit``, ``rti-jit``: the same with ``jit=True`` (the SQP's Functions compiled
+  through the disk cache ``$LIONMPC_CACHE_DIR``; the build/compile time of each
+  controller is printed: cold the first time, a cache load later; ``--cold`` compiles
+  into a fresh temporary cache);
 
 and prints per variant the median, p95, p99 and max step (solve) time, the whole loop's
 wall time, the ratios against collocation, max |dU| against collocation per step
@@ -20,17 +24,20 @@ collocation; the QP solvers (qpOASES against HPIPM) on the same QPs; a thin-film
 
 The machine may be loaded: compare the ratios (all variants run in this process).
 
-    python benchmarks/bench_sqp.py [--quick] [--skip-loops]
+    python benchmarks/bench_sqp.py [--quick] [--skip-loops] [--cold] [--forms IV,V,VI]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import tempfile
 import time
 
 import numpy as np
 
+from lionmpc.codegen import CACHE_ENV
 from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
 from lionmpc.control.sqp import SQPTranscription
 from lionmpc.estimation.state_map import P2DStateMap
@@ -41,12 +48,15 @@ from lionmpc.studies.p2d_nmpc import VI_DURATION_S, P2DStudy
 
 VARIANTS = {"collocation": {"transcription": "collocation"},
             "sqp": {"transcription": "sqp"},
-            "rti": {"transcription": "sqp", "rti": True}}
+            "sqp-jit": {"transcription": "sqp", "jit": True},
+            "rti": {"transcription": "sqp", "rti": True},
+            "rti-jit": {"transcription": "sqp", "rti": True, "jit": True}}
 
 
 def loop(study: P2DStudy, cells: tuple, form: str, n_steps: int, **changes: object):
     plant_cell, model_cell = cells
     cfg = dataclasses.replace(study.config(form), **changes)
+    t_build = time.perf_counter()
     ctrl = NMPC(model_cell.dae, cfg)
     plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
     x0, z0 = plant_cell.initial_state(study.soc0)
@@ -55,6 +65,9 @@ def loop(study: P2DStudy, cells: tuple, form: str, n_steps: int, **changes: obje
         def stop(y: dict[str, float]) -> bool:
             return y["SOC"] >= study.soc_stop
     prep: list[float] = []
+    if changes.get("jit"):
+        print(f"    {form} {changes}: controller built (compiled/loaded) in "
+              f"{time.perf_counter() - t_build:.1f} s", flush=True)
     if changes.get("rti"):
         tr = ctrl.transcription
         solve = tr.solve
@@ -75,12 +88,13 @@ def stats(t: np.ndarray) -> dict[str, float]:
             "p99": float(np.percentile(t, 99)), "max": float(np.max(t))}
 
 
-def closed_loops(study: P2DStudy, cells: tuple, quick: bool) -> None:
+def closed_loops(study: P2DStudy, cells: tuple, quick: bool,
+                 forms: tuple[str, ...] = ("IV", "V", "VI")) -> None:
     print("closed loops (step = NMPC solve time; RTI: feedback delay) [ms]")
     print(f"{'form':4s} {'variant':11s} {'steps':>5s} {'median':>8s} {'p95':>8s} {'p99':>8s} "
           f"{'max':>8s} {'loop s':>7s} {'med/coll':>8s} {'loop/coll':>9s} {'max|dU|':>9s} "
           f"{'fallbk':>6s}")
-    for form in ("IV", "V", "VI"):
+    for form in forms:
         n = round((300.0 if quick else VI_DURATION_S) / study.dt) if form == "VI" else (
             10 if quick else round(study.t_max / study.dt))
         variants = dict(VARIANTS)
@@ -187,12 +201,17 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="10-step loops, p up to 8")
     ap.add_argument("--skip-loops", action="store_true")
+    ap.add_argument("--cold", action="store_true",
+                    help="jit variants compile into a fresh temporary cache")
+    ap.add_argument("--forms", default="IV,V,VI", help="formulations of the closed loops")
     args = ap.parse_args()
+    if args.cold:
+        os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="lionmpc-bench-sqp-")
     study = P2DStudy()
     cells = study.cells()
     print("SQP benchmark (the machine may be loaded: read the ratios)")
     if not args.skip_loops:
-        closed_loops(study, cells, args.quick)
+        closed_loops(study, cells, args.quick, tuple(args.forms.split(",")))
     p_scaling(study, cells, args.quick)
     print("QP solvers on the Formulation V QP (SOC 60 %)")
     qp_solvers(study, cells)
