@@ -37,6 +37,31 @@ against the horizon the fitted exponent is 0.6-0.7 (collocation 1.5-1.7). Not th
 over runs), and the study keeps IPOPT collocation until the quiet re-run confirms the P2D
 ratios.
 
+Where the time goes (P2D Formulation IV, p = 4, m = 1; ``cProfile`` and the Functions
+timed one by one): Python between the calls is under 5 % of a step; the converged
+step is 1.8 ``linearize`` calls on average (37 ms median each on the loaded machine),
+one QP (0.2 ms) and one ``simulate`` (1.6 ms). Inside ``linearize`` each interval's
+Newton solve takes 2-5 iterations from the shifted guess, each a Jacobian evaluation
+(0.64 ms in CasADi's virtual machine, 21849 instructions) and the sparse QR of the
+297-unknown dR/dK (1.4-1.7 ms; AMD ordering: 2377 nonzeros, R 10078), plus one more of
+each for the sensitivities. Tried and not faster there: ``newton`` with ``csparse``
+(sparse LU) or ``qr``, KINSOL (modified Newton, factorization reuse), SciPy's SuperLU
+(2.1-2.4 ms per factorization), dense LU; guesses shifted by the node change; a looser
+Newton tolerance (1e-8) saves 0-1 iteration of 2-5. The QR factorizations bound the
+converged SQP.
+
+Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
+with ``rti``, ``prepare`` and ``evaluate``) compiled by :class:`lionmpc.codegen.
+FunctionCache` (gcc -O2, no derivatives). Same results (closed loops identical to
+1e-12). Measured (same process, loaded machine): Formulation V median step 0.39 of
+IPOPT collocation's with jit against 0.60 without; IV 0.69 / 0.53 (noise: the QR is not
+faster compiled); RTI feedback 0.027-0.034 of collocation's step with jit, 0.053-0.068
+without, the whole loop 0.36-0.52 of collocation's with jit. Cost: the first build
+compiles 65-85 s per formulation and mode (linearize 56 s, simulate 28 s, prepare +
+evaluate 83 s), later builds load the libraries from the cache (about 0.1 s each).
+Off by default [decision]: a first run would wait over a minute per configuration for
+a gain of 1.0-1.5x on the converged step.
+
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
 shifted guess, whose first node is the model's prediction of the next state) runs right

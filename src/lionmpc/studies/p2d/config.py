@@ -136,7 +136,10 @@ class P2DStudy:
         n_points: collocation points per region (plant and model).
         plant_solid, model_solid: solid-diffusion model of plant and controller.
         plant_n_r, model_n_r: radial collocation points (``solid="full"``).
-        transcription, solver: NMPC transcription and NLP solver.
+        transcription, solver: NMPC transcription (``"collocation"``, ``"shooting"`` or
+            ``"sqp"``: :mod:`lionmpc.control.sqp`, the same optimum in about half the
+            step time; its ``rti``/``jit`` options via ``dataclasses.replace`` on
+            :meth:`config`'s result) and NLP solver.
         t_max: longest charge [s] (NMPC runs: ``round(t_max / dt)`` steps; CC-CV runs:
             the simulation length); charges also stop at ``soc_stop`` [%].
         soc_stop: stop an NMPC charge once the plant SOC reaches this [%].
