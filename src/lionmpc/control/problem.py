@@ -111,8 +111,8 @@ class NMPCConfig:
             from the converged optimum is stated in :mod:`lionmpc.control.sqp`.
         jit: compile the transcription's CasADi Functions to machine code through the
             disk cache :class:`lionmpc.codegen.FunctionCache` (``transcription="sqp"``
-            only; same results). Opt-in: the first build compiles for about a minute
-            (P2D, loaded machine), later runs load the cached libraries (0.1-0.3 s);
+            only; same results). Opt-in: the first build compiles for one to three minutes
+            (P2D, loaded machine), later runs load the cached libraries (about 0.1 s each);
             without a C compiler it runs uncompiled. Measured gain in
             :mod:`lionmpc.control.sqp`.
         solver: NLP solver: ``"ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP; with
