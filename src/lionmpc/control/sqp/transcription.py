@@ -36,8 +36,8 @@ against the horizon the fitted exponent is 0.6-0.7 (collocation 1.5-1.7). Not th
 [decision]: on the thin film it is as fast as collocation, not faster (ratio 0.8-1.07
 over runs), and the study keeps IPOPT collocation until the quiet re-run confirms the P2D
 ratios. Rechecked for ``lionmpc charge`` and the study (which offer ``"sqp"``): still
-not the default, because on VI one loaded run measured the SQP slower (1.50x; earlier
-0.57x) and its plan is 9.5e-3 A/m^2 from IPOPT's soft-bound one (the stated IPOPT
+not the default, because on VI it is barely faster (0.89x lightly loaded; one loaded
+run 1.50x, earlier runs 0.57x) and its plan is 9.5e-3 A/m^2 from IPOPT's soft-bound one (the stated IPOPT
 inexactness: 5.2e-7 from IPOPT's hard-bound solve), above the 1e-3 A/m^2 that "the same
 optimum" allows against the default; IV and V meet both (0.50-0.64x, 1.2e-4 / 1.6e-4).
 
@@ -57,17 +57,19 @@ converged SQP.
 Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
 with ``rti``, ``prepare`` and ``evaluate``) compiled by :class:`lionmpc.codegen.
 FunctionCache` (gcc -O2, no derivatives). Same results (closed loops identical to
-1e-12). Measured in two runs of ``benchmarks/bench_sqp.py`` (same process, loaded
-machine), median step against IPOPT collocation's, without / with jit: IV 0.53 / 0.69
-and 0.64 / 0.42, V 0.60 / 0.39 and 0.50 / 0.55, VI 1.50 / 1.07 (that run shared the
-cores with a compilation; earlier runs 0.57 without): a gain of 1.0-1.5x that the load
-hides (the QR factorizations are not faster compiled). The RTI feedback (the QP) is
-0.8 ms median (0.01 of collocation's step) with or without jit. Cost: the first build
-compiles 65-85 s per formulation and mode on IV/V (linearize 56 s, simulate 28 s,
-prepare + evaluate 75-83 s), 110-155 s on VI; later builds load the libraries from
-the cache (the controller built in 2-3 s, as without jit).
+1e-12). Measured with ``benchmarks/bench_sqp.py`` (same process), median step against
+IPOPT collocation's, without / with jit, on a lightly loaded machine: IV 0.63 / 0.44,
+V 0.61 / 0.49, VI 0.89 / 0.69 (1.3-1.45x from jit; p95 0.70 / 0.53 on IV); in two
+heavily loaded runs the gain was hidden by the noise (IV 0.53 / 0.69 and 0.64 / 0.42,
+V 0.60 / 0.39 and 0.50 / 0.55). Most of the step stays in the sparse QR
+factorizations, which compiling does not speed up. The RTI feedback (the QP) is
+0.56-0.73 ms median (0.02-0.03 of collocation's step) with or without jit, its
+preparation 14-18 ms. Cost: the first build compiles 65-85 s per formulation and mode
+on IV/V (loaded machine; linearize 56 s, simulate 28 s, prepare + evaluate 75-83 s),
+110-155 s on VI; later builds load the libraries from the cache (the controller built
+in 0.7-1.2 s, as without jit).
 Off by default [decision]: a first run waits one to three minutes per configuration
-for a gain of 1.0-1.5x on the converged step.
+for a gain of 1.3-1.45x on the converged step.
 
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
