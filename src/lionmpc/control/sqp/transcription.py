@@ -38,8 +38,9 @@ over runs), and the study keeps IPOPT collocation until the quiet re-run confirm
 ratios. Rechecked for ``lionmpc charge`` and the study (which offer ``"sqp"``): still
 not the default, because on VI it is barely faster (0.89x lightly loaded; one loaded
 run 1.50x, earlier runs 0.57x) and its plan is 9.5e-3 A/m^2 from IPOPT's soft-bound
-one (the stated IPOPT inexactness: 5.2e-7 from IPOPT's hard-bound solve), above the 1e-3 A/m^2 that "the same
-optimum" allows against the default; IV and V meet both (0.50-0.64x, 1.2e-4 / 1.6e-4).
+one (the stated IPOPT inexactness: 5.2e-7 from IPOPT's hard-bound solve), above the
+1e-3 A/m^2 that "the same optimum" allows against the default; IV and V meet both
+(0.50-0.64x, 1.2e-4 / 1.6e-4).
 
 Where the time goes (P2D Formulation IV, p = 4, m = 1; ``cProfile`` and the Functions
 timed one by one): Python between the calls is under 5 % of a step; the converged
