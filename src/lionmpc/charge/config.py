@@ -62,7 +62,7 @@ OBJECTIVES = ("soc", "voltage", "min-time")
 FEEDBACKS = ("state", "ekf", "mhe")
 #: bias removal of an output-feedback estimator (``lionmpc.estimation.augment.BIAS_KINDS``)
 BIASES = ("none", "parameters", "disturbance")
-TRANSCRIPTIONS = ("collocation", "shooting")
+TRANSCRIPTIONS = ("collocation", "shooting", "sqp")
 SOLVERS = ("ipopt", "sqpmethod")
 
 

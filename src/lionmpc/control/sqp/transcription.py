@@ -35,7 +35,42 @@ Step times (same process, loaded machine: ratios only): the converged SQP's medi
 against the horizon the fitted exponent is 0.6-0.7 (collocation 1.5-1.7). Not the default
 [decision]: on the thin film it is as fast as collocation, not faster (ratio 0.8-1.07
 over runs), and the study keeps IPOPT collocation until the quiet re-run confirms the P2D
-ratios.
+ratios. Rechecked for ``lionmpc charge`` and the study (which offer ``"sqp"``): still
+not the default, because on VI it is barely faster (0.89x lightly loaded; one loaded
+run 1.50x, earlier runs 0.57x) and its plan is 9.5e-3 A/m^2 from IPOPT's soft-bound
+one (the stated IPOPT inexactness: 5.2e-7 from IPOPT's hard-bound solve), above the
+1e-3 A/m^2 that "the same optimum" allows against the default; IV and V meet both
+(0.50-0.64x, 1.2e-4 / 1.6e-4).
+
+Where the time goes (P2D Formulation IV, p = 4, m = 1; ``cProfile`` and the Functions
+timed one by one): Python between the calls is under 5 % of a step; the converged
+step is 1.8 ``linearize`` calls on average (37 ms median each on the loaded machine),
+one QP (0.2 ms) and one ``simulate`` (1.6 ms). Inside ``linearize`` each interval's
+Newton solve takes 2-5 iterations from the shifted guess, each a Jacobian evaluation
+(0.64 ms in CasADi's virtual machine, 21849 instructions) and the sparse QR of the
+297-unknown dR/dK (1.4-1.7 ms; AMD ordering: 2377 nonzeros, R 10078), plus one more of
+each for the sensitivities. Tried and not faster there: ``newton`` with ``csparse``
+(sparse LU) or ``qr``, KINSOL (modified Newton, factorization reuse), SciPy's SuperLU
+(2.1-2.4 ms per factorization), dense LU; guesses shifted by the node change; a looser
+Newton tolerance (1e-8) saves 0-1 iteration of 2-5. The QR factorizations bound the
+converged SQP.
+
+Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
+with ``rti``, ``prepare`` and ``evaluate``) compiled by :class:`lionmpc.codegen.
+FunctionCache` (gcc -O2, no derivatives). Same results (closed loops identical to
+1e-12). Measured with ``benchmarks/bench_sqp.py`` (same process), median step against
+IPOPT collocation's, without / with jit, on a lightly loaded machine: IV 0.63 / 0.44,
+V 0.61 / 0.49, VI 0.89 / 0.69 (1.3-1.45x from jit; p95 0.70 / 0.53 on IV); in two
+heavily loaded runs the gain was hidden by the noise (IV 0.53 / 0.69 and 0.64 / 0.42,
+V 0.60 / 0.39 and 0.50 / 0.55). Most of the step stays in the sparse QR
+factorizations, which compiling does not speed up. The RTI feedback (the QP) is
+0.56-0.73 ms median (0.02-0.03 of collocation's step) with or without jit, its
+preparation 14-18 ms. Cost: the first build compiles 65-85 s per formulation and mode
+on IV/V (loaded machine; linearize 56 s, simulate 28 s, prepare + evaluate 75-83 s),
+110-155 s on VI; later builds load the libraries from the cache (the controller built
+in 0.7-1.2 s, as without jit).
+Off by default [decision]: a first run waits one to three minutes per configuration
+for a gain of 1.3-1.45x on the converged step.
 
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
@@ -64,7 +99,13 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
-from lionmpc.control.sqp.functions import SQPFunctions, build_functions
+from lionmpc.control.sqp.functions import (
+    RTI_FUNCTIONS,
+    SOLVE_FUNCTIONS,
+    SQPFunctions,
+    build_functions,
+    compiled,
+)
 from lionmpc.control.sqp.iterate import (
     Evaluation,
     IntervalFailure,
@@ -121,6 +162,11 @@ class SQPTranscription(Transcription):
         super().__init__(model, problem)
         cfg = self.config
         self.fns: SQPFunctions = build_functions(model, problem, newton)
+        #: what the compilation (``NMPCConfig.jit``) reported (no compiler, failures)
+        self.jit_messages: list[str] = []
+        if cfg.jit:
+            names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
+            self.fns, self.jit_messages = compiled(self.fns, names)
         self.lay = self.fns.layout
         self.num = Numerics(self.fns, problem)
         fb = self.fns.feedback
@@ -135,7 +181,7 @@ class SQPTranscription(Transcription):
         # the fallback: the IPOPT collocation solve of the same problem
         from lionmpc.control.collocation import DirectCollocation
 
-        fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False,
+        fcfg = dataclasses.replace(cfg, transcription="collocation", rti=False, jit=False,
                                    solver="ipopt",
                                    max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
         self._fallback = DirectCollocation(model, fcfg.resolve(model))
