@@ -189,13 +189,15 @@ def test_wrapper_in_the_closed_loop(tf_model, tf_plant_model, tf_x0z0):
                           20, estimator=est, measurement_noise={"z": 1e-3}, seed=1)
     assert res.x_hat.shape == (20, 1)
     err = np.abs(res.x_hat[:, 0] - res.x[:-1, 0])
-    # initial error 0.10; the plain EKF of test_ekf is within 0.03 after 3 samples
-    # measured: 0.02 at the first sample, up to 0.097 while charging (the plant's W is
-    # 10 % off, a capacity error a voltage bias cannot represent: the bias state trades
-    # against y, worse than the plain EKF's 0.03), 1e-4..1e-3 once the film is at the
-    # setpoint (last 4 samples); bounds 2x the measured values
-    assert err[-4:].max() < 2e-3
-    assert err.max() < 0.2
+    # initial error 0.10; the plain EKF of test_ekf is within 0.03 after 3 samples.
+    # The plant's W is 10 % off, a capacity error a voltage bias cannot represent: the
+    # bias state trades against y. Measured with the default (iterated, 3 iterations)
+    # update: 0.004 at the first sample, up to 0.066 while charging, 0.0064..0.0126 in
+    # the last 4 samples (bias estimate still moving, 1.9 mV); the textbook update
+    # (iterations=1) measured up to 0.097 and 1e-4..1e-3 in the last 4 samples: here the
+    # iterated update settles slower. Bounds 2x the measured values
+    assert err[-4:].max() < 0.025
+    assert err.max() < 0.14
     assert not res.fallback.any()
 
 

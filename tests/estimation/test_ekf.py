@@ -79,11 +79,15 @@ def test_iterated_update_is_the_map_estimate():
     m = _cubic_model()
     x0, P0, R = np.array([0.2, 0.1]), np.diag([0.5, 0.01]), 1e-4
     y = 1.0  # the prior predicts 0.108: a large, nonlinear correction
-    one = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0)
+    one = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0,
+                               iterations=1)
+    default = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0)
+    three = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0,
+                                 iterations=3)
     ite = ExtendedKalmanFilter(m, 1.0, ["y"], Q_w=1e-6, R_v=R, x0=x0, z0=[], P0=P0,
                                iterations=30)
-    one.update([y], [0.0])
-    ite.update([y], [0.0])
+    for f in (one, default, three, ite):
+        f.update([y], [0.0])
     # independent reference: the MAP estimate of the prior and the one measurement (the
     # fixed point of the Gauss-Newton iteration), by scipy's BFGS at tight tolerance
     Pi = np.linalg.inv(P0)
@@ -96,6 +100,11 @@ def test_iterated_update_is_the_map_estimate():
     # MAP's 0.96; 2 and 3 iterations: 2.22, 1.54); 30 iterations reach the MAP within
     # the optimizer's tolerance (measured 9e-7, bound 1e-5)
     assert abs(one.x[0] - ref[0]) > 0.1
+    # the default is the iterated update (3 iterations), not the textbook single step:
+    # closer to the MAP than one iteration (measured 1.54 against 3.29)
+    assert default.iterations == 3
+    np.testing.assert_array_equal(default.x, three.x)
+    assert abs(default.x[0] - ref[0]) < abs(one.x[0] - ref[0]) - 1.0
     np.testing.assert_allclose(ite.x, ref, atol=1e-5)
     # the reported innovation is the prior's, in both
     assert ite.diagnostics()["innovation y"] == pytest.approx(y - 0.2**3 - 0.1, abs=1e-12)
@@ -105,7 +114,7 @@ def test_iterated_update_is_the_map_estimate():
 def test_one_iteration_is_the_plain_ekf_and_bad_iterations_are_named():
     m = _cubic_model()
     kw = {"Q_w": 1e-6, "R_v": 1e-4, "x0": [0.2, 0.1], "z0": [], "P0": np.diag([0.5, 0.01])}
-    a = ExtendedKalmanFilter(m, 1.0, ["y"], **kw)
+    a = ExtendedKalmanFilter(m, 1.0, ["y"], iterations=1, **kw)
     a.update([1.0], [0.0])
     # the EKF's update written out: K = P C' / (C P C' + R) at the prior
     P, C = np.diag([0.5, 0.01]), np.array([[3 * 0.2**2, 1.0]])

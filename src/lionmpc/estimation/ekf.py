@@ -53,17 +53,20 @@ class ExtendedKalmanFilter:
         options: integrator options of the prediction.
         x_lb, x_ub: bounds of the model's domain; corrected estimates are projected on
             them (a linearized update can jump out of, e.g., 0 < mole fraction < 1).
-        iterations: Gauss-Newton iterations of the update (``1``: the EKF's single
-            linearization at the prediction; ``> 1``: the iterated EKF, which
-            re-linearizes the output at each iterate, ``x_{i+1} = x^- + K_i (y - h(x_i)
-            - C_i (x^- - x_i))``, and stops early once the step is below ``1e-10``
-            in every state). The covariance update uses the last iterate's ``C``.
+        iterations: Gauss-Newton iterations of the update (default ``3``: the iterated
+            EKF, which re-linearizes the output at each iterate, ``x_{i+1} = x^- + K_i (y
+            - h(x_i) - C_i (x^- - x_i))``, and stops early once the step is below
+            ``1e-10`` in every state; the covariance update uses the last iterate's
+            ``C``). ``1`` is the textbook EKF (one linearization at the prediction),
+            opt-in and less accurate: on issue 11's P2D output-feedback study (EKF with
+            parameter estimation) its SOC error from 10 min on was 2.53 SOC points
+            against 0.63 with 3 iterations.
     """
 
     def __init__(
         self, model: DAEModel, dt: float, measured: Sequence[str], Q_w: Any, R_v: Any,
         x0: Any, z0: Any, P0: Any, options: IntegratorOptions | None = None,
-        x_lb: Any = -np.inf, x_ub: Any = np.inf, iterations: int = 1,
+        x_lb: Any = -np.inf, x_ub: Any = np.inf, iterations: int = 3,
     ) -> None:
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
@@ -121,7 +124,7 @@ class ExtendedKalmanFilter:
 
     def update(self, y: Any, u: Any) -> None:
         """Correct with measurements ``y`` (of :attr:`measured`) taken under input ``u``
-        (:attr:`iterations` Gauss-Newton iterations; one is the plain EKF)."""
+        (:attr:`iterations` Gauss-Newton iterations; one is the textbook EKF)."""
         u = np.ravel(np.asarray(u, dtype=float))
         y = np.ravel(np.asarray(y, dtype=float))
         self.z = self.model.consistent_algebraic(self.x, u, self.z)
