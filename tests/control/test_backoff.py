@@ -249,3 +249,20 @@ def test_p2d_output_feedback_keeps_the_plant_inside_the_tightened_bounds():
             "Back-off Lithium plating overpotential [V]"} <= set(f.columns)
     has_diag = any(c.startswith("Estimator ") for c in f.columns)
     assert has_diag == callable(getattr(ekf, "diagnostics", None))
+
+
+def test_backoff_re_solves_z_on_the_controller_model():
+    # y = z^2 with 0 = z - x - u: c = dy/dx (z eliminated) = 2 z = 2 (x + u), which
+    # depends on z; an estimator on another model may return a z that satisfies its own
+    # algebraic equations, not these. From x = 1, u = 0.5 the consistent z is 1.5, so
+    # b = q sqrt(P) * 2 * 1.5 in closed form, whatever z is given
+    x, z, u = ca.SX.sym("x"), ca.SX.sym("z"), ca.SX.sym("u")
+    model = DAEModel(x=x, z=z, u=u, ode=-x, alg=z - x - u, outputs={"y": z**2}, name="sq")
+    cfg = NMPCConfig(p=2, m=1, dt=1.0, controlled="y", setpoint=1.0, u_bounds=(-5, 5),
+                     output_bounds={"y": (-np.inf, 10.0)}, deadline=60.0)
+    ctrl = NMPC(model, cfg)
+    P = np.array([[1e-4]])
+    b_consistent = ctrl.backoff(np.array([1.0]), np.array([1.5]), np.array([0.5]), P)
+    b_other = ctrl.backoff(np.array([1.0]), np.array([0.7]), np.array([0.5]), P)
+    assert b_consistent == pytest.approx([Q95 * 1e-2 * 3.0], rel=1e-10)
+    np.testing.assert_allclose(b_other, b_consistent, rtol=1e-10)

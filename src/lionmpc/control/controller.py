@@ -12,7 +12,7 @@ import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.transcription import StepSolution, Transcription
-from lionmpc.models.dae import DAEModel
+from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.simulator import IntegratorOptions, make_integrator
 
 
@@ -193,10 +193,18 @@ class NMPC:
         """``sigma_j = sqrt(c_j P c_j^T)`` per bounded output [output units]: the standard
         deviation of each bounded output implied by the covariance ``P`` of the
         differential-state estimate, with ``c_j = h_x - h_z g_z^-1 g_x`` the total
-        derivative at ``(x, z, u)`` (``z`` consistent with ``u``)."""
+        derivative at ``(x, z, u)``. ``z`` is first re-solved on *this* (the controller's)
+        model, ``g(x, z, u) = 0`` from ``z`` as guess: an estimator on another model
+        (e.g. ``bias="parameters"``'s augmented model) returns a ``z`` consistent with
+        its own algebraic equations only. If that solve fails, the given ``z`` is
+        used (the transcription's own initialization then reports the failure)."""
         nb = len(self.problem.bounded_outputs)
         if not nb:
             return np.zeros(0)
+        try:
+            z = self.model.consistent_algebraic(x, u, z)
+        except ConsistencyError:
+            pass
         hx, hz, gx, gz = (np.asarray(a) for a in self._bound_sensitivity(x, z, u))
         C = hx - hz @ np.linalg.solve(gz, gx) if self.model.nz else hx
         var = np.einsum("ij,jk,ik->i", C, covariance, C)

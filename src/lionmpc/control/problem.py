@@ -180,6 +180,14 @@ class NMPCConfig:
             ``A P A^T + Q_w`` of the EKF grows sigma_V 1.3-1.4x in one interval (1.8-3.6x at
             the horizon's end, p = 4), which would tighten the later points for
             uncertainty the loop never sees.
+            Parameter uncertainty [decision]: with an estimator that also estimates
+            model parameters or biases (``lionmpc.estimation.augment``, e.g.
+            ``bias="parameters"``), ``P`` is the physical-state block of the augmented
+            covariance, the marginal covariance of ``x`` (its uncertainty due to the
+            uncertain parameters included through the cross-covariance). The parameter
+            block itself is not propagated: the controller's model runs with its own
+            nominal parameters, so its outputs have no derivative with respect to the
+            estimated ones (no ``c_j`` to apply it to).
         cost_scale: the NLP solver minimizes ``cost_scale * J`` (reported objectives are
             unscaled). Choose it so that the scaled cost is O(1)-O(100): e.g. 1e-4 for
             SOC tracking in % (J ~ 1e4), which the SQP's absolute tolerances need.
