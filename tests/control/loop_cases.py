@@ -69,10 +69,10 @@ def thinfilm_config(**kw: Any) -> NMPCConfig:
     return NMPCConfig(**base)
 
 
-def thinfilm_ekf(model: Any) -> ExtendedKalmanFilter:
+def thinfilm_ekf(model: Any, iterations: int = 3) -> ExtendedKalmanFilter:
     xg, zg = thin_film_initial_state(model, 0.15)
     return ExtendedKalmanFilter(model, TF_DT, ["z"], Q_w=1e-4, R_v=(1e-3) ** 2, x0=xg, z0=zg,
-                                P0=0.01, x_lb=1e-3, x_ub=1 - 1e-3)
+                                P0=0.01, x_lb=1e-3, x_ub=1 - 1e-3, iterations=iterations)
 
 
 def thinfilm_run(record: Any = None, n_steps: int = 30, sleep: float = 0.0, ekf: bool = False,

@@ -31,7 +31,13 @@ class DiagEKF:
     estimator of another branch may have them."""
 
     def __init__(self, model):
-        self.ekf = thinfilm_ekf(model)
+        # the textbook update (iterations=1): with the default iterated one the run
+        # reaches y = 0.8504 at step 13, above the tightened bound 0.85 - b (b = 0.0068),
+        # where the plan is degenerate and the resumed (fresh) SQP solver returns u = 0
+        # against the uninterrupted run's 0.0047 from the same estimate and back-off
+        # (measured; x_hat and b equal to the last bit at that step): a resume test
+        # needs a run whose plan is unique, which this one is (resume within 2e-6)
+        self.ekf = thinfilm_ekf(model, iterations=1)
 
     def observe(self, y, u):
         return self.ekf.observe(y, u)

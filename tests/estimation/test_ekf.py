@@ -30,8 +30,9 @@ def test_estimate_converges_on_the_model(tf_model, tf_x0z0):
         u = np.array([2.0])
         x, z = sim.step(x, z, u)
     # initial error 0.10; with an exact model and exact measurements the error falls to
-    # the linearization residue (< 1e-3) within a few samples
-    assert errors[0] > 0.04
+    # the linearization residue (< 1e-3) within a few samples. The first update does not
+    # reach it at once: measured 0.033 after it (iterated default; textbook > 0.04)
+    assert errors[0] > 0.02
     assert max(errors[4:]) < 1e-3
 
 
@@ -42,9 +43,11 @@ def test_output_feedback_closed_loop(tf_model, tf_plant_model, tf_x0z0):
                           seed=1)
     assert res.x_hat.shape == (40, 1)
     err = np.abs(res.x_hat[:, 0] - res.x[:-1, 0])
-    # the initial error of 0.10 shrinks below 0.03 within 3 samples; mismatched W (+10 %)
-    # leaves a small bias, so the plant settles within 0.01 of the setpoint, not exactly
-    assert err[0] > 0.04 and err[3:].max() < 0.03
+    # the initial error of 0.10 shrinks below 0.03 within 3 samples (after the first
+    # update: measured 0.033 with the iterated default, > 0.04 with the textbook one);
+    # mismatched W (+10 %) leaves a small bias, so the plant settles within 0.01 of the
+    # setpoint, not exactly
+    assert err[0] > 0.02 and err[3:].max() < 0.03
     assert abs(res.output("y")[-1] - 0.9) < 0.01
     assert not res.fallback.any()
 

@@ -64,15 +64,20 @@ def test_bounds_active_mhe_beats_the_ekf(tf_model):
     # noise alike (same model, same data)
     ys, us, truth = _tf_data(tf_model, 0.02, 0.0, 10, noise=1e-3)
     kw = _tf_kw(tf_model, 0.5, P0=0.1)
+    # the default (iterated, 3 Gauss-Newton steps) EKF lands closer but still on the
+    # wrong side at the first sample (measured -0.0094, then 6e-4 like the MHE)
     mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=5, **kw)
-    ekf = ExtendedKalmanFilter(tf_model, DT_TF, ["z"], **kw)
-    e_m, e_e, xm = [], [], []
+    ekf = ExtendedKalmanFilter(tf_model, DT_TF, ["z"], iterations=1, **kw)
+    ekf3 = ExtendedKalmanFilter(tf_model, DT_TF, ["z"], **kw)
+    e_m, e_e, e_3, xm = [], [], [], []
     for y, u, t in zip(ys, us, truth, strict=True):
         xh = mhe.observe(y, u)[0][0]
         xm.append(xh)
         e_m.append(abs(xh - t))
         e_e.append(abs(ekf.observe(y, u)[0][0] - t))
-    e_m, e_e = np.array(e_m), np.array(e_e)
+        e_3.append(abs(ekf3.observe(y, u)[0][0] - t))
+    e_m, e_e, e_3 = np.array(e_m), np.array(e_e), np.array(e_3)
+    assert e_3[0] == pytest.approx(0.0094, abs=1e-3) and e_m[0] < 0.2 * e_3[0]
     assert np.all(np.array(xm) >= 1e-3)  # inside the NLP's bounds
     assert e_e[0] == pytest.approx(0.019, abs=1e-3)  # the EKF sat on the bound
     assert e_m[:4].max() < 2e-3  # measured 9e-4 + margin for the noise draw

@@ -85,6 +85,7 @@ from typing import Any
 
 import numpy as np
 
+from lionmpc.estimation import _mhe_state
 from lionmpc.estimation._mhe_nlp import WindowNLP, kalman_update, riccati
 from lionmpc.estimation.ekf import ExtendedKalmanFilter, _cov
 from lionmpc.models.dae import DAEModel
@@ -96,6 +97,11 @@ DEGREE_RANGE = (1, 9)
 ELEMENTS_RANGE = (1, 100)
 #: IPOPT return statuses accepted as a solution
 _SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def _text(exc: BaseException, n: int = 120) -> str:
+    """An exception's message on one line, at most ``n`` characters."""
+    return " ".join(str(exc).split())[:n]
 
 
 def _int_in(name: str, value: Any, lo: int, hi: int) -> int:
@@ -228,7 +234,11 @@ class MovingHorizonEstimator:
         self.solve_times: list[float] = []
         #: samples whose NLP solve was not used (EKF fallback instead)
         self.failed_solves = 0
+        #: fallback samples whose EKF update was not applied (reason in :attr:`statuses`)
+        self.skipped_updates = 0
         self._last: dict[str, Any] = {}
+        #: ``A`` (end interval) and ``C`` (end sample) of the last sample
+        self._lin_end: dict[str, np.ndarray] = {}
 
     # ----- helpers ----------------------------------------------------------------------
     def _arrival_update(self) -> str:
@@ -290,9 +300,11 @@ class MovingHorizonEstimator:
             del self.innovations[n_innov:]
             self.innovations.append(np.full(self.ny, np.nan))
             self.failed_solves += 1
-            S = self._fallback(y, u)
+            S, note = self._fallback(y, u)
             self._w, self._lin, self._lam = None, None, None
             status = f"fallback (EKF): {type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+            if note:
+                status = f"{status}; {note}"
             self.statuses.append(status)
             self.iterations.append(0)
             self.solve_times.append(float("nan"))
@@ -313,8 +325,10 @@ class MovingHorizonEstimator:
             x_pred = self.x_bar.copy()
             try:
                 z_pred = self.model.consistent_algebraic(x_pred, u, self.z)
-            except Exception:
+            except Exception as exc:
                 z_pred = self.z.copy()
+                notes.append(f"no consistent algebraic state at the prior ({_text(exc)}); "
+                             "the given z0 used")
         y_pred = np.asarray(self._nlp.meas_fn(x_pred, z_pred, u)[0]).ravel()
         innov = y - y_pred
         self.innovations.append(innov)
@@ -329,7 +343,9 @@ class MovingHorizonEstimator:
         n = self._Y.shape[0]
         if slide and self.N == 1:  # the window is the current sample: prior = prediction
             self.x_bar = np.clip(x_pred, self.x_lb, self.x_ub)
-            self.P_bar = self._prior_n1(u, Xc_new, Zc_new)
+            self.P_bar, note = self._prior_n1(u, Xc_new, Zc_new)
+            if note:
+                notes.append(note)
         w0 = self._nlp.initial_guess(self._w, slide, n, x_pred, z_pred,
                                      Xc_new if self._started else None,
                                      Zc_new if self._started else None)
@@ -369,14 +385,17 @@ class MovingHorizonEstimator:
                 self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
                 self.x, self.z, self.P = Xs[:, n - 1].copy(), Zs[:, n - 1].copy(), P
                 P_pred_S = S
+                self._lin_end = {"C": Cs[n - 1]} | ({"A": A[-1]} if A else {})
             except Exception as exc:
                 ok = False
                 status = f"{status}; post-processing failed: {' '.join(str(exc).split())[:120]}"
         if not ok:
             self.failed_solves += 1
-            P_pred_S = self._fallback(y, u)
+            P_pred_S, note = self._fallback(y, u)
             self._w, self._lin, self._lam = w0, None, None
             status = f"fallback (EKF): {status}"
+            if note:
+                notes.append(note)
         if notes:
             status = f"{status}; {'; '.join(notes)}"
         self.statuses.append(status)
@@ -388,31 +407,37 @@ class MovingHorizonEstimator:
         self._started = True
         return self.x.copy(), self.z.copy()
 
-    def _prior_n1(self, u: np.ndarray, Xc: np.ndarray, Zc: np.ndarray) -> np.ndarray:
+    def _prior_n1(self, u: np.ndarray, Xc: np.ndarray, Zc: np.ndarray
+                  ) -> tuple[np.ndarray, str]:
         """``N = 1``: the prior covariance is the last one predicted over the interval,
         ``A P A' + Q_w``, ``A`` from the collocation equations at the prediction ``Xc,
-        Zc`` (the IDAS EKF prediction if that fails)."""
+        Zc`` (the IDAS EKF prediction if that fails; ``P + Q_w`` if both fail). Returns
+        it and "" or a note of what failed."""
         try:
             A = np.asarray(self._nlp.interval_A(self.x, Xc, Zc, u))
             if not np.all(np.isfinite(A)):
                 raise RuntimeError("non-finite interval Jacobian")
             P = A @ self.P @ A.T + self.Q_w
-            return 0.5 * (P + P.T)
-        except Exception:
-            ekf = self._ekf
-            ekf.x, ekf.z, ekf.P = self.x.copy(), self.z.copy(), self.P.copy()
-            try:
-                ekf.predict(u)
-                self.x_bar = np.clip(ekf.x, self.x_lb, self.x_ub)
-                return 0.5 * (ekf.P + ekf.P.T)
-            except Exception:
-                return self.P + self.Q_w
+            return 0.5 * (P + P.T), ""
+        except Exception as exc:
+            note = f"prior: collocation Jacobian failed ({_text(exc)})"
+        ekf = self._ekf
+        ekf.x, ekf.z, ekf.P = self.x.copy(), self.z.copy(), self.P.copy()
+        try:
+            ekf.predict(u)
+            self.x_bar = np.clip(ekf.x, self.x_lb, self.x_ub)
+            return 0.5 * (ekf.P + ekf.P.T), f"{note}, IDAS EKF prediction used"
+        except Exception as exc:
+            return self.P + self.Q_w, (f"{note}, IDAS EKF prediction failed too "
+                                       f"({_text(exc)}): P + Q_w used")
 
-    def _fallback(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """EKF predict (from the previous estimate) + update; returns S."""
+    def _fallback(self, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, str]:
+        """EKF predict (from the previous estimate) + update; returns ``S`` and "" or a
+        note why the update was not applied (counted in :attr:`skipped_updates`)."""
         ekf = self._ekf
         ekf.x, ekf.z, ekf.P = self.x.copy(), self.z.copy(), self.P.copy()
         S = np.full((self.ny, self.ny), np.nan)
+        note = ""
         try:
             if self._started:
                 ekf.predict(u)
@@ -420,13 +445,24 @@ class MovingHorizonEstimator:
                 ekf.x, self.model.consistent_algebraic(ekf.x, u, ekf.z), u))
             C = hx - hz @ np.linalg.solve(gz, gx) if self.nz else hx
             S = C @ ekf.P @ C.T + self.R_v
+            skipped = ekf.skipped_updates
             ekf.update(y, u)
+            if ekf.skipped_updates > skipped:
+                note = ("EKF update skipped: the corrected state had no consistent "
+                        "algebraic state (prediction kept)")
             if np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P)):
                 self.x, self.z, self.P = ekf.x.copy(), ekf.z.copy(), ekf.P.copy()
-        except Exception:  # keep the previous estimate, grow P
+                self._lin_end = ekf.linearization()
+            else:
+                note = "EKF step non-finite: previous estimate kept"
+        except Exception as exc:  # keep the previous estimate, grow P
             self.P = self.P + self.Q_w
+            note = (f"EKF step failed ({type(exc).__name__}: {_text(exc)}): previous "
+                    "estimate kept, P + Q_w")
+        if note:
+            self.skipped_updates += 1
         ekf.innovations.clear()
-        return S
+        return S, note
 
     # ----- diagnostics --------------------------------------------------------------------
     @property
@@ -439,91 +475,25 @@ class MovingHorizonEstimator:
         """The last sample: ``"innovation <name>"`` per measured output (measured minus
         predicted, output units), ``"NIS"``, ``"innovation std <name>"``, and the MHE's
         ``"iterations"``, ``"solve time [s]"``, ``"status"``, ``"objective"``,
-        ``"window"`` (samples) and ``"failed solves"``; NaN before the first sample."""
-        last = self._last
-        nu, S = last.get("innovation"), last.get("S")
-        out: dict[str, float | str] = {}
-        nan = float("nan")
-        for i, name in enumerate(self.measured):
-            out[f"innovation {name}"] = float(nu[i]) if nu is not None else nan
-        ok = nu is not None and S is not None and np.all(np.isfinite(S))
-        out["NIS"] = float(nu @ np.linalg.solve(S, nu)) if ok else nan
-        for i, name in enumerate(self.measured):
-            out[f"innovation std {name}"] = float(np.sqrt(S[i, i])) if ok else nan
-        out["iterations"] = float(last.get("iterations", nan))
-        out["solve time [s]"] = float(last.get("solve_time", nan))
-        out["status"] = str(last.get("status", ""))
-        out["objective"] = float(last.get("objective", nan))
-        out["window"] = float(last.get("window", 0))
-        out["failed solves"] = float(self.failed_solves)
-        return out
+        ``"window"`` (samples), ``"failed solves"`` and ``"skipped updates"`` (fallback
+        EKF steps whose update was not applied, reason in :attr:`statuses`); NaN before
+        the first sample."""
+        return _mhe_state.diagnostics(self)
+
+    def linearization(self) -> dict[str, np.ndarray]:
+        """The last sample's ``A`` (the window's end interval, from the collocation
+        equations; absent with a one-sample window) and ``C`` (the output Jacobian at the
+        estimate), copies, the keys of
+        :meth:`~lionmpc.estimation.ekf.ExtendedKalmanFilter.linearization`; after an EKF
+        fallback the EKF's own. Empty before the first sample."""
+        return {k: v.copy() for k, v in self._lin_end.items()}
 
     # ----- checkpoints --------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         """Everything :meth:`observe` depends on besides the model (copies): estimate,
         covariance, arrival prior, the window's data, the warm start, histories."""
-        return {"x": self.x.copy(), "z": self.z.copy(), "P": self.P.copy(),
-                "x_bar": self.x_bar.copy(), "P_bar": self.P_bar.copy(),
-                "Y": self._Y.copy(), "U": self._U.copy(),
-                "w": None if self._w is None else self._w.copy(),
-                "lam_x": None if self._lam is None else self._lam[0].copy(),
-                "lam_g": None if self._lam is None else self._lam[1].copy(),
-                "A": None if self._lin is None else np.array(self._lin[0]).reshape(
-                    -1, self.nx, self.nx),
-                "C": None if self._lin is None else np.array(self._lin[1]).reshape(
-                    -1, self.ny, self.nx),
-                "started": bool(self._started),
-                "innovations": np.array(self.innovations, dtype=float).reshape(
-                    len(self.innovations), self.ny),
-                "statuses": list(self.statuses), "iterations": list(self.iterations),
-                "solve_times": list(self.solve_times),
-                "failed_solves": int(self.failed_solves)}
+        return _mhe_state.get_state(self)
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`get_state` snapshot (shapes and finiteness checked first)."""
-        nx, nz = self.nx, self.nz
-        x = np.ravel(np.asarray(state["x"], dtype=float))
-        z = np.ravel(np.asarray(state["z"], dtype=float))
-        xb = np.ravel(np.asarray(state["x_bar"], dtype=float))
-        P = np.asarray(state["P"], dtype=float)
-        Pb = np.asarray(state["P_bar"], dtype=float)
-        Y = np.asarray(state["Y"], dtype=float).reshape(-1, self.ny)
-        U = np.asarray(state["U"], dtype=float).reshape(-1, self.nu)
-        w = None if state.get("w") is None else np.ravel(np.asarray(state["w"], dtype=float))
-        if (x.size != nx or z.size != nz or xb.size != nx or P.shape != (nx, nx)
-                or Pb.shape != (nx, nx) or Y.shape[0] != U.shape[0] or Y.shape[0] > self.N
-                or (w is not None and w.size != self._nlp.nw)):
-            raise ValueError(f"MHE state: x, x_bar need {nx}, z {nz} entries, P and P_bar "
-                             f"{nx}x{nx}, Y and U at most N = {self.N} rows each, w "
-                             f"{self._nlp.nw} entries")
-        lin = None
-        if state.get("A") is not None and state.get("C") is not None:
-            A = np.asarray(state["A"], dtype=float).reshape(-1, nx, nx)
-            Cs = np.asarray(state["C"], dtype=float).reshape(-1, self.ny, nx)
-            if A.shape[0] != Cs.shape[0] - 1:
-                raise ValueError("MHE state: A needs one matrix fewer than C")
-            lin = ([a.copy() for a in A], [c.copy() for c in Cs])
-        lam = None
-        if state.get("lam_x") is not None and state.get("lam_g") is not None:
-            lam = (np.ravel(np.asarray(state["lam_x"], dtype=float)),
-                   np.ravel(np.asarray(state["lam_g"], dtype=float)))
-            if lam[0].size != self._nlp.nw or lam[1].size != self._nlp.lbg.size:
-                raise ValueError(f"MHE state: lam_x needs {self._nlp.nw}, lam_g "
-                                 f"{self._nlp.lbg.size} entries")
-        arrays = [x, z, xb, P, Pb, Y, U] + (list(lam) if lam is not None else []) + (
-            [w] if w is not None else []) + ([*lin[0], *lin[1]] if lin is not None else [])
-        if not all(np.all(np.isfinite(a)) for a in arrays):
-            raise ValueError("MHE state must be finite")
-        innov = np.asarray(state.get("innovations", np.zeros((0, self.ny))),
-                           dtype=float).reshape(-1, self.ny)
-        self.x, self.z, self.P, self.x_bar, self.P_bar = x.copy(), z.copy(), P.copy(), \
-            xb.copy(), Pb.copy()
-        self._Y, self._U, self._w = Y.copy(), U.copy(), None if w is None else w.copy()
-        self._lin, self._lam = lin, lam
-        self._started = bool(state["started"])
-        self.innovations = [row.copy() for row in innov]
-        self.statuses = [str(s) for s in state.get("statuses", [])]
-        self.iterations = [int(i) for i in state.get("iterations", [])]
-        self.solve_times = [float(t) for t in state.get("solve_times", [])]
-        self.failed_solves = int(state.get("failed_solves", 0))
-        self._last = {}
+        _mhe_state.set_state(self, state)
