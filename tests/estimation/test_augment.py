@@ -325,12 +325,13 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     plain = p2d_voltage_estimator(model_cell, DT, SOC0 + 30.0, (2e-3) ** 2, bias=None)
     joint = p2d_voltage_estimator(model_cell, DT, SOC0 + 30.0, (2e-3) ** 2)
     e_plain = _soc_errors(plain, model_cell, Y, U, soc)
-    nis = []
+    nis, nis_pseudo = [], []
     md, e_joint, u_prev = model_cell.dae, [], np.array([0.0])
     for y, u in zip(Y, U, strict=True):
         xh, zh = joint.observe(y, u_prev)
         e_joint.append(md.evaluate_outputs(xh, zh, u_prev)["SOC"])
         nis.append(joint.diagnostics()["NIS"])
+        nis_pseudo.append(joint.diagnostics()["NIS pseudo"])
         u_prev = u
     e_joint = np.array(e_joint) - soc
     par = joint.parameters
@@ -340,7 +341,7 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     # joint 0.037 and -0.11, mean |error| over the last 5 min 7.2x smaller; Ds_p 1.976e-14
     # (true 2e-14, model 2.4e-14); k_p 7.49e-10 (true 6.31e-10, model 7.57e-10): the
     # voltage of this charge barely tells k_p; NIS mean 0.53, below the 95 % chi-square
-    # bounds [1.22, 2.97] (a conservative filter: the tuned Q_w is generous)
+    # bounds [1.22, 2.97] of 2 degrees of freedom (see the NIS check below)
     assert e_plain[20] > 1.5  # the bias exists (the 2.4-point EKF bias of issue 11)
     assert abs(e_joint[20]) < 1.0  # requirement: within 2 points after 10 min
     assert abs(e_joint[-1]) < 0.5  # requirement: within 1 point at the end
@@ -348,6 +349,12 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     assert ratio > 4
     assert abs(ds - 2e-14) / 2e-14 < 0.05  # started 20 % off
     assert abs(k - 6.3066e-10) <= 1.1 * abs(7.567e-10 - 6.3066e-10)  # no worse than nominal
-    check = nis_consistency(nis[10:], n_y=2)
-    assert not check.overconfident, check
+    # the NIS on the real measurement (V, 1 degree of freedom): the inventory
+    # pseudo-measurement's innovation is ~0 by construction and is reported apart
+    # (measured mean "NIS pseudo" 2.2e-5); counted as a 2nd degree of freedom it put the
+    # mean 0.53 below the bounds [1.22, 2.97]. Measured on V alone: mean 0.520 within the
+    # 95 % bounds [0.480, 1.708] (near the lower one: the tuned Q_w is generous)
+    check = nis_consistency(nis[10:], n_y=1)
+    assert check.lower <= check.mean <= check.upper, check
+    assert np.nanmean(nis_pseudo[10:]) < 1e-3
     assert joint.diagnostics()["weakly observable"] == 0.0  # 2 mV sensor: never flagged

@@ -146,8 +146,6 @@ def test_covariance_and_diagnostics(tf_model):
     # the innovation is the EKF's on the same data (a priori, measured minus predicted):
     # both estimates converged, measured 6e-7 V apart (innovation 5.3e-5 V)
     assert d["innovation z"] == pytest.approx(ekf.innovations[-1][0], abs=1e-5)
-    nu, s = d["innovation z"], d["innovation std z"]
-    assert d["NIS"] == pytest.approx((nu / s) ** 2, rel=1e-9)
     assert len(mhe.innovations) == 10
 
 
@@ -381,3 +379,103 @@ def test_recorded_closed_loop_resumes_to_the_same_estimates(tf_model, tf_plant_m
     # 1e-9 in x_hat and u (round-off of the solver through a different call history)
     np.testing.assert_allclose(res.x_hat, full.x_hat, rtol=0, atol=1e-9)
     np.testing.assert_allclose(res.u, full.u, rtol=0, atol=1e-9)
+
+
+def _fd_C(model, x, z, u, name, h=1e-6):
+    """dy/dx of output ``name`` by central differences, z re-solved at each point."""
+    C = np.zeros((1, x.size))
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = h
+        yp, ym = (model.evaluate_outputs(xs, model.consistent_algebraic(xs, u, z), u)[name]
+                  for xs in (x + e, x - e))
+        C[0, i] = (yp - ym) / (2 * h)
+    return C
+
+
+def test_linearization_is_the_window_end(tf_model):
+    # A of the window's end interval against central differences of the IDAS step from
+    # the window's previous sample, C at the estimate against differences of h
+    ys, us, _ = _tf_data(tf_model, 0.05, 2.0, 5, noise=1e-3)
+    mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=3, **_tf_kw(tf_model, 0.15))
+    assert mhe.linearization() == {}
+    for y, u in zip(ys, us, strict=True):
+        x, z = mhe.observe(y, u)
+    lin = mhe.linearization()
+    assert set(lin) == {"A", "C"} and lin["A"].shape == (1, 1) and lin["C"].shape == (1, 1)
+    u = us[-1]
+    # measured 7e-11 relative (the differences' truncation error); bound 1e-6
+    np.testing.assert_allclose(lin["C"], _fd_C(tf_model, x, z, u, "z"), rtol=1e-6)
+    Xs, Zs = (np.asarray(m) for m in mhe._nlp.traj_fn(mhe._w))
+    sim, h = Simulator(tf_model, DT_TF), 1e-6
+    xa = Xs[:, 1]  # the start of the end interval (window of 3 samples)
+    za = tf_model.consistent_algebraic(xa, u, Zs[:, 1])
+    A_fd = (sim.step(xa + h, za, u)[0] - sim.step(xa - h, za, u)[0]) / (2 * h)
+    # collocation (one degree-4 element) against IDAS: measured relative difference
+    # 4.8e-7; bound 1e-5
+    np.testing.assert_allclose(lin["A"], A_fd.reshape(1, 1), rtol=1e-5)
+
+
+def test_a_failed_fallback_update_is_recorded_and_counted(tf_model, monkeypatch):
+    ys, us, _ = _tf_data(tf_model, 0.05, 2.0, 4)
+    mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=3, max_iter=1,
+                                 **_tf_kw(tf_model, 0.15))
+    mhe.observe(ys[0], us[0])  # a fallback EKF step that works: nothing skipped
+    assert mhe.skipped_updates == 0 and mhe.diagnostics()["skipped updates"] == 0.0
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("broken update")
+
+    monkeypatch.setattr(mhe._ekf, "update", broken)
+    x_before, P_before = mhe.x.copy(), mhe.P.copy()
+    x_hat, _ = mhe.observe(ys[1], us[1])
+    assert "EKF step failed (RuntimeError: broken update)" in mhe.statuses[-1]
+    assert mhe.skipped_updates == 1 and mhe.diagnostics()["skipped updates"] == 1.0
+    np.testing.assert_array_equal(x_hat, x_before)  # previous estimate kept
+    np.testing.assert_allclose(mhe.P, P_before + mhe.Q_w, rtol=1e-15)
+    assert mhe.get_state()["skipped_updates"] == 1
+
+
+def test_nis_against_an_independent_innovation_covariance(tf_model):
+    # S = C P^- C' + R_v with C from central differences of h and P^- the EKF's own
+    # prediction (IDAS sensitivities) on the same data: once both track the state the
+    # MHE's window recursion is the EKF's (P 0.03 % apart, test above)
+    ys, us, _ = _tf_data(tf_model, 0.05, 2.0, 10, noise=1e-3)
+    kw = _tf_kw(tf_model, 0.15)
+    mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=4, **kw)
+    ekf = ExtendedKalmanFilter(tf_model, DT_TF, ["z"], **kw)
+    for y, u in zip(ys[:-1], us[:-1], strict=True):
+        mhe.observe(y, u)
+        ekf.observe(y, u)
+    mhe.observe(ys[-1], us[-1])
+    ekf.predict(us[-1])
+    z_prior = tf_model.consistent_algebraic(ekf.x, us[-1], ekf.z)
+    C = _fd_C(tf_model, ekf.x, z_prior, us[-1], "z")
+    S = float((C @ ekf.P @ C.T + ekf.R_v)[0, 0])
+    d = mhe.diagnostics()
+    # measured: the MHE's S 0.033 % below this one; bound 0.5 %
+    assert d["innovation std z"] ** 2 == pytest.approx(S, rel=5e-3)
+    assert d["NIS"] == pytest.approx(d["innovation z"] ** 2 / S, rel=5e-3)
+
+
+def test_nis_of_the_mhe_on_a_perfect_model_is_chi_square(tf_model):
+    # perfect model, no process noise in the data, measurement noise exactly R_v and an
+    # initial error drawn from N(0, P0) (seeded): the 99 % chi-square bounds of the mean
+    # NIS (1 degree of freedom) hold (measured mean 0.848 in [0.518, 1.669]), and a 100x
+    # over-confident filter fails them
+    rng = np.random.default_rng(3)
+    P0, sigma, n = 1e-4, 1e-3, 40
+    ys, us, _ = _tf_data(tf_model, 0.05, 1.0, n, noise=sigma, seed=5)
+    kw = _tf_kw(tf_model, 0.05 + rng.normal(0.0, np.sqrt(P0)), P0=P0)
+    kw.update(Q_w=1e-10, R_v=sigma**2)
+    mhe = MovingHorizonEstimator(tf_model, DT_TF, ["z"], N=3, **kw)
+    values = []
+    for y, u in zip(ys, us, strict=True):
+        mhe.observe(y, u)
+        values.append(mhe.diagnostics()["NIS"])
+    from lionmpc.estimation.base import nis_consistency
+
+    check = nis_consistency(values, n_y=1, confidence=0.99)
+    assert mhe.failed_solves == 0
+    assert check.n_samples == n and check.consistent, check
+    assert nis_consistency(np.array(values) * 100, n_y=1, confidence=0.99).overconfident

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -201,10 +202,8 @@ class NMPC:
         nb = len(self.problem.bounded_outputs)
         if not nb:
             return np.zeros(0)
-        try:
+        with contextlib.suppress(ConsistencyError):  # keep the given z (see above)
             z = self.model.consistent_algebraic(x, u, z)
-        except ConsistencyError:
-            pass
         hx, hz, gx, gz = (np.asarray(a) for a in self._bound_sensitivity(x, z, u))
         C = hx - hz @ np.linalg.solve(gz, gx) if self.model.nz else hx
         var = np.einsum("ij,jk,ik->i", C, covariance, C)

@@ -56,7 +56,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.estimation.base import Estimator
+from lionmpc.estimation.base import Estimator, innovation_key, nis
 from lionmpc.estimation.observability import ObservabilityMonitor
 from lionmpc.models.dae import DAEModel
 
@@ -233,8 +233,13 @@ class AugmentedEstimator:
     def diagnostics(self) -> dict[str, float | str]:
         """The inner estimator's diagnostics, the :attr:`parameters`, their standard
         deviations (``"std <label>"``: relative [-] for log parameter factors, physical
-        units for biases) and the observability monitor's entries."""
+        units for biases) and the observability monitor's entries. With
+        :attr:`pseudo_measurements`, ``"NIS"`` is on the real measurements only and
+        ``"NIS pseudo"`` on the pseudo-measurements (their innovations stay under
+        ``"innovation <name>"``)."""
         out = dict(self.inner.diagnostics())
+        if self._pseudo:
+            out.update(self._real_nis())
         out.update(self.parameters)
         n = self.augmented.base_nx
         sd = np.sqrt(np.clip(np.diag(np.asarray(self.inner.covariance))[n:], 0.0, None))
@@ -245,6 +250,23 @@ class AugmentedEstimator:
         if self.observability is not None:
             out.update(self.observability.diagnostics())
         return out
+
+    def _real_nis(self) -> dict[str, float]:
+        """With pseudo-measurements: ``"NIS"`` on the real measurements only (the
+        sub-block of the inner ``S``; chi-square with their number of degrees of freedom)
+        and ``"NIS pseudo"`` of the pseudo-measurements apart (their innovation is ~0 by
+        construction, so counting them as degrees of freedom biases the NIS low)."""
+        measured = list(getattr(self.inner, "measured", ()))
+        S = getattr(self.inner, "innovation_covariance", None)
+        pseudo = [measured.index(k) for k in self.pseudo_measurements if k in measured]
+        real = [i for i in range(len(measured)) if i not in pseudo]
+        nan = float("nan")
+        if S is None or not real or not np.all(np.isfinite(S)):
+            return {"NIS": nan, "NIS pseudo": nan}
+        d = self.inner.diagnostics()
+        nu = np.array([float(d[innovation_key(measured[i])]) for i in range(len(measured))])
+        return {"NIS": nis(nu[real], S[np.ix_(real, real)]),
+                "NIS pseudo": nis(nu[pseudo], S[np.ix_(pseudo, pseudo)]) if pseudo else nan}
 
     def get_state(self) -> dict[str, Any]:
         """The inner estimator's snapshot, the last augmented estimate and the monitor."""

@@ -191,6 +191,13 @@ class ExtendedKalmanFilter:
         out["skipped updates"] = float(self.skipped_updates)
         return out
 
+    @property
+    def innovation_covariance(self) -> np.ndarray | None:
+        """``S = C P^- C' + R_v`` of the last update (a copy, n_y x n_y, output units
+        squared; None before the first sample)."""
+        S = self._last.get("S")
+        return None if S is None else S.copy()
+
     def linearization(self) -> dict[str, np.ndarray]:
         """The last sample's ``A = dF/dx`` (prediction into it; absent at the first
         sample) and ``C`` (its update), copies."""

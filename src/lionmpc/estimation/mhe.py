@@ -480,6 +480,13 @@ class MovingHorizonEstimator:
         the first sample."""
         return _mhe_state.diagnostics(self)
 
+    @property
+    def innovation_covariance(self) -> np.ndarray | None:
+        """``S`` of the last sample's innovation (a copy, n_y x n_y; NaN after a failed
+        step, None before the first sample)."""
+        S = self._last.get("S")
+        return None if S is None else np.array(S, dtype=float)
+
     def linearization(self) -> dict[str, np.ndarray]:
         """The last sample's ``A`` (the window's end interval, from the collocation
         equations; absent with a one-sample window) and ``C`` (the output Jacobian at the
