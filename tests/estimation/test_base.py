@@ -39,12 +39,20 @@ def test_ekf_diagnostics_match_the_update(tf_model, tf_x0z0):
     P_prior = ekf.P.copy()
     ekf.observe(y.ravel(), u)
     d = ekf.diagnostics()
-    C = ekf._last["C"]
-    S = C @ P_prior @ C.T + ekf.R_v
+    # C independently: central differences of h, z re-solved at each point (the
+    # algebraic state eliminated as the model defines it), at the prior estimate
+    zc = tf_model.consistent_algebraic(xg, u, zg)
+    h = 1e-6
+    zp, zm = (tf_model.evaluate_outputs(xs, tf_model.consistent_algebraic(xs, u, zc), u)["z"]
+              for xs in (xg + h, xg - h))
+    C = np.array([[(zp - zm) / (2 * h)]])
+    S = C @ P_prior @ C.T + (1e-3) ** 2  # R_v as given to _tf_ekf
     z_meas = y.ravel()[tf_model.output_index("z")]
     assert d["innovation z"] == pytest.approx(z_meas - z_hat, rel=1e-9)
-    assert d["NIS"] == pytest.approx(d["innovation z"] ** 2 / S[0, 0], rel=1e-12)
-    assert d["innovation std z"] == pytest.approx(np.sqrt(S[0, 0]), rel=1e-12)
+    # the differences' truncation/round-off: S measured 3.2e-11 relative from the EKF's
+    # (exact AD) S; bound 1e-8
+    assert d["NIS"] == pytest.approx(d["innovation z"] ** 2 / S[0, 0], rel=1e-8)
+    assert d["innovation std z"] == pytest.approx(np.sqrt(S[0, 0]), rel=1e-8)
     # 0.05 wrong in y with a prior std of 0.01: a 5-sigma error in y (NIS 25 if z were
     # linear in y; measured 40 through the nonlinear potential); a consistent shot is < 9
     assert d["NIS"] > 9
