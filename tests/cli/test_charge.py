@@ -148,9 +148,12 @@ def test_output_feedback_with_an_ekf_runs_and_keeps_the_bounds(tmp_path, capsys)
     model, (_, zg), u0 = cell.dae, cell.initial_state(50.0), np.zeros(1)
     soc_hat = [float(model.evaluate_outputs(x, model.consistent_algebraic(x, u0, zg), u0)
                      ["SOC"]) for x in res.x_hat]
-    # the first estimate is near the 50 % guess (one voltage update from it), far from
-    # the plant's 30 %: the controller works from the estimate
-    assert abs(soc_hat[0] - 30.0) > 5.0
+    # the first estimate is one voltage update from the 50 % guess: the iterated update
+    # (the EKF's default, 3 Gauss-Newton iterations) lands at 31.16 % (measured; the
+    # textbook single update stayed > 5 points off), not at the plant's 30 % (which a
+    # plant-state controller would see to round-off): the controller works from the
+    # estimate. Bound 0.5 point (measured 1.16)
+    assert abs(soc_hat[0] - 30.0) > 0.5
     dense = pd.read_csv(out / "charge-dense.csv")
     assert dense["Plant Cell voltage [V]"].max() <= 4.2 + 1e-3
 
