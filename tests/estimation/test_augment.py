@@ -358,3 +358,43 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     assert check.lower <= check.mean <= check.upper, check
     assert np.nanmean(nis_pseudo[10:]) < 1e-3
     assert joint.diagnostics()["weakly observable"] == 0.0  # 2 mV sensor: never flagged
+
+
+def test_nis_with_a_pseudo_measurement_is_on_the_real_measurement(tf_model, tf_x0z0):
+    # perfect thin-film model, z measured with noise exactly R_v, an initial error drawn
+    # from N(0, P0) (seeded), and a pseudo-measurement with zero innovation by
+    # construction (the applied current, an output equal to the constant input): the
+    # "NIS" reported is on z alone, chi-square with 1 degree of freedom, and the
+    # pseudo-measurement's apart ("NIS pseudo")
+    from lionmpc.estimation.base import nis_consistency
+
+    rng = np.random.default_rng(3)
+    P0, sigma, n = 1e-4, 1e-3, 40
+    x, z = tf_x0z0
+    u = np.array([1.0])
+    aug = output_disturbance(tf_model, ("z",))
+    xg, zg = thin_film_initial_state(tf_model, float(x[0]) + rng.normal(0.0, np.sqrt(P0)))
+    i_app = tf_model.evaluate_outputs(x, tf_model.consistent_algebraic(x, u, z), u)["I_app"]
+    inner = ExtendedKalmanFilter(aug.dae, 100.0, ["z", "I_app"], Q_w=[1e-10, 1e-14],
+                                 R_v=[sigma**2, 1e-12], x0=aug.augment(xg), z0=zg,
+                                 P0=[P0, 1e-12], x_lb=[1e-3, -0.1], x_ub=[1 - 1e-3, 0.1])
+    est = AugmentedEstimator(inner, aug, pseudo_measurements={"I_app": i_app})
+    sim = Simulator(tf_model, 100.0)
+    real, both, pseudo = [], [], []
+    for _ in range(n):
+        y = _y(tf_model, x, tf_model.consistent_algebraic(x, u, z), u)
+        y[tf_model.output_index("z")] += rng.normal(0.0, sigma)
+        est.observe(y, u)
+        d = est.diagnostics()
+        real.append(d["NIS"])
+        pseudo.append(d["NIS pseudo"])
+        both.append(inner.diagnostics()["NIS"])  # the inner filter's, over 2 outputs
+        x, z = sim.step(x, z, u)
+    # measured: mean NIS on z 1.42 within the 99 % bounds of 1 dof [0.518, 1.669]; the
+    # pseudo-measurement's NIS 0 at every sample, so the inner 2-output quadratic form is
+    # the same number, which as 2 dof would be judged against [1.28, 2.91] (expected
+    # mean 2): the degrees of freedom, not the value, are what the fix changes
+    check = nis_consistency(real, n_y=1, confidence=0.99)
+    assert check.n_samples == n and check.lower <= check.mean <= check.upper, check
+    assert np.max(pseudo) < 1e-20  # zero innovation
+    np.testing.assert_allclose(real, both, rtol=1e-12)
