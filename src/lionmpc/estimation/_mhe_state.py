@@ -1,15 +1,46 @@
 """Diagnostics and checkpoints (``get_state``/``set_state``) of
 :class:`~lionmpc.estimation.mhe.MovingHorizonEstimator`, its methods of the same names
-delegate here (kept apart to keep ``mhe.py`` short)."""
+delegate here, and its argument checks (kept apart to keep ``mhe.py`` short)."""
 
 from __future__ import annotations
 
+import numbers
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lionmpc.estimation.ekf import _cov
+
 if TYPE_CHECKING:
     from lionmpc.estimation.mhe import MovingHorizonEstimator
+
+
+def _text(exc: BaseException, n: int = 120) -> str:
+    """An exception's message on one line, at most ``n`` characters."""
+    return " ".join(str(exc).split())[:n]
+
+
+def _int_in(name: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not (
+            lo <= value <= hi):
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+    return int(value)
+
+
+def _pd(name: str, value: Any, n: int) -> np.ndarray:
+    """A covariance that must be invertible (the MHE weighs with its inverse)."""
+    a = _cov(name, value, n)
+    if np.min(np.linalg.eigvalsh(a)) <= 1e-300:
+        raise ValueError(f"{name} must be positive definite for the MHE (its inverse is a "
+                         "weight of the cost)")
+    return a
+
+
+def _vector(name: str, value: Any, n: int) -> np.ndarray:
+    a = np.ravel(np.asarray(value, dtype=float))
+    if a.size != n or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must hold {n} finite values, got {a.size} value(s)")
+    return a.copy()
 
 
 def diagnostics(mhe: MovingHorizonEstimator) -> dict[str, float | str]:

@@ -70,7 +70,10 @@ Decisions [decision]:
 * **Failures**: a solve that does not converge (IPOPT status other than solved /
   solved to acceptable level, an exception, non-finite values) is not used: the sample
   falls back to an EKF predict + update from the previous estimate and covariance; the
-  reason is kept in :attr:`statuses`, the count in :attr:`failed_solves`. Any other
+  reason is kept in :attr:`statuses`, the count in :attr:`failed_solves`; a fallback
+  EKF step that cannot be applied (its update left the model's domain, or it raised)
+  keeps the previous estimate (``P + Q_w`` if the step raised), its reason appended to
+  the status and counted in :attr:`skipped_updates`. Any other
   error inside a sample is handled alike (the sample's data stay in the window, the
   next arrival update starts from the prior). :meth:`observe` never raises once the
   estimator is built, except for measurements or inputs of the wrong size.
@@ -87,7 +90,8 @@ import numpy as np
 
 from lionmpc.estimation import _mhe_state
 from lionmpc.estimation._mhe_nlp import WindowNLP, kalman_update, riccati
-from lionmpc.estimation.ekf import ExtendedKalmanFilter, _cov
+from lionmpc.estimation._mhe_state import _int_in, _pd, _text, _vector
+from lionmpc.estimation.ekf import ExtendedKalmanFilter
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import IntegratorOptions
 
@@ -97,34 +101,6 @@ DEGREE_RANGE = (1, 9)
 ELEMENTS_RANGE = (1, 100)
 #: IPOPT return statuses accepted as a solution
 _SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-
-
-def _text(exc: BaseException, n: int = 120) -> str:
-    """An exception's message on one line, at most ``n`` characters."""
-    return " ".join(str(exc).split())[:n]
-
-
-def _int_in(name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not (
-            lo <= value <= hi):
-        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
-    return int(value)
-
-
-def _pd(name: str, value: Any, n: int) -> np.ndarray:
-    """A covariance that must be invertible (the MHE weighs with its inverse)."""
-    a = _cov(name, value, n)
-    if np.min(np.linalg.eigvalsh(a)) <= 1e-300:
-        raise ValueError(f"{name} must be positive definite for the MHE (its inverse is a "
-                         "weight of the cost)")
-    return a
-
-
-def _vector(name: str, value: Any, n: int) -> np.ndarray:
-    a = np.ravel(np.asarray(value, dtype=float))
-    if a.size != n or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must hold {n} finite values, got {a.size} value(s)")
-    return a.copy()
 
 
 class MovingHorizonEstimator:
