@@ -189,13 +189,15 @@ def test_wrapper_in_the_closed_loop(tf_model, tf_plant_model, tf_x0z0):
                           20, estimator=est, measurement_noise={"z": 1e-3}, seed=1)
     assert res.x_hat.shape == (20, 1)
     err = np.abs(res.x_hat[:, 0] - res.x[:-1, 0])
-    # initial error 0.10; the plain EKF of test_ekf is within 0.03 after 3 samples
-    # measured: 0.02 at the first sample, up to 0.097 while charging (the plant's W is
-    # 10 % off, a capacity error a voltage bias cannot represent: the bias state trades
-    # against y, worse than the plain EKF's 0.03), 1e-4..1e-3 once the film is at the
-    # setpoint (last 4 samples); bounds 2x the measured values
-    assert err[-4:].max() < 2e-3
-    assert err.max() < 0.2
+    # initial error 0.10; the plain EKF of test_ekf is within 0.03 after 3 samples.
+    # The plant's W is 10 % off, a capacity error a voltage bias cannot represent: the
+    # bias state trades against y. Measured with the default (iterated, 3 iterations)
+    # update: 0.004 at the first sample, up to 0.066 while charging, 0.0064..0.0126 in
+    # the last 4 samples (bias estimate still moving, 1.9 mV); the textbook update
+    # (iterations=1) measured up to 0.097 and 1e-4..1e-3 in the last 4 samples: here the
+    # iterated update settles slower. Bounds 2x the measured values
+    assert err[-4:].max() < 0.025
+    assert err.max() < 0.14
     assert not res.fallback.any()
 
 
@@ -323,12 +325,13 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     plain = p2d_voltage_estimator(model_cell, DT, SOC0 + 30.0, (2e-3) ** 2, bias=None)
     joint = p2d_voltage_estimator(model_cell, DT, SOC0 + 30.0, (2e-3) ** 2)
     e_plain = _soc_errors(plain, model_cell, Y, U, soc)
-    nis = []
+    nis, nis_pseudo = [], []
     md, e_joint, u_prev = model_cell.dae, [], np.array([0.0])
     for y, u in zip(Y, U, strict=True):
         xh, zh = joint.observe(y, u_prev)
         e_joint.append(md.evaluate_outputs(xh, zh, u_prev)["SOC"])
         nis.append(joint.diagnostics()["NIS"])
+        nis_pseudo.append(joint.diagnostics()["NIS pseudo"])
         u_prev = u
     e_joint = np.array(e_joint) - soc
     par = joint.parameters
@@ -338,7 +341,7 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     # joint 0.037 and -0.11, mean |error| over the last 5 min 7.2x smaller; Ds_p 1.976e-14
     # (true 2e-14, model 2.4e-14); k_p 7.49e-10 (true 6.31e-10, model 7.57e-10): the
     # voltage of this charge barely tells k_p; NIS mean 0.53, below the 95 % chi-square
-    # bounds [1.22, 2.97] (a conservative filter: the tuned Q_w is generous)
+    # bounds [1.22, 2.97] of 2 degrees of freedom (see the NIS check below)
     assert e_plain[20] > 1.5  # the bias exists (the 2.4-point EKF bias of issue 11)
     assert abs(e_joint[20]) < 1.0  # requirement: within 2 points after 10 min
     assert abs(e_joint[-1]) < 0.5  # requirement: within 1 point at the end
@@ -346,6 +349,52 @@ def test_parameter_estimation_removes_the_soc_bias(p2d_charge):
     assert ratio > 4
     assert abs(ds - 2e-14) / 2e-14 < 0.05  # started 20 % off
     assert abs(k - 6.3066e-10) <= 1.1 * abs(7.567e-10 - 6.3066e-10)  # no worse than nominal
-    check = nis_consistency(nis[10:], n_y=2)
-    assert not check.overconfident, check
+    # the NIS on the real measurement (V, 1 degree of freedom): the inventory
+    # pseudo-measurement's innovation is ~0 by construction and is reported apart
+    # (measured mean "NIS pseudo" 2.2e-5); counted as a 2nd degree of freedom it put the
+    # mean 0.53 below the bounds [1.22, 2.97]. Measured on V alone: mean 0.520 within the
+    # 95 % bounds [0.480, 1.708] (near the lower one: the tuned Q_w is generous)
+    check = nis_consistency(nis[10:], n_y=1)
+    assert check.lower <= check.mean <= check.upper, check
+    assert np.nanmean(nis_pseudo[10:]) < 1e-3
     assert joint.diagnostics()["weakly observable"] == 0.0  # 2 mV sensor: never flagged
+
+
+def test_nis_with_a_pseudo_measurement_is_on_the_real_measurement(tf_model, tf_x0z0):
+    # perfect thin-film model, z measured with noise exactly R_v, an initial error drawn
+    # from N(0, P0) (seeded), and a pseudo-measurement with zero innovation by
+    # construction (the applied current, an output equal to the constant input): the
+    # "NIS" reported is on z alone, chi-square with 1 degree of freedom, and the
+    # pseudo-measurement's apart ("NIS pseudo")
+    from lionmpc.estimation.base import nis_consistency
+
+    rng = np.random.default_rng(3)
+    P0, sigma, n = 1e-4, 1e-3, 40
+    x, z = tf_x0z0
+    u = np.array([1.0])
+    aug = output_disturbance(tf_model, ("z",))
+    xg, zg = thin_film_initial_state(tf_model, float(x[0]) + rng.normal(0.0, np.sqrt(P0)))
+    i_app = tf_model.evaluate_outputs(x, tf_model.consistent_algebraic(x, u, z), u)["I_app"]
+    inner = ExtendedKalmanFilter(aug.dae, 100.0, ["z", "I_app"], Q_w=[1e-10, 1e-14],
+                                 R_v=[sigma**2, 1e-12], x0=aug.augment(xg), z0=zg,
+                                 P0=[P0, 1e-12], x_lb=[1e-3, -0.1], x_ub=[1 - 1e-3, 0.1])
+    est = AugmentedEstimator(inner, aug, pseudo_measurements={"I_app": i_app})
+    sim = Simulator(tf_model, 100.0)
+    real, both, pseudo = [], [], []
+    for _ in range(n):
+        y = _y(tf_model, x, tf_model.consistent_algebraic(x, u, z), u)
+        y[tf_model.output_index("z")] += rng.normal(0.0, sigma)
+        est.observe(y, u)
+        d = est.diagnostics()
+        real.append(d["NIS"])
+        pseudo.append(d["NIS pseudo"])
+        both.append(inner.diagnostics()["NIS"])  # the inner filter's, over 2 outputs
+        x, z = sim.step(x, z, u)
+    # measured: mean NIS on z 1.42 within the 99 % bounds of 1 dof [0.518, 1.669]; the
+    # pseudo-measurement's NIS 0 at every sample, so the inner 2-output quadratic form is
+    # the same number, which as 2 dof would be judged against [1.28, 2.91] (expected
+    # mean 2): the degrees of freedom, not the value, are what the fix changes
+    check = nis_consistency(real, n_y=1, confidence=0.99)
+    assert check.n_samples == n and check.lower <= check.mean <= check.upper, check
+    assert np.max(pseudo) < 1e-20  # zero innovation
+    np.testing.assert_allclose(real, both, rtol=1e-12)
