@@ -3,7 +3,9 @@
 Workload: the paper's plant ("paper", Table AIII, n_r = 10) charged at 2C (42 A/m^2)
 from 20 % SOC for 15 min (30 samples of 30 s), voltage measured with 2 mV noise
 (seed 0); the estimators use the controller's cell ("paper-controller", Table AIV,
-n_r = 4) and start from 50 % SOC (30 points off). Each estimator gets the same
+n_r = 4) and start from 50 % SOC (30 points off), with the estimation study's set-up
+(``lionmpc.studies.estimation``: covariances along the SOC direction, the EKF with
+``EKF_ITERATIONS`` update iterations; voltage only, no bias removal). Each estimator gets the same
 measurements, the estimators take turns at every sample (so load changes of a shared
 machine hit all of them alike); the time of ``observe`` is taken per sample. Prints
 median / p95 / max update time per estimator, the ratio to the EKF, NLP iterations and
@@ -22,6 +24,8 @@ import numpy as np
 from lionmpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import Simulator
+from lionmpc.studies.estimation.config import EKF_ITERATIONS
+from lionmpc.studies.estimation.estimators import covariances
 from lionmpc.studies.p2d import P2DStudy
 
 
@@ -57,9 +61,11 @@ def main() -> None:
     for key in ("c_p", "c_s", "c_n"):
         lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
     xg, zg = model.initial_state(50.0)
-    kw = dict(Q_w=1e-6, R_v=(2e-3) ** 2, x0=xg, z0=zg, P0=1e-2, options=DEFAULT_OPTIONS,
+    P0, Q_w = covariances(model, 50.0)  # the estimation study's
+    kw = dict(Q_w=Q_w, R_v=(2e-3) ** 2, x0=xg, z0=zg, P0=P0, options=DEFAULT_OPTIONS,
               x_lb=lb, x_ub=ub)
-    estimators: dict[str, object] = {"EKF": ExtendedKalmanFilter(dae, study.dt, ["V"], **kw)}
+    estimators: dict[str, object] = {"EKF": ExtendedKalmanFilter(
+        dae, study.dt, ["V"], iterations=EKF_ITERATIONS, **kw)}
     build = {}
     for N in args.windows:
         t0 = time.perf_counter()
@@ -86,8 +92,9 @@ def main() -> None:
     print(f"{'estimator':<10} {'median [s]':>10} {'p95 [s]':>9} {'max [s]':>9} "
           f"{'/EKF':>6} {'iter med/max':>12} {'SOC err 10 min':>15} {'end':>7}")
     for name, (med, p95, mx, err, est) in rows.items():
-        its = getattr(est, "iterations", None)
-        it = f"{np.median(its[1:]):.0f}/{max(its)}" if its else "-"
+        its = getattr(est, "iterations", None)  # the MHE's per-solve NLP iterations
+        it = (f"{np.median(its[1:]):.0f}/{max(its)}" if isinstance(its, list | tuple) and its
+              else "-")
         print(f"{name:<10} {med:10.3f} {p95:9.3f} {mx:9.3f} {med / base:6.2f} {it:>12} "
               f"{err[i10]:+14.2f}% {err[-1]:+6.2f}%")
     for name, b in build.items():

@@ -10,7 +10,10 @@ estimator update per sample; ratios against the state-feedback run's NMPC solve.
 estimators alone (no NMPC) are timed by ``benchmarks/bench_estimators.py``.
 
     python benchmarks/bench_output_feedback.py [--steps 20] [--estimators ekf mhe]
-        [--bias none|parameters|disturbance]
+        [--bias parameters|none|disturbance] [--iterations 3]
+
+Defaults: the estimation study's set-up (parameter estimation, the EKF's 3 update
+iterations).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from lionmpc.studies._report import fmt_time
 from lionmpc.studies.estimation import EstimationStudy, run_charge
+from lionmpc.studies.estimation.config import EKF_ITERATIONS
 from lionmpc.studies.estimation.estimators import available
 from lionmpc.studies.estimation.runs import COL_UPDATE
 
@@ -36,14 +40,17 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None,
                     help="closed-loop steps (default: until 95 %% SOC, ~33 steps)")
     ap.add_argument("--estimators", nargs="+", default=["ekf", "mhe"])
-    ap.add_argument("--bias", default="none", help="bias removal of the estimators "
-                    "(none, parameters, disturbance)")
+    ap.add_argument("--bias", default="parameters", help="bias removal of the "
+                    "estimators (parameters: the study's, none, disturbance)")
+    ap.add_argument("--iterations", type=int, default=EKF_ITERATIONS,
+                    help="the EKF's update iterations (default: the study's)")
     args = ap.parse_args()
     changes = {"t_charge": 30.0 * args.steps} if args.steps else {}
-    study = EstimationStudy(**changes)
+    study = EstimationStudy(ekf_iterations=args.iterations, **changes)
     cells = study.p2d.cells()
     print("Formulation V, 63 A/m2, plant Table AIII from 35 % SOC, model Table AIV, "
-          f"dt = {study.p2d.dt:g} s, 2 mV noise, estimate from 5 %")
+          f"dt = {study.p2d.dt:g} s, 2 mV noise, estimate from 5 %, bias removal "
+          f"{args.bias}, EKF iterations {args.iterations}")
     state = run_charge(study, "base", "state", "none", float("nan"), cells).steps
     base = _stats(state[SOLVE].to_numpy(dtype=float))
     print(f"{'run':10s} {'steps':>5s} {'update med':>11s} {'p95':>9s} {'max':>9s} "

@@ -42,8 +42,11 @@ Decisions:
   initial covariance along the SOC direction, 30 points std). With output feedback the
   controller backs its output bounds off by the estimate's covariance. ``feedback.bias``
   removes the model-plant bias of the estimate: ``"parameters"`` (joint estimation of
-  the controller cell's ``Ds_p`` and ``k_p``) or ``"disturbance"`` (a voltage bias),
-  :mod:`lionmpc.estimation.augment`.
+  the controller cell's ``Ds_p`` and ``k_p``; the default with ``ekf``/``mhe``),
+  ``"disturbance"`` (a voltage bias) or ``"none"`` (opt-in; 2.3 SOC points off after
+  10 min in the estimation study's 63 A/m2 charge, target 2),
+  :mod:`lionmpc.estimation.augment`. ``feedback.noise_v`` is also the estimator's
+  voltage noise (``R_v = max(noise_v, 1 mV)^2``).
 """
 
 from __future__ import annotations
@@ -155,13 +158,19 @@ OPTIONS: tuple[Option, ...] = (
     Option("feedback", "feedback", str, "state", "'state' (full state feedback), 'ekf' "
            "(extended Kalman filter on the measured voltage) or 'mhe' (moving horizon "
            "estimator, 10 samples, on the measured voltage)", choices=FEEDBACKS),
-    Option("feedback", "noise_v", float, 0.0, "measurement noise on the voltage (std)", "V",
-           lo=0.0, hi=0.1),
+    Option("feedback", "noise_v", float, 0.0, "measurement noise on the voltage (std), "
+           "added to the plant's measured voltage AND the estimator's voltage noise: its "
+           "R_v = noise_v^2, with a 1 mV floor (R_v = (1 mV)^2 when noise_v < 1 mV, e.g. "
+           "the noise-free default)", "V", lo=0.0, hi=0.1),
     Option("feedback", "soc_guess", float, None, "the estimator's initial SOC estimate "
            "(default: the true start SOC)", "%", lo=0.0, hi=100.0),
-    Option("feedback", "bias", str, "none", "bias removal of the estimator: 'none', "
-           "'parameters' (joint estimation of Ds_p and k_p) or 'disturbance' (a voltage "
-           "bias state)", choices=BIASES),
+    Option("feedback", "bias", str, None, "bias removal of the output-feedback estimator: "
+           "'parameters' (joint estimation of Ds_p and k_p; the default with --feedback ekf "
+           "or mhe), 'disturbance' (a voltage bias state) or 'none' (opt-in: measured in "
+           "the estimation study's 63 A/m2 charge, 2.3 SOC points off from 10 min on and "
+           "1.0-1.3 at the end, t95 6.6-7.4 % late, against 0.6-0.7 / 0.07-0.10 and "
+           "0.8-1.3 % with 'parameters'); 'none' with --feedback state",
+           choices=BIASES),
     Option("feedback", "seed", int, 0, "seed of the measurement noise", lo=0, hi=2**31 - 1),
     Option("run", "t_max", float, 5400.0, "longest charge", "s", lo=1.0, hi=1e6),
     Option("run", "soc_stop", float, None, "stop once the plant SOC reaches this (default: "
@@ -242,7 +251,7 @@ class ChargeConfig:
     feedback: str = "state"
     noise_v: float = 0.0
     soc_guess: float | None = None
-    bias: str = "none"
+    bias: str | None = None
     seed: int = 0
     t_max: float = 5400.0
     soc_stop: float | None = None
@@ -269,7 +278,7 @@ class ChargeConfig:
             raise ValueError(f"{o['v_min'].where} = {self.v_min} must be < "
                              f"{o['v_max'].where} = {self.v_max}")
         if self.feedback == "state" and (self.noise_v > 0 or self.soc_guess is not None
-                                         or self.bias != "none"):
+                                         or self.bias not in (None, "none")):
             raise ValueError(f"{o['noise_v'].flag}, {o['soc_guess'].flag} and "
                              f"{o['bias'].flag} apply to "
                              f"{o['feedback'].flag} ekf or mhe (state feedback measures no "
@@ -284,6 +293,14 @@ class ChargeConfig:
         return dataclasses.replace(self, **changes)
 
     # ----- derived settings --------------------------------------------------------------
+    @property
+    def estimator_bias(self) -> str:
+        """The bias removal in effect: ``bias``, or by default ``"parameters"`` with an
+        estimator (``feedback`` ekf/mhe) and ``"none"`` with state feedback."""
+        if self.bias is not None:
+            return self.bias
+        return "none" if self.feedback == "state" else "parameters"
+
     @property
     def stop_soc(self) -> float | None:
         """The SOC [%] at which the charge stops (see the module docstring)."""

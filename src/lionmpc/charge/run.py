@@ -222,8 +222,8 @@ def _estimator(cfg: ChargeConfig, plant: Any, plant_cell: Any, model_cell: Any,
     if guess is None:  # a start from an earlier run: the plant's SOC there
         guess = res["soc_start"]
     # the estimation study's set-up (covariances along the SOC direction); a filter needs
-    # R_v > 0: 1 mV floor
-    return make_estimator(cfg.feedback, cfg.bias, model_cell, cfg.dt,
+    # R_v > 0: 1 mV floor (stated in the --noise-v help)
+    return make_estimator(cfg.feedback, cfg.estimator_bias, model_cell, cfg.dt,
                           guess, v_noise=max(cfg.noise_v, 1e-3))
 
 

@@ -277,7 +277,8 @@ def p2d_voltage_estimator(
     parameters: Sequence[str] = ("Ds_p", "k_p"),
     parameter_std: float = 0.3, parameter_walk: float = 1e-3, bias_std: float = 0.05,
     bias_walk: float = 1e-4, inventory_std: float | None = 1e-4,
-    observability: bool = True, options: Any = None,
+    observability: bool = True, options: Any = None, estimator: str = "ekf",
+    iterations: int | None = None, mhe_N: int = 10, q_soc: float = 0.0,
 ) -> Any:
     """An EKF measuring the cell voltage of a P2D model cell, with bias removal.
 
@@ -308,6 +309,12 @@ def p2d_voltage_estimator(
         observability: attach an :class:`ObservabilityMonitor` of the SOC (window 10,
             threshold 1 SOC point, ``R_v`` noise).
         options: integrator options (default: the P2D simulation defaults).
+        estimator: ``"ekf"`` (:class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) or
+            ``"mhe"`` (:class:`~lionmpc.estimation.mhe.MovingHorizonEstimator`, window
+            ``mhe_N`` samples), same model, covariances and bounds.
+        iterations: the EKF's update iterations (``None``: the EKF's default).
+        q_soc: process noise along the SOC direction [SOC points^2 per interval], added
+            to ``Q_w`` as ``q_soc v v'``.
 
     Returns:
         an :class:`AugmentedEstimator` (the plain EKF too, with no extra states when
@@ -317,6 +324,8 @@ def p2d_voltage_estimator(
     from lionmpc.estimation.observability import p2d_soc_direction
     from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 
+    if estimator not in ("ekf", "mhe"):
+        raise ValueError(f"estimator must be 'ekf' or 'mhe', got {estimator!r}")
     if bias is not None and bias not in BIAS_KINDS:
         raise ValueError(f"bias must be None or one of {', '.join(BIAS_KINDS)}, got {bias!r}")
     for name, v in (("parameter_std", parameter_std), ("bias_std", bias_std),
@@ -354,11 +363,19 @@ def p2d_voltage_estimator(
         measured.append("n_Li_solid")
         R.append((inventory_std * n_li) ** 2)
         pseudo["n_Li_solid"] = n_li
-    ekf = ExtendedKalmanFilter(
-        aug.dae, dt, measured, Q_w=np.r_[np.full(nx, Q_w), np.full(ne, q_e)], R_v=R,
-        x0=aug.augment(xg), z0=zg, P0=P_init,
-        options=options or DEFAULT_OPTIONS, x_lb=np.r_[lb, np.full(ne, lo_e)],
-        x_ub=np.r_[ub, np.full(ne, hi_e)])
+    Q = np.diag(np.r_[np.full(nx, Q_w), np.full(ne, q_e)]) + q_soc * np.outer(v, v)
+    common: dict[str, Any] = {
+        "Q_w": Q, "R_v": np.diag(R), "x0": aug.augment(xg), "z0": zg, "P0": P_init,
+        "options": options or DEFAULT_OPTIONS, "x_lb": np.r_[lb, np.full(ne, lo_e)],
+        "x_ub": np.r_[ub, np.full(ne, hi_e)]}
+    if estimator == "mhe":
+        from lionmpc.estimation.mhe import MovingHorizonEstimator
+
+        ekf: Any = MovingHorizonEstimator(aug.dae, dt, measured, N=int(mhe_N), **common)
+    else:
+        if iterations is not None:
+            common["iterations"] = int(iterations)
+        ekf = ExtendedKalmanFilter(aug.dae, dt, measured, **common)
     mon = (ObservabilityMonitor(aug.dae, ["V"], R_v, v)
            if observability else None)
     return AugmentedEstimator(ekf, aug, mon, pseudo_measurements=pseudo)

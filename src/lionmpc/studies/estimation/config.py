@@ -32,6 +32,14 @@ AIII (``"paper"``), estimator and controller model Table AIV (``"paper-controlle
   study's ``I_max`` (63 A/m^2) and in its stress case (``P2DStudy.stress``, 168 A/m^2),
   stopped at ``soc_stop = 95 %`` (the time to 95 % is the compared quantity), with full
   state feedback and with each estimator.
+* **Plating-active charge** [decision, measured]: in those charges the plating bound is
+  never active (plant eta_plating >= 47 mV), so the stress charge is repeated with the
+  plating margin ``plating_eta_min = 50 mV`` (``eta_plating >= 50 mV``, above the 47 mV
+  the state-feedback charge reaches without it, so the bound is active), state feedback
+  beside the estimators with ``plating_bias`` (parameters), with the back-off on
+  (case ``"plating"``) and off (``"plating-nobackoff"``, ``backoff_quantile=None``).
+* **Guesses in the charges**: ``charge_guesses`` (5 %) in every charge, plus
+  ``extra_charges`` (the 65 % guess in the 63 A/m^2 charge with parameter estimation).
 """
 
 from __future__ import annotations
@@ -59,6 +67,11 @@ SIGMA_SOC, Q_SOC, P0_FLOOR, Q_FLOOR, MHE_N = 30.0, 0.0, 1e-2, 1e-6, 10
 
 #: Gauss-Newton iterations of the EKF's update (1: the plain EKF; see docs/estimation.md)
 EKF_ITERATIONS = 3
+
+
+#: the charge cases: base (I_max), stress (stress_I_max), plating (stress with the
+#: plating margin) with the back-off on / off
+CASES = ("base", "stress", "plating", "plating-nobackoff")
 
 
 @dataclass(frozen=True)
@@ -89,7 +102,13 @@ class EstimationStudy:
         open_profile: the open-loop current profile: (duration [s], current as a
             multiple of the plant's 1C current) segments, repeated until ``t_open``.
         t_open: length of the open-loop runs [s].
-        charges: ``"base"`` (the study's I_max) and/or ``"stress"`` (stress_I_max).
+        charges: of :data:`CASES`: ``"base"`` (the study's I_max), ``"stress"``
+            (stress_I_max), ``"plating"`` (stress_I_max with ``eta_plating >=
+            plating_eta_min``), ``"plating-nobackoff"`` (the same without back-off).
+        plating_eta_min: the plating margin of the plating cases [V].
+        plating_bias: the bias-removal kinds of the estimators in the plating cases.
+        extra_charges: (case, bias, guess [%]) charges beside ``charge_guesses``, for
+            every estimator.
         t_charge: longest closed-loop charge [s].
         soc_stop: a charge stops once the plant SOC reaches this [%].
         seed: seed of the measurement noise (the same for every run).
@@ -114,7 +133,10 @@ class EstimationStudy:
     ekf_iterations: int = EKF_ITERATIONS
     open_profile: tuple[tuple[float, float], ...] = ((600.0, 1.0), (120.0, 0.0))
     t_open: float = 1200.0
-    charges: tuple[str, ...] = ("base", "stress")
+    charges: tuple[str, ...] = CASES
+    plating_eta_min: float = 0.05
+    plating_bias: tuple[str, ...] = ("parameters",)
+    extra_charges: tuple[tuple[str, str, float], ...] = (("base", "parameters", 65.0),)
     t_charge: float = 2400.0
     soc_stop: float = 95.0
     seed: int = 0
@@ -150,9 +172,17 @@ class EstimationStudy:
         if not self.modes or not set(self.modes) <= {"open", "charge"}:
             raise ValueError("EstimationStudy.modes must be 'open' and/or 'charge', got "
                              f"{self.modes!r}")
-        if not set(self.charges) <= {"base", "stress"}:
-            raise ValueError("EstimationStudy.charges must be 'base' and/or 'stress', got "
+        if not set(self.charges) <= set(CASES):
+            raise ValueError(f"EstimationStudy.charges must be of {', '.join(CASES)}, got "
                              f"{self.charges!r}")
+        if not (np.isfinite(self.plating_eta_min) and -0.1 <= self.plating_eta_min <= 0.2):
+            raise ValueError("EstimationStudy.plating_eta_min must be in [-0.1, 0.2] V, got "
+                             f"{self.plating_eta_min!r}")
+        for c, _b, g in self.extra_charges:
+            if c not in CASES or not (np.isfinite(g) and 0.0 <= g <= 100.0):
+                raise ValueError("EstimationStudy.extra_charges must be (case of "
+                                 f"{', '.join(CASES)}, bias, guess in [0, 100] %), got "
+                                 f"{self.extra_charges!r}")
         if int(self.ekf_iterations) != self.ekf_iterations or self.ekf_iterations < 1:
             raise ValueError("EstimationStudy.ekf_iterations must be an integer >= 1, got "
                              f"{self.ekf_iterations!r}")
@@ -180,6 +210,7 @@ class EstimationStudy:
         base: dict[str, object] = {"soc_guesses": (5.0,), "estimators": ("ekf",),
                                    "bias": ("none",),
                                    "t_open": 240.0, "charges": ("base",), "t_charge": 90.0,
+                                   "extra_charges": (),
                                    "t_settle": 120.0}
         base.update(changes)
         return cls(**base)  # type: ignore[arg-type]
@@ -196,8 +227,26 @@ class EstimationStudy:
         return self.open_profile[-1][1] * one_c
 
     def charge_study(self, case: str) -> P2DStudy:
-        """The P2D settings of the charge ``case`` (``"base"`` or ``"stress"``)."""
-        return self.p2d.stress() if case == "stress" else self.p2d
+        """The P2D settings of the charge ``case`` (of :data:`CASES`)."""
+        if case == "stress":
+            return self.p2d.stress()
+        if case.startswith("plating"):
+            return self.p2d.stress(eta_min=float(self.plating_eta_min))
+        return self.p2d
+
+    @staticmethod
+    def backoff(case: str) -> bool:
+        """Whether the controller backs its bounds off by the estimate's covariance in
+        ``case`` (all but ``"plating-nobackoff"``)."""
+        return not case.endswith("nobackoff")
+
+    def case_head(self, case: str) -> str:
+        """The run-name head of a charge case: ``charge63``, ``charge168``,
+        ``plating168``, ``plating168nobackoff``."""
+        i = float(self.charge_study(case).I_max)
+        if case.startswith("plating"):
+            return f"plating{i:.0f}" + ("" if self.backoff(case) else "nobackoff")
+        return f"charge{i:.0f}"
 
     def settings(self) -> dict[str, object]:
         """The settings as plain data (for the summary JSON)."""

@@ -20,14 +20,12 @@ the physical state.
 from __future__ import annotations
 
 import importlib
-import inspect
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from lionmpc.models.p2d import P2DCell
-from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.studies.estimation.config import (
     EKF_ITERATIONS,
     MHE_N,
@@ -97,11 +95,13 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
                    mhe_N: int = MHE_N, ekf_iterations: int = EKF_ITERATIONS) -> Any:
     """The estimator ``kind`` with bias removal ``bias`` on ``model_cell``'s DAE sampled
     every ``dt`` [s], measuring the voltage (``R_v = v_noise^2`` [V^2]), from a rested
-    cell at ``soc_guess`` [%], with :func:`covariances` (plus :func:`_augmentation`'s
-    priors for the extra states of a bias removal) and the conserved lithium inventory
-    as a pseudo-measurement, behind :class:`lionmpc.estimation.augment.AugmentedEstimator`
-    (which hands out the physical state); ``ValueError`` naming the kind when it is
-    unknown or not installed."""
+    cell at ``soc_guess`` [%]: built by
+    :func:`lionmpc.estimation.augment.p2d_voltage_estimator` (one set-up: its priors of
+    the extra states, the conserved lithium inventory as a pseudo-measurement, the
+    :class:`~lionmpc.estimation.observability.ObservabilityMonitor` of the SOC, whose
+    diagnostics the loop writes as ``Estimator ...`` columns) with
+    ``P0 = p0_floor I + sigma_soc^2 d d'``, ``Q_w = q_floor I + q_soc d d'``;
+    ``ValueError`` naming the kind when it is unknown or not installed."""
     if kind not in KINDS:
         raise ValueError(f"estimator kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if not available(kind):
@@ -112,67 +112,11 @@ def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_gue
                          f"{bias!r}")
     if not (np.isfinite(v_noise) and v_noise > 0):
         raise ValueError(f"v_noise must be > 0 V (the filter's R_v), got {v_noise!r}")
-    cls = getattr(_module(KINDS[kind][0]), KINDS[kind][1])
-    P0, Q_w = covariances(model_cell, soc_guess, sigma_soc, q_soc, p0_floor, q_floor)
-    x0, z0 = model_cell.initial_state(soc_guess)
-    lb, ub = domain_bounds(model_cell)
-    mod = _module(AUGMENT)
-    if bias != NO_BIAS:  # the extra states: random walks with their own prior and bounds
-        aug, (p0_e, q_e, lo_e, hi_e) = _augmentation(bias, model_cell)
-        ne, n = aug.n_extra, P0.shape[0]
-        P0 = np.block([[P0, np.zeros((n, ne))], [np.zeros((ne, n)), p0_e * np.eye(ne)]])
-        Q_w = np.block([[Q_w, np.zeros((n, ne))], [np.zeros((ne, n)), q_e * np.eye(ne)]])
-        x0, lb, ub = aug.augment(x0), np.r_[lb, np.full(ne, lo_e)], np.r_[ub, np.full(ne, hi_e)]
-    else:  # no extra states: the plain estimator behind the same interface
-        base = model_cell.dae
-        aug = mod.AugmentedModel(dae=base, base_nx=base.nx, kind="none", labels=(),
-                                 to_physical=lambda e: np.zeros(0), nominal_extra=np.zeros(0))
-    # the conserved lithium inventory as a pseudo-measurement (the bias removal's set-up:
-    # with an independent P0 per state a 30-point error otherwise leaves a wrong
-    # inventory, a lower negative and a higher positive stoichiometry, for tens of min)
-    measured, R = ["V"], [float(v_noise) ** 2]
-    pseudo: dict[str, float] = {}
-    inv_std = _augment_default("inventory_std")
-    if inv_std is not None:
-        xg, zg = model_cell.initial_state(soc_guess)
-        n_li = model_cell.dae.evaluate_outputs(xg, zg, [0.0])["n_Li_solid"]
-        measured.append("n_Li_solid")
-        R.append((inv_std * n_li) ** 2)
-        pseudo["n_Li_solid"] = n_li
-    kwargs: dict[str, Any] = {"Q_w": Q_w, "R_v": np.diag(R), "x0": x0, "z0": z0,
-                              "P0": P0, "options": DEFAULT_OPTIONS, "x_lb": lb, "x_ub": ub}
-    if kind == "mhe":
-        kwargs["N"] = int(mhe_N)
-    else:
-        kwargs["iterations"] = int(ekf_iterations)
-    inner = cls(aug.dae, float(dt), measured, **_accepted(cls, kwargs))
-    return mod.AugmentedEstimator(inner, aug, pseudo_measurements=pseudo)
-
-
-def _augment_default(name: str) -> Any:
-    """A default of :func:`lionmpc.estimation.augment.p2d_voltage_estimator` (the bias
-    removal's own measured choice; read from it, not copied)."""
-    fn = _module(AUGMENT).p2d_voltage_estimator
-    return inspect.signature(fn).parameters[name].default
-
-
-def _augmentation(bias: str, model_cell: P2DCell) -> tuple[Any, tuple[float, ...]]:
-    """The augmented model of ``bias`` and its extra states' (prior variance, walk
-    variance, lower, upper bound) [decision: those of
-    :func:`lionmpc.estimation.augment.p2d_voltage_estimator`: log factors of its
-    ``parameters`` (``Ds_p``, ``k_p``) with its ``parameter_std``/``parameter_walk``,
-    factors in [0.1, 10]; a voltage bias with its ``bias_std``/``bias_walk``, within
-    +-0.5 V]."""
-    mod, d = _module(AUGMENT), _augment_default
-    if bias == "parameters":
-        aug = mod.parameter_augmentation(model_cell, d("parameters"))
-        return aug, (d("parameter_std") ** 2, d("parameter_walk") ** 2,
-                     float(np.log(0.1)), float(np.log(10.0)))
-    if bias == "disturbance":
-        aug = mod.output_disturbance(model_cell.dae, ("V",))
-        return aug, (d("bias_std") ** 2, d("bias_walk") ** 2, -0.5, 0.5)
-    raise ValueError(f"bias removal {bias!r} has no set-up in the study (known: "
-                     "parameters, disturbance)")
+    return _module(AUGMENT).p2d_voltage_estimator(
+        model_cell, float(dt), float(soc_guess), float(v_noise) ** 2,
+        bias=None if bias == NO_BIAS else bias, Q_w=float(q_floor), P0=float(p0_floor),
+        soc_std=float(sigma_soc), q_soc=float(q_soc), estimator=kind,
+        iterations=int(ekf_iterations), mhe_N=int(mhe_N))
 
 
 def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: EstimationStudy,
@@ -181,14 +125,6 @@ def study_estimator(kind: str, bias: str, model_cell: P2DCell, study: Estimation
     return make_estimator(kind, bias, model_cell, study.p2d.dt, soc_guess, study.v_noise,
                           study.sigma_soc, study.q_soc, study.p0_floor, study.q_floor,
                           study.mhe_N, study.ekf_iterations)
-
-
-def _accepted(fn: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
-    """The keyword arguments ``fn`` takes (all of them when it takes ``**kwargs``)."""
-    params = inspect.signature(fn).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return kwargs
-    return {k: v for k, v in kwargs.items() if k in params}
 
 
 class Tracked:

@@ -29,11 +29,18 @@ STEM = "estimation-summary"
 
 
 def _write(out: Path, run: EstimationRun) -> None:
+    """``<run>.csv``, ``<run>-dense.csv`` and the sidecar ``<run>.json`` (every run: its
+    outcome and detail, the samples done and planned, the plating bound; a charge's
+    loop sidecar besides), which :func:`load_runs` checks the CSV against."""
     frame_to_csv(run.steps, out / f"{run.name}.csv")
     frame_to_csv(run.dense, out / f"{run.name}-dense.csv")
-    if run.closed_loop is not None:
-        write_text(out / f"{run.name}.json",
-                   json.dumps(_jsonable(run.closed_loop.sidecar()), indent=1) + "\n")
+    side: dict[str, Any] = (run.closed_loop.sidecar() if run.closed_loop is not None
+                            else {"outcome": run.health.outcome,
+                                  "n_steps_done": run.health.n_steps,
+                                  "n_steps_requested": run.n_planned})
+    side.update({"detail": run.health.detail, "eta_min_V": run.eta_min,
+                 "n_steps_planned": run.n_planned})
+    write_text(out / f"{run.name}.json", json.dumps(_jsonable(side), indent=1) + "\n")
 
 
 def plan(study: EstimationStudy) -> tuple[list[tuple[str, str]], list[str]]:
@@ -81,11 +88,17 @@ def reproduce_estimation(out: str | Path, progress: Any = False,
                 for g in study.soc_guesses:
                     add(run_open_loop(study, kind, b, g, cells, guard))
             for case in study.charges if "charge" in study.modes else ():
-                if study.state_feedback:
+                # state feedback has no covariance to back off by: one run per bound
+                if study.state_feedback and study.backoff(case):
                     add(run_charge(study, case, STATE, "none", float("nan"), cells, guard,
                                    progress))
                 for kind, b in pairs:
-                    for g in study.charge_guesses:
+                    if case.startswith("plating") and b not in study.plating_bias:
+                        continue
+                    guesses = [*study.charge_guesses,
+                               *(g for c, bb, g in study.extra_charges
+                                 if c == case and bb == b and g not in study.charge_guesses)]
+                    for g in guesses:
                         add(run_charge(study, case, kind, b, g, cells, guard, progress))
         except RunInterrupted:
             raise
@@ -110,14 +123,19 @@ def _figures(out: Path, study: EstimationStudy, runs: list[EstimationRun]) -> No
         group = [r for r in runs if r.mode == "charge" and r.case == case]
         if not group:
             continue
-        i_max = group[0].I_max
-        plot_charges(group, out / f"charge-{i_max:.0f}A.png",
-                     f"Formulation V at {i_max:.0f} A/m2: state feedback and output "
+        i_max, head = group[0].I_max, study.case_head(case)
+        stem = f"charge-{i_max:.0f}A" if head.startswith("charge") else head
+        what = (f" with eta_plating >= {study.plating_eta_min * 1e3:g} mV"
+                + ("" if study.backoff(case) else ", no back-off")
+                if case.startswith("plating") else "")
+        plot_charges(group, out / f"{stem}.png",
+                     f"Formulation V at {i_max:.0f} A/m2{what}: state feedback and output "
                      "feedback", float(study.p2d.V_max))
         est = [r for r in group if r.estimator != STATE]
         if est:
-            plot_estimates(est, out / f"charge-{i_max:.0f}A-estimates.png",
-                           f"Formulation V at {i_max:.0f} A/m2: the estimators in the loop")
+            plot_estimates(est, out / f"{stem}-estimates.png",
+                           f"Formulation V at {i_max:.0f} A/m2{what}: the estimators in "
+                           "the loop")
 
 
 def _reference(study: EstimationStudy) -> dict[str, tuple[float, float]]:
@@ -152,7 +170,10 @@ def _summary(out: Path, study: EstimationStudy, runs: list[EstimationRun],
               "Charges: Formulation V to "
               f"{study.soc_stop:g} % SOC at {float(p2d.I_max):.0f} and "
               f"{float(p2d.stress_I_max):.0f} A/m2 (the stress case with the one-step "
-              "output correction).\n\n"
+              "output correction), and the stress case with the plating margin "
+              f"eta_plating >= {study.plating_eta_min * 1e3:g} mV (runs plating*; "
+              "'nobackoff': the controller does not back its bounds off by the "
+              "estimate's covariance).\n\n"
             + targets_text() + "\n"
             + "## Summary (every number from the run's CSV files)\n\n"
             + summary_table(rows)
@@ -181,7 +202,9 @@ def load_runs(folder: str | Path, study: EstimationStudy | None = None
 
     study = study or EstimationStudy()
     folder = Path(folder)
-    cases = {f"charge{float(study.charge_study(c).I_max):.0f}": c for c in ("base", "stress")}
+    from lionmpc.studies.estimation.config import CASES
+
+    cases = {study.case_head(c): c for c in CASES}
     runs = []
     for path in sorted(folder.glob("*-dense.csv")):
         name = path.name.removesuffix("-dense.csv")
@@ -193,13 +216,7 @@ def load_runs(folder: str | Path, study: EstimationStudy | None = None
         est, bias, guess = (STATE, "none", float("nan")) if parts[1:] == [STATE] else (
             parts[1], parts[2], float(parts[3].removeprefix("guess")))
         steps = pd.read_csv(folder / f"{name}.csv")
-        side = folder / f"{name}.json"
-        outcome, detail = "completed", f"{len(steps)} samples"
-        if side.exists():
-            data = json.loads(side.read_text())
-            outcome = {"stop condition": "stop condition", "completed": "completed"}.get(
-                data.get("outcome"), "failed")
-            detail = str(data.get("stop_reason") or detail)
+        outcome, detail, data = _outcome(folder / f"{name}.json", len(steps))
         health = RunHealth(name=name, n_steps=len(steps), failed_steps=0, fallback_steps=0,
                            fallback_time_s=0.0, outcome=outcome, detail=detail,
                            controller=mode == "charge")
@@ -209,11 +226,33 @@ def load_runs(folder: str | Path, study: EstimationStudy | None = None
                                         "Estimator update", "Estimator solve"))]
         runs.append(EstimationRun(name=name, mode=mode, case=case, estimator=est, bias=bias,
                                   soc_guess=guess, steps=steps, dense=pd.read_csv(path),
-                                  health=health, I_max=I_max, parameters=params))
-    order = {"open": 0, "base": 1, "stress": 2}
+                                  health=health, I_max=I_max, parameters=params,
+                                  eta_min=float(data.get("eta_min_V", 0.0)),
+                                  n_planned=int(data.get("n_steps_planned", 0) or 0)))
+    order = {"open": 0, "base": 1, "stress": 2, "plating": 3, "plating-nobackoff": 4}
     runs.sort(key=lambda r: (order[r.case], r.estimator != STATE, r.estimator, r.bias,
                              r.soc_guess))
     return runs
+
+
+def _outcome(side: Path, n_rows: int) -> tuple[str, str, dict[str, Any]]:
+    """(outcome, detail, sidecar data) of a run from its ``<run>.json``, checked against
+    the ``n_rows`` samples of its CSV: no sidecar, a sample count other than the one
+    recorded, or a run that ended "completed" short of its planned length is failed."""
+    if not side.exists():
+        return "failed", f"no {side.name}: the outcome is unknown", {}
+    data = json.loads(side.read_text())
+    outcome = {"stop condition": "stop condition", "completed": "completed"}.get(
+        data.get("outcome"), "failed")
+    detail = str(data.get("detail") or data.get("stop_reason") or f"{n_rows} samples")
+    done = data.get("n_steps_done")
+    planned = data.get("n_steps_planned") or data.get("n_steps_requested")
+    if done is not None and int(done) != n_rows:
+        return "failed", (f"truncated: {side.with_suffix('.csv').name} has {n_rows} "
+                          f"samples, the run recorded {done}"), data
+    if outcome == "completed" and planned and n_rows < int(planned):
+        return "failed", f"truncated: {n_rows} of the {planned} planned samples", data
+    return outcome, detail, data
 
 
 def summarize_folder(folder: str | Path, study: EstimationStudy | None = None

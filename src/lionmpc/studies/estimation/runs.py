@@ -14,6 +14,7 @@ the data the bounds are checked on.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,6 +63,10 @@ class EstimationRun:
         health: how it ended; closed_loop: the ClosedLoopResult of a charge.
         I_max: the charge's current limit [A/m^2] (NaN in open loop).
         parameters: the per-sample columns of estimated parameters/disturbances.
+        eta_min: the charge's plating bound ``eta_plating >= eta_min`` [V] (0 in open
+            loop and the base/stress charges).
+        n_planned: the samples the run was planned to have (open loop: ``t_open / dt``;
+            a charge: ``t_charge / dt``, stopped earlier by ``soc_stop``).
     """
 
     name: str
@@ -76,12 +81,16 @@ class EstimationRun:
     closed_loop: Any = None
     I_max: float = float("nan")
     parameters: list[str] = field(default_factory=list)
+    eta_min: float = 0.0
+    n_planned: int = 0
 
 
 def run_name(mode: str, case: str, estimator: str, bias: str, guess: float,
-             I_max: float) -> str:
-    """``open-ekf-none-guess05`` / ``charge63-mhe-none-guess65`` / ``charge168-state``."""
-    head = "open" if mode == "open" else f"charge{I_max:.0f}"
+             I_max: float, head: str | None = None) -> str:
+    """``open-ekf-none-guess05`` / ``charge63-mhe-none-guess65`` / ``charge168-state``
+    (``head``: the case's, :meth:`EstimationStudy.case_head`; default ``charge<I>``)."""
+    if head is None:
+        head = "open" if mode == "open" else f"charge{I_max:.0f}"
     if estimator == STATE:
         return f"{head}-state"
     return f"{head}-{estimator}-{bias}-guess{guess:02.0f}"
@@ -207,7 +216,8 @@ def run_open_loop(study: EstimationStudy, kind: str, bias: str, soc_guess: float
                        controller=False)
     return EstimationRun(name=name, mode="open", case="open", estimator=kind, bias=bias,
                          soc_guess=float(soc_guess), steps=pd.DataFrame(cols), dense=dense,
-                         health=health, parameters=[_column(p) for p in est.parameter_labels])
+                         health=health, parameters=[_column(p) for p in est.parameter_labels],
+                         n_planned=n)
 
 
 def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_guess: float,
@@ -219,12 +229,15 @@ def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_gues
     plant_cell, model_cell = cells
     p2d = study.charge_study(case)
     I_max = float(p2d.I_max)
-    name = run_name("charge", case, kind, bias, soc_guess, I_max)
+    name = run_name("charge", case, kind, bias, soc_guess, I_max, study.case_head(case))
     plant = Simulator(plant_cell.dae, p2d.dt, DEFAULT_OPTIONS, substeps=p2d.substeps)
     x0, z0 = plant_cell.initial_state(study.soc0)
     steps = round(study.t_charge / p2d.dt)
     monitor = LoopMonitor(steps, study.soc_stop, guard, progress, name)
-    ctrl = NMPC(model_cell.dae, p2d.config("V"))
+    cfg = p2d.config("V")
+    if not study.backoff(case):
+        cfg = dataclasses.replace(cfg, backoff_quantile=None)
+    ctrl = NMPC(model_cell.dae, cfg)
     if kind == STATE:
         est: Any = P2DStateMap(plant_cell, model_cell)
         res = _closed_loop(ctrl, plant, x0, z0, steps, monitor, estimator=est)
@@ -244,4 +257,5 @@ def run_charge(study: EstimationStudy, case: str, kind: str, bias: str, soc_gues
     return EstimationRun(name=name, mode="charge", case=case, estimator=kind, bias=bias,
                          soc_guess=float("nan") if kind == STATE else float(soc_guess),
                          steps=frame, dense=run.frame, health=run.health, closed_loop=res,
-                         I_max=I_max, parameters=[_column(p) for p in params])
+                         I_max=I_max, parameters=[_column(p) for p in params],
+                         eta_min=float(p2d.eta_min), n_planned=steps)

@@ -3,6 +3,9 @@ summary table against the issue's targets (:data:`~.config.TARGETS`).
 
 Definitions [decision]:
 
+* Initial SOC error: ``|guess - plant SOC at t = 0|`` (30 points); the error "after the
+  1st update" is the one at the first sample, after the estimator has seen the first
+  measured voltage.
 * SOC error after 10 min: the largest ``|Estimated - Plant State of charge|`` over the
   samples at ``t >= 600 s`` (``EstimationStudy.t_settle``; ``--quick``: 120 s), so the
   target means: within 2 points from 10 min on;
@@ -10,7 +13,9 @@ Definitions [decision]:
 * Time to 95 % SOC: the plant's dense trajectory, first crossing, linear between points;
   compared with the full-state-feedback charge of the same case:
   ``|t95 - t95_state| / t95_state``.
-* Min eta_plating, max V: the plant's dense trajectory (between samples too).
+* Min eta_plating, max V: the plant's dense trajectory (between samples too); the
+  plating target is judged relative to the run's bound: ``min eta_plating - eta_min >=
+  -2 mV`` (``eta_min`` = 0 but in the plating charges).
 * Mean NIS from 10 min on (a consistent filter: about 1 for one measured output).
 
 Open-loop runs are not controlled: their plant bounds are shown but not judged (n/a).
@@ -81,6 +86,10 @@ def state_reference(runs: list[EstimationRun]) -> dict[str, float]:
         if r.mode == "charge" and r.estimator == STATE:
             out[r.case] = time_to_level(r.dense[COL_T].to_numpy(dtype=float),
                                         r.dense[COL_SOC].to_numpy(dtype=float), 95.0)
+    # without a covariance there is nothing to back off: one state-feedback charge serves
+    # the plating case with and without back-off
+    if "plating" in out:
+        out.setdefault("plating-nobackoff", out["plating"])
     return out
 
 
@@ -93,7 +102,7 @@ def verdict(run: EstimationRun, m: dict[str, float]) -> tuple[str, list[str]]:
         checks += [("SOC err 10 min", m["soc_err_10min"] <= TARGETS["soc_err_10min"]),
                    ("SOC err end", m["soc_err_end"] <= TARGETS["soc_err_end"])]
     if run.mode == "charge":
-        checks += [("eta_plating", m["eta_min_V"] >= TARGETS["eta_min_V"]),
+        checks += [("eta_plating", m["eta_min_V"] - run.eta_min >= TARGETS["eta_min_V"]),
                    ("V", m["V_max_V"] <= TARGETS["V_max_V"])]
         if run.estimator != STATE:
             checks.append(("t95", m["t95_rel"] <= TARGETS["t95_rel"]))
@@ -117,17 +126,21 @@ def summary_rows(runs: list[EstimationRun], t_settle: float = T_SETTLE_S
                         if r.mode == "charge" and r.estimator != STATE else float("nan"),
                         t_settle)
         status, failed = verdict(r, m)
+        soc = r.steps[COL_SOC].to_numpy(dtype=float)
+        m["soc_err_initial"] = (float(abs(r.soc_guess - soc[0]))
+                                if soc.size and r.estimator != STATE else float("nan"))
         out.append({"run": r.name, "mode": r.mode, "case": r.case, "estimator": r.estimator,
                     "bias": r.bias, "soc_guess": r.soc_guess, "I_max": r.I_max,
-                    "outcome": r.health.outcome, **m, "verdict": status,
+                    "outcome": r.health.outcome, **m, "eta_bound_V": r.eta_min,
+                    "eta_margin_V": m["eta_min_V"] - r.eta_min, "verdict": status,
                     "failed_targets": failed})
     return out
 
 
-HEADER = ["run", "estimator", "bias", "SOC guess [%]", "SOC err t=0 [pt]",
-          "SOC err >= 10 min [pt]", "SOC err end [pt]", "t95 [s]",
-          "t95 off state feedback [%]", "min eta_plating [mV]", "max V [V]",
-          "mean NIS >= 10 min", "verdict"]
+HEADER = ["run", "estimator", "bias", "SOC guess [%]", "initial SOC err [pt]",
+          "SOC err after 1st update [pt]", "SOC err >= 10 min [pt]", "SOC err end [pt]",
+          "t95 [s]", "t95 off state feedback [%]", "min eta_plating [mV]",
+          "min eta_plating - eta_min [mV]", "max V [V]", "mean NIS >= 10 min", "verdict"]
 
 
 def summary_table(rows: list[dict[str, Any]]) -> str:
@@ -139,12 +152,14 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
         lines.append([
             s["run"], s["estimator"], s["bias"] if est else "-",
             _f(s["soc_guess"], ".0f") if est else "-",
+            _f(s.get("soc_err_initial", float("nan")), ".1f") if est else "-",
             _f(s["soc_err_0"], ".2f") if est else "-",
             _f(s["soc_err_10min"], ".2f") if est else "-",
             _f(s["soc_err_end"], ".2f") if est else "-",
             _f(s["t95_s"], ".0f") if charge else "-",
             _f(s["t95_rel"], ".1f", 100.0) if charge and est else "-",
             _f(s["eta_min_V"], ".2f", 1e3) + ("" if charge else " (n/a)"),
+            _f(s["eta_margin_V"], "+.2f", 1e3) if charge else "-",
             _f(s["V_max_V"], ".4f") + ("" if charge else " (n/a)"),
             _f(s.get("nis_mean", float("nan")), ".2f") if est else "-",
             s["verdict"] + (f" ({', '.join(s['failed_targets'])})" if s["failed_targets"]
@@ -156,7 +171,8 @@ def targets_text() -> str:
     t = TARGETS
     return (f"Targets (issue 11): SOC error <= {t['soc_err_10min']:g} points from 10 min on "
             f"and <= {t['soc_err_end']:g} point at the end; plant eta_plating >= "
-            f"{t['eta_min_V'] * 1e3:g} mV and V <= {t['V_max_V']:g} V on the dense "
+            f"{t['eta_min_V'] * 1e3:g} mV (relative to the charge's plating bound eta_min: "
+            f"min eta_plating - eta_min) and V <= {t['V_max_V']:g} V on the dense "
             f"trajectory; time to 95 % SOC within {t['t95_rel']:.0%} of full state "
             "feedback. Open-loop runs: the SOC targets only (their current is not "
             "controlled).\n")
