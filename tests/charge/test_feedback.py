@@ -18,6 +18,9 @@ def test_charge_with_mhe_feedback_runs_from_a_wrong_guess(tmp_path):
     steps = pd.read_csv(tmp_path / "mhe" / "charge.csv")
     # the MHE's own diagnostics (not the EKF's): its NLP iterations per sample
     assert "Estimator iterations" in steps and (steps["Estimator iterations"] >= 1).all()
+    # the default bias removal (parameters) estimates Ds_p: its column is there
+    assert any("Positive particle diffusivity" in c for c in steps.columns)
+    assert "Estimator weakly observable" in steps  # the study's observability monitor
     err = (steps["Estimated State of charge [%]"] - steps["Plant State of charge [%]"]).abs()
     # from 20 points off: the MHE's MAP update of a rested cell reads the SOC off the
     # voltage (measured 0.08, 0.47, 0.55 points; the study's 30-point start:
@@ -41,3 +44,18 @@ def test_bias_choices_are_the_bias_removals_and_need_an_estimator():
     with pytest.raises(ValueError, match=r"--bias \(feedback.bias\) must be one of none, "
                                          "parameters, disturbance"):
         ChargeConfig(feedback="ekf", bias="offset")
+
+
+def test_output_feedback_defaults_to_parameter_estimation():
+    from lionmpc.charge.config import OPTION_BY_KEY
+
+    # the accurate setting by default: bias removal with an estimator ('none' failed the
+    # study's SOC target, 2.3 points from 10 min on); state feedback has none
+    assert ChargeConfig(feedback="ekf").estimator_bias == "parameters"
+    assert ChargeConfig(feedback="mhe").estimator_bias == "parameters"
+    assert ChargeConfig().estimator_bias == "none"
+    assert ChargeConfig(feedback="ekf", bias="none").estimator_bias == "none"
+    assert ChargeConfig(feedback="state", bias="none").estimator_bias == "none"
+    # the help states that noise_v is the filter's R_v too, with its 1 mV floor
+    help_v = OPTION_BY_KEY["noise_v"].help
+    assert "R_v" in help_v and "1 mV floor" in help_v

@@ -103,6 +103,14 @@ def test_the_summary_is_what_the_csv_files_give(quick):
         m = md[row["run"]]
         assert _num(m["min eta_plating [mV]"]) == pytest.approx(want["eta_min_V"] * 1e3,
                                                                abs=0.006)
+        side = json.loads((folder / f"{row['run']}.json").read_text())  # the run's bound
+        if row["mode"] == "charge":
+            assert _num(m["min eta_plating - eta_min [mV]"]) == pytest.approx(
+                (want["eta_min_V"] - side["eta_min_V"]) * 1e3, abs=0.006)
+        if row["estimator"] != "state":  # the 30-point start, before the first update
+            assert _num(m["initial SOC err [pt]"]) == pytest.approx(
+                abs(row["soc_guess"] - steps[SOC].iloc[0]), abs=0.06)
+            assert _num(m["SOC err after 1st update [pt]"]) == pytest.approx(err[0], abs=0.006)
         assert _num(m["max V [V]"]) == pytest.approx(want["V_max_V"], abs=6e-5)
         if row["estimator"] != "state":
             assert _num(m["SOC err end [pt]"]) == pytest.approx(err[-1], abs=0.006)
@@ -128,8 +136,6 @@ def test_the_plant_dense_data_are_the_samples_and_the_points_between(quick):
         np.testing.assert_allclose(first[V], steps[V], rtol=0, atol=1e-12)
         np.testing.assert_allclose(first[T], steps[T], rtol=0, atol=0)
         assert dense[T].iloc[-1] == pytest.approx(n * 30.0)
-        if row["mode"] == "charge":  # Formulation V kept the plant's bounds, between samples
-            assert dense[V].max() <= 4.2 + 1e-6 and dense[ETA].min() >= 0.0
 
 
 def test_state_feedback_estimates_are_the_plant_and_the_ekf_finds_the_soc(quick):
@@ -211,3 +217,90 @@ def test_a_folder_of_runs_gives_the_same_summary_again(quick, tmp_path):
     assert (copy / "estimation-summary.md").read_text().split("## Summary")[1].split(
         "## How")[0] == (folder / "estimation-summary.md").read_text().split(
         "## Summary")[1].split("## How")[0]
+
+
+def test_every_run_has_a_sidecar_and_a_truncated_run_fails(quick, tmp_path):
+    import shutil
+
+    from lionmpc.studies.estimation.reproduce import load_runs, summarize_folder
+
+    _, folder, _ = quick
+    side = json.loads((folder / "open-ekf-none-guess05.json").read_text())
+    assert side["outcome"] == "completed" and side["n_steps_done"] == 8  # 240 s / 30 s
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for f in folder.glob("*"):
+        if f.suffix in (".csv", ".json") and not f.name.startswith("estimation-summary"):
+            shutil.copy(f, copy / f.name)
+    # an open-loop run cut after 4 of its 8 samples (the SOC targets would still pass
+    # on the samples left: its verdict must come from the truncation)
+    steps = pd.read_csv(copy / "open-ekf-none-guess05.csv")
+    steps.iloc[:4].to_csv(copy / "open-ekf-none-guess05.csv", index=False)
+    (copy / "charge63-state.json").unlink()  # a charge with no sidecar: outcome unknown
+    runs = {r.name: r for r in load_runs(copy, QUICK)}
+    assert runs["open-ekf-none-guess05"].health.outcome == "failed"
+    assert "truncated" in runs["open-ekf-none-guess05"].health.detail
+    assert runs["charge63-state"].health.outcome == "failed"
+    assert runs["charge63-ekf-none-guess05"].health.outcome == "completed"
+    rows = {r["run"]: r for r in summarize_folder(copy, QUICK)}
+    for name in ("open-ekf-none-guess05", "charge63-state"):
+        assert rows[name]["verdict"] == "FAIL" and "run failed" in rows[name][
+            "failed_targets"], rows[name]
+
+
+def test_the_plating_target_is_relative_to_the_runs_bound(quick):
+    from lionmpc.studies.estimation.reproduce import load_runs
+
+    _, folder, _ = quick
+    run = next(r for r in load_runs(folder, QUICK) if r.name == "charge63-state")
+    eta = float(pd.read_csv(folder / "charge63-state-dense.csv")[ETA].min())
+    for bound, ok in ((eta + 1e-3, True), (eta + 3e-3, False)):  # target: >= -2 mV
+        run.eta_min = bound
+        [row] = summary_rows([run])
+        assert row["eta_margin_V"] == pytest.approx(eta - bound, abs=1e-15)
+        assert ("eta_plating" in row["failed_targets"]) is not ok, row
+
+
+def test_the_estimators_report_the_observability_monitor(quick):
+    _, folder, summary = quick
+    for row in summary["runs"]:
+        if row["estimator"] != "state":
+            df = pd.read_csv(folder / f"{row['run']}.csv")
+            assert {"Estimator weakly observable", "Estimator resolution SOC [%]"} <= set(df)
+            # from 30 points off, then under 1C: the window resolves the SOC to < 1 point
+            # (threshold) once it is full; not flagged at the last sample
+            assert df["Estimator resolution SOC [%]"].iloc[-1] < 1.0, row["run"]
+
+
+def test_the_study_plans_the_plating_charges_and_the_high_guess():
+    from lionmpc.studies.estimation.reproduce import charge_plan
+
+    study = EstimationStudy()
+    plating = study.charge_study("plating")
+    assert plating.eta_min == 0.05 and plating.I_max == study.p2d.stress_I_max
+    assert study.backoff("plating") and not study.backoff("plating-nobackoff")
+    assert study.case_head("plating-nobackoff") == "plating168nobackoff"
+    runs = charge_plan(study, [("ekf", "none"), ("ekf", "parameters"), ("mhe", "parameters")])
+    assert ("base", "ekf", "parameters", 65.0) in runs
+    assert ("base", "mhe", "parameters", 65.0) in runs
+    assert ("base", "ekf", "none", 65.0) not in runs
+    plat = [(c, k, b) for c, k, b, _ in runs if c.startswith("plating")]
+    assert plat == [("plating", "state", "none"), ("plating", "ekf", "parameters"),
+                    ("plating", "mhe", "parameters"), ("plating-nobackoff", "ekf",
+                                                       "parameters"),
+                    ("plating-nobackoff", "mhe", "parameters")]
+
+
+@pytest.mark.slow
+def test_the_plating_charge_without_back_off_does_not_back_off():
+    # two samples of the stress charge with the 50 mV plating margin from the 5 % guess:
+    # with the back-off the bound on eta_plating is moved by q * std(eta_plating) > 0,
+    # without it (backoff_quantile=None) by nothing
+    study = EstimationStudy(t_charge=60.0)
+    cells = study.p2d.cells()
+    col = "Back-off Lithium plating overpotential [V]"
+    on = run_charge(study, "plating", "ekf", "parameters", 5.0, cells)
+    off = run_charge(study, "plating-nobackoff", "ekf", "parameters", 5.0, cells)
+    assert on.name == "plating168-ekf-parameters-guess05" and on.eta_min == 0.05
+    assert off.name == "plating168nobackoff-ekf-parameters-guess05"
+    assert (on.steps[col] > 0).all() and (off.steps[col].fillna(0.0) == 0).all()

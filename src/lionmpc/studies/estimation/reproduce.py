@@ -61,6 +61,26 @@ def plan(study: EstimationStudy) -> tuple[list[tuple[str, str]], list[str]]:
     return pairs, list(dict.fromkeys(notes))
 
 
+def charge_plan(study: EstimationStudy, pairs: list[tuple[str, str]]
+                ) -> list[tuple[str, str, str, float]]:
+    """The charges as (case, estimator, bias, guess [%]), in order: per case the
+    state-feedback charge (not in ``"plating-nobackoff"``: state feedback has no
+    covariance to back off by, so it is the ``"plating"`` one), then each (estimator,
+    bias) pair of ``pairs`` (in the plating cases those with ``plating_bias``) from
+    ``charge_guesses`` and the ``extra_charges`` guesses of that case and bias."""
+    out: list[tuple[str, str, str, float]] = []
+    for case in study.charges if "charge" in study.modes else ():
+        if study.state_feedback and study.backoff(case):
+            out.append((case, STATE, "none", float("nan")))
+        for kind, b in pairs:
+            if case.startswith("plating") and b not in study.plating_bias:
+                continue
+            extra = [g for c, bb, g in study.extra_charges
+                     if c == case and bb == b and g not in study.charge_guesses]
+            out += [(case, kind, b, float(g)) for g in (*study.charge_guesses, *extra)]
+    return out
+
+
 def reproduce_estimation(out: str | Path, progress: Any = False,
                          study: EstimationStudy | None = None) -> dict[str, Any]:
     """Run the study (see the module docstring) into ``out``. Returns ``{"runs": the
@@ -87,19 +107,8 @@ def reproduce_estimation(out: str | Path, progress: Any = False,
             for kind, b in pairs if "open" in study.modes else ():
                 for g in study.soc_guesses:
                     add(run_open_loop(study, kind, b, g, cells, guard))
-            for case in study.charges if "charge" in study.modes else ():
-                # state feedback has no covariance to back off by: one run per bound
-                if study.state_feedback and study.backoff(case):
-                    add(run_charge(study, case, STATE, "none", float("nan"), cells, guard,
-                                   progress))
-                for kind, b in pairs:
-                    if case.startswith("plating") and b not in study.plating_bias:
-                        continue
-                    guesses = [*study.charge_guesses,
-                               *(g for c, bb, g in study.extra_charges
-                                 if c == case and bb == b and g not in study.charge_guesses)]
-                    for g in guesses:
-                        add(run_charge(study, case, kind, b, g, cells, guard, progress))
+            for case, kind, b, g in charge_plan(study, pairs):
+                add(run_charge(study, case, kind, b, g, cells, guard, progress))
         except RunInterrupted:
             raise
         except Exception as err:  # the completed runs' summary, marked failed; re-raised
