@@ -304,3 +304,23 @@ def test_the_plating_charge_without_back_off_does_not_back_off():
     assert on.name == "plating168-ekf-parameters-guess05" and on.eta_min == 0.05
     assert off.name == "plating168nobackoff-ekf-parameters-guess05"
     assert (on.steps[col] > 0).all() and (off.steps[col].fillna(0.0) == 0).all()
+
+
+def test_make_estimator_is_the_bias_removals_set_up_with_the_monitor():
+    from lionmpc.estimation.augment import p2d_voltage_estimator
+    from lionmpc.estimation.ekf import ExtendedKalmanFilter
+    from lionmpc.studies.estimation.estimators import make_estimator
+
+    study = EstimationStudy()
+    model = study.p2d.cells()[1]
+    est = make_estimator("ekf", "parameters", model, 30.0, 5.0, 2e-3)
+    # one construction: p2d_voltage_estimator's, with the study's iterated update and the
+    # SOC observability monitor attached
+    assert isinstance(est.inner, ExtendedKalmanFilter) and est.inner.iterations == 3
+    assert est.observability is not None and est.augmented.kind == "parameters"
+    ref = p2d_voltage_estimator(model, 30.0, 5.0, (2e-3) ** 2, bias="parameters",
+                                iterations=3)
+    np.testing.assert_array_equal(np.asarray(est.inner.covariance),
+                                  np.asarray(ref.inner.covariance))
+    with pytest.raises(ValueError, match="estimator must be 'ekf' or 'mhe'"):
+        p2d_voltage_estimator(model, 30.0, 5.0, 4e-6, estimator="ukf")
