@@ -4,9 +4,11 @@
 (:class:`~lionmpc.estimation.ekf.ExtendedKalmanFilter`) or ``"mhe"``
 (:class:`lionmpc.estimation.mhe.MovingHorizonEstimator`), on the controller's model,
 measuring the cell voltage, from a rested cell at the guessed SOC, with the SOC-direction
-covariances of :mod:`.config`; ``bias`` other than ``"none"`` wraps it with
-:mod:`lionmpc.estimation.augment`. A kind whose module is not installed is not
-:func:`available` (the study skips it and says so).
+covariances of :mod:`.config`, through
+:func:`lionmpc.estimation.augment.p2d_voltage_estimator` (the one construction: also
+used by ``lionmpc charge --feedback ekf|mhe``; it attaches the SOC observability
+monitor). A kind whose module is not installed is not :func:`available` (the study
+skips it and says so).
 
 :mod:`lionmpc.estimation.augment` gives the bias removal: ``"parameters"`` (joint
 estimation of ``Ds_p`` and ``k_p`` as log factors) or ``"disturbance"`` (a voltage bias
@@ -76,17 +78,6 @@ def covariances(cell: P2DCell, soc_guess: float, sigma_soc: float = SIGMA_SOC,
     eye = np.eye(d.size)
     return (sigma_soc**2 * np.outer(d, d) + p0_floor * eye,
             q_soc * np.outer(d, d) + q_floor * eye)
-
-
-def domain_bounds(cell: P2DCell) -> tuple[np.ndarray, np.ndarray]:
-    """The model's domain as bounds of ``x``: stoichiometries in [1e-4, 1 - 1e-4],
-    electrolyte ``c / c0`` in [1e-3, 10] (as :func:`~lionmpc.studies.p2d.runs.voltage_ekf`)."""
-    nx = cell.dae.nx
-    lb, ub = np.full(nx, 1e-4), np.full(nx, 1 - 1e-4)
-    xs = cell.layout.x_slices()
-    for key in ("c_p", "c_s", "c_n"):
-        lb[xs[key]], ub[xs[key]] = 1e-3, 10.0
-    return lb, ub
 
 
 def make_estimator(kind: str, bias: str, model_cell: P2DCell, dt: float, soc_guess: float,
