@@ -280,7 +280,7 @@ def p2d_voltage_estimator(
     observability: bool = True, options: Any = None, estimator: str = "ekf",
     iterations: int | None = None, mhe_N: int = 10, q_soc: float = 0.0,
 ) -> Any:
-    """An EKF measuring the cell voltage of a P2D model cell, with bias removal.
+    """An EKF (or MHE) measuring the cell voltage of a P2D model cell, with bias removal.
 
     Args:
         model_cell: the controller's :class:`~lionmpc.models.p2d.P2DCell`.
