@@ -358,3 +358,12 @@ def test_integrator_diagnostics_go_to_the_log_not_the_terminal(tmp_path):
     assert "corrector" not in res.stderr and "At t =" not in res.stderr
     assert res.stderr.strip().count("\n") == 0
     assert "diagnostic line(s) in" in res.stderr and meta["diagnostics_lines"] >= 1
+
+
+def test_one_cut_off_given_against_the_cells_other_is_a_usage_error(tmp_path, capsys):
+    """Found by test_fuzzed_options_long: ``--v-max 2.5`` below the cell's own lower
+    cut-off (2.8 V) was refused by the protocol with a message naming no option."""
+    code = main(["simulate", "--protocol", "cc", "--v-max", "2.5", "--t-max", "60",
+                 "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2 and "--v-max" in err and "--v-min" in err

@@ -204,6 +204,13 @@ def check_args(args: argparse.Namespace, params: Any = None) -> dict[str, Any]:
     if proto == "cc":  # the cell's cut-offs unless given
         kw.update(v_max=params.v_max if v_max is None else v_max,
                   v_min=params.v_min if v_min is None else v_min)
+        if not kw["v_min"] < kw["v_max"]:  # one given, the other the cell's cut-off
+            given, other = (("--v-max", "--v-min") if v_min is None else
+                            ("--v-min", "--v-max"))
+            raise ValueError(
+                f"--v-min ({kw['v_min']:g} V) must be below --v-max ({kw['v_max']:g} V): "
+                f"{given} is outside the window the cell's cut-off leaves ({other} "
+                "defaults to the cell's own; give both)")
     elif proto == "cv":
         kw.update(V=volt("--voltage", args.voltage), i_cut=i_cut)
     else:
