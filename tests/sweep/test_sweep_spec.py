@@ -192,3 +192,16 @@ def test_dumps_loads_round_trip_and_ids_are_stable(p, m, dt, q, mis, seed, combi
     n_bad = sum(mm > pp for pp, mm, *_ in combos) * (spec.n_random if combine == "product"
                                                      else 1)
     assert sum("must be <= --p" in r for _, r in a.skipped) == n_bad
+
+
+def test_every_charge_option_is_classified_for_the_worker_cache():
+    """A new `lionmpc charge` option must be declared as shaping the controller's NLP,
+    the plant, or neither (a per-run setting): otherwise the worker would reuse a cached
+    controller built for another value (as `rti`/`jit` would have been)."""
+    from lionmpc.charge.config import OPTIONS
+    from lionmpc.sweep.worker import NLP_FIELDS, PLANT_FIELDS
+
+    per_run = {"soc0", "from_run", "feedback", "noise_v", "soc_guess", "bias", "seed",
+               "t_max", "soc_stop"}  # start, estimator (built per run) and stop
+    unclassified = {o.key for o in OPTIONS} - set(NLP_FIELDS) - set(PLANT_FIELDS) - per_run
+    assert not unclassified

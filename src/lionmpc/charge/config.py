@@ -151,6 +151,12 @@ OPTIONS: tuple[Option, ...] = (
     Option("tuning", "transcription", str, "collocation", "NLP transcription",
            choices=TRANSCRIPTIONS),
     Option("tuning", "solver", str, "ipopt", "NLP solver", choices=SOLVERS),
+    Option("tuning", "rti", bool, False, "real-time iterations: one SQP iteration per "
+           "sample, feedback delay = one QP (transcription 'sqp' only; measured on the "
+           "paper cell: up to 0.9 A/m2 and 0.09 % SOC from the converged plan)"),
+    Option("tuning", "jit", bool, False, "compile the SQP's functions with gcc into the "
+           "disk cache (transcription 'sqp' only; the first run compiles for 15-30 s, "
+           "then 0.3-0.35x IPOPT's step instead of 0.4-0.5x)"),
     Option("start", "soc0", float, None, "SOC of the rested cell at the start "
            "(default 0 %; not with --from-run)", "%", lo=0.0, hi=100.0),
     Option("start", "from_run", str, "", "start from the end state of this earlier "
@@ -246,6 +252,8 @@ class ChargeConfig:
     R: float = 0.0
     transcription: str = "collocation"
     solver: str = "ipopt"
+    rti: bool = False
+    jit: bool = False
     soc0: float | None = None
     from_run: str = ""
     feedback: str = "state"
@@ -272,6 +280,10 @@ class ChargeConfig:
         elif self.voltage_target is not None or self.voltage_profile:
             raise ValueError(f"{o['voltage_target'].flag} / {o['voltage_profile'].flag} "
                              f"apply to objective 'voltage', not {self.objective!r}")
+        for key in ("rti", "jit"):
+            if getattr(self, key) and self.transcription != "sqp":
+                raise ValueError(f"{o[key].where} needs {o['transcription'].where} = 'sqp', "
+                                 f"got {self.transcription!r}")
         if self.from_run and self.soc0 is not None:
             raise ValueError(f"give {o['soc0'].where} or {o['from_run'].where}, not both")
         if self.v_min is not None and self.v_max is not None and not self.v_min < self.v_max:

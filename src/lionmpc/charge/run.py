@@ -179,6 +179,7 @@ def nmpc_config(cfg: ChargeConfig, res: dict[str, Any]) -> Any:
     return NMPCConfig(p=cfg.p, m=cfg.m, dt=cfg.dt, Q=cfg.Q, R=cfg.R,
                       u_bounds=(0.0, i_max), u_scale=i_max, output_bounds=bounds,
                       transcription=cfg.transcription, solver=cfg.solver,
+                      rti=cfg.rti, jit=cfg.jit,
                       soft_penalty=1e6, max_iter=MAX_ITER, **target)
 
 

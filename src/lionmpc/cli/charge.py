@@ -44,7 +44,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                               "help": f"{opt.help}{unit} (default {default})"}
         if opt.choices:
             kw["choices"] = opt.choices
-        g.add_argument(opt.flag, type=opt.kind if opt.kind is not bool else None, **kw)
+        if opt.kind is bool:  # --flag / --no-flag
+            g.add_argument(opt.flag, action=argparse.BooleanOptionalAction, **kw)
+        else:
+            g.add_argument(opt.flag, type=opt.kind, **kw)
     p.set_defaults(func=run)
     return p
 

@@ -38,7 +38,7 @@ from lionmpc.sweep.schema import TRAJECTORIES_DIR, empty_row
 NLP_FIELDS = ("params", "n_points", "model_n_r", "objective", "soc_target",
               "voltage_target", "voltage_profile", "v_min", "v_max", "i_max", "eta_min",
               "theta_surf_max", "c_min", "p", "m", "dt", "Q", "R", "transcription",
-              "solver")
+              "solver", "rti", "jit")
 #: the fields that shape the plant (its cell, mismatch included, and integrator)
 PLANT_FIELDS = ("params", "plant", "plant_mismatch", "n_points", "plant_n_r", "dt",
                 "substeps")
