@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import re
 import tomllib
@@ -424,14 +425,18 @@ def load_config(path: str | Path) -> dict[str, Any]:
 
 
 def _toml_value(value: Any) -> str:
+    """A TOML value: bool, int, float (shortest round-trip form; finite by
+    construction), a list of those, or a basic string (also used by the sweep files)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
         return str(value)
     if isinstance(value, float):
-        return repr(value)  # shortest round-trip form; finite by construction
-    s = str(value).replace("\\", "\\\\").replace('"', '\\"')
-    return f'"{s}"'
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in value) + "]"
+    # a TOML basic string is a JSON string (quotes, backslashes, control characters)
+    return json.dumps(str(value), ensure_ascii=False)
 
 
 def dumps_config(cfg: ChargeConfig, resolved: dict[str, Any] | None = None) -> str:

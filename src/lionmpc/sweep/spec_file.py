@@ -4,12 +4,18 @@ its decisions: :mod:`lionmpc.sweep.spec`."""
 
 from __future__ import annotations
 
-import json
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from lionmpc.charge.config import OPTION_BY_KEY, OPTIONS, SECTIONS, ChargeConfig, _check_value
+from lionmpc.charge.config import (
+    OPTION_BY_KEY,
+    OPTIONS,
+    SECTIONS,
+    ChargeConfig,
+    _check_value,
+    _toml_value,
+)
 from lionmpc.sweep import spec as _spec
 from lionmpc.sweep.spec import DISTRIBUTIONS, RandomParameter, SweepSpec
 
@@ -131,36 +137,26 @@ def load_spec(path: str | Path) -> SweepSpec:
     return spec
 
 
-def _value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
-    return json.dumps(str(v))  # a TOML basic string is a JSON string
-
-
 def dumps_spec(spec: SweepSpec) -> str:
     """The TOML text of ``spec`` (:func:`loads_spec` reads it back equal); the base has
     every option that differs from the charge default."""
     lines = ["# lionmpc sweep description"]
     default = ChargeConfig()
     for section in SECTIONS:
-        rows = [f"{o.key} = {_value(getattr(spec.base, o.key))}" for o in OPTIONS
+        rows = [f"{o.key} = {_toml_value(getattr(spec.base, o.key))}" for o in OPTIONS
                 if o.section == section and getattr(spec.base, o.key) is not None
                 and getattr(spec.base, o.key) != getattr(default, o.key)]
         if rows:
             lines += [f"\n[base.{section}]", *rows]
     if spec.grid:
-        lines += ["\n[grid]", *(f'"{k}" = {_value(v)}' for k, v in spec.grid)]
+        lines += ["\n[grid]", *(f'"{k}" = {_toml_value(v)}' for k, v in spec.grid)]
     if spec.mismatch:
-        lines += ["\n[mismatch]", *(f"{k} = {_value(v)}" for k, v in spec.mismatch)]
+        lines += ["\n[mismatch]", *(f"{k} = {_toml_value(v)}" for k, v in spec.mismatch)]
     if spec.random:
         lines += ["\n[random]", f"n = {spec.n_random}", f"seed = {spec.seed}"]
         for r in spec.random:
             pa, pb = DISTRIBUTIONS[r.dist]
             lines.append(f'{r.name} = {{ dist = "{r.dist}", {pa} = {r.a!r}, {pb} = {r.b!r} }}')
     lines += ["\n[sweep]", f'combine = "{spec.combine}"',
-              f"trajectories = {_value(spec.trajectories)}"]
+              f"trajectories = {_toml_value(spec.trajectories)}"]
     return "\n".join(lines) + "\n"
