@@ -189,6 +189,24 @@ class FunctionCache:
         except (OSError, ValueError):
             return False
 
+    def _load(self, path: Path, meta: Path, what: str,
+              load: Callable[[], ca.Function]) -> ca.Function | None:
+        """A cache entry (``path`` with its checksum file ``meta``) loaded by ``load``, or
+        None when there is none, or it is corrupted or does not load (noted: rebuilt)."""
+        if not (path.exists() or meta.exists()):
+            return None
+        if not self._valid(path, meta):
+            self._note(f"cached {what} {path.name} is corrupted (checksum mismatch or "
+                       "missing metadata): rebuilt")
+            return None
+        try:
+            fun = load()
+        except RuntimeError as err:
+            self._note(f"cached {what} {path.name} does not load ({err}): rebuilt")
+            return None
+        self.hits += 1
+        return fun
+
     def compile(self, f: ca.Function, derivatives: Sequence[str] = DERIVATIVES
                 ) -> ca.Function:
         """``f`` compiled (loaded from the cache, or compiled and stored); ``f`` itself
@@ -205,17 +223,9 @@ class FunctionCache:
         if not self.available:
             return f
         lib, meta = self.paths(f, derivatives)
-        if lib.exists() or meta.exists():
-            if self._valid(lib, meta):
-                try:
-                    ext = ca.external(f.name(), str(lib))
-                    self.hits += 1
-                    return ext
-                except RuntimeError as err:
-                    self._note(f"cached library {lib.name} does not load ({err}): rebuilt")
-            else:
-                self._note(f"cached library {lib.name} is corrupted (checksum mismatch or "
-                           "missing metadata): rebuilt")
+        ext = self._load(lib, meta, "library", lambda: ca.external(f.name(), str(lib)))
+        if ext is not None:
+            return ext
         self._build(f, derivatives, lib, meta)
         return ca.external(f.name(), str(lib))
 
@@ -270,17 +280,10 @@ class FunctionCache:
         h.update(json.dumps([self.compiler, list(self.flags), ca.__version__]).encode())
         stem = f"{name}_{h.hexdigest()[:24]}"
         blob, meta = self.cache_dir / f"{stem}.casadi", self.cache_dir / f"{stem}.json"
-        if blob.exists() or meta.exists():
-            if self._valid(blob, meta):
-                try:
-                    fun = ca.Function.deserialize(blob.read_text())
-                    self.hits += 1
-                    return fun
-                except RuntimeError as err:
-                    self._note(f"cached function {blob.name} does not load ({err}): rebuilt")
-            else:
-                self._note(f"cached function {blob.name} is corrupted (checksum mismatch or "
-                           "missing metadata): rebuilt")
+        fun = self._load(blob, meta, "function",
+                         lambda: ca.Function.deserialize(blob.read_text()))
+        if fun is not None:
+            return fun
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         try:
             fun = build(self.jit_options())
