@@ -26,6 +26,19 @@ def parameter_columns(run: EstimationRun) -> list[str]:
     return [c for c in run.parameters if c in run.steps]
 
 
+def _finish(fig, ax, ylabels: tuple[str, ...], title: str, path: Path, ncol: int = 1
+            ) -> None:
+    """Label the stacked axes (time in minutes on the last), grid, legend and title,
+    and save."""
+    for a, label in zip(ax, ylabels, strict=True):
+        a.set_ylabel(label)
+        a.grid(alpha=0.3)
+    ax[-1].set_xlabel("Time [min]")
+    ax[0].legend(fontsize=6, ncol=ncol)
+    ax[0].set_title(title)
+    _save(fig, path)
+
+
 def _save(fig, path: Path) -> None:
     from lionmpc.plotting import pyplot
 
@@ -61,17 +74,9 @@ def plot_estimates(runs: list[EstimationRun], path: Path, title: str) -> None:
         ax[1].axhline(lim, ls=":", color="gray", lw=0.8)
     ax[1].set_ylim(-10, 10)
     ax[4].axhline(1.0, ls=":", color="gray", lw=0.8)
-    ax[0].set_ylabel("SOC [%]")
-    ax[1].set_ylabel("SOC error [points]\n(clipped to +-10)")
-    ax[2].set_ylabel("eta_plating [mV]\n(plant solid, est. dashed)")
-    ax[3].set_ylabel("innovation V [mV]")
-    ax[4].set_ylabel("NIS [-]")
-    ax[4].set_xlabel("Time [min]")
-    for a in ax:
-        a.grid(alpha=0.3)
-    ax[0].legend(fontsize=6, ncol=2)
-    ax[0].set_title(title)
-    _save(fig, path)
+    _finish(fig, ax, ("SOC [%]", "SOC error [points]\n(clipped to +-10)",
+                      "eta_plating [mV]\n(plant solid, est. dashed)", "innovation V [mV]",
+                      "NIS [-]"), title, path, ncol=2)
 
 
 def plot_parameters(runs: list[EstimationRun], path: Path,
@@ -125,13 +130,5 @@ def plot_charges(runs: list[EstimationRun], path: Path, title: str, V_max: float
     ax[1].axhline(V_max, ls="--", color="k", lw=0.8)
     margin_axis(ax[3], np.concatenate([r.dense[COL_ETA].to_numpy(dtype=float)
                                        for r in runs]), 0.0, scale=1e3)
-    ax[0].set_ylabel("Current density [A.m-2]")
-    ax[1].set_ylabel("Cell voltage [V]")
-    ax[2].set_ylabel("SOC [%] (estimate dashed)")
-    ax[3].set_ylabel("Plating overpotential [mV]")
-    ax[3].set_xlabel("Time [min]")
-    for a in ax:
-        a.grid(alpha=0.3)
-    ax[0].legend(fontsize=6)
-    ax[0].set_title(title)
-    _save(fig, path)
+    _finish(fig, ax, ("Current density [A.m-2]", "Cell voltage [V]",
+                      "SOC [%] (estimate dashed)", "Plating overpotential [mV]"), title, path)
