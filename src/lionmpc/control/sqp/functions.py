@@ -47,11 +47,14 @@ from lionmpc.control.problem import ResolvedProblem
 from lionmpc.models.dae import DAEModel
 
 #: Newton settings of the interval rootfinder: residuals (state units: the P2D states are
-#: scaled O(1)) to 1e-10, below IPOPT's 1e-8 on the same equations in the collocation NLP
-NEWTON_OPTIONS = {"abstol": 1e-10, "abstolStep": 1e-14, "max_iter": 30}
+#: scaled O(1)) to 1e-10, below IPOPT's 1e-8 on the same equations in the collocation NLP.
+#: ``error_on_fail`` False: a failed solve returns its last iterate (CasADi 3.8 otherwise
+#: raises and prints every input vector of the enclosing Functions); the residual check
+#: (:data:`NEWTON_FAIL`) turns it into an ``IntervalFailure`` with its reason
+NEWTON_OPTIONS = {"abstol": 1e-10, "abstolStep": 1e-14, "max_iter": 30, "error_on_fail": False}
 
-#: an interval whose Newton residual stays above this failed (fast_newton returns its
-#: last iterate without raising)
+#: an interval whose Newton residual stays above this failed (the rootfinder returns its
+#: last iterate without raising: ``error_on_fail`` False)
 NEWTON_FAIL = 1e-7
 
 

@@ -14,7 +14,16 @@ from lionmpc.control.transcription import StepSolution
 
 
 class IntervalFailure(RuntimeError):
-    """The Newton solve of an interval did not converge (or gave non-finite values)."""
+    """The Newton solve of an interval did not converge (or gave non-finite values).
+
+    ``args``: (message, index of the first failed interval)."""
+
+    @property
+    def interval(self) -> int:
+        return int(self.args[1]) if len(self.args) > 1 else 0
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 @dataclass
@@ -77,10 +86,13 @@ def evaluation(out: dict, it: Iterate) -> Evaluation:
     """An :class:`Evaluation` from the outputs of ``evaluate``/``prepare`` (checked)."""
     res = np.asarray(out["res"]).ravel()
     K, Xe, Y = (np.asarray(out[k]) for k in ("K", "X_end", "Y"))
-    if not (np.all(res <= NEWTON_FAIL) and np.all(np.isfinite(K)) and np.all(np.isfinite(Y))):
-        worst = int(np.nanargmax(np.where(np.isfinite(res), res, np.inf)))
-        raise IntervalFailure(f"Newton solve of interval {worst} did not converge "
-                              f"(residual {res[worst]:.3g} > {NEWTON_FAIL:g})")
+    bad = ~(res <= NEWTON_FAIL) | ~np.all(np.isfinite(K), axis=0)
+    if np.any(bad) or not np.all(np.isfinite(Y)):
+        # the first failed interval is the cause (chained intervals start from its end)
+        first = int(np.argmax(bad)) if np.any(bad) else int(np.argmax(
+            ~np.all(np.isfinite(Y), axis=0))) // (Y.shape[1] // res.size)
+        raise IntervalFailure(f"Newton solve of interval {first} did not converge "
+                              f"(residual {res[first]:.3g} > {NEWTON_FAIL:g})", first)
     c = Xe[:, :-1] - it.S[:, 1:]
     return Evaluation(K, Xe, Y, c, {k: np.asarray(v) for k, v in out.items()
                                     if k not in ("K", "X_end", "Y", "res")})

@@ -121,6 +121,10 @@ from lionmpc.models.simulator import make_integrator
 #: Armijo constant and the smallest step of the line search
 ARMIJO, ALPHA_MIN = 1e-4, 1e-3
 
+#: restoration of a warm start without Newton solutions: the scalings of the moves toward
+#: the safe input tried in turn (see ``SQPTranscription._restored``)
+RESTORE_SCALES = (0.9, 0.75, 0.5, 0.25, 0.0)
+
 #: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
 QP_OPTIONS: dict[str, dict[str, Any]] = {
     "qpoases": {"printLevel": "none", "error_on_fail": False},
@@ -308,11 +312,40 @@ class SQPTranscription(Transcription):
                    = False) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
         """The chained intervals from ``x0`` under ``Us`` and their linearization (not
         with ``values_only``)."""
-        fn = self.fns.simulate if values_only else self.fns.linearize
-        out = dict(zip(fn.name_out(), fn(Kg, x0, Us), strict=True))
-        prep = {k: np.asarray(v) for k, v in out.items()}
+        prep = self._chain(Kg, x0, Us, values_only)
         it = Iterate(np.asarray(Us, dtype=float).copy(), prep["S"], prep["K"])
         return it, prep, evaluation(prep, it)
+
+    def _chain(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray, values_only: bool,
+               ) -> dict[str, np.ndarray]:
+        """The outputs of ``simulate`` (``values_only``) or ``linearize`` as arrays
+        (unchecked: a failed Newton solve shows in ``res``)."""
+        fn = self.fns.simulate if values_only else self.fns.linearize
+        return {k: np.asarray(v) for k, v in zip(fn.name_out(), fn(Kg, x0, Us), strict=True)}
+
+    def _restored(self, it: Iterate, x0: np.ndarray,
+                  ) -> tuple[tuple[Iterate, dict[str, np.ndarray], Evaluation], float] | None:
+        """Restoration of a warm start whose chained intervals have no Newton solution:
+        the moves scaled toward the safe input (``u_safe + theta (U - u_safe)``, theta in
+        :data:`RESTORE_SCALES`) until every interval solves; the intervals that solved in
+        a trial give the next trial's guesses. None if none does.
+
+        Why: a shifted plan holds its last move one interval longer; at the stress limit
+        (168 A/m^2, dt 60 s, p 8) that held current drives the last interval's negative
+        particle surface past saturation, where the collocation equations have no real
+        solution (Newton's residual stalls at O(1) also with a line search), so no
+        rootfinder setting or guess can linearize there; a lower current can."""
+        us_safe = (self.problem.u_safe / self.problem.u_scale)[:, None]
+        Kg = it.K.copy()
+        for theta in RESTORE_SCALES:
+            Us = us_safe + theta * (it.Us - us_safe)
+            out = self._chain(Kg, x0, Us, False)
+            trial = Iterate(np.asarray(Us, dtype=float).copy(), out["S"], out["K"])
+            try:
+                return (trial, out, evaluation(out, trial)), theta
+            except IntervalFailure as exc:
+                Kg[:, :exc.interval] = out["K"][:, :exc.interval]
+        return None
 
     def _sqp(self, it: Iterate, x0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
              bias: np.ndarray, backoff: np.ndarray, t_start: float,
@@ -326,10 +359,17 @@ class SQPTranscription(Transcription):
         nu_pen, t_qp, n_ls = 0.0, 0.0, 0
         tol = 100.0 * cfg.tol
         nU = self.lay.nu * self.lay.m
+        note = ""
         try:
             it, prep, ev = self._linearize(it.K, x0, it.Us)
         except (IntervalFailure, RuntimeError) as exc:
-            return it, None, f"sqp: {exc}", 0, False, t_qp, n_ls
+            restored = self._restored(it, x0)
+            if restored is None:
+                return it, None, f"sqp: {exc} at the warm start, also with the plan scaled " \
+                    f"toward the safe input by {RESTORE_SCALES}", 0, False, t_qp, n_ls
+            (it, prep, ev), theta = restored
+            note = f" (from the plan scaled toward the safe input by {theta:g}: {exc} at " \
+                "the warm start)"
         for k in range(1, cfg.max_iter + 1):
             qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
             t_qp += tq
@@ -366,7 +406,8 @@ class SQPTranscription(Transcription):
                     False, t_qp, n_ls
             it, prep, ev = trial, prep_t, ev_t
             if small:
-                return it, ev, f"sqp: converged in {k} iteration(s)", k, True, t_qp, n_ls
+                return it, ev, f"sqp: converged in {k} iteration(s){note}", k, True, t_qp, \
+                    n_ls
             if time.perf_counter() - t_start > cfg.deadline:
                 return it, ev, f"sqp: deadline reached after {k} iteration(s)", k, False, \
                     t_qp, n_ls
