@@ -113,6 +113,7 @@ class DirectCollocation(Transcription):
         wv = ca.vertcat(*w)
         par = ca.vertcat(x0, u_prev, ca.vec(v_set), bias)
         nlp = {"x": wv, "p": par, "f": cfg.cost_scale * J, "g": ca.vertcat(*g)}
+        self._nlp = nlp  # kept for the KKT check of the compiled solver (control.compiled)
         self._solver = ca.nlpsol(f"{model.name}_collocation", cfg.solver, nlp,
                                  self._nlp_options())
         self._predict = ca.Function("predict", [wv, par],

@@ -28,6 +28,10 @@ def make_transcription(model: DAEModel, config: NMPCConfig) -> Transcription:
         from lionmpc.control.sqp import SQPTranscription
 
         return SQPTranscription(model, problem)
+    if config.jit:  # the whole solver compiled (collocation, sqpmethod)
+        from lionmpc.control.compiled import CompiledCollocation
+
+        return CompiledCollocation(model, problem)
     from lionmpc.control.collocation import DirectCollocation
 
     return DirectCollocation(model, problem)

@@ -110,11 +110,16 @@ class NMPCConfig:
             QP alone (``StepSolution.solve_time`` is that delay). Opt-in: its deviation
             from the converged optimum is stated in :mod:`lionmpc.control.sqp`.
         jit: compile the transcription's CasADi Functions to machine code through the
-            disk cache :class:`lionmpc.codegen.FunctionCache` (``transcription="sqp"``
-            only; same results). Opt-in: the first build compiles for one to three minutes
-            (P2D, loaded machine), later runs load the cached libraries (about 0.1 s each);
-            without a C compiler it runs uncompiled. Measured gain in
-            :mod:`lionmpc.control.sqp`.
+            disk cache :class:`lionmpc.codegen.FunctionCache` (same results; without a C
+            compiler they run uncompiled, slower, and the reason is logged). With
+            ``transcription="sqp"``: the SQP's Functions (the first build compiles for one
+            to three minutes on the P2D, loaded machine; later runs load the cached
+            libraries, about 0.1 s each; measured gain in :mod:`lionmpc.control.sqp`).
+            With ``transcription="collocation"`` and ``solver="sqpmethod"``: the whole
+            solver (``sqpmethod`` with ``qrqp``, the predictions and a KKT check) as one
+            compiled Function called once per step; a step whose KKT check fails is
+            solved again by single shooting (:mod:`lionmpc.control.compiled`, measured
+            there). Other combinations raise (IDAS and IPOPT cannot be generated as C).
         solver: NLP solver: ``"ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP; with
             qpOASES subproblems in single shooting). IPOPT is the default of both
             transcriptions because it is the robust one on the P2D: in single shooting
@@ -262,9 +267,14 @@ class NMPCConfig:
                                      f"got transcription={self.transcription!r}")
         if not isinstance(self.jit, bool | np.bool_):
             raise ConfigurationError(f"jit must be True or False, got {self.jit!r}")
-        if self.jit and self.transcription != "sqp":
-            raise ConfigurationError("jit (compiled Functions) needs transcription='sqp', "
-                                     f"got transcription={self.transcription!r}")
+        if self.jit and not (self.transcription == "sqp" or (
+                self.transcription == "collocation" and self.solver == "sqpmethod")):
+            raise ConfigurationError(
+                "jit (compiled Functions) needs transcription='sqp', or "
+                "transcription='collocation' with solver='sqpmethod' (the whole solver "
+                f"compiled); got transcription={self.transcription!r}, solver={self.solver!r}"
+                + (" (IDAS, inside single shooting, cannot be generated as C)"
+                   if self.transcription == "shooting" else ""))
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
                                      f"{self.solver!r}")

@@ -1,0 +1,224 @@
+"""``jit=True`` with ``transcription="collocation"``: the whole NLP solver compiled.
+
+The collocation NLP of :class:`~lionmpc.control.collocation.DirectCollocation` (CasADi SX,
+exact Hessian) solved by CasADi's ``sqpmethod`` with ``qrqp`` subproblems, both of which
+CasADi can generate as C. One MX Function wraps, per step::
+
+    (w0, p, lbg, ubg, lam_x0, lam_g0) -> (w, f, lam_x, lam_g, y_pred, y_con, kkt)
+
+the solver call, the predictions at the sample and constraint points and the KKT
+residuals of the returned point; :class:`lionmpc.codegen.FunctionCache` compiles it
+(gcc -O2, disk cache keyed by a hash: a second run loads the library). Python calls it
+once per step through ``casadi.Function.buffer`` (arguments and results written in
+place into NumPy arrays): converting NumPy arrays to ``casadi.DM`` and back costs about
+15-25 us per argument (measured), more than the compiled solve of the thin film.
+
+Acceptance [decision]: generated code reports no solver statistics, so every compiled
+solution is checked: finite, the call's return code 0, and the KKT residuals
+(stationarity ``|grad f + J_g^T lam_g + lam_x|_inf``, primal infeasibility of ``g`` and
+the bounds, complementarity ``|lam| min(distance to the bound, 1)``) each at most
+:data:`KKT_FACTOR` ``* NMPCConfig.tol``. Otherwise the step is solved again by the
+default transcription, single shooting over IDAS (:class:`~lionmpc.control.shooting.
+SingleShooting`, same configuration and solver), and ``StepSolution.status`` says why
+(``"compiled collocation: KKT residual 3e-05 > 1e-07; fallback shooting:
+Solve_Succeeded"``; also logged to ``lionmpc.control``). ``StepSolution.iterations`` is
+-1 for a compiled solve (not reported by generated code).
+
+Without a C compiler the same Function runs in CasADi's virtual machine (same results,
+slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
+``lionmpc.codegen`` log). Measured on the thin film in ``benchmarks/bench_thinfilm.py``
+and :mod:`lionmpc.studies.thinfilm`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.control.collocation import DirectCollocation
+from lionmpc.control.problem import ConfigurationError, NMPCConfig, ResolvedProblem
+from lionmpc.control.transcription import StepSolution, expand_plan
+from lionmpc.models.dae import DAEModel
+
+LOG = logging.getLogger("lionmpc.control")
+
+#: a compiled solution is accepted when each KKT residual is <= KKT_FACTOR * tol [decision:
+#: margin for the residuals being recomputed outside the solver, in a different order]
+KKT_FACTOR = 10.0
+
+_OUT = ("w", "f", "lam_x", "lam_g", "y_pred", "y_con", "kkt")
+
+
+class CompiledCollocation(DirectCollocation):
+    """Direct collocation solved by one compiled ``sqpmethod`` + ``qrqp`` call per step.
+
+    Args:
+        model, problem: as for every transcription (``problem.config.jit`` True,
+            ``solver="sqpmethod"``).
+        cache: the :class:`lionmpc.codegen.FunctionCache` that compiles the step (None:
+            the default cache folder and gcc).
+
+    Attributes:
+        jit_messages: what the compilation reported (no compiler, a failed build).
+        compiled: the step runs as machine code (False: in CasADi's virtual machine).
+        fallback: the transcription that solves a step the compiled solver did not
+            (single shooting, IDAS).
+    """
+
+    def __init__(self, model: DAEModel, problem: ResolvedProblem, cache: Any = None) -> None:
+        cfg = problem.config
+        if cfg.solver != "sqpmethod":
+            raise ConfigurationError("jit with transcription='collocation' compiles the whole "
+                                     "solver and needs solver='sqpmethod' (IPOPT cannot be "
+                                     f"generated as C), got solver={cfg.solver!r}")
+        super().__init__(model, problem)
+        from lionmpc.codegen.cache import CompileError, FunctionCache
+
+        fc = cache if cache is not None else FunctionCache()
+        step = self._step_function()
+        notes = []
+        try:
+            fun = fc.compile(step, ())
+        except CompileError as err:  # recorded; the step runs uncompiled
+            notes.append(f"{step.name()}: compilation failed ({str(err)[:300]}): runs "
+                         "uncompiled")
+            fun = step
+        self.jit_messages: list[str] = [*fc.messages, *notes]
+        self.compiled = fun is not step
+        self._step = fun
+        self._args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self._res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        self._buf, self._trigger = fun.buffer()
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+        fcfg = dataclasses.replace(cfg, transcription="shooting", jit=False,
+                                   max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
+        from lionmpc.control.shooting import SingleShooting
+
+        self.fallback = SingleShooting(model, fcfg.resolve(model))
+        self._kkt_tol = KKT_FACTOR * cfg.tol
+
+    # -- construction -----------------------------------------------------------------------
+    def _kkt_function(self) -> ca.Function:
+        """``(w, p, lam_x, lam_g, lbg, ubg) -> [stationarity, infeasibility,
+        complementarity]`` (infinity norms) of the NLP at a point."""
+        nlp = self._nlp
+        w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        lam_x = ca.SX.sym("lam_x", w.numel())
+        lam_g = ca.SX.sym("lam_g", g.numel())
+        lbg = ca.SX.sym("lbg", g.numel())
+        ubg = ca.SX.sym("ubg", g.numel())
+        lbx, ubx = ca.DM(self._lbx), ca.DM(self._ubx)
+        grad = ca.gradient(f, w) + ca.jtimes(g, w, lam_g, True) + lam_x
+        viol = ca.vertcat(lbg - g, g - ubg, lbx - w, w - ubx)
+
+        def compl(lam: Any, v: Any, lo: Any, hi: Any) -> Any:
+            return ca.fabs(ca.fmax(lam, 0) * ca.fmin(hi - v, 1)
+                           + ca.fmax(-lam, 0) * ca.fmin(v - lo, 1))
+
+        comp = ca.vertcat(compl(lam_x, w, lbx, ubx), compl(lam_g, g, lbg, ubg))
+        kkt = ca.vertcat(ca.mmax(ca.fabs(grad)), ca.mmax(ca.fmax(viol, 0)), ca.mmax(comp))
+        return ca.Function("kkt", [w, p, lam_x, lam_g, lbg, ubg], [kkt])
+
+    def _step_function(self) -> ca.Function:
+        nw, ng, npar = self._lbx.size, self._lbg.size, self._nlp["p"].numel()
+        w0, par = ca.MX.sym("w0", nw), ca.MX.sym("p", npar)
+        lbg, ubg = ca.MX.sym("lbg", ng), ca.MX.sym("ubg", ng)
+        lx0, lg0 = ca.MX.sym("lam_x0", nw), ca.MX.sym("lam_g0", ng)
+        sol = self._solver(x0=w0, p=par, lbx=ca.DM(self._lbx), ubx=ca.DM(self._ubx), lbg=lbg,
+                           ubg=ubg, lam_x0=lx0, lam_g0=lg0)
+        w, lam_x, lam_g = sol["x"], sol["lam_x"], sol["lam_g"]
+        y_pred, y_con = self._predict(w, par)
+        kkt = self._kkt_function()(w, par, lam_x, lam_g, lbg, ubg)
+        outs = [ca.densify(e) for e in (w, sol["f"], lam_x, lam_g, y_pred, y_con, kkt)]
+        return ca.Function(f"{self.model.name}_collocation_step",
+                           [w0, par, lbg, ubg, lx0, lg0], outs,
+                           ["w0", "p", "lbg", "ubg", "lam_x0", "lam_g0"], list(_OUT))
+
+    # -- one step ---------------------------------------------------------------------------
+    def solve(
+        self, x0: np.ndarray, z0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+        warm: StepSolution | None = None, y_bias: np.ndarray | None = None,
+        backoff: np.ndarray | None = None,
+    ) -> StepSolution:
+        t0 = time.perf_counter()
+        cfg, prob, nu = self.config, self.problem, self.model.nu
+        lbg, ubg = self.constraint_bounds(backoff)
+        u_prev = np.ravel(np.asarray(u_prev, dtype=float))
+        nw = self._lbx.size
+        U0 = (np.vstack([warm.U[1:], warm.U[-1:]]) if warm is not None
+              else np.tile(u_prev, (cfg.p, 1)))
+        U0 = np.clip(U0, prob.u_lb, prob.u_ub)
+        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel(),
+                              self._bias(y_bias)])
+        same = warm is not None and warm.w is not None and warm.w.size == nw
+        if same and cfg.warm_start == "shift":
+            w0 = self._shifted(warm.w, U0)
+        else:
+            try:
+                w0 = self._guess(x0, z0, U0)
+            except RuntimeError:  # the guess simulation failed: constant states
+                w0 = np.concatenate([(U0[: cfg.m] / prob.u_scale).ravel(),
+                                     np.zeros(self._n_slack),
+                                     np.tile(np.ravel(x0), self._n_points),
+                                     np.tile(np.ravel(z0), self._n_points),
+                                     np.tile(np.ravel(z0), cfg.m)])
+        a = self._args
+        a[0][:], a[1][:], a[2][:], a[3][:] = w0, par, lbg, ubg
+        lam_x = lam_g = None
+        if same and cfg.warm_start_duals:
+            lam_x = self._apply_shift(warm.lam_x, self._x_shift)
+            lam_g = self._apply_shift(warm.lam_g, self._g_shift)
+        if lam_x is None or lam_g is None:
+            a[4][:] = 0.0
+            a[5][:] = 0.0
+        else:
+            a[4][:], a[5][:] = lam_x, lam_g
+        self._trigger()
+        ret = self._buf.ret()
+        elapsed = time.perf_counter() - t0
+        w, f, lam_x, lam_g, y_pred, y_con, kkt = self._res
+        reason = ""
+        if ret != 0:
+            reason = f"the compiled step returned {ret}"
+        elif not (np.all(np.isfinite(w)) and np.all(np.isfinite(kkt))):
+            reason = "non-finite solution"
+        elif kkt.max() > self._kkt_tol:
+            names = ("stationarity", "infeasibility", "complementarity")
+            k = int(np.argmax(kkt))
+            reason = f"KKT {names[k]} {kkt[k]:.3g} > {self._kkt_tol:.3g}"
+        if reason:
+            return self._fall_back(reason, elapsed, x0, z0, u_prev, v_set, warm, y_bias,
+                                   backoff)
+        w = w.copy()
+        ny = len(self.model.outputs)
+        U = expand_plan(w[self._u_slice].reshape(cfg.m, nu) * prob.u_scale, cfg.p)
+        slack = w[self._slack_slice]
+        return StepSolution(
+            U=U, y_pred=y_pred.reshape((cfg.p, ny), order="F"), t_con=self._t_con,
+            y_con=y_con.reshape((self._t_con.size, ny), order="F"), success=True,
+            status=f"Solve_Succeeded (compiled; KKT residual {kkt.max():.1e})",
+            iterations=-1, solve_time=elapsed, objective=float(f[0]) / cfg.cost_scale,
+            max_slack=max(float(slack.max()), 0.0) if slack.size else 0.0,
+            w=w, lam_x=lam_x.copy(), lam_g=lam_g.copy(),
+        )
+
+    def _fall_back(self, reason: str, elapsed: float, x0: np.ndarray, z0: np.ndarray,
+                   u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
+                   y_bias: np.ndarray | None, backoff: np.ndarray | None) -> StepSolution:
+        """The default transcription's solve of this step; the compiled attempt's time
+        counts in its ``solve_time`` and its reason leads the status."""
+        LOG.warning("compiled collocation step failed (%s): solving by single shooting",
+                    reason)
+        sol = self.fallback.solve(x0, z0, u_prev, v_set, warm=warm, y_bias=y_bias,
+                                  backoff=backoff)
+        sol.solve_time += elapsed
+        sol.status = f"compiled collocation: {reason}; fallback shooting: {sol.status}"
+        return sol
