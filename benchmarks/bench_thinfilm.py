@@ -1,48 +1,142 @@
 """Thin-film NMPC timing (paper Table III, Formulation III) on this machine.
 
-Prints the median and max NMPC step time over a closed loop, one simulation call,
-and ratios against (a) the paper's fixed numbers and (b) a live baseline run in the
-same process: the same NMPC with IPOPT instead of the default SQP.
+Every case runs the same 50-step closed loop (the study's plant, W + 10 %, state
+feedback) in this process, one after the other:
 
-    python benchmarks/bench_thinfilm.py
+* ``default``: the study's solve, single shooting over IDAS with CasADi's sqpmethod;
+* ``jit``: the compiled step (``ThinFilmStudy(jit=True)``: collocation, the whole
+  sqpmethod/qrqp solver compiled, one call per step, shooting as the fallback);
+* ``jit, no compiler``: the same Function run in CasADi's virtual machine (what a
+  machine without gcc gets);
+* ``ipopt``: the default with IPOPT instead of sqpmethod (the earlier baseline).
+
+Printed per case: the NLP solve time per step (``StepSolution.solve_time``, the study's
+"NMPC step") as median, p95 and max, the whole ``NMPC.step`` (solve + prediction check
+with IDAS) median, the ratios of the medians against the default, the largest |dU| of
+the applied current against the default's divided by I_max, the largest |dy| of the
+plant's trajectory and the fallback count. With ``--accuracy``, the plans of the default
+and of the jit step at every state of the default's loop are compared with two tight
+references (single shooting, IDAS at 1e-12, IPOPT tol 1e-12; collocation degree 9 x 2
+elements, sqpmethod tol 1e-12).
+
+    python benchmarks/bench_thinfilm.py [--accuracy]
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import time
 
+import numpy as np
+
+from lionmpc.codegen import FunctionCache
 from lionmpc.control import NMPC, run_closed_loop
-from lionmpc.models.simulator import Simulator
+from lionmpc.control.compiled import CompiledCollocation
+from lionmpc.models.simulator import IntegratorOptions, Simulator
 from lionmpc.models.thinfilm import ThinFilmParameters, thin_film_initial_state, thin_film_model
 from lionmpc.studies._report import fmt_time, median_time
 from lionmpc.studies.thinfilm import PAPER_OPTIMIZATION_S, PAPER_SIMULATION_S, ThinFilmStudy
 
+STUDY = ThinFilmStudy()
+PARAMS = ThinFilmParameters()
+MODEL = thin_film_model(PARAMS, name="thinfilm_model")
+PLANT = thin_film_model(PARAMS.replace(W=PARAMS.W * STUDY.W_mismatch), name="thinfilm_plant")
 
-def closed_loop_timing(solver: str, I_max: float) -> dict[str, float]:
-    study = ThinFilmStudy()
-    params = ThinFilmParameters()
-    model = thin_film_model(params)
-    plant = Simulator(thin_film_model(params.replace(W=params.W * 1.1)), study.dt)
-    x0, z0 = thin_film_initial_state(model, study.y0)
-    cfg = dataclasses.replace(study.config(I_max), solver=solver)
-    res = run_closed_loop(NMPC(model, cfg), plant, x0, z0, study.n_steps)
-    return res.timing()
+
+def controller(case: str, I_max: float) -> NMPC:
+    cfg = STUDY.config(I_max)
+    if case == "ipopt":
+        return NMPC(MODEL, dataclasses.replace(cfg, solver="ipopt"))
+    if case == "default":
+        return NMPC(MODEL, cfg)
+    ctrl = NMPC(MODEL, dataclasses.replace(STUDY, jit=True).config(I_max))
+    if case == "jit, no compiler":
+        ctrl.transcription = CompiledCollocation(
+            MODEL, ctrl.problem, cache=FunctionCache(compiler="lionmpc-no-such-compiler"))
+    return ctrl
+
+
+def closed_loop(case: str, I_max: float) -> dict:
+    ctrl = controller(case, I_max)
+    step, step_times = ctrl.step, []
+
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        out = step(*args, **kwargs)
+        step_times.append(time.perf_counter() - t0)
+        return out
+
+    ctrl.step = timed
+    x0, z0 = thin_film_initial_state(PLANT, STUDY.y0)
+    plant = Simulator(PLANT, STUDY.dt, substeps=STUDY.substeps)
+    res = run_closed_loop(ctrl, plant, x0, z0, STUDY.n_steps, u0=0.0)
+    st = res.solve_time
+    return {"res": res, "median": float(np.median(st)), "p95": float(np.percentile(st, 95)),
+            "max": float(st.max()), "step": float(np.median(step_times)),
+            "fallbacks": int(res.fallback.sum())}
+
+
+def accuracy(I_max: float, default_run) -> None:
+    """Plans at every state of the default's loop against two tight references."""
+    base = dataclasses.replace(STUDY.config(I_max), prediction_check="off")
+    tight = IntegratorOptions(abstol=1e-12, reltol=1e-12)
+    solvers = {
+        "ref shooting": NMPC(MODEL, dataclasses.replace(base, solver="ipopt", integrator=tight,
+                                                        tol=1e-12, max_iter=500)),
+        "ref collocation": NMPC(MODEL, dataclasses.replace(
+            base, transcription="collocation", collocation_degree=9, collocation_elements=2,
+            tol=1e-12)),
+        "jit": NMPC(MODEL, dataclasses.replace(dataclasses.replace(STUDY, jit=True).config(
+            I_max), prediction_check="off")),
+    }
+    plans = {k: [] for k in solvers}
+    warm = dict.fromkeys(solvers)
+    res = default_run
+    for k in range(res.n_steps):
+        u_prev = np.zeros(1) if k == 0 else res.u[k - 1]
+        v_set = solvers["jit"].problem.setpoint_horizon(res.t[k])
+        for name, ctrl in solvers.items():
+            sol = ctrl.transcription.solve(res.x[k], res.z[k], u_prev, v_set, warm=warm[name])
+            warm[name] = sol
+            plans[name].append(sol.U[:, 0])
+    P = {k: np.array(v) for k, v in plans.items()}
+    P["default"] = res.plan[:, :, 0]
+    r1, r2 = P["ref shooting"], P["ref collocation"]
+    print(f"  plans at the default's states, max |dU| / I_max: references against each "
+          f"other {np.abs(r1 - r2).max() / I_max:.1e}")
+    for name in ("default", "jit"):
+        print(f"    {name:8s} vs ref shooting {np.abs(P[name] - r1).max() / I_max:.1e}, "
+              f"vs ref collocation {np.abs(P[name] - r2).max() / I_max:.1e}")
 
 
 def main() -> None:
-    params = ThinFilmParameters()
-    sim = Simulator(thin_film_model(params), 100.0)
-    x0, z0 = thin_film_initial_state(sim.model, 0.05)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--accuracy", action="store_true", help="compare plans with tight "
+                    "references at every state of the default's loop (slower)")
+    args = ap.parse_args()
+    sim = Simulator(PLANT, STUDY.dt)
+    x0, z0 = thin_film_initial_state(PLANT, STUDY.y0)
     t_sim = median_time(lambda: sim.step(x0, z0, [2.0]), repeats=200)
-    print("Thin-film NMPC (Formulation III, p = m = 3, dt = 100 s), 50 closed-loop steps")
-    print(f"{'case':28s} {'median':>10s} {'max':>10s} {'vs paper 1 s':>13s} {'vs IPOPT':>9s}")
-    for I_max in (2.0, 3.0):
-        base = closed_loop_timing("ipopt", I_max)
-        ours = closed_loop_timing("sqpmethod", I_max)
-        for name, tm in (("sqpmethod (default)", ours), ("ipopt (baseline)", base)):
-            print(f"I_max={I_max:g} {name:20s} {fmt_time(tm['median']):>10s} "
-                  f"{fmt_time(tm['max']):>10s} {PAPER_OPTIMIZATION_S / tm['median']:>12.0f}x "
-                  f"{base['median'] / tm['median']:>8.2f}x")
+    print("Thin-film NMPC (Formulation III, p = m = 3, dt = 100 s), 50 closed-loop steps, "
+          "solve time per step")
+    print(f"{'case':26s} {'median':>9s} {'p95':>9s} {'max':>9s} {'step':>9s} "
+          f"{'vs default':>10s} {'vs paper':>9s} {'|dU|/Imax':>9s} {'|dy|':>8s} {'fb':>3s}")
+    for I_max in STUDY.I_max:
+        runs = {case: closed_loop(case, I_max)
+                for case in ("default", "jit", "jit, no compiler", "ipopt")}
+        ref = runs["default"]
+        for case, r in runs.items():
+            du = np.abs(r["res"].u - ref["res"].u).max() / I_max
+            dy = np.abs(r["res"].output("y") - ref["res"].output("y")).max()
+            print(f"I_max={I_max:g} {case:18s} {fmt_time(r['median']):>9s} "
+                  f"{fmt_time(r['p95']):>9s} {fmt_time(r['max']):>9s} "
+                  f"{fmt_time(r['step']):>9s} {r['median'] / ref['median']:>10.4f} "
+                  f"{PAPER_OPTIMIZATION_S / r['median']:>8.0f}x {du:>9.1e} {dy:>8.1e} "
+                  f"{r['fallbacks']:>3d}")
+        if args.accuracy:
+            accuracy(I_max, ref["res"])
+    print("step: the whole NMPC.step (solve + the prediction check, IDAS at 1e-8), median")
     print(f"one simulation call (100 s, IDAS): {fmt_time(t_sim)}  "
           f"(paper {PAPER_SIMULATION_S * 1e3:.1f} ms: {PAPER_SIMULATION_S / t_sim:.0f}x faster)")
 

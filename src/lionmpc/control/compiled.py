@@ -4,10 +4,11 @@ The collocation NLP of :class:`~lionmpc.control.collocation.DirectCollocation` (
 exact Hessian) solved by CasADi's ``sqpmethod`` with ``qrqp`` subproblems, both of which
 CasADi can generate as C. One MX Function wraps, per step::
 
-    (w0, p, lbg, ubg, lam_x0, lam_g0) -> (w, f, lam_x, lam_g, y_pred, y_con, kkt)
+    (w0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0) -> (w, f, lam_x, lam_g, y_pred, y_con, kkt)
 
 the solver call, the predictions at the sample and constraint points and the KKT
-residuals of the returned point; :class:`lionmpc.codegen.FunctionCache` compiles it
+residuals of the returned point (the bounds are inputs: one library serves every input
+bound); :class:`lionmpc.codegen.FunctionCache` compiles it
 (gcc -O2, disk cache keyed by a hash: a second run loads the library). Python calls it
 once per step through ``casadi.Function.buffer`` (arguments and results written in
 place into NumPy arrays): converting NumPy arrays to ``casadi.DM`` and back costs about
@@ -98,6 +99,7 @@ class CompiledCollocation(DirectCollocation):
             self._buf.set_arg(i, memoryview(a))
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
+        self._args[2][:], self._args[3][:] = self._lbx, self._ubx
         fcfg = dataclasses.replace(cfg, transcription="shooting", jit=False,
                                    max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
         from lionmpc.control.shooting import SingleShooting
@@ -107,7 +109,7 @@ class CompiledCollocation(DirectCollocation):
 
     # -- construction -----------------------------------------------------------------------
     def _kkt_function(self) -> ca.Function:
-        """``(w, p, lam_x, lam_g, lbg, ubg) -> [stationarity, infeasibility,
+        """``(w, p, lam_x, lam_g, lbx, ubx, lbg, ubg) -> [stationarity, infeasibility,
         complementarity]`` (infinity norms) of the NLP at a point."""
         nlp = self._nlp
         w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
@@ -115,7 +117,8 @@ class CompiledCollocation(DirectCollocation):
         lam_g = ca.SX.sym("lam_g", g.numel())
         lbg = ca.SX.sym("lbg", g.numel())
         ubg = ca.SX.sym("ubg", g.numel())
-        lbx, ubx = ca.DM(self._lbx), ca.DM(self._ubx)
+        lbx = ca.SX.sym("lbx", w.numel())
+        ubx = ca.SX.sym("ubx", w.numel())
         grad = ca.gradient(f, w) + ca.jtimes(g, w, lam_g, True) + lam_x
         viol = ca.vertcat(lbg - g, g - ubg, lbx - w, w - ubx)
 
@@ -125,22 +128,24 @@ class CompiledCollocation(DirectCollocation):
 
         comp = ca.vertcat(compl(lam_x, w, lbx, ubx), compl(lam_g, g, lbg, ubg))
         kkt = ca.vertcat(ca.mmax(ca.fabs(grad)), ca.mmax(ca.fmax(viol, 0)), ca.mmax(comp))
-        return ca.Function("kkt", [w, p, lam_x, lam_g, lbg, ubg], [kkt])
+        return ca.Function("kkt", [w, p, lam_x, lam_g, lbx, ubx, lbg, ubg], [kkt])
 
     def _step_function(self) -> ca.Function:
         nw, ng, npar = self._lbx.size, self._lbg.size, self._nlp["p"].numel()
         w0, par = ca.MX.sym("w0", nw), ca.MX.sym("p", npar)
+        lbx, ubx = ca.MX.sym("lbx", nw), ca.MX.sym("ubx", nw)
         lbg, ubg = ca.MX.sym("lbg", ng), ca.MX.sym("ubg", ng)
         lx0, lg0 = ca.MX.sym("lam_x0", nw), ca.MX.sym("lam_g0", ng)
-        sol = self._solver(x0=w0, p=par, lbx=ca.DM(self._lbx), ubx=ca.DM(self._ubx), lbg=lbg,
-                           ubg=ubg, lam_x0=lx0, lam_g0=lg0)
+        sol = self._solver(x0=w0, p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lx0,
+                           lam_g0=lg0)
         w, lam_x, lam_g = sol["x"], sol["lam_x"], sol["lam_g"]
         y_pred, y_con = self._predict(w, par)
-        kkt = self._kkt_function()(w, par, lam_x, lam_g, lbg, ubg)
+        kkt = self._kkt_function()(w, par, lam_x, lam_g, lbx, ubx, lbg, ubg)
         outs = [ca.densify(e) for e in (w, sol["f"], lam_x, lam_g, y_pred, y_con, kkt)]
         return ca.Function(f"{self.model.name}_collocation_step",
-                           [w0, par, lbg, ubg, lx0, lg0], outs,
-                           ["w0", "p", "lbg", "ubg", "lam_x0", "lam_g0"], list(_OUT))
+                           [w0, par, lbx, ubx, lbg, ubg, lx0, lg0], outs,
+                           ["w0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"],
+                           list(_OUT))
 
     # -- one step ---------------------------------------------------------------------------
     def solve(
@@ -171,16 +176,16 @@ class CompiledCollocation(DirectCollocation):
                                      np.tile(np.ravel(z0), self._n_points),
                                      np.tile(np.ravel(z0), cfg.m)])
         a = self._args
-        a[0][:], a[1][:], a[2][:], a[3][:] = w0, par, lbg, ubg
+        a[0][:], a[1][:], a[4][:], a[5][:] = w0, par, lbg, ubg
         lam_x = lam_g = None
         if same and cfg.warm_start_duals:
             lam_x = self._apply_shift(warm.lam_x, self._x_shift)
             lam_g = self._apply_shift(warm.lam_g, self._g_shift)
         if lam_x is None or lam_g is None:
-            a[4][:] = 0.0
-            a[5][:] = 0.0
+            a[6][:] = 0.0
+            a[7][:] = 0.0
         else:
-            a[4][:], a[5][:] = lam_x, lam_g
+            a[6][:], a[7][:] = lam_x, lam_g
         self._trigger()
         ret = self._buf.ret()
         elapsed = time.perf_counter() - t0

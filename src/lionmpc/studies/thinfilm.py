@@ -7,7 +7,7 @@ dt = 100 s, for I_app_max in {2, 3}. The plant has W increased by 10 %.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,17 @@ class ThinFilmStudy:
         y0: initial mole fraction [-].
         n_steps: closed-loop steps (n_steps * dt seconds).
         substeps: plant output points per interval.
+        jit: the fast step (opt-in): the same problem by direct collocation (Radau,
+            degree 4), the whole ``sqpmethod``/``qrqp`` solver compiled and called once per
+            step, warm-started from the shifted previous solution, single shooting as the
+            fallback (``NMPCConfig.jit``, :mod:`lionmpc.control.compiled`). Measured
+            (``benchmarks/bench_thinfilm.py``, 50-step loops, loaded machine: ratios): the
+            median solve 0.005-0.015 of the default's; its plans 1e-9 x I_max from a tight
+            reference (IDAS 1e-12, SQP tol 1e-12), where the default's are 4-5e-6 x I_max
+            (its BFGS stops at tol 1e-8 on an objective of curvature ~1e-3), so the
+            applied current differs from the default's by up to 5.3e-6 x I_max and the
+            plant's y by up to 3e-7. Not the default [decision]: that difference exceeds
+            the 1e-6 that the study's outputs may change by.
     """
 
     I_max: tuple[float, ...] = (2.0, 3.0)
@@ -57,11 +68,16 @@ class ThinFilmStudy:
     y0: float = 0.05
     n_steps: int = 50
     substeps: int = 5
+    jit: bool = False
 
     def config(self, I_max: float) -> NMPCConfig:
-        """The NMPC configuration of Formulation III for one current bound."""
-        return NMPCConfig(p=self.p, m=self.m, dt=self.dt, controlled="y", setpoint=self.y_set,
-                          Q=self.Q, R=self.R, u_bounds=(0.0, I_max), solver="sqpmethod")
+        """The NMPC configuration of Formulation III for one current bound (``jit``: the
+        compiled collocation step, see the class docstring)."""
+        cfg = NMPCConfig(p=self.p, m=self.m, dt=self.dt, controlled="y", setpoint=self.y_set,
+                         Q=self.Q, R=self.R, u_bounds=(0.0, I_max), solver="sqpmethod")
+        if self.jit:
+            return replace(cfg, transcription="collocation", jit=True, warm_start="shift")
+        return cfg
 
 
 def run_thinfilm(

@@ -1,0 +1,137 @@
+"""``jit=True`` with ``transcription="collocation"``: the compiled solver step
+(:mod:`lionmpc.control.compiled`) on the thin film (paper Formulation III)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lionmpc.codegen import FunctionCache
+from lionmpc.control import NMPC, ConfigurationError, run_closed_loop
+from lionmpc.control.compiled import CompiledCollocation
+from lionmpc.models.simulator import IntegratorOptions, Simulator
+from lionmpc.models.thinfilm import thin_film_initial_state
+from lionmpc.studies.thinfilm import ThinFilmStudy
+
+STUDY = ThinFilmStudy()
+DEFAULT = dataclasses.replace(STUDY.config(2.0), prediction_check="off")
+FAST = dataclasses.replace(dataclasses.replace(STUDY, jit=True).config(2.0),
+                           prediction_check="off")
+#: states of the study's loop: bound active (0.05), approach (0.85, 0.89), setpoint (0.9)
+STATES = (0.05, 0.85, 0.89, 0.9)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One cache folder for the module: the step compiles once (3-6 s, loaded machine)."""
+    folder = tmp_path_factory.mktemp("jit-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("LIONMPC_CACHE_DIR", str(folder))
+        yield folder
+
+
+@pytest.fixture(scope="module")
+def fast(tf_model, cache):
+    return NMPC(tf_model, FAST)
+
+
+def _solve(ctrl, model, y, u_prev=0.0, warm=None):
+    x0, z0 = thin_film_initial_state(model, y)
+    return ctrl.transcription.solve(x0, z0, np.array([u_prev]),
+                                    ctrl.problem.setpoint_horizon(0.0), warm=warm)
+
+
+def test_compiled_plan_is_the_default_solves_optimum(tf_model, fast):
+    """The compiled step's plan against (a) the default solve (single shooting, IDAS,
+    BFGS sqpmethod at tol 1e-8) and (b) a tight one (IDAS at 1e-12, sqpmethod tol 1e-12),
+    both independent of the collocation and of the compiled code."""
+    if not fast.transcription.compiled:
+        pytest.skip("no working C compiler (the uncompiled path is tested below)")
+    default = NMPC(tf_model, DEFAULT)
+    tight = NMPC(tf_model, dataclasses.replace(
+        DEFAULT, integrator=IntegratorOptions(abstol=1e-12, reltol=1e-12), tol=1e-12,
+        max_iter=300))
+    for y in STATES:
+        sol = _solve(fast, tf_model, y)
+        assert sol.success and sol.iterations == -1, sol.status
+        assert sol.status.startswith("Solve_Succeeded (compiled"), sol.status
+        ref = _solve(default, tf_model, y)
+        # measured up to 3.5e-6 x I_max (the default's BFGS stops at its stationarity
+        # tolerance 1e-8 on an objective of curvature ~1e-3): 1e-5 x I_max
+        np.testing.assert_allclose(sol.U, ref.U, atol=1e-5 * 2.0, rtol=0)
+        # measured 6e-10 x I_max against the tight solve: 1e-8 x I_max
+        np.testing.assert_allclose(sol.U, _solve(tight, tf_model, y).U, atol=1e-8 * 2.0,
+                                   rtol=0)
+        # its predictions are the model's under its plan (IDAS at 1e-10): measured
+        # 1e-9 (Radau degree 4 over 100 s): 1e-7
+        x0, z0 = thin_film_initial_state(tf_model, y)
+        np.testing.assert_allclose(sol.y_pred, fast.transcription.predict(x0, z0, sol.U),
+                                   atol=1e-7, rtol=0)
+    # warm-started from a shooting-shaped solution (after a fallback): a simulated guess
+    warm = _solve(default, tf_model, 0.89)
+    sol = _solve(fast, tf_model, 0.89, u_prev=float(warm.U[0, 0]), warm=warm)
+    assert sol.success and sol.status.startswith("Solve_Succeeded (compiled"), sol.status
+
+
+def test_fallback_to_shooting_when_the_compiled_solve_fails(tf_model, cache):
+    """Forced failure: one SQP iteration (max_iter = 1) from the cold start cannot meet
+    the KKT check at an interior optimum; the step is the default solve's, said so."""
+    ctrl = NMPC(tf_model, dataclasses.replace(FAST, max_iter=1))
+    tr = ctrl.transcription
+    assert tr.fallback.config.transcription == "shooting"
+    assert tr.fallback.config.max_iter == 100  # the default's budget, not the forced 1
+    sol = _solve(ctrl, tf_model, 0.89)
+    assert sol.status.startswith("compiled collocation: KKT "), sol.status
+    assert sol.status.endswith("fallback shooting: Solve_Succeeded"), sol.status
+    ref = _solve(NMPC(tf_model, DEFAULT), tf_model, 0.89)
+    # the fallback is the default solve of the same step: same arithmetic
+    np.testing.assert_allclose(sol.U, ref.U, atol=1e-12, rtol=0)
+    assert sol.w.size == tr.fallback._lbx.size  # shooting's decision vector
+    # next step warm-started from the fallback's (shooting-shaped) solution: the guess
+    # is a simulation; a failing trigger is caught the same way
+    tr._res[0][:] = np.nan
+    tr._trigger = lambda: None  # the "compiled call" leaves NaN in its results
+    nxt = _solve(ctrl, tf_model, 0.9, u_prev=float(sol.U[0, 0]), warm=sol)
+    assert nxt.status.startswith("compiled collocation: non-finite solution"), nxt.status
+    assert nxt.success
+
+
+def test_no_compiler_runs_the_same_step_uncompiled(tf_model, fast, tmp_path):
+    problem = FAST.resolve(tf_model)
+    vm = CompiledCollocation(tf_model, problem,
+                             cache=FunctionCache(tmp_path, compiler="lionmpc-no-such-cc"))
+    assert not vm.compiled
+    assert any("no C compiler" in m for m in vm.jit_messages)
+    assert vm._step.class_name() != "External"
+    x0, z0 = thin_film_initial_state(tf_model, 0.89)
+    v_set = fast.problem.setpoint_horizon(0.0)
+    a = vm.solve(x0, z0, np.zeros(1), v_set)
+    b = fast.transcription.solve(x0, z0, np.zeros(1), v_set)
+    assert a.success and b.success
+    # same algorithm, compiled or not (gcc may reorder floating point): 1e-10
+    np.testing.assert_allclose(a.U, b.U, atol=1e-10, rtol=0)
+
+
+def test_study_closed_loop_same_as_default(tf_model, tf_plant_model, fast):
+    """A 20-step loop of the study (plant W + 10 %): same applied currents and plant
+    trajectory as the default solve's loop, no fallback."""
+    x0, z0 = thin_film_initial_state(tf_plant_model, STUDY.y0)
+    plant = Simulator(tf_plant_model, STUDY.dt)
+    fast.reset()
+    a = run_closed_loop(fast, plant, x0, z0, 20, u0=0.0)
+    b = run_closed_loop(NMPC(tf_model, DEFAULT), plant, x0, z0, 20, u0=0.0)
+    assert not a.fallback.any() and not b.fallback.any()
+    # measured 5.3e-6 x I_max (the default's convergence, above): 2e-5 x I_max
+    np.testing.assert_allclose(a.u, b.u, atol=2e-5 * 2.0, rtol=0)
+    # measured 2.3e-7 in the plant's mole fraction: 2e-6
+    np.testing.assert_allclose(a.output("y"), b.output("y"), atol=2e-6, rtol=0)
+
+
+def test_jit_combinations_that_cannot_compile_raise():
+    with pytest.raises(ConfigurationError, match=r"jit .* transcription='collocation' with "
+                       r"solver='sqpmethod'.*IDAS"):
+        dataclasses.replace(DEFAULT, jit=True)  # shooting
+    with pytest.raises(ConfigurationError, match=r"jit .*solver='ipopt'"):
+        dataclasses.replace(DEFAULT, transcription="collocation", solver="ipopt", jit=True)
