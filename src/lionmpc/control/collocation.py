@@ -201,7 +201,8 @@ class DirectCollocation(Transcription):
         else:
             U0 = np.tile(u_prev, (cfg.p, 1))
         U0 = np.clip(U0, prob.u_lb, prob.u_ub)
-        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel(),
+        # v_set (p, n_v) row by row: the NLP's ca.vec of its (n_v, p) setpoint symbol
+        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set, dtype=float).ravel(),
                               self._bias(y_bias)])
         t0 = time.perf_counter()
         if warm is not None and warm.w is not None and self.config.warm_start == "shift":

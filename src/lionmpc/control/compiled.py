@@ -34,6 +34,7 @@ and :mod:`lionmpc.studies.thinfilm`.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import time
 from typing import Any
@@ -43,7 +44,7 @@ import numpy as np
 
 from lionmpc.control.collocation import DirectCollocation
 from lionmpc.control.problem import ConfigurationError, NMPCConfig, ResolvedProblem
-from lionmpc.control.transcription import StepSolution, expand_plan
+from lionmpc.control.transcription import StepSolution
 from lionmpc.models.dae import DAEModel
 
 LOG = logging.getLogger("lionmpc.control")
@@ -106,6 +107,16 @@ class CompiledCollocation(DirectCollocation):
 
         self.fallback = SingleShooting(model, fcfg.resolve(model))
         self._kkt_tol = KKT_FACTOR * cfg.tol
+        # index maps of the per-step Python (about half of a compiled thin-film step)
+        nx, nu, p, m = model.nx, model.nu, cfg.p, cfg.m
+        ends = np.cumsum([0, nx, nu, cfg.n_v * p, len(problem.bounded_outputs)])
+        self._par_parts = [slice(int(i), int(j)) for i, j in itertools.pairwise(ends)]
+        self._x_take = np.maximum(self._x_shift, 0)
+        self._x_zero = np.flatnonzero(self._x_shift < 0)
+        self._g_take = np.maximum(self._g_shift, 0)
+        self._g_zero = np.flatnonzero(self._g_shift < 0)
+        self._shift_rows = np.minimum(np.arange(1, m + 1), p - 1)  # U0[:m] of the shift
+        self._plan_rows = np.minimum(np.arange(p), m - 1)  # moves after m held
 
     # -- construction -----------------------------------------------------------------------
     def _kkt_function(self) -> ca.Function:
@@ -154,38 +165,48 @@ class CompiledCollocation(DirectCollocation):
         backoff: np.ndarray | None = None,
     ) -> StepSolution:
         t0 = time.perf_counter()
-        cfg, prob, nu = self.config, self.problem, self.model.nu
+        cfg, prob = self.config, self.problem
         lbg, ubg = self.constraint_bounds(backoff)
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
-        nw = self._lbx.size
-        U0 = (np.vstack([warm.U[1:], warm.U[-1:]]) if warm is not None
-              else np.tile(u_prev, (cfg.p, 1)))
-        U0 = np.clip(U0, prob.u_lb, prob.u_ub)
-        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel(),
-                              self._bias(y_bias)])
-        same = warm is not None and warm.w is not None and warm.w.size == nw
-        if same and cfg.warm_start == "shift":
-            w0 = self._shifted(warm.w, U0)
-        else:
-            try:
-                w0 = self._guess(x0, z0, U0)
-            except RuntimeError:  # the guess simulation failed: constant states
-                w0 = np.concatenate([(U0[: cfg.m] / prob.u_scale).ravel(),
-                                     np.zeros(self._n_slack),
-                                     np.tile(np.ravel(x0), self._n_points),
-                                     np.tile(np.ravel(z0), self._n_points),
-                                     np.tile(np.ravel(z0), cfg.m)])
         a = self._args
-        a[0][:], a[1][:], a[4][:], a[5][:] = w0, par, lbg, ubg
-        lam_x = lam_g = None
-        if same and cfg.warm_start_duals:
-            lam_x = self._apply_shift(warm.lam_x, self._x_shift)
-            lam_g = self._apply_shift(warm.lam_g, self._g_shift)
-        if lam_x is None or lam_g is None:
-            a[6][:] = 0.0
-            a[7][:] = 0.0
+        w0, par = a[0], a[1]
+        p_x, p_u, p_v, p_b = self._par_parts
+        par[p_x] = np.ravel(x0)
+        par[p_u] = u_prev
+        par[p_v] = np.asarray(v_set, dtype=float).ravel()  # = ca.vec of (n_v, p)
+        par[p_b] = 0.0 if y_bias is None else np.ravel(np.asarray(y_bias, dtype=float))
+        a[4][:], a[5][:] = lbg, ubg
+        nw = w0.size
+        same = warm is not None and warm.w is not None and warm.w.size == nw
+        if same and cfg.warm_start == "shift":  # DirectCollocation._shifted, in place
+            np.take(warm.w, self._x_take, out=w0)
+            w0[self._x_zero] = 0.0
+            U0 = np.clip(warm.U[self._shift_rows], prob.u_lb, prob.u_ub)
+            w0[self._u_slice] = (U0 / prob.u_scale).ravel()
+            w0[self._slack_slice] = np.maximum(w0[self._slack_slice], 0.0)
         else:
-            a[6][:], a[7][:] = lam_x, lam_g
+            U0 = (np.vstack([warm.U[1:], warm.U[-1:]]) if warm is not None
+                  else np.tile(u_prev, (cfg.p, 1)))
+            U0 = np.clip(U0, prob.u_lb, prob.u_ub)
+            try:
+                w0[:] = self._guess(x0, z0, U0)
+            except RuntimeError:  # the guess simulation failed: constant states
+                w0[:] = np.concatenate([(U0[: cfg.m] / prob.u_scale).ravel(),
+                                        np.zeros(self._n_slack),
+                                        np.tile(np.ravel(x0), self._n_points),
+                                        np.tile(np.ravel(z0), self._n_points),
+                                        np.tile(np.ravel(z0), cfg.m)])
+        lx0, lg0 = a[6], a[7]
+        if (same and cfg.warm_start_duals and warm.lam_x is not None
+                and warm.lam_g is not None and warm.lam_x.size == nw
+                and warm.lam_g.size == lg0.size):
+            np.take(warm.lam_x, self._x_take, out=lx0)
+            lx0[self._x_zero] = 0.0
+            np.take(warm.lam_g, self._g_take, out=lg0)
+            lg0[self._g_zero] = 0.0
+        else:
+            lx0[:] = 0.0
+            lg0[:] = 0.0
         self._trigger()
         ret = self._buf.ret()
         elapsed = time.perf_counter() - t0
@@ -204,7 +225,7 @@ class CompiledCollocation(DirectCollocation):
                                    backoff)
         w = w.copy()
         ny = len(self.model.outputs)
-        U = expand_plan(w[self._u_slice].reshape(cfg.m, nu) * prob.u_scale, cfg.p)
+        U = (w[self._u_slice].reshape(cfg.m, -1) * prob.u_scale)[self._plan_rows]
         slack = w[self._slack_slice]
         return StepSolution(
             U=U, y_pred=y_pred.reshape((cfg.p, ny), order="F"), t_con=self._t_con,

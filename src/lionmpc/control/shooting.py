@@ -153,8 +153,9 @@ class SingleShooting(Transcription):
         lbg, ubg = self.constraint_bounds(backoff)
         ny = len(self.model.outputs)
         u_prev = np.ravel(np.asarray(u_prev, dtype=float))
-        par = np.concatenate([np.ravel(x0), np.ravel(z0), u_prev, np.asarray(v_set).T.ravel(),
-                              self._bias(y_bias)])
+        # v_set (p, n_v) row by row: the NLP's ca.vec of its (n_v, p) setpoint symbol
+        par = np.concatenate([np.ravel(x0), np.ravel(z0), u_prev,
+                              np.asarray(v_set, dtype=float).ravel(), self._bias(y_bias)])
         w0 = self.initial_guess(u_prev, warm)
         args: dict[str, Any] = {"x0": w0, "p": par, "lbx": self._lbx, "ubx": self._ubx,
                                 "lbg": lbg, "ubg": ubg}
