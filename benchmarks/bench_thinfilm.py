@@ -16,8 +16,10 @@ with IDAS) median, the ratios of the medians against the default, the largest |d
 the applied current against the default's divided by I_max, the largest |dy| of the
 plant's trajectory and the fallback count. With ``--accuracy``, the plans of the default
 and of the jit step at every state of the default's loop are compared with two tight
-references (single shooting, IDAS at 1e-12, IPOPT tol 1e-12; collocation degree 9 x 2
-elements, sqpmethod tol 1e-12).
+references, both sqpmethod at tol 1e-12: single shooting over IDAS at 1e-12, and
+collocation of degree 9 x 2 elements (IPOPT at 1e-12 was not one: its barrier leaves a move
+at the zero bound 4e-8 inside and shifts the others by 1.4e-6 x I_max). Their "Search
+direction too small" stops (they cannot go below round-off) are counted, not rejected.
 
     python benchmarks/bench_thinfilm.py [--accuracy]
 """
@@ -82,8 +84,8 @@ def accuracy(I_max: float, default_run) -> None:
     base = dataclasses.replace(STUDY.config(I_max), prediction_check="off")
     tight = IntegratorOptions(abstol=1e-12, reltol=1e-12)
     solvers = {
-        "ref shooting": NMPC(MODEL, dataclasses.replace(base, solver="ipopt", integrator=tight,
-                                                        tol=1e-12, max_iter=500)),
+        "ref shooting": NMPC(MODEL, dataclasses.replace(base, integrator=tight, tol=1e-12,
+                                                        max_iter=500)),
         "ref collocation": NMPC(MODEL, dataclasses.replace(
             base, transcription="collocation", collocation_degree=9, collocation_elements=2,
             tol=1e-12)),
@@ -92,6 +94,7 @@ def accuracy(I_max: float, default_run) -> None:
     }
     plans = {k: [] for k in solvers}
     warm = dict.fromkeys(solvers)
+    stops = dict.fromkeys(solvers, 0)
     res = default_run
     for k in range(res.n_steps):
         u_prev = np.zeros(1) if k == 0 else res.u[k - 1]
@@ -99,12 +102,15 @@ def accuracy(I_max: float, default_run) -> None:
         for name, ctrl in solvers.items():
             sol = ctrl.transcription.solve(res.x[k], res.z[k], u_prev, v_set, warm=warm[name])
             warm[name] = sol
+            stops[name] += not sol.success
             plans[name].append(sol.U[:, 0])
     P = {k: np.array(v) for k, v in plans.items()}
     P["default"] = res.plan[:, :, 0]
     r1, r2 = P["ref shooting"], P["ref collocation"]
     print(f"  plans at the default's states, max |dU| / I_max: references against each "
-          f"other {np.abs(r1 - r2).max() / I_max:.1e}")
+          f"other {np.abs(r1 - r2).max() / I_max:.1e} (unsuccessful stops: shooting "
+          f"{stops['ref shooting']}, collocation {stops['ref collocation']}; jit "
+          f"{stops['jit']})")
     for name in ("default", "jit"):
         print(f"    {name:8s} vs ref shooting {np.abs(P[name] - r1).max() / I_max:.1e}, "
               f"vs ref collocation {np.abs(P[name] - r2).max() / I_max:.1e}")

@@ -37,7 +37,8 @@ class StepSolution:
         y_pred: predicted model outputs at the p sample points, shape (p, ny).
         success: the NLP solver reported convergence.
         status: the solver's return status (or the exception text).
-        iterations: NLP iterations.
+        iterations: NLP iterations (-1 when the solver does not report them: the compiled
+            solver of ``jit`` with collocation, :mod:`lionmpc.control.compiled`).
         solve_time: wall time of the solver call [s].
         objective: optimal objective value (tracking + move + penalty terms).
         max_slack: largest output-bound relaxation used (0 when all bounds hold in
