@@ -27,8 +27,25 @@ Solve_Succeeded"``; also logged to ``lionmpc.control``). ``StepSolution.iteratio
 
 Without a C compiler the same Function runs in CasADi's virtual machine (same results,
 slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
-``lionmpc.codegen`` log). Measured on the thin film in ``benchmarks/bench_thinfilm.py``
-and :mod:`lionmpc.studies.thinfilm`.
+``lionmpc.codegen`` log).
+
+Measured on the thin film (paper Formulation III, ``ThinFilmStudy(jit=True)``,
+``benchmarks/bench_thinfilm.py``: 50-step closed loops, I_max 2 and 3, one process, a
+machine loaded by other jobs, so ratios): median solve 163-167 us against the default
+solve's 8.7-13.8 ms (single shooting over IDAS, BFGS sqpmethod), i.e. 0.012-0.019 of it;
+without a compiler 229-260 us (0.019-0.026). p95 0.97-2.8 ms: the first step (no warm
+start: an IDAS simulation as the guess, 4 ms) and the machine's load. The Python around
+the call is about half of the compiled step (cProfile; in-place arguments and
+precomputed shift maps took it from 190 to 159 us median), which is why compiling gains
+only 1.4-1.6x over the virtual machine: the speed comes from the transcription (exact
+Hessian SQP on an SX NLP: 2-4 iterations, no IDAS) and from one buffered call per step.
+Plans at every state of the default's loop: within 1e-9 x I_max of sqpmethod collocation
+(degree 9 x 2 elements, tol 1e-12) and 1e-8 x I_max of sqpmethod shooting over IDAS at
+1e-12 (tol 1e-12); the default's own plans are 4-5e-6 x I_max from both (its BFGS stops at
+the stationarity tolerance 1e-8 on an objective of curvature ~1e-3), so against the
+default |dU| <= 5.3e-6 x I_max, the plant's y within 3.1e-7. No fallback in these loops.
+The first build compiles for 3-7 s (gcc -O2, 174 kB library, one for every input bound);
+later builds load it (0.2 s).
 """
 
 from __future__ import annotations

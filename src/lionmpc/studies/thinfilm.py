@@ -49,12 +49,15 @@ class ThinFilmStudy:
             step, warm-started from the shifted previous solution, single shooting as the
             fallback (``NMPCConfig.jit``, :mod:`lionmpc.control.compiled`). Measured
             (``benchmarks/bench_thinfilm.py``, 50-step loops, loaded machine: ratios): the
-            median solve 0.005-0.015 of the default's; its plans 1e-9 x I_max from a tight
-            reference (IDAS 1e-12, SQP tol 1e-12), where the default's are 4-5e-6 x I_max
-            (its BFGS stops at tol 1e-8 on an objective of curvature ~1e-3), so the
-            applied current differs from the default's by up to 5.3e-6 x I_max and the
-            plant's y by up to 3e-7. Not the default [decision]: that difference exceeds
-            the 1e-6 that the study's outputs may change by.
+            median solve 0.012-0.019 of the default's (163-167 us against 8.7-13.8 ms);
+            its plans within 1e-8 x I_max of tight references (sqpmethod at tol 1e-12 on
+            shooting over IDAS at 1e-12, and on degree-9 collocation), where the default's
+            are 4-5e-6 x I_max from them (its BFGS stops at the stationarity tolerance
+            1e-8 on an objective of curvature ~1e-3), so the applied current differs from
+            the default's by up to 5.3e-6 x I_max and the plant's y by up to 3.1e-7.
+            Not the default [decision]: that change of the study's applied current
+            exceeds the 1e-6 its outputs may change by, although it is the default's
+            inexactness; the first build also compiles (3-7 s; cached afterwards).
     """
 
     I_max: tuple[float, ...] = (2.0, 3.0)
