@@ -8,6 +8,8 @@ feedback) in this process, one after the other:
   sqpmethod/qrqp solver compiled, one call per step, shooting as the fallback);
 * ``jit, no compiler``: the same Function run in CasADi's virtual machine (what a
   machine without gcc gets);
+* ``jit, check off``: ``jit`` without the controller's prediction check (an IDAS
+  simulation of the first interval after every solve: most of ``NMPC.step`` here);
 * ``ipopt``: the default with IPOPT instead of sqpmethod (the earlier baseline).
 
 Printed per case: the NLP solve time per step (``StepSolution.solve_time``, the study's
@@ -52,7 +54,10 @@ def controller(case: str, I_max: float) -> NMPC:
         return NMPC(MODEL, dataclasses.replace(cfg, solver="ipopt"))
     if case == "default":
         return NMPC(MODEL, cfg)
-    ctrl = NMPC(MODEL, dataclasses.replace(STUDY, jit=True).config(I_max))
+    fast = dataclasses.replace(STUDY, jit=True).config(I_max)
+    if case == "jit, check off":
+        fast = dataclasses.replace(fast, prediction_check="off")
+    ctrl = NMPC(MODEL, fast)
     if case == "jit, no compiler":
         ctrl.transcription = CompiledCollocation(
             MODEL, ctrl.problem, cache=FunctionCache(compiler="lionmpc-no-such-compiler"))
@@ -130,7 +135,7 @@ def main() -> None:
           f"{'vs default':>10s} {'vs paper':>9s} {'|dU|/Imax':>9s} {'|dy|':>8s} {'fb':>3s}")
     for I_max in STUDY.I_max:
         runs = {case: closed_loop(case, I_max)
-                for case in ("default", "jit", "jit, no compiler", "ipopt")}
+                for case in ("default", "jit", "jit, no compiler", "jit, check off", "ipopt")}
         ref = runs["default"]
         for case, r in runs.items():
             du = np.abs(r["res"].u - ref["res"].u).max() / I_max
