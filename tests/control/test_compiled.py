@@ -56,7 +56,7 @@ def test_compiled_plan_is_the_default_solves_optimum(tf_model, fast):
     for y in STATES:
         sol = _solve(fast, tf_model, y)
         assert sol.success and sol.iterations == -1, sol.status
-        assert sol.status.startswith("Solve_Succeeded (compiled"), sol.status
+        assert sol.status.startswith("Solve_Succeeded (jit, compiled;"), sol.status
         ref = _solve(default, tf_model, y)
         # measured up to 3.5e-6 x I_max (the default's BFGS stops at its stationarity
         # tolerance 1e-8 on an objective of curvature ~1e-3): 1e-5 x I_max
@@ -72,7 +72,7 @@ def test_compiled_plan_is_the_default_solves_optimum(tf_model, fast):
     # warm-started from a shooting-shaped solution (after a fallback): a simulated guess
     warm = _solve(default, tf_model, 0.89)
     sol = _solve(fast, tf_model, 0.89, u_prev=float(warm.U[0, 0]), warm=warm)
-    assert sol.success and sol.status.startswith("Solve_Succeeded (compiled"), sol.status
+    assert sol.success and sol.status.startswith("Solve_Succeeded (jit, compiled;"), sol.status
 
 
 def test_fallback_to_shooting_when_the_compiled_solve_fails(tf_model, cache):
@@ -83,7 +83,7 @@ def test_fallback_to_shooting_when_the_compiled_solve_fails(tf_model, cache):
     assert tr.fallback.config.transcription == "shooting"
     assert tr.fallback.config.max_iter == 100  # the default's budget, not the forced 1
     sol = _solve(ctrl, tf_model, 0.89)
-    assert sol.status.startswith("compiled collocation: KKT "), sol.status
+    assert sol.status.startswith("jit collocation: KKT "), sol.status
     assert sol.status.endswith("fallback shooting: Solve_Succeeded"), sol.status
     ref = _solve(NMPC(tf_model, DEFAULT), tf_model, 0.89)
     # the fallback is the default solve of the same step: same arithmetic
@@ -94,7 +94,7 @@ def test_fallback_to_shooting_when_the_compiled_solve_fails(tf_model, cache):
     tr._res[0][:] = np.nan
     tr._trigger = lambda: None  # the "compiled call" leaves NaN in its results
     nxt = _solve(ctrl, tf_model, 0.9, u_prev=float(sol.U[0, 0]), warm=sol)
-    assert nxt.status.startswith("compiled collocation: non-finite solution"), nxt.status
+    assert nxt.status.startswith("jit collocation: non-finite solution"), nxt.status
     assert nxt.success
 
 
@@ -110,6 +110,7 @@ def test_no_compiler_runs_the_same_step_uncompiled(tf_model, fast, tmp_path):
     a = vm.solve(x0, z0, np.zeros(1), v_set)
     b = fast.transcription.solve(x0, z0, np.zeros(1), v_set)
     assert a.success and b.success
+    assert a.status.startswith("Solve_Succeeded (jit, uncompiled;"), a.status
     # same algorithm, compiled or not (gcc may reorder floating point): 1e-10
     np.testing.assert_allclose(a.U, b.U, atol=1e-10, rtol=0)
 
@@ -135,3 +136,18 @@ def test_jit_combinations_that_cannot_compile_raise():
         dataclasses.replace(DEFAULT, jit=True)  # shooting
     with pytest.raises(ConfigurationError, match=r"jit .*solver='ipopt'"):
         dataclasses.replace(DEFAULT, transcription="collocation", solver="ipopt", jit=True)
+
+
+def test_a_failed_build_runs_uncompiled_and_says_so(tf_model, tmp_path):
+    from lionmpc.codegen import CompileError
+
+    class FailingCache(FunctionCache):
+        def compile(self, f, derivatives=()):
+            raise CompileError("gcc: simulated failure")
+
+    tr = CompiledCollocation(tf_model, FAST.resolve(tf_model), cache=FailingCache(tmp_path))
+    assert not tr.compiled
+    assert any("compilation failed (gcc: simulated failure)" in m for m in tr.jit_messages)
+    x0, z0 = thin_film_initial_state(tf_model, 0.85)
+    sol = tr.solve(x0, z0, np.zeros(1), tr.problem.setpoint_horizon(0.0))
+    assert sol.success and sol.status.startswith("Solve_Succeeded (jit, uncompiled;"), sol.status

@@ -22,7 +22,8 @@ def test_jit_study_reaches_the_setpoint_like_the_default(tmp_path, monkeypatch):
     study = ThinFilmStudy(I_max=(3.0,), n_steps=25, jit=True)
     fast = run_thinfilm(study)[3.0]
     assert not fast.fallback.any()
-    assert all(s.startswith("Solve_Succeeded (compiled") for s in fast.status[1:])
+    # compiled, or uncompiled without a C compiler: the jit step solved every sample
+    assert all(s.startswith("Solve_Succeeded (jit, ") for s in fast.status)
     # the default's time to within 0.01 of y_set on this run (sample times, 100 s apart):
     # measured 1000 s; the compiled step's plant y differs by 3e-7, so the same sample
     assert time_to_setpoint(fast, study.y_set) == 1000.0

@@ -21,9 +21,11 @@ the bounds, complementarity ``|lam| min(distance to the bound, 1)``) each at mos
 :data:`KKT_FACTOR` ``* NMPCConfig.tol``. Otherwise the step is solved again by the
 default transcription, single shooting over IDAS (:class:`~lionmpc.control.shooting.
 SingleShooting`, same configuration and solver), and ``StepSolution.status`` says why
-(``"compiled collocation: KKT residual 3e-05 > 1e-07; fallback shooting:
-Solve_Succeeded"``; also logged to ``lionmpc.control``). ``StepSolution.iterations`` is
--1 for a compiled solve (not reported by generated code).
+(``"jit collocation: KKT stationarity 0.0226 > 1e-07; fallback shooting:
+Solve_Succeeded"``; also logged to ``lionmpc.control``); a solve that passes says
+``"Solve_Succeeded (jit, compiled; KKT residual 2.8e-13)"`` (``uncompiled`` without a
+compiler). ``StepSolution.iterations`` is -1 for these solves (generated code does not
+report it).
 
 Without a C compiler the same Function runs in CasADi's virtual machine (same results,
 slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
@@ -107,9 +109,10 @@ class CompiledCollocation(DirectCollocation):
         notes = []
         try:
             fun = fc.compile(step, ())
-        except CompileError as err:  # recorded; the step runs uncompiled
+        except (CompileError, RuntimeError) as err:  # recorded; the step runs uncompiled
             notes.append(f"{step.name()}: compilation failed ({str(err)[:300]}): runs "
                          "uncompiled")
+            LOG.warning(notes[-1])
             fun = step
         self.jit_messages: list[str] = [*fc.messages, *notes]
         self.compiled = fun is not step
@@ -128,6 +131,7 @@ class CompiledCollocation(DirectCollocation):
 
         self.fallback = SingleShooting(model, fcfg.resolve(model))
         self._kkt_tol = KKT_FACTOR * cfg.tol
+        self._mode = "jit, compiled" if self.compiled else "jit, uncompiled"
         # index maps of the per-step Python (about half of a compiled thin-film step)
         nx, nu, p, m = model.nx, model.nu, cfg.p, cfg.m
         ends = np.cumsum([0, nx, nu, cfg.n_v * p, len(problem.bounded_outputs)])
@@ -251,7 +255,7 @@ class CompiledCollocation(DirectCollocation):
         return StepSolution(
             U=U, y_pred=y_pred.reshape((cfg.p, ny), order="F"), t_con=self._t_con,
             y_con=y_con.reshape((self._t_con.size, ny), order="F"), success=True,
-            status=f"Solve_Succeeded (compiled; KKT residual {kkt.max():.1e})",
+            status=f"Solve_Succeeded ({self._mode}; KKT residual {kkt.max():.1e})",
             iterations=-1, solve_time=elapsed, objective=float(f[0]) / cfg.cost_scale,
             max_slack=max(float(slack.max()), 0.0) if slack.size else 0.0,
             w=w, lam_x=lam_x.copy(), lam_g=lam_g.copy(),
@@ -262,10 +266,9 @@ class CompiledCollocation(DirectCollocation):
                    y_bias: np.ndarray | None, backoff: np.ndarray | None) -> StepSolution:
         """The default transcription's solve of this step; the compiled attempt's time
         counts in its ``solve_time`` and its reason leads the status."""
-        LOG.warning("compiled collocation step failed (%s): solving by single shooting",
-                    reason)
+        LOG.warning("jit collocation step failed (%s): solving by single shooting", reason)
         sol = self.fallback.solve(x0, z0, u_prev, v_set, warm=warm, y_bias=y_bias,
                                   backoff=backoff)
         sol.solve_time += elapsed
-        sol.status = f"compiled collocation: {reason}; fallback shooting: {sol.status}"
+        sol.status = f"jit collocation: {reason}; fallback shooting: {sol.status}"
         return sol
