@@ -8,8 +8,8 @@ CasADi can generate as C. One MX Function wraps, per step::
 
 the solver call, the predictions at the sample and constraint points and the KKT
 residuals of the returned point (the bounds are inputs: one library serves every input
-bound); :class:`lionmpc.codegen.FunctionCache` compiles it
-(gcc -O2, disk cache keyed by a hash: a second run loads the library). Python calls it
+bound); :class:`lionmpc.codegen.FunctionCache` compiles it (gcc -O2, disk cache keyed by
+a hash: a second run loads the library). Python calls it
 once per step through ``casadi.Function.buffer`` (arguments and results written in
 place into NumPy arrays): converting NumPy arrays to ``casadi.DM`` and back costs about
 15-25 us per argument (measured), more than the compiled solve of the thin film.
@@ -33,14 +33,17 @@ slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
 
 Measured on the thin film (paper Formulation III, ``ThinFilmStudy(jit=True)``,
 ``benchmarks/bench_thinfilm.py``: 50-step closed loops, I_max 2 and 3, one process, a
-machine loaded by other jobs, so ratios): median solve 163-167 us against the default
-solve's 8.7-13.8 ms (single shooting over IDAS, BFGS sqpmethod), i.e. 0.012-0.019 of it;
-without a compiler 229-260 us (0.019-0.026). p95 0.97-2.8 ms: the first step (no warm
-start: an IDAS simulation as the guess, 4 ms) and the machine's load. The Python around
-the call is about half of the compiled step (cProfile; in-place arguments and
-precomputed shift maps took it from 190 to 159 us median), which is why compiling gains
-only 1.4-1.6x over the virtual machine: the speed comes from the transcription (exact
-Hessian SQP on an SX NLP: 2-4 iterations, no IDAS) and from one buffered call per step.
+machine loaded by other jobs (load 5-8 on 2 cores), so ratios; three runs): median solve
+122-198 us against the default solve's 8.7-25 ms (single shooting over IDAS, BFGS
+sqpmethod), i.e. 0.006-0.019 of it; without a compiler 181-292 us (0.010-0.026). p95
+0.26-8 ms: the first step (no warm start: an IDAS simulation as the guess, 4 ms) and the
+machine's load. The whole ``NMPC.step`` is about 1 ms, most of it the controller's
+prediction check (an IDAS simulation; 0.26-0.28 ms with ``prediction_check="off"``).
+The Python around the call is about half of the compiled step (cProfile; in-place
+arguments and precomputed shift maps took it from 190 to 159 us median), which is why
+compiling gains only 1.4-1.7x over the virtual machine: the speed comes from the
+transcription (exact Hessian SQP on an SX NLP: 2-4 iterations, no IDAS) and from one
+buffered call per step.
 Plans at every state of the default's loop: within 1e-9 x I_max of sqpmethod collocation
 (degree 9 x 2 elements, tol 1e-12) and 1e-8 x I_max of sqpmethod shooting over IDAS at
 1e-12 (tol 1e-12); the default's own plans are 4-5e-6 x I_max from both (its BFGS stops at

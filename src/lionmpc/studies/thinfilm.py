@@ -49,7 +49,8 @@ class ThinFilmStudy:
             step, warm-started from the shifted previous solution, single shooting as the
             fallback (``NMPCConfig.jit``, :mod:`lionmpc.control.compiled`). Measured
             (``benchmarks/bench_thinfilm.py``, 50-step loops, loaded machine: ratios): the
-            median solve 0.012-0.019 of the default's (163-167 us against 8.7-13.8 ms);
+            median solve 0.006-0.019 of the default's over three runs (122-198 us against
+            8.7-25 ms);
             its plans within 1e-8 x I_max of tight references (sqpmethod at tol 1e-12 on
             shooting over IDAS at 1e-12, and on degree-9 collocation), where the default's
             are 4-5e-6 x I_max from them (its BFGS stops at the stationarity tolerance
