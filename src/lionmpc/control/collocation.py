@@ -113,6 +113,7 @@ class DirectCollocation(Transcription):
         wv = ca.vertcat(*w)
         par = ca.vertcat(x0, u_prev, ca.vec(v_set), bias)
         nlp = {"x": wv, "p": par, "f": cfg.cost_scale * J, "g": ca.vertcat(*g)}
+        self._nlp = nlp  # kept for the KKT check of the compiled solver (control.compiled)
         self._solver = ca.nlpsol(f"{model.name}_collocation", cfg.solver, nlp,
                                  self._nlp_options())
         self._predict = ca.Function("predict", [wv, par],
@@ -200,7 +201,8 @@ class DirectCollocation(Transcription):
         else:
             U0 = np.tile(u_prev, (cfg.p, 1))
         U0 = np.clip(U0, prob.u_lb, prob.u_ub)
-        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set).T.ravel(),
+        # v_set (p, n_v) row by row: the NLP's ca.vec of its (n_v, p) setpoint symbol
+        par = np.concatenate([np.ravel(x0), u_prev, np.asarray(v_set, dtype=float).ravel(),
                               self._bias(y_bias)])
         t0 = time.perf_counter()
         if warm is not None and warm.w is not None and self.config.warm_start == "shift":
