@@ -120,8 +120,6 @@ class DoMPCController:
 
     def _build(self, model: DAEModel, config: NMPCConfig, constraint_points: str,
                ipopt: str) -> None:
-        import do_mpc
-
         for name, allowed in _UNSUPPORTED.items():
             if getattr(config, name) != allowed:
                 raise ValueError(f"DoMPCController supports {name}={allowed!r} only, got "
@@ -131,6 +129,8 @@ class DoMPCController:
                              f"{constraint_points!r}")
         if ipopt not in ("lionmpc", "do-mpc"):
             raise ValueError(f"ipopt must be 'lionmpc' or 'do-mpc', got {ipopt!r}")
+        import do_mpc
+
         self.model, self.config = model, config
         self.problem = prob = config.resolve(model)
         if np.count_nonzero(prob.R - np.diag(np.diag(prob.R))):
@@ -168,7 +168,8 @@ class DoMPCController:
             mpc.settings.nlpsol_opts.update(lionmpc_ipopt_options(config))
         else:
             mpc.settings.nlpsol_opts.update({"ipopt.max_iter": config.max_iter,
-                                             "ipopt.linear_solver": "mumps"})
+                                             "ipopt.linear_solver": "mumps",
+                                             **config.solver_options})
             mpc.settings.supress_ipopt_output()
         e = v - v_set
         track = cs * ca.mtimes([e.T, ca.DM(prob.Q), e])
@@ -291,7 +292,7 @@ class DoMPCController:
 
 class _IpoptClock:
     """Wraps a lionmpc collocation transcription's ``solve`` to record IPOPT's own
-    ``t_wall_total`` beside the transcription's solve time."""
+    ``t_wall_total`` beside the transcription's solve time (``self.t``)."""
 
     def __init__(self, ctrl: NMPC) -> None:
         self.t: list[tuple[float, float]] = []
@@ -312,8 +313,8 @@ def stats(t: np.ndarray) -> dict[str, float]:
             "max": float(np.max(t))}
 
 
-def charge_loop(ctrl: Any, study: Any, cells: tuple, n_steps: int):
-    """The study's closed loop (plant, start state, state map, SOC stop) for ``ctrl``."""
+def _plant(study: Any, cells: tuple) -> tuple[Any, np.ndarray, np.ndarray, Any]:
+    """The study's plant, its start state and the state map to the controller model."""
     from lionmpc.estimation.state_map import P2DStateMap
     from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
     from lionmpc.models.simulator import Simulator
@@ -321,14 +322,52 @@ def charge_loop(ctrl: Any, study: Any, cells: tuple, n_steps: int):
     plant_cell, model_cell = cells
     plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
     x0, z0 = plant_cell.initial_state(study.soc0)
+    return plant, x0, z0, P2DStateMap(plant_cell, model_cell)
+
+
+def charge_loop(ctrl: Any, study: Any, cells: tuple, n_steps: int) -> Any:
+    """The study's closed loop (plant, start state, state map, SOC stop) for ``ctrl``."""
+    plant, x0, z0, state_map = _plant(study, cells)
 
     def stop(y: dict[str, float]) -> bool:
         return y["SOC"] >= study.soc_stop
 
-    t0 = time.perf_counter()
-    res = run_closed_loop(ctrl, plant, x0, z0, n_steps, u0=0.0, stop=stop,
-                          estimator=P2DStateMap(plant_cell, model_cell))
-    return res, time.perf_counter() - t0
+    return run_closed_loop(ctrl, plant, x0, z0, n_steps, u0=0.0, stop=stop,
+                           estimator=state_map)
+
+
+def lockstep(ctrls: dict[str, Any], ref: str, study: Any, cells: tuple,
+             n_steps: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Every controller solves at every sample of the ``ref`` controller's closed loop
+    from the same estimate (each with its own warm start; the order rotates per step),
+    so the machine's load changes hit all alike. Returns per controller the solve times
+    [s] and the inputs it would apply, shape (n, nu)."""
+    plant, x, z, state_map = _plant(study, cells)
+    model = plant.model
+    names = list(ctrls)
+    for c in ctrls.values():
+        c.reset()
+    u_prev = np.zeros(model.nu)
+    z = model.consistent_algebraic(x, u_prev, z)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    inputs: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    soc = model.output_index("SOC")
+    for k in range(n_steps):
+        xh, zh = state_map(x, z)
+        u_apply = None
+        for j in range(len(names)):
+            name = names[(k + j) % len(names)]
+            mv = ctrls[name].step(k * study.dt, xh, zh, u_prev)
+            times[name].append(mv.solution.solve_time)
+            inputs[name].append(np.ravel(mv.u))
+            if name == ref:
+                u_apply = mv.u
+        x, z = plant.step(x, z, u_apply)
+        u_prev = np.ravel(u_apply)
+        if float(np.asarray(model.output_function(x, z, u_prev))[soc, 0]) >= study.soc_stop:
+            break
+    return ({n: np.array(v) for n, v in times.items()},
+            {n: np.array(v) for n, v in inputs.items()})
 
 
 def main() -> None:
@@ -347,7 +386,9 @@ def main() -> None:
     study = P2DStudy(m_charge=4)
     cells = study.cells()
     model = cells[1].dae
-    cfg = dataclasses.replace(study.config("IV"), prediction_check="off")
+    # record_time: IPOPT's own t_wall_total in stats() (CasADi >= 3.6 records it on request)
+    cfg = dataclasses.replace(study.config("IV"), prediction_check="off",
+                              solver_options={"record_time": True})
     n = args.steps or round(study.t_max / study.dt)
     print(f"do-mpc {do_mpc.__version__} against lionmpc, casadi {ca.__version__}; P2D "
           f"Formulation IV, p = {cfg.p}, m = {cfg.m}, dt = {cfg.dt:g} s, Radau degree "
@@ -355,13 +396,11 @@ def main() -> None:
           f"(penalty {cfg.soft_penalty:g} per V), model nx = {model.nx}, nz = {model.nz}; "
           "prediction_check off (the machine may be loaded: read the ratios)", flush=True)
     variants: dict[str, Any] = {}
-    build: dict[str, float] = {}
 
     def add(name: str, make: Any) -> None:
         t0 = time.perf_counter()
         variants[name] = make()
-        build[name] = time.perf_counter() - t0
-        print(f"  built {name} in {build[name]:.1f} s", flush=True)
+        print(f"  built {name} in {time.perf_counter() - t0:.1f} s", flush=True)
 
     add("lionmpc-coll", lambda: NMPC(model, cfg))
     add("lionmpc-sqp", lambda: NMPC(model, dataclasses.replace(cfg, transcription="sqp")))
@@ -369,56 +408,74 @@ def main() -> None:
     if not args.skip_variants:
         add("do-mpc-own-points", lambda: DoMPCController(model, cfg, constraint_points="do-mpc"))
         add("do-mpc-ipopt-defaults", lambda: DoMPCController(model, cfg, ipopt="do-mpc"))
-    clock = _IpoptClock(variants["lionmpc-coll"])
+    print("NLP sizes (unknowns, constraint rows):")
+    for name, ctrl in variants.items():
+        S = ctrl.mpc.S if isinstance(ctrl, DoMPCController) else getattr(
+            ctrl.transcription, "_solver", None)
+        if S is not None:
+            print(f"  {name:22s} {S.size1_in('x0'):6d} {S.size1_in('lbg'):6d}")
+
+    # 1. each controller's own closed loop: the applied inputs and the plant
     runs = {}
     for name, ctrl in variants.items():
-        runs[name] = charge_loop(ctrl, study, cells, n)
-        res = runs[name][0]
-        print(f"  ran {name}: {res.n_steps} steps, {res.outcome}, {runs[name][1]:.1f} s",
-              flush=True)
-
-    ref, sqp = runs["lionmpc-coll"][0], runs["lionmpc-sqp"][0]
-    s_ref, s_sqp = stats(ref.solve_time), stats(sqp.solve_time)
-    print("\nstep (solve) time [ms]; ratios of the medians; max |dU| per step against "
-          "lionmpc-coll [A/m^2]")
-    print(f"{'controller':22s} {'steps':>5s} {'median':>8s} {'p95':>8s} {'max':>8s} "
-          f"{'/coll':>6s} {'/sqp':>6s} {'iter med':>8s} {'iter max':>8s} {'max|dU|':>9s} "
-          f"{'fallbk':>6s} {'plant Vmax':>10s} {'t95 [s]':>8s}")
-    for name, (res, _wall) in runs.items():
-        s = stats(res.solve_time)
+        t0 = time.perf_counter()
+        runs[name] = res = charge_loop(ctrl, study, cells, n)
+        print(f"  ran {name}: {res.n_steps} steps, {res.outcome}, "
+              f"{time.perf_counter() - t0:.1f} s", flush=True)
+    ref = runs["lionmpc-coll"]
+    print("\n1. closed loops (each controller its own; inputs against lionmpc-coll [A/m^2])")
+    print(f"{'controller':22s} {'steps':>5s} {'max|dU|':>9s} {'n>1e-3':>6s} {'iter med':>8s} "
+          f"{'iter max':>8s} {'fallbk':>6s} {'plant Vmax':>10s} {'t95 [s]':>8s} "
+          f"{'median ms':>9s}")
+    for name, res in runs.items():
         k = min(res.n_steps, ref.n_steps)
-        du = float(np.max(np.abs(res.u[:k] - ref.u[:k])))
+        d = np.max(np.abs(res.u[:k] - ref.u[:k]), axis=1)
         vmax = float(res.y_dense[:, res.output_names.index("V")].max())
         soc = res.output("SOC")
-        t95 = (float(res.t[np.argmax(soc >= 95.0)]) if np.any(soc >= 95.0) else np.nan)
-        print(f"{name:22s} {res.n_steps:5d} {1e3 * s['median']:8.2f} {1e3 * s['p95']:8.2f} "
-              f"{1e3 * s['max']:8.2f} {s['median'] / s_ref['median']:6.2f} "
-              f"{s['median'] / s_sqp['median']:6.2f} {np.median(res.iterations):8.0f} "
-              f"{np.max(res.iterations):8d} {du:9.2e} {int(res.fallback.sum()):6d} "
-              f"{vmax:10.5f} {t95:8.0f}")
-    print("\noverhead: wall time of the step call against the solver's own t_wall_total "
-          "(median per step [ms])")
+        t95 = float(res.t[np.argmax(soc >= 95.0)]) if np.any(soc >= 95.0) else np.nan
+        print(f"{name:22s} {res.n_steps:5d} {d.max():9.2e} {int(np.sum(d > 1e-3)):6d} "
+              f"{np.median(res.iterations):8.0f} {np.max(res.iterations):8d} "
+              f"{int(res.fallback.sum()):6d} {vmax:10.5f} {t95:8.0f} "
+              f"{1e3 * np.median(res.solve_time):9.2f}")
+        big = np.nonzero(d > 1e-3)[0]
+        if big.size and name != "lionmpc-coll":
+            print(f"{'':22s} first at t = {ref.t[big[0]]:g} s: lionmpc-coll "
+                  f"{ref.u[big[0], 0]:.4f}, {name} {res.u[big[0], 0]:.4f} A/m^2")
+
+    # 2. timing in lockstep on lionmpc-coll's loop
+    clock = _IpoptClock(variants["lionmpc-coll"])
+    for ctrl in variants.values():
+        if isinstance(ctrl, DoMPCController):
+            ctrl.reset()
+    t0 = time.perf_counter()
+    times, inputs = lockstep(variants, "lionmpc-coll", study, cells, n)
+    print(f"\n2. step (solve) time [ms], all controllers at every sample of lionmpc-coll's "
+          f"loop ({len(times['lionmpc-coll'])} samples, order rotating; "
+          f"{time.perf_counter() - t0:.0f} s); ratios: of the medians / median of the "
+          "per-step ratios")
+    print(f"{'controller':22s} {'median':>8s} {'p95':>8s} {'max':>8s} {'/coll':>6s} "
+          f"{'/coll ps':>8s} {'/sqp':>6s} {'/sqp ps':>8s} {'max|dU|':>9s}")
+    tc, tq = times["lionmpc-coll"], times["lionmpc-sqp"]
+    for name, t in times.items():
+        s = stats(t)
+        du = float(np.max(np.abs(inputs[name] - inputs["lionmpc-coll"])))
+        print(f"{name:22s} {1e3 * s['median']:8.2f} {1e3 * s['p95']:8.2f} "
+              f"{1e3 * s['max']:8.2f} {s['median'] / np.median(tc):6.2f} "
+              f"{np.median(t / tc):8.2f} {s['median'] / np.median(tq):6.2f} "
+              f"{np.median(t / tq):8.2f} {du:9.2e}")
+    print("\noverhead in the lockstep run: the step call against the solver's own "
+          "t_wall_total (median per step [ms])")
     lt = np.array(clock.t)
-    print(f"  lionmpc-coll solve {1e3 * np.median(lt[:, 0]):.2f} ms, IPOPT "
-          f"{1e3 * np.median(lt[:, 1]):.2f} ms, overhead "
-          f"{1e3 * np.median(lt[:, 0] - lt[:, 1]):.2f} ms")
+    print(f"  {'lionmpc-coll':22s} solve {1e3 * np.median(lt[:, 0]):7.2f}, IPOPT "
+          f"{1e3 * np.median(lt[:, 1]):7.2f}, overhead {1e3 * np.median(lt[:, 0] - lt[:, 1]):5.2f}"
+          f" ({100 * np.median((lt[:, 0] - lt[:, 1]) / lt[:, 0]):.0f} %)")
     for name, ctrl in variants.items():
         if isinstance(ctrl, DoMPCController):
-            dt_ = np.array(ctrl.timing)
-            print(f"  {name:22s} make_step {1e3 * np.median(dt_[:, 0]):.2f} ms, IPOPT "
-                  f"{1e3 * np.median(dt_[:, 1]):.2f} ms, overhead "
-                  f"{1e3 * np.median(dt_[:, 0] - dt_[:, 1]):.2f} ms "
-                  f"({100 * np.median((dt_[:, 0] - dt_[:, 1]) / dt_[:, 0]):.0f} %)")
-    print("\nwhere do-mpc and lionmpc-coll differ (|dU| > 1e-3 A/m^2):")
-    for name, (res, _w) in runs.items():
-        if name == "lionmpc-coll":
-            continue
-        k = min(res.n_steps, ref.n_steps)
-        d = np.abs(res.u[:k, 0] - ref.u[:k, 0])
-        big = np.nonzero(d > 1e-3)[0]
-        print(f"  {name:22s} {big.size} step(s)" + (
-            f", first at t = {ref.t[big[0]]:g} s (coll {ref.u[big[0], 0]:.4f}, this "
-            f"{res.u[big[0], 0]:.4f} A/m^2)" if big.size else ""))
+            d_ = np.array(ctrl.timing)
+            print(f"  {name:22s} make_step {1e3 * np.median(d_[:, 0]):7.2f}, IPOPT "
+                  f"{1e3 * np.median(d_[:, 1]):7.2f}, overhead "
+                  f"{1e3 * np.median(d_[:, 0] - d_[:, 1]):5.2f} "
+                  f"({100 * np.median((d_[:, 0] - d_[:, 1]) / d_[:, 0]):.0f} %)")
 
 
 if __name__ == "__main__":
