@@ -36,14 +36,24 @@ and controlled by ``do_mpc.controller.MPC`` with the problem of lionmpc's
   ``ipopt="do-mpc"`` runs do-mpc's defaults instead (IPOPT's default options, MUMPS).
   Warm start: do-mpc's own (the previous solution and multipliers, unshifted).
 
+Variants: ``do-mpc`` (the same problem, do-mpc as it is), ``do-mpc-own-points`` (do-mpc's
+constraint points only: another problem), ``do-mpc-ipopt-defaults`` (the same problem,
+do-mpc's IPOPT settings), ``do-mpc-fixed-unused`` (the same problem with do-mpc's unused
+initial-interval variables fixed, ``fix_unused=True``: what IPOPT's Hessian
+regularization, which they cause, costs).
+
 Both controllers run the same closed loop (:func:`lionmpc.control.run_closed_loop`:
 the study's plant, Table AIII with n_r = 10, the same start state, the state map
 :class:`~lionmpc.estimation.state_map.P2DStateMap`; 3C charge from SOC 0 % to 99.5 %).
 Per controller the script prints the median, p95 and max step (solve) time, the ratios
 to lionmpc IPOPT collocation and to lionmpc SQP in the same process, IPOPT iterations,
 do-mpc's overhead (``make_step`` wall time against its solver's ``t_wall_total``; for
-lionmpc collocation: ``solve`` against IPOPT's ``t_wall_total``), and max |dU| per step
-against lionmpc collocation [A/m^2]. The machine may be loaded: read the ratios.
+lionmpc collocation: ``solve`` against IPOPT's ``t_wall_total``; the function evaluations
+in it), and max |dU| per step against lionmpc collocation [A/m^2]. Section 1 runs each
+controller's own closed loop (inputs, plant); section 2 times all of them in lockstep,
+each solving at every sample of lionmpc collocation's loop (same estimate, own warm
+start, rotating order), so a changing machine load hits all alike. The machine may be
+loaded: read the ratios.
 
     python benchmarks/bench_dompc.py [--steps N] [--skip-variants]
 
@@ -94,6 +104,17 @@ def lionmpc_ipopt_options(config: NMPCConfig) -> dict[str, Any]:
     return Transcription._nlp_options(ns)  # type: ignore[arg-type]
 
 
+#: CasADi's per-callback timers of an nlpsol (``record_time``): the function evaluations
+_EVAL_KEYS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad", "t_wall_nlp_grad_f",
+              "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
+
+
+def _solver_times(st: dict[str, Any]) -> tuple[float, float]:
+    """(IPOPT's ``t_wall_total``, of it the function evaluations) [s] from ``stats()``."""
+    return (float(st.get("t_wall_total", np.nan)),
+            float(sum(st.get(k, 0.0) for k in _EVAL_KEYS)))
+
+
 class DoMPCController:
     """A ``do_mpc.controller.MPC`` for an :class:`NMPCConfig` on a :class:`DAEModel`,
     with :class:`~lionmpc.control.NMPC`'s interface (``config``, ``problem``, ``model``,
@@ -109,17 +130,24 @@ class DoMPCController:
             ``set_nl_cons`` points, the right limits).
         ipopt: ``"lionmpc"`` (default: :func:`lionmpc_ipopt_options`) or ``"do-mpc"``
             (IPOPT's defaults with ``max_iter``, output suppressed).
+        fix_unused: fix do-mpc's unused decision variables (the (deg + 1) nx "collocation
+            points" of the initial state, which enter no constraint and no cost) at 0 by
+            their bounds, so IPOPT removes them. Off by default (do-mpc as it is): left
+            free they make the KKT matrix singular and IPOPT regularizes the Hessian at
+            every iteration (``stats()["iterations"]["regularization_size"]`` 1e-4, 3e-5,
+            ... against 0 for lionmpc's NLP). A diagnostic of the time difference.
 
-    Per step, ``self.timing`` gets ``(make_step wall [s], IPOPT t_wall_total [s])``.
+    Per step, ``self.timing`` gets ``(make_step wall, IPOPT t_wall_total, of it the
+    function evaluations)`` [s] (the last two NaN/0 without ``record_time``).
     """
 
     def __init__(self, model: DAEModel, config: NMPCConfig, constraint_points: str = "lionmpc",
-                 ipopt: str = "lionmpc") -> None:
+                 ipopt: str = "lionmpc", fix_unused: bool = False) -> None:
         with _quiet_dompc():
-            self._build(model, config, constraint_points, ipopt)
+            self._build(model, config, constraint_points, ipopt, fix_unused)
 
     def _build(self, model: DAEModel, config: NMPCConfig, constraint_points: str,
-               ipopt: str) -> None:
+               ipopt: str, fix_unused: bool) -> None:
         for name, allowed in _UNSUPPORTED.items():
             if getattr(config, name) != allowed:
                 raise ValueError(f"DoMPCController supports {name}={allowed!r} only, got "
@@ -220,6 +248,13 @@ class DoMPCController:
                 mpc.nlp_cons_lb.append(np.array([-np.inf]))
                 mpc.nlp_cons_ub.append(np.array([side * bound]))
         mpc.create_nlp()
+        if fix_unused:  # opt_x["_x", 0, 0, j], j < last: in no constraint, no cost
+            used = ca.vertcat(mpc.nlp_obj, mpc.nlp_cons)
+            for j in range(len(ox["_x", 0, 0]) - 1):
+                if ca.depends_on(used, ox["_x", 0, 0, j]):
+                    raise RuntimeError(f"do-mpc uses opt_x['_x', 0, 0, {j}]: not fixing it")
+                mpc._lb_opt_x["_x", 0, 0, j] = 0.0
+                mpc._ub_opt_x["_x", 0, 0, j] = 0.0
         self.mpc = mpc
         # the plan's outputs at the sample points and the slacks, from opt_x (unscaled)
         wx = ca.vertcat(mpc.opt_x)
@@ -228,7 +263,7 @@ class DoMPCController:
         U = ca.horzcat(*[oxu["_u", k, 0] for k in range(p)]).T
         eps = ca.vertcat(*[oxu["_eps", k, 0] for k in range(p)]) if mpc.n_eps else ca.SX(0, 1)
         self._unpack = ca.Function("unpack", [wx], [U, y_pred, eps])
-        self.timing: list[tuple[float, float]] = []
+        self.timing: list[tuple[float, float, float]] = []
         self._fresh = True
         self._last_good: StepSolution | None = None
         self._since_good = 0
@@ -261,7 +296,7 @@ class DoMPCController:
             mpc.make_step(np.ravel(x))
             wall = time.perf_counter() - t0
         stats = mpc.solver_stats
-        self.timing.append((wall, float(stats.get("t_wall_total", np.nan))))
+        self.timing.append((wall, *_solver_times(stats)))
         U, y_pred, eps = (np.asarray(a) for a in self._unpack(mpc.opt_x_num.cat))
         vs = prob.setpoint_horizon(t)
         e = y_pred[:, prob.controlled_index] - vs
@@ -295,14 +330,13 @@ class _IpoptClock:
     ``t_wall_total`` beside the transcription's solve time (``self.t``)."""
 
     def __init__(self, ctrl: NMPC) -> None:
-        self.t: list[tuple[float, float]] = []
+        self.t: list[tuple[float, float, float]] = []
         tr = ctrl.transcription
         solve = tr.solve
 
         def timed(*a: Any, **k: Any) -> StepSolution:
             sol = solve(*a, **k)
-            st = tr._solver.stats()
-            self.t.append((sol.solve_time, float(st.get("t_wall_total", np.nan))))
+            self.t.append((sol.solve_time, *_solver_times(tr._solver.stats())))
             return sol
 
         tr.solve = timed  # type: ignore[method-assign]
@@ -408,6 +442,7 @@ def main() -> None:
     if not args.skip_variants:
         add("do-mpc-own-points", lambda: DoMPCController(model, cfg, constraint_points="do-mpc"))
         add("do-mpc-ipopt-defaults", lambda: DoMPCController(model, cfg, ipopt="do-mpc"))
+        add("do-mpc-fixed-unused", lambda: DoMPCController(model, cfg, fix_unused=True))
     print("NLP sizes (unknowns, constraint rows):")
     for name, ctrl in variants.items():
         S = ctrl.mpc.S if isinstance(ctrl, DoMPCController) else getattr(
@@ -425,17 +460,19 @@ def main() -> None:
     ref = runs["lionmpc-coll"]
     print("\n1. closed loops (each controller its own; inputs against lionmpc-coll [A/m^2])")
     print(f"{'controller':22s} {'steps':>5s} {'max|dU|':>9s} {'n>1e-3':>6s} {'iter med':>8s} "
-          f"{'iter max':>8s} {'fallbk':>6s} {'plant Vmax':>10s} {'t95 [s]':>8s} "
-          f"{'median ms':>9s}")
+          f"{'iter max':>8s} {'fallbk':>6s} {'pred Vmax':>9s} {'plant Vmax':>10s} "
+          f"{'t95 [s]':>8s} {'median ms':>9s}")
     for name, res in runs.items():
         k = min(res.n_steps, ref.n_steps)
         d = np.max(np.abs(res.u[:k] - ref.u[:k]), axis=1)
-        vmax = float(res.y_dense[:, res.output_names.index("V")].max())
+        iv = res.output_names.index("V")
+        vmax = float(res.y_dense[:, iv].max())
+        pmax = float(np.nanmax(res.y_pred[:, :, iv]))  # the plans' V at the interval ends
         soc = res.output("SOC")
         t95 = float(res.t[np.argmax(soc >= 95.0)]) if np.any(soc >= 95.0) else np.nan
         print(f"{name:22s} {res.n_steps:5d} {d.max():9.2e} {int(np.sum(d > 1e-3)):6d} "
               f"{np.median(res.iterations):8.0f} {np.max(res.iterations):8d} "
-              f"{int(res.fallback.sum()):6d} {vmax:10.5f} {t95:8.0f} "
+              f"{int(res.fallback.sum()):6d} {pmax:9.5f} {vmax:10.5f} {t95:8.0f} "
               f"{1e3 * np.median(res.solve_time):9.2f}")
         big = np.nonzero(d > 1e-3)[0]
         if big.size and name != "lionmpc-coll":
@@ -463,19 +500,18 @@ def main() -> None:
               f"{1e3 * s['max']:8.2f} {s['median'] / np.median(tc):6.2f} "
               f"{np.median(t / tc):8.2f} {s['median'] / np.median(tq):6.2f} "
               f"{np.median(t / tq):8.2f} {du:9.2e}")
-    print("\noverhead in the lockstep run: the step call against the solver's own "
-          "t_wall_total (median per step [ms])")
-    lt = np.array(clock.t)
-    print(f"  {'lionmpc-coll':22s} solve {1e3 * np.median(lt[:, 0]):7.2f}, IPOPT "
-          f"{1e3 * np.median(lt[:, 1]):7.2f}, overhead {1e3 * np.median(lt[:, 0] - lt[:, 1]):5.2f}"
-          f" ({100 * np.median((lt[:, 0] - lt[:, 1]) / lt[:, 0]):.0f} %)")
-    for name, ctrl in variants.items():
-        if isinstance(ctrl, DoMPCController):
-            d_ = np.array(ctrl.timing)
-            print(f"  {name:22s} make_step {1e3 * np.median(d_[:, 0]):7.2f}, IPOPT "
-                  f"{1e3 * np.median(d_[:, 1]):7.2f}, overhead "
-                  f"{1e3 * np.median(d_[:, 0] - d_[:, 1]):5.2f} "
-                  f"({100 * np.median((d_[:, 0] - d_[:, 1]) / d_[:, 0]):.0f} %)")
+    print("\nwhere the time goes in the lockstep run (median per step [ms]): the step call, "
+          "IPOPT's t_wall_total, of it the function evaluations and the rest (IPOPT's own "
+          "linear algebra), and the call's overhead outside IPOPT")
+    rows = {"lionmpc-coll": np.array(clock.t)}
+    rows.update({n: np.array(c.timing) for n, c in variants.items()
+                 if isinstance(c, DoMPCController)})
+    for name, a in rows.items():
+        wall, ipopt, ev = a[:, 0], a[:, 1], a[:, 2]
+        print(f"  {name:22s} step {1e3 * np.median(wall):7.2f}, IPOPT {1e3 * np.median(ipopt):7.2f}"
+              f" = evaluations {1e3 * np.median(ev):6.2f} + rest {1e3 * np.median(ipopt - ev):6.2f}"
+              f"; overhead {1e3 * np.median(wall - ipopt):5.2f} "
+              f"({100 * np.median((wall - ipopt) / wall):.0f} %)")
 
 
 if __name__ == "__main__":
