@@ -49,7 +49,9 @@ def test_thin_film_loop_same_inputs_as_lionmpc(bench, tf_model, tf_plant_model, 
     for name, ctrl in (("lionmpc", NMPC(tf_model, cfg)),
                        ("do-mpc", bench.DoMPCController(tf_model, cfg)),
                        ("do-mpc points", bench.DoMPCController(tf_model, cfg,
-                                                               constraint_points="do-mpc"))):
+                                                               constraint_points="do-mpc")),
+                       ("do-mpc fixed", bench.DoMPCController(tf_model, cfg,
+                                                              fix_unused=True))):
         runs[name] = run_closed_loop(ctrl, Simulator(tf_plant_model, 100.0), *tf_x0z0, 10)
         assert runs[name].outcome == "completed" and not runs[name].fallback.any()
     ref = runs["lionmpc"].u[:, 0]
@@ -57,6 +59,8 @@ def test_thin_film_loop_same_inputs_as_lionmpc(bench, tf_model, tf_plant_model, 
     # measured max |dU| 5.0e-6 (m = 3), 5.4e-6 (m = 2): both IPOPTs stop at tol 1e-8 on
     # the same NLP in other variables; 5e-5 = 10x margin, 1.7e-5 of the input range
     np.testing.assert_allclose(runs["do-mpc"].u[:, 0], ref, rtol=0, atol=5e-5)
+    # fixing do-mpc's unused variables does not change the problem (measured 5e-6)
+    np.testing.assert_allclose(runs["do-mpc fixed"].u[:, 0], ref, rtol=0, atol=5e-5)
     # without the interval-end points the problem is another one (measured 1.17)
     assert np.max(np.abs(runs["do-mpc points"].u[:, 0] - ref)) > 0.5
 
@@ -84,6 +88,26 @@ def test_p2d_first_plan_same_as_lionmpc(bench):
     np.testing.assert_allclose(sol.y_pred[:, v], ref.y_pred[:, v], rtol=0, atol=1e-8)
     # do-mpc's own points only bound V right after each change: 13 A/m^2 away (measured)
     assert np.max(np.abs(own.U - ref.U)) > 5.0
+
+
+def test_unused_variables_cause_the_hessian_regularization(bench, tf_model, tf_x0z0):
+    # the benchmark's explanation of part of do-mpc's IPOPT time, checked: do-mpc's free
+    # initial-interval variables (in no constraint, no cost) make IPOPT regularize the
+    # Hessian (measured 1e-4, 3.3e-5, ... from the 2nd iteration); fixed, or in lionmpc's
+    # NLP, it never does
+    cfg = _tf_config(3)
+    u0 = np.zeros(1)
+    reg = {}
+    for fix in (False, True):
+        ctrl = bench.DoMPCController(tf_model, cfg, fix_unused=fix)
+        ctrl.step(0.0, *tf_x0z0, u0)
+        reg[fix] = np.array(ctrl.mpc.S.stats()["iterations"]["regularization_size"])
+    lion = NMPC(tf_model, cfg)
+    lion.step(0.0, *tf_x0z0, u0)
+    reg["lionmpc"] = np.array(lion.transcription._solver.stats()["iterations"][
+        "regularization_size"])
+    assert np.count_nonzero(reg[False]) >= 3
+    assert not np.any(reg[True]) and not np.any(reg["lionmpc"])
 
 
 def test_unsupported_settings_refused_before_building(bench, tf_model):
