@@ -55,7 +55,7 @@ each solving at every sample of lionmpc collocation's loop (same estimate, own w
 start, rotating order), so a changing machine load hits all alike. The machine may be
 loaded: read the ratios.
 
-    python benchmarks/bench_dompc.py [--steps N] [--skip-variants]
+    python benchmarks/bench_dompc.py [--steps N] [--m M] [--hard] [--skip-variants]
 
 Needs the optional extra ``baselines`` (``pip install -e '.[baselines]'``: do-mpc).
 """
@@ -410,6 +410,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=None,
                     help="closed-loop steps (default: the study's t_max / dt, a full charge)")
+    ap.add_argument("--m", type=int, default=4,
+                    help="control horizon (default 4 = p, as issue 12; the study's is 1)")
+    ap.add_argument("--hard", action="store_true",
+                    help="hard output bounds in both (default: soft, the study's)")
     ap.add_argument("--skip-variants", action="store_true",
                     help="only the do-mpc controller of the same problem (no do-mpc "
                          "constraint points / IPOPT defaults variants)")
@@ -417,17 +421,19 @@ def main() -> None:
     with _quiet_dompc():
         import do_mpc
 
-    study = P2DStudy(m_charge=4)
+    study = P2DStudy(m_charge=args.m)
     cells = study.cells()
     model = cells[1].dae
     # record_time: IPOPT's own t_wall_total in stats() (CasADi >= 3.6 records it on request)
     cfg = dataclasses.replace(study.config("IV"), prediction_check="off",
-                              solver_options={"record_time": True})
+                              solver_options={"record_time": True},
+                              soft_constraints=not args.hard)
     n = args.steps or round(study.t_max / study.dt)
     print(f"do-mpc {do_mpc.__version__} against lionmpc, casadi {ca.__version__}; P2D "
           f"Formulation IV, p = {cfg.p}, m = {cfg.m}, dt = {cfg.dt:g} s, Radau degree "
-          f"{cfg.collocation_degree} x {cfg.collocation_elements} element(s), soft V bounds "
-          f"(penalty {cfg.soft_penalty:g} per V), model nx = {model.nx}, nz = {model.nz}; "
+          f"{cfg.collocation_degree} x {cfg.collocation_elements} element(s), "
+          + (f"soft V bounds (penalty {cfg.soft_penalty:g} per V)" if cfg.soft_constraints
+             else "hard V bounds") + f", model nx = {model.nx}, nz = {model.nz}; "
           "prediction_check off (the machine may be loaded: read the ratios)", flush=True)
     variants: dict[str, Any] = {}
 
@@ -489,17 +495,19 @@ def main() -> None:
     print(f"\n2. step (solve) time [ms], all controllers at every sample of lionmpc-coll's "
           f"loop ({len(times['lionmpc-coll'])} samples, order rotating; "
           f"{time.perf_counter() - t0:.0f} s); ratios: of the medians / median of the "
-          "per-step ratios")
+          "per-step ratios; max |dU| of the inputs each would apply against lionmpc-coll "
+          "and lionmpc-sqp [A/m^2]")
     print(f"{'controller':22s} {'median':>8s} {'p95':>8s} {'max':>8s} {'/coll':>6s} "
-          f"{'/coll ps':>8s} {'/sqp':>6s} {'/sqp ps':>8s} {'max|dU|':>9s}")
+          f"{'/coll ps':>8s} {'/sqp':>6s} {'/sqp ps':>8s} {'max|dU|':>9s} {'vs sqp':>9s}")
     tc, tq = times["lionmpc-coll"], times["lionmpc-sqp"]
     for name, t in times.items():
         s = stats(t)
         du = float(np.max(np.abs(inputs[name] - inputs["lionmpc-coll"])))
+        du_sqp = float(np.max(np.abs(inputs[name] - inputs["lionmpc-sqp"])))
         print(f"{name:22s} {1e3 * s['median']:8.2f} {1e3 * s['p95']:8.2f} "
               f"{1e3 * s['max']:8.2f} {s['median'] / np.median(tc):6.2f} "
               f"{np.median(t / tc):8.2f} {s['median'] / np.median(tq):6.2f} "
-              f"{np.median(t / tq):8.2f} {du:9.2e}")
+              f"{np.median(t / tq):8.2f} {du:9.2e} {du_sqp:9.2e}")
     print("\nwhere the time goes in the lockstep run (median per step [ms]): the step call, "
           "IPOPT's t_wall_total, of it the function evaluations and the rest (IPOPT's own "
           "linear algebra), and the call's overhead outside IPOPT")
