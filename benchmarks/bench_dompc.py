@@ -79,8 +79,8 @@ from lionmpc.control.controller import ControlMove
 from lionmpc.control.transcription import StepSolution, Transcription
 from lionmpc.models.dae import DAEModel
 
-#: what ``DoMPCController`` supports of an NMPCConfig (checked before building)
-_UNSUPPORTED = {"constraint_substeps": 1, "output_correction": "off", "rti": False,
+#: the only values of these NMPCConfig fields ``DoMPCController`` supports (checked first)
+_ONLY = {"constraint_substeps": 1, "output_correction": "off", "rti": False,
                 "jit": False, "solver": "ipopt"}
 
 
@@ -137,6 +137,11 @@ class DoMPCController:
             every iteration (``stats()["iterations"]["regularization_size"]`` 1e-4, 3e-5,
             ... against 0 for lionmpc's NLP). A diagnostic of the time difference.
 
+    With m < p, do-mpc's start-of-interval rows also stand at the intervals i >= m, where
+    the input does not change: they repeat the previous interval's end row (same x, u and
+    algebraic equation), so the feasible set is lionmpc's; only a violated soft bound
+    there would be penalized twice.
+
     Per step, ``self.timing`` gets ``(make_step wall, IPOPT t_wall_total, of it the
     function evaluations)`` [s] (the last two NaN/0 without ``record_time``).
     """
@@ -148,7 +153,7 @@ class DoMPCController:
 
     def _build(self, model: DAEModel, config: NMPCConfig, constraint_points: str,
                ipopt: str, fix_unused: bool) -> None:
-        for name, allowed in _UNSUPPORTED.items():
+        for name, allowed in _ONLY.items():
             if getattr(config, name) != allowed:
                 raise ValueError(f"DoMPCController supports {name}={allowed!r} only, got "
                                  f"{getattr(config, name)!r}")

@@ -110,6 +110,11 @@ def test_unused_variables_cause_the_hessian_regularization(bench, tf_model, tf_x
     assert not np.any(reg[True]) and not np.any(reg["lionmpc"])
 
 
+def test_ipopt_options_are_lionmpcs(bench, tf_model):
+    cfg = dataclasses.replace(_tf_config(3), solver_options={"record_time": True})
+    assert bench.lionmpc_ipopt_options(cfg) == NMPC(tf_model, cfg).transcription._nlp_options()
+
+
 def test_unsupported_settings_refused_before_building(bench, tf_model):
     cfg = dataclasses.replace(_tf_config(3), constraint_substeps=2, collocation_elements=2)
     with pytest.raises(ValueError, match="constraint_substeps=1"):
