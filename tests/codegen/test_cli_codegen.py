@@ -31,12 +31,15 @@ def test_codegen_bad_usage_exits_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_codegen_nmpc_writes_feedback_and_preparation(tmp_path, capsys):
+def test_codegen_nmpc_writes_the_rti_controller(tmp_path, capsys):
     out = tmp_path / "nmpc"
     assert main(["codegen", "--what", "nmpc", "--formulation", "IV", "--out", str(out),
                  "--name", "ctl"]) == 0
     info = json.loads((out / "export.json").read_text())
-    assert info["functions"][0] == "nmpc_feedback" and len(info["functions"]) == 2
-    hdr = (out / "ctl.h").read_text()
-    assert "int lionmpc_nmpc_feedback(const double* const in[], double* const out[]);" in hdr
-    assert "#define LIONMPC_NMPC_FEEDBACK_OUT_NNZ_0 1  /* u */" in hdr
+    assert info["functions"] == ["ctl_fb", "ctl_fb_soft", "ctl_preparation"]
+    assert "ctl_rti.c" in info["files"] and "ctl_rti.h" in info["files"]
+    hdr = (out / "ctl_rti.h").read_text()
+    assert "int lionmpc_ctl_prepare(void);" in hdr
+    assert f"#define LIONMPC_CTL_STATE_SIZE {info['state_size']}" in hdr
+    assert "#define LIONMPC_CTL_NU 1" in hdr
+    assert "#define LIONMPC_CTL_FB_OUT_NNZ_0 1  /* u */" in (out / "ctl.h").read_text()

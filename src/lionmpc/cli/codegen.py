@@ -5,18 +5,21 @@ Radau IIA stepper :func:`lionmpc.codegen.radau_step` over ``--dt`` seconds
 (``--elements`` finite elements of ``--degree`` stages), inputs ``x0`` (differential
 state), ``z0`` (algebraic guess), ``u`` (current density [A/m^2], > 0 charges),
 outputs ``xf``, ``zf`` and ``residual`` (the largest collocation residual: the step is
-valid when it is below 1e-8). ``--what nmpc`` exports the real-time-iteration NMPC
-step of the paper study's ``--formulation`` (``transcription="sqp"``, ``rti=True``, on
-the study's controller model; :mod:`lionmpc.codegen.nmpc`): ``nmpc_feedback`` (the
-prepared linearization and the sample's state -> the input to apply, by a ``qrqp`` QP;
-status 1 when the QP failed) and the ``prepare`` function of the next sample.
+valid when it is below 1e-8). ``--what nmpc`` exports the whole real-time-iteration
+NMPC step of the paper study's ``--formulation`` (``transcription="sqp"``, ``rti=True``,
+on the study's controller model; :mod:`lionmpc.codegen.rti`): the feedback (the
+bound-exact QP, the soft QP as its fallback, each certified by its KKT error) and the
+preparation of the next sample (Newton solves, sensitivities, condensing), behind the
+controller API ``NAME_rti.h`` (``lionmpc_NAME_init(state)``, ``lionmpc_NAME_feedback(x0,
+u_prev, v_set, y_bias, backoff, u)``, ``lionmpc_NAME_prepare()``; static memory).
 
 Writes into ``--out``: ``NAME_casadi.c/.h`` (CasADi's code), ``NAME.h`` / ``NAME.c``
-(the API: ``lionmpc_<f>_init``, ``lionmpc_<f>(in, out)`` returning the status,
-``lionmpc_<f>_free``; static work memory, no allocation in the step), ``main.c`` (a
-harness reading the inputs from stdin or a file and printing the outputs) and
-``export.json`` (functions, work sizes, and with ``--build`` the code and data bytes).
-``--build`` compiles the harness with ``--compiler`` and measures the sizes.
+(the API of each function: ``lionmpc_<f>_init``, ``lionmpc_<f>(in, out)`` returning the
+status, ``lionmpc_<f>_free``; static work memory, no allocation in the step), for
+``plant`` ``main.c`` (a harness reading the inputs from stdin or a file and printing the
+outputs), for ``nmpc`` ``NAME_rti.h/.c``, and ``export.json`` (functions, work sizes, and
+with ``--build`` the code and data bytes). ``--build`` compiles (``plant``: the harness;
+``nmpc``: the shared library ``libNAME.so``) with ``--compiler`` and measures the sizes.
 
 Exit codes: 0 written; 1 the export or its compilation failed; 2 bad usage.
 """
@@ -58,8 +61,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _functions(args: argparse.Namespace) -> list:
-    if args.what == "nmpc":
-        return _nmpc_functions(args)
     from lionmpc.cli.simulate import load_cell_parameters
     from lionmpc.codegen.radau import radau_step
     from lionmpc.models.p2d import P2DCell, P2DDiscretization
@@ -76,36 +77,45 @@ def _functions(args: argparse.Namespace) -> list:
                        name=f"{args.name}_plant")]
 
 
-def _nmpc_functions(args: argparse.Namespace) -> list:
-    """The RTI feedback and preparation of the paper study's Formulation ``--formulation``
-    (``transcription="sqp"``, ``rti=True``) on its controller model."""
+def _nmpc_transcription(args: argparse.Namespace) -> Any:
+    """The RTI ``SQPTranscription`` of the paper study's Formulation ``--formulation`` on
+    its controller model."""
     import dataclasses
 
-    from lionmpc.codegen.nmpc import nmpc_functions
     from lionmpc.control import NMPC
     from lionmpc.studies.p2d import P2DStudy
 
     study = P2DStudy()
     _, model_cell = study.cells()
     cfg = dataclasses.replace(study.config(args.formulation), transcription="sqp", rti=True)
-    return nmpc_functions(NMPC(model_cell.dae, cfg).transcription)
+    return NMPC(model_cell.dae, cfg).transcription
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``lionmpc codegen``; returns the exit code."""
     from lionmpc.codegen.export import ExportError, compile_harness, export_c, object_size
 
-    funs = _functions(args)
     out = Path(args.out)
     try:
-        res = export_c(funs, out, name=args.name)
+        if args.what == "nmpc":
+            from lionmpc.codegen.rti import build_library, export_rti
+
+            exp = export_rti(_nmpc_transcription(args), out, name=args.name)
+            res, sources = exp.export, exp.sources
+            files = [p.name for p in (*sources, res.header, exp.header)]
+        else:
+            res = export_c(_functions(args), out, name=args.name)
+            sources = res.sources
+            files = [p.name for p in (*sources, res.header)]
         info: dict[str, Any] = {"what": args.what, "functions": list(res.functions),
-                                "work": res.work,
-                                "files": [p.name for p in (*res.sources, res.header)]}
+                                "work": res.work, "files": files}
+        if args.what == "nmpc":
+            info["state_size"] = exp.state_size
         if args.build:
-            exe = compile_harness(res, args.compiler)
-            info["harness"] = exe.name
-            info["size_bytes"] = object_size(res, args.compiler)
+            built = (build_library(exp, args.compiler) if args.what == "nmpc"
+                     else compile_harness(res, args.compiler))
+            info["built"] = built.name
+            info["size_bytes"] = object_size(res, args.compiler, sources=sources)
     except ExportError as err:
         print(f"lionmpc codegen: error: {err}", file=sys.stderr)
         return 1

@@ -240,17 +240,18 @@ def run_harness(exe: str | Path, inputs: Sequence[np.ndarray], timeout: float = 
     return int(lines[1]), np.array([float(v) for v in lines[2:]])
 
 
-def object_size(result: ExportResult, compiler: str = "gcc", flags: Sequence[str] = ("-O2",)
-                ) -> dict[str, int]:
+def object_size(result: ExportResult, compiler: str = "gcc", flags: Sequence[str] = ("-O2",),
+                sources: Sequence[Path] | None = None) -> dict[str, int]:
     """Bytes of code (``text``), initialized data (``data``) and zeroed static memory
-    (``bss``, the work arrays) of the exported functions compiled to one object file
-    (the harness excluded); ``ExportError`` without ``size`` (binutils)."""
+    (``bss``, the work arrays) of the exported functions (``sources``, default the
+    export's) compiled to object files (the harness excluded), summed; ``ExportError``
+    without ``size`` (binutils)."""
     size = shutil.which("size")
     if size is None:
         raise ExportError("the 'size' tool (binutils) is needed to measure code size")
     total = {"text": 0, "data": 0, "bss": 0}
-    for src in result.sources:
-        obj = src.with_suffix(".o")
+    for src in (result.sources if sources is None else sources):
+        obj = Path(src).with_suffix(".o")
         proc = subprocess.run([_compiler(compiler), *flags, "-c", str(src), "-o", str(obj)],
                               capture_output=True, text=True, check=False)
         if proc.returncode != 0:
