@@ -17,7 +17,8 @@ code-generable active-set solver) fails on it where the bounds become active: wi
 curvature every slack that leaves its bound needs its row active and vice versa, so most
 working sets have a singular KKT matrix, and after adding a row qrqp found no constraint
 whose removal restores regularity (``Sing 2``, no index) and stopped at its iteration limit
-(thin film, sample 10 of the acceptance loop; reproduced in ``tests/codegen``). Adding
+(measured on the thin film, sample 10 of the closed loop in ``tests/codegen``, with the
+QP's own sparsity; the same QP with dense matrices happened to succeed). Adding
 curvature to the slacks does not help (it then fails on 7-14 of 19 samples, and
 reports success with wrong solutions at large curvature). Instead the feedback solves
 
