@@ -7,7 +7,8 @@ plant driven by the C controller with the Python RTI controller (qpOASES) comput
 input at every sample: max relative input difference, the C feedback and preparation
 times (ctypes wall time of the call) against the Python ones (median, p95, max) and
 their ratios; then the C step repeated ``--repeat`` times at one fixed state (init,
-feedback, prepare) for a cleaner distribution.
+feedback, prepare) for a cleaner distribution, through ctypes and in the C harness
+(:mod:`lionmpc.codegen.rti_harness`: ``clock_gettime`` around the calls, no Python).
 
 The machine may be loaded: compare the ratios (all variants run in this process).
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from lionmpc.codegen.export import object_size
 from lionmpc.codegen.rti import CRTIController, build_library, c_closed_loop, export_rti
+from lionmpc.codegen.rti_harness import compile_rti_harness, run_rti_harness
 from lionmpc.control import NMPC
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
@@ -92,6 +94,12 @@ def run(form: str, steps: int, opt: str, repeat: int) -> None:
         tp.append(c.t_prepare if sf == 0 and c.prepare() == 0 else np.nan)
     print(f"  repeated x{repeat}: C feedback [ms] {_stats(tf)}")
     print(f"  repeated x{repeat}: C prepare  [ms] {_stats(tp)}")
+    run_h = run_rti_harness(compile_rti_harness(exp, lib, flags=(opt,)), state, xh,
+                            res.u_c[-1], v_set, zb, zb, repeats=repeat)
+    print(f"  C harness x{repeat} (clock_gettime, no Python): feedback median "
+          f"{run_h.feedback_us[0]:.1f} us, max {run_h.feedback_us[1]:.1f} us; prepare median "
+          f"{run_h.prepare_us[0] / 1e3:.2f} ms, max {run_h.prepare_us[1] / 1e3:.2f} ms "
+          f"(statuses {run_h.status_feedback}/{run_h.status_prepare})")
     c.close()
 
 

@@ -21,6 +21,7 @@ from lionmpc.codegen.nmpc import (
     qp_solution,
 )
 from lionmpc.codegen.rti import CRTIController, build_library, c_closed_loop, export_rti
+from lionmpc.codegen.rti_harness import compile_rti_harness, run_rti_harness
 from lionmpc.control import NMPC, NMPCConfig
 from lionmpc.models.simulator import Simulator
 
@@ -43,7 +44,8 @@ def test_c_rti_controller_applies_the_python_inputs_on_a_closed_loop(
         tf_model, tf_plant_model, tf_x0z0, tmp_path):
     ctrl = NMPC(tf_model, CFG)
     exp = export_rti(ctrl.transcription, tmp_path, name="tf")
-    c = CRTIController(build_library(exp), exp)
+    lib = build_library(exp)
+    c = CRTIController(lib, exp)
     res = c_closed_loop(ctrl, c, Simulator(tf_plant_model, 100.0), *tf_x0z0, 20)
     # the Python reference ran real-time iterations at every sample after the start-up
     assert all(s.startswith("rti") for s in res.py_status[1:]), res.py_status
@@ -58,6 +60,19 @@ def test_c_rti_controller_applies_the_python_inputs_on_a_closed_loop(
     # the 1e-6 relative on every applied input; measured 2.4e-12 (19 samples;
     # the C and Python closed loops drift apart by round-off only)
     assert np.max(_rel(res.u_c[1:], res.u_py[1:])) <= 1e-6
+    # the C harness (no Python) computes the same step from the last prepared state, at
+    # a measured state 1 % off the predicted one
+    state = c.state()
+    x0 = state[exp.offsets["S"][0]:exp.offsets["S"][0] + exp.sizes.nx] * 1.01
+    data = (x0, res.u_c[-1], np.full((1, CFG.p), 0.9), np.zeros(1), np.zeros(1))
+    u_ct, st = c.feedback(*data)
+    phase = c.phase  # 2: the state 1 % off violates the z bound, the soft QP is needed
+    assert st == 0 and c.prepare() == 0 and phase in (1, 2)
+    run = run_rti_harness(compile_rti_harness(exp, lib), state, *data, repeats=3)
+    assert (run.status_feedback, run.status_prepare, run.phase) == (0, 0, phase)
+    np.testing.assert_array_equal(run.u, u_ct)  # the same compiled code, bit for bit
+    assert 0 < run.feedback_us[0] <= run.feedback_us[1]
+    assert 0 < run.prepare_us[0] <= run.prepare_us[1]
 
 
 def test_bound_exact_qp_is_the_soft_qp_solution_and_falls_back_when_infeasible(tf_model):
@@ -132,3 +147,15 @@ def test_nmpc_functions_are_the_feedbacks_and_the_preparation(tf_model):
     assert preparation_function(tr).name_out()[-4:] == ["Us_next", "S_next", "K_next", "res"]
     hard_only = NMPC(tf_model, dataclasses.replace(CFG, soft_constraints=False))
     assert feedback_functions(hard_only.transcription)[1] is None
+
+
+def test_wrong_controllers_are_refused_before_any_work(tf_model, tmp_path):
+    coll = NMPC(tf_model, dataclasses.replace(CFG, transcription="collocation", rti=False))
+    with pytest.raises(TypeError, match="SQPTranscription"):
+        export_rti(coll.transcription, tmp_path)
+    with pytest.raises(ValueError, match="rti=True"):
+        c_closed_loop(coll, None, Simulator(tf_model, 100.0), np.zeros(1), np.zeros(1), 5)
+    with pytest.raises(ValueError, match="n_steps"):
+        c_closed_loop(NMPC(tf_model, CFG), None, Simulator(tf_model, 100.0), np.zeros(1),
+                      np.zeros(1), 1)
+    assert not any(tmp_path.iterdir())
