@@ -24,8 +24,13 @@ import time
 
 import numpy as np
 
-from lionmpc.codegen.export import object_size
-from lionmpc.codegen.rti import CRTIController, build_library, c_closed_loop, export_rti
+from lionmpc.codegen.rti import (
+    CRTIController,
+    build_library,
+    c_closed_loop,
+    export_rti,
+    library_size,
+)
 from lionmpc.codegen.rti_harness import compile_rti_harness, run_rti_harness
 from lionmpc.control import NMPC
 from lionmpc.estimation.state_map import P2DStateMap
@@ -53,7 +58,7 @@ def run(form: str, steps: int, opt: str, repeat: int) -> None:
     t1 = time.perf_counter()
     lib = build_library(exp, flags=(opt,))
     t2 = time.perf_counter()
-    size = object_size(exp.export, flags=(opt,), sources=exp.sources)
+    size = library_size(exp)
     src_bytes = sum(p.stat().st_size for p in exp.sources)
     print(f"\n== Formulation {form}: {exp.sizes}")
     print(f"export {t1 - t0:.2f} s, gcc {opt} {t2 - t1:.1f} s; sources {src_bytes} B, "

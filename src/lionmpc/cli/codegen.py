@@ -19,7 +19,9 @@ status, ``lionmpc_<f>_free``; static work memory, no allocation in the step), fo
 ``plant`` ``main.c`` (a harness reading the inputs from stdin or a file and printing the
 outputs), for ``nmpc`` ``NAME_rti.h/.c``, and ``export.json`` (functions, work sizes, and
 with ``--build`` the code and data bytes). ``--build`` compiles (``plant``: the harness;
-``nmpc``: the shared library ``libNAME.so``) with ``--compiler`` and measures the sizes.
+``nmpc``: the shared library ``libNAME.so`` and the C timing harness
+``NAME_rti_harness``, :mod:`lionmpc.codegen.rti_harness`) with ``--compiler`` and
+measures the sizes.
 
 Exit codes: 0 written; 1 the export or its compilation failed; 2 bad usage.
 """
@@ -101,21 +103,26 @@ def run(args: argparse.Namespace) -> int:
             from lionmpc.codegen.rti import build_library, export_rti
 
             exp = export_rti(_nmpc_transcription(args), out, name=args.name)
-            res, sources = exp.export, exp.sources
-            files = [p.name for p in (*sources, res.header, exp.header)]
+            res = exp.export
+            files = [p.name for p in (*exp.sources, res.header, exp.header)]
         else:
             res = export_c(_functions(args), out, name=args.name)
-            sources = res.sources
-            files = [p.name for p in (*sources, res.header)]
+            files = [p.name for p in (*res.sources, res.header)]
         info: dict[str, Any] = {"what": args.what, "functions": list(res.functions),
                                 "work": res.work, "files": files}
         if args.what == "nmpc":
             info["state_size"] = exp.state_size
-        if args.build:
-            built = (build_library(exp, args.compiler) if args.what == "nmpc"
-                     else compile_harness(res, args.compiler))
-            info["built"] = built.name
-            info["size_bytes"] = object_size(res, args.compiler, sources=sources)
+        if args.build and args.what == "nmpc":
+            from lionmpc.codegen.rti import library_size
+            from lionmpc.codegen.rti_harness import compile_rti_harness
+
+            lib = build_library(exp, args.compiler)
+            exe = compile_rti_harness(exp, lib, args.compiler)
+            info["built"] = [lib.name, exe.name]
+            info["size_bytes"] = library_size(exp)
+        elif args.build:
+            info["built"] = [compile_harness(res, args.compiler).name]
+            info["size_bytes"] = object_size(res, args.compiler)
     except ExportError as err:
         print(f"lionmpc codegen: error: {err}", file=sys.stderr)
         return 1

@@ -228,16 +228,44 @@ def export_rti(transcription: Any, folder: str | Path, name: str = "nmpc") -> RT
 
 def build_library(exp: RTIExport, compiler: str = "gcc", flags: Sequence[str] = ("-O2",),
                   timeout: float = 900.0) -> Path:
-    """Compile the controller into ``folder/lib<name>.so`` (``-shared -fPIC``)."""
+    """Compile the controller's sources into object files (``-fPIC``, kept beside them for
+    :func:`library_size`) and link them into ``folder/lib<name>.so``."""
     path = shutil.which(compiler)
     if path is None:
         raise ExportError(f"C compiler {compiler!r} not found")
+    objects = []
+    for src in exp.sources:
+        obj = src.with_suffix(".o")
+        _run([path, *flags, "-fPIC", "-c", str(src), "-o", str(obj)], timeout)
+        objects.append(str(obj))
     lib = exp.export.folder / f"lib{exp.name}.so"
-    cmd = [path, *flags, "-shared", "-fPIC", "-o", str(lib), *map(str, exp.sources), "-lm"]
+    _run([path, *flags, "-shared", "-o", str(lib), *objects, "-lm"], timeout)
+    return lib
+
+
+def _run(cmd: list[str], timeout: float) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     if proc.returncode != 0:
         raise ExportError(f"{' '.join(cmd)} failed: {proc.stderr.strip()[-2000:]}")
-    return lib
+
+
+def library_size(exp: RTIExport) -> dict[str, int]:
+    """Bytes of code (``text``), initialized data (``data``) and zeroed static memory
+    (``bss``: work arrays and state buffers) of the object files :func:`build_library`
+    compiled, summed (``size``, binutils)."""
+    size = shutil.which("size")
+    if size is None:
+        raise ExportError("the 'size' tool (binutils) is needed to measure code size")
+    total = {"text": 0, "data": 0, "bss": 0}
+    for src in exp.sources:
+        obj = src.with_suffix(".o")
+        if not obj.exists():
+            raise ExportError(f"{obj} not found: build_library first")
+        rows = subprocess.run([size, str(obj)], capture_output=True, text=True,
+                              check=True).stdout.splitlines()
+        for k, v in zip(("text", "data", "bss"), rows[1].split()[:3], strict=True):
+            total[k] += int(v)
+    return total
 
 
 _DP = ctypes.POINTER(ctypes.c_double)
