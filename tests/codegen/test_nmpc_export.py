@@ -159,3 +159,17 @@ def test_wrong_controllers_are_refused_before_any_work(tf_model, tmp_path):
         c_closed_loop(NMPC(tf_model, CFG), None, Simulator(tf_model, 100.0), np.zeros(1),
                       np.zeros(1), 1)
     assert not any(tmp_path.iterdir())
+
+
+@needs_gcc
+def test_compiled_transcription_functions_are_refused(tf_model, tmp_path):
+    # NMPCConfig(jit=True) replaces the Functions by compiled libraries (casadi.external),
+    # which cannot be generated again: said before anything is written
+    from lionmpc.codegen import FunctionCache
+
+    tr = NMPC(tf_model, CFG).transcription
+    fb = FunctionCache(tmp_path / "cache").compile(tr.fns.feedback, ())
+    tr.fns = dataclasses.replace(tr.fns, feedback=fb)
+    with pytest.raises(ValueError, match="jit=False"):
+        export_rti(tr, tmp_path / "out")
+    assert not (tmp_path / "out").exists()

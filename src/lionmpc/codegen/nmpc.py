@@ -23,10 +23,10 @@ curvature to the slacks does not help (it then fails on 7-14 of 19 samples, and
 reports success with wrong solutions at large curvature). Instead the feedback solves
 
 1. the *bound-exact* QP: the same QP without slacks (rows as hard constraints), strictly
-   convex in the moves; by the exact-penalty argument, when it is feasible and its row
-   multipliers are at most ``c``, ``(dU, s = 0)`` with slack multipliers ``side * lam - c``
-   satisfies the soft QP's KKT conditions: it *is* the soft QP's solution (unique in
-   ``dU``);
+   convex in the moves when the condensed residual Jacobian has full column rank; by the
+   exact-penalty argument, when it is feasible and its row multipliers are at most
+   ``c``, ``(dU, s = 0)`` with slack multipliers ``side * lam - c`` satisfies the soft
+   QP's KKT conditions: it *is* the soft QP's solution (unique in ``dU``);
 2. only if that certificate fails (linearized bounds infeasible, or a multiplier above
    ``c``), the soft QP itself by ``qrqp``.
 
@@ -121,7 +121,9 @@ def _check(transcription: Any) -> None:
     if not isinstance(transcription, SQPTranscription):
         raise TypeError("transcription must be an SQPTranscription (NMPCConfig("
                         f"transcription='sqp')), got {type(transcription).__name__}")
-    if transcription.fns.feedback.is_a("external"):
+    fns = transcription.fns
+    if any(getattr(fns, k).class_name() == "External" for k in ("feedback", "prepare",
+                                                                 "evaluate")):
         raise ValueError("the transcription's Functions are compiled (NMPCConfig.jit=True): "
                          "build it with jit=False to generate C code")
 
