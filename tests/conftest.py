@@ -37,3 +37,14 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     if path and report.skipped and report.when in ("setup", "call"):
         with open(path, "a", encoding="utf-8") as f:
             f.write(report.nodeid + "\n")
+
+
+def pytest_collectreport(report: pytest.CollectReport) -> None:
+    """The same for a module skipped at import (``pytest.importorskip`` at module level):
+    its collection report is skipped, no test report is (runs in xdist workers too)."""
+    import os
+
+    path = os.environ.get("LIONMPC_CI_SKIPPED")
+    if path and report.skipped and report.nodeid:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(report.nodeid + "\n")
