@@ -1,7 +1,9 @@
 """The NMPC step in C on the thin film: the whole RTI step (feedback QP and preparation),
 compiled with gcc and loaded through ctypes, drives a closed loop and applies the
 Python RTI controller's inputs; the bound-exact QP solves the sample where qrqp alone
-failed on the slack QP; the QP certificate rejects wrong points."""
+failed on the slack QP, the elastic sequence the samples where a row multiplier exceeds
+the penalty (where qrqp on the slack QP failed too), both equal to qpOASES on the slack
+QP; the QP certificate rejects wrong points; a failed C feedback leaves no stale state."""
 
 from __future__ import annotations
 
@@ -12,12 +14,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from lionmpc.codegen.export import ExportError
 from lionmpc.codegen.nmpc import (
     KKT_TOL,
+    elastic_iterations,
     feedback_functions,
     kkt_error,
     nmpc_functions,
     preparation_function,
+    prepared_state,
     qp_solution,
 )
 from lionmpc.codegen.rti import CRTIController, build_library, c_closed_loop, export_rti
@@ -66,13 +71,54 @@ def test_c_rti_controller_applies_the_python_inputs_on_a_closed_loop(
     x0 = state[exp.offsets["S"][0]:exp.offsets["S"][0] + exp.sizes.nx] * 1.01
     data = (x0, res.u_c[-1], np.full((1, CFG.p), 0.9), np.zeros(1), np.zeros(1))
     u_ct, st = c.feedback(*data)
-    phase = c.phase  # 2: the state 1 % off violates the z bound, the soft QP is needed
-    assert st == 0 and c.prepare() == 0 and phase in (1, 2)
+    # measured: the state 1 % off makes the linearized z bound infeasible: the
+    # bound-exact QP fails, the elastic QP with every row released is certified (2 QPs)
+    assert st == 0 and c.prepare() == 0 and (c.phase, c.qp_count) == (2, 2)
     run = run_rti_harness(compile_rti_harness(exp, lib), state, *data, repeats=3)
-    assert (run.status_feedback, run.status_prepare, run.phase) == (0, 0, phase)
+    assert (run.status_feedback, run.status_prepare, run.phase) == (0, 0, 2)
     np.testing.assert_array_equal(run.u, u_ct)  # the same compiled code, bit for bit
     assert 0 < run.feedback_us[0] <= run.feedback_us[1]
     assert 0 < run.prepare_us[0] <= run.prepare_us[1]
+    # a failed feedback (a NaN in the measured state: no QP is certified) leaves no
+    # stale state: every call is refused until init, which restores the controller
+    c.init(state)
+    bad = (np.full(exp.sizes.nx, np.nan), *data[1:])
+    u_bad, st = c.feedback(*bad)
+    assert (st, c.phase) == (1, 0) and not np.isfinite(c.kkt)
+    np.testing.assert_array_equal(u_bad, u_ct)  # u untouched
+    # the NaN releases no row (the elastic sequence stops after the bound-exact QP),
+    # then the slack QP: 2 QPs
+    assert c.qp_count == 2 < elastic_iterations(exp.sizes.n_slack)
+    assert c.feedback(*data)[1] == -2 and c.prepare() == -2
+    with pytest.raises(ExportError, match="no prepared state"):
+        c.state()
+    c.init(state)
+    u_again, st = c.feedback(*data)
+    assert st == 0 and c.phase == 2
+    np.testing.assert_array_equal(u_again, u_ct)
+
+
+@needs_gcc
+def test_c_controller_solves_the_elastic_qp_where_a_multiplier_exceeds_the_penalty(
+        tf_model, tmp_path):
+    # soft_penalty 1, y0 0.7: the bound-exact QP is feasible but a row multiplier (1.08)
+    # exceeds the penalty c; before the elastic sequence the C feedback returned 1 here
+    # (qrqp on the slack QP failed: KKT error 2.7e-3, |dU| off by 1e-2)
+    cfg = dataclasses.replace(CFG, soft_penalty=1.0)
+    ctrl = NMPC(tf_model, cfg)
+    base, ref = _sample(ctrl.transcription, 0.7)
+    exp = export_rti(ctrl.transcription, tmp_path, name="tfe")
+    c = CRTIController(build_library(exp), exp)
+    c.init(prepared_state(ctrl.transcription))
+    u, st = c.feedback(*base[11:])
+    assert st == 0 and c.phase == 2 and c.kkt <= KKT_TOL
+    assert c.qp_count == 2  # measured: one release of the rows, then certified
+    tr = ctrl.transcription
+    u_ref = np.clip((tr._prepared.it.Us[:, 0] + ref[:tr.lay.nu]) * tr.problem.u_scale,
+                    tr.problem.u_lb, tr.problem.u_ub)
+    # measured 1e-15; 1e-8 is the certificate's resolution
+    np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-8)
+    assert c.prepare() == 0
 
 
 def test_bound_exact_qp_is_the_soft_qp_solution_and_falls_back_when_infeasible(tf_model):
@@ -91,8 +137,8 @@ def test_bound_exact_qp_is_the_soft_qp_solution_and_falls_back_when_infeasible(t
     x0 = prepared.it.S[:, 0].copy()
     base = [*args, prepared.it.Us, prepared.it.S, x0, np.zeros(1), np.full((1, lay.p), 0.9),
             np.zeros(1), np.zeros(1)]
-    out, phase = qp_solution(hard, soft, base)
-    assert phase == 1 and out[3].item() <= KKT_TOL
+    out, phase, n_qp = qp_solution(hard, soft, base)
+    assert (phase, n_qp) == (1, 1) and out[3].item() <= KKT_TOL
     # the same QP by qpOASES (the Python controller's solver): same step
     fb = tr.fns.feedback
     q = fb(*args[:6], prepared.it.S[:, 0], prepared.it.Us, x0, np.zeros(1),
@@ -105,12 +151,14 @@ def test_bound_exact_qp_is_the_soft_qp_solution_and_falls_back_when_infeasible(t
     dU = (np.asarray(out[1]) - prepared.it.Us).ravel(order="F")
     np.testing.assert_allclose(dU, dU_ref, rtol=0, atol=1e-10)  # measured 1e-16
     # a back-off beyond what any input can meet: the bound-exact QP is infeasible, the
-    # soft QP takes over (phase 2) and the slacks become positive; checked against qpOASES
+    # elastic sequence takes over (phase 2: the violated rows released, one more QP) and
+    # the slacks become positive; checked against qpOASES
     bo = np.array([0.2])
     hard_args = [*base[:-1], bo]
-    out2, phase2 = qp_solution(hard, soft, hard_args)
-    assert float(hard(*hard_args)[3]) > KKT_TOL  # the certificate rejects the hard QP
-    assert phase2 == 2 and out2[3].item() <= KKT_TOL
+    out2, phase2, n_qp2 = qp_solution(hard, soft, hard_args)
+    E0 = np.zeros(tr.lay.n_rows)
+    assert float(hard(*hard_args, E0)[3]) > KKT_TOL  # the certificate rejects the hard QP
+    assert (phase2, n_qp2) == (2, 2) and out2[3].item() <= KKT_TOL
     q2 = fb(*args[:6], prepared.it.S[:, 0], prepared.it.Us, x0, np.zeros(1),
             np.full((1, lay.p), 0.9), np.zeros(1), bo)
     q2 = dict(zip(fb.name_out(), q2, strict=True))
@@ -121,10 +169,79 @@ def test_bound_exact_qp_is_the_soft_qp_solution_and_falls_back_when_infeasible(t
     np.testing.assert_allclose(dU2, ref2[:nU], rtol=0, atol=1e-8)
 
 
-def _tf_state(model):
+def _tf_state(model, y0=0.3):
     from lionmpc.models.thinfilm import thin_film_initial_state
 
-    return thin_film_initial_state(model, 0.3)
+    return thin_film_initial_state(model, y0)
+
+
+def _sample(tr, y0):
+    """A converged solve from ``y0``, then the feedback's arguments at the predicted state
+    and qpOASES' solution of the slack QP there: ``(args, x_ref)``."""
+    lay = tr.lay
+    sol = tr.solve(*_tf_state(tr.model, y0), np.zeros(1), np.full((lay.p, 1), 0.9))
+    assert sol.success
+    pr = tr._prepared
+    args = [np.asarray(pr.prep[k]) for k in ("rho0", "Jx", "Ju", "yb0", "Yx", "Yu", "Tx",
+                                             "Tu", "t")]
+    x0 = pr.it.S[:, 0].copy()
+    data = [x0, np.zeros(1), np.full((1, lay.p), 0.9), np.zeros(1), np.zeros(1)]
+    fb = tr.fns.feedback
+    q = dict(zip(fb.name_out(), fb(*args[:6], pr.it.S[:, 0], pr.it.Us, *data),
+                 strict=True))
+    qo = ca.conic("ref", "qpoases", {"h": fb.sparsity_out("h"), "a": fb.sparsity_out("a")},
+                  {"printLevel": "none"})
+    ref = qo(**{k: q[k] for k in ("h", "g", "a", "lba", "uba", "lbx", "ubx")})
+    assert qo.stats()["success"]
+    return [*args, pr.it.Us, pr.it.S, *data], np.asarray(ref["x"]).ravel()
+
+
+#: (soft_penalty, y0) where the bound-exact QP's certificate fails and qrqp on the slack
+#: QP failed too (the review's cases): the multiplier of a feasible row above c, or
+#: the linearized bound infeasible
+ELASTIC_CASES = [(1.0, 0.7), (0.1, 0.75), (0.1, 0.8), (0.01, 0.7), (0.01, 0.75),
+                 (0.01, 0.8)]
+
+
+@pytest.mark.parametrize(("penalty", "y0"), ELASTIC_CASES)
+def test_elastic_sequence_is_the_slack_qp_solution_where_qrqp_failed(tf_model, penalty,
+                                                                    y0):
+    tr = NMPC(tf_model, dataclasses.replace(CFG, soft_penalty=penalty)).transcription
+    hard, soft = feedback_functions(tr, name="tf_fb")
+    base, ref = _sample(tr, y0)
+    nU = tr.lay.nu * tr.lay.m
+    assert np.max(ref[nU:]) > 1e-3  # qpOASES: the slack QP's solution violates a row
+    assert float(hard(*base, np.zeros(tr.lay.n_rows))[3]) > KKT_TOL  # bound-exact rejected
+    # qrqp on the slack QP alone is not certified here (measured KKT error 2.7e-3..1.7e-2)
+    assert float(soft(*base)[3]) > KKT_TOL
+    out, phase, n_qp = qp_solution(hard, soft, base)
+    # measured: 2-5 QPs
+    assert phase == 2 and n_qp <= 5 and out[3].item() <= KKT_TOL
+    dU = (out[1] - base[9]).ravel(order="F")
+    np.testing.assert_allclose(dU, ref[:nU], rtol=0, atol=1e-8)  # measured <= 2.2e-15
+
+
+def test_certificate_is_not_loosened_by_the_penalty(tf_model):
+    # default penalty (c = 1e4 in the slacks' gradient): qpOASES' point is accepted, the
+    # same point with the first move shifted by 1e-6 is not (before the per-component
+    # scaling a 1e-3 shift was accepted, its error divided by 1 + |g| ~ 1e4)
+    tr = NMPC(tf_model, CFG).transcription
+    base, ref = _sample(tr, 0.7)
+    fb = tr.fns.feedback
+    q = dict(zip(fb.name_out(), fb(*base[:6], base[10][:, 0], base[9], *base[11:]),
+                 strict=True))
+    qp = [q[k] for k in ("h", "g", "a", "lba", "uba", "lbx", "ubx")]
+    # multipliers of the reference point from its active set, as qpOASES returns them
+    qo = ca.conic("ref", "qpoases", {"h": fb.sparsity_out("h"), "a": fb.sparsity_out("a")},
+                  {"printLevel": "none"})
+    r = qo(**dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), qp, strict=True)))
+    lam_x, lam_a = np.asarray(r["lam_x"]).ravel(), np.asarray(r["lam_a"]).ravel()
+    assert float(kkt_error(*qp, ref, lam_x, lam_a)) <= KKT_TOL
+    x = ref.copy()
+    d = 1e-6 if x[0] + 1e-6 <= float(q["ubx"][0]) else -1e-6
+    x[0] += d
+    # measured 1.2e-7 (before: 3.6e-12, accepted); 1e-7 gives 1.2e-8, the resolution
+    assert float(kkt_error(*qp, x, lam_x, lam_a)) > 10 * KKT_TOL
 
 
 def test_kkt_error_rejects_a_wrong_point():
@@ -134,16 +251,45 @@ def test_kkt_error_rejects_a_wrong_point():
     ok = float(kkt_error(h, g, a, e, e, -np.inf, 0.5, 0.5, 0.5, e))
     assert ok <= 1e-15
     assert float(kkt_error(h, g, a, e, e, -np.inf, 0.5, 0.4, 0.0, e)) >= 0.05  # not stationary
-    assert float(kkt_error(h, g, a, e, e, -np.inf, 0.5, 0.5, -0.5, e)) >= 0.1  # wrong sign
     assert float(kkt_error(h, g, a, e, e, -np.inf, 0.5, 0.6, 0.4, e)) >= 0.09  # infeasible by 0.1
-    assert float(kkt_error(h, g, a, e, e, -np.inf, 0.5, np.nan, 0.5, e)) == np.inf
+    # min 1/2 x^2 + x, x <= 0.5 at x = 0.5 with multiplier -1.5: stationary (0.5 + 1 -
+    # 1.5 = 0) and feasible, only the multiplier's sign is wrong (a lower-bound
+    # multiplier on an upper bound): complementarity rejects it, 1.5 min(inf, 1) / 2.5
+    g1 = ca.DM(1.0)
+    assert float(kkt_error(h, g1, a, e, e, -np.inf, 0.5, 0.5, -1.5, e)) == pytest.approx(0.6)
+    assert float(kkt_error(h, g1, a, e, e, -np.inf, 0.5, -1.0, 0.0, e)) <= 1e-15  # interior
+    # NaN anywhere fails the certificate (CasADi's fmax/mmax would drop it)
+    nan = np.nan
+    assert float(kkt_error(h, g, a, e, e, -np.inf, 0.5, nan, 0.5, e)) == np.inf
+    assert float(kkt_error(h, g, a, e, e, -np.inf, 0.5, 0.5, nan, e)) == np.inf
+    assert float(kkt_error(h, ca.DM(nan), a, e, e, -np.inf, 0.5, 0.5, 0.5, e)) == np.inf
+    assert float(kkt_error(ca.DM(nan), g, a, e, e, -np.inf, 0.5, 0.5, 0.5, e)) == np.inf
+    assert float(kkt_error(h, g, a, e, e, -np.inf, nan, 0.5, 0.5, e)) == np.inf
+    assert float(kkt_error(h, g, a, e, e, nan, 0.5, 0.5, 0.5, e)) == np.inf
+    # and a row's data
+    a1, one = ca.DM(1.0), ca.DM(1.0)
+    assert float(kkt_error(h, g, a1, -np.inf, 0.5, -np.inf, one, 0.5, 0.0, 0.5)) <= 1e-15
+    assert float(kkt_error(h, g, a1, -np.inf, nan, -np.inf, one, 0.5, 0.0, 0.5)) == np.inf
+    assert float(kkt_error(h, g, ca.DM(nan), -np.inf, 0.5, -np.inf, one, 0.5, 0.0,
+                           0.5)) == np.inf
+
+
+def test_nan_state_is_not_certified_by_any_phase(tf_model):
+    tr = NMPC(tf_model, CFG).transcription
+    hard, soft = feedback_functions(tr, name="tf_fb")
+    base, _ = _sample(tr, 0.7)
+    base[13] = np.full_like(base[13], np.nan)  # v_set: NaN in the gradient
+    out, phase, n_qp = qp_solution(hard, soft, base)
+    assert phase == 0 and out[3].item() == np.inf and n_qp == 2
 
 
 def test_nmpc_functions_are_the_feedbacks_and_the_preparation(tf_model):
     tr = NMPC(tf_model, CFG).transcription
     fns = nmpc_functions(tr)
     assert [f.name() for f in fns] == ["nmpc_feedback", "nmpc_feedback_soft", "nmpc_prepare"]
-    assert fns[0].name_out() == ["u", "Us_new", "S_new", "kkt"]
+    assert fns[0].name_out() == ["u", "Us_new", "S_new", "kkt", "E_next"]
+    assert fns[0].name_in()[-1] == "E" and fns[0].size1_in("E") == tr.lay.n_rows
+    assert fns[1].name_out() == ["u", "Us_new", "S_new", "kkt"]
     assert preparation_function(tr).name_out()[-4:] == ["Us_next", "S_next", "K_next", "res"]
     hard_only = NMPC(tf_model, dataclasses.replace(CFG, soft_constraints=False))
     assert feedback_functions(hard_only.transcription)[1] is None

@@ -64,6 +64,17 @@ FEEDBACK_IN = (*PREPARED, "Us", "S", "x0", "u_prev", "v_set", "y_bias", "backoff
 #: outputs of the feedback Functions
 FEEDBACK_OUT = ("u", "Us_new", "S_new", "kkt")
 
+#: inputs / outputs of the elastic feedback: the working set ``E`` (1: elastic row)
+ELASTIC_IN = (*FEEDBACK_IN, "E")
+ELASTIC_OUT = (*FEEDBACK_OUT, "E_next")
+
+#: the most QPs of the elastic sequence per feedback (bound-exact QP included)
+MAX_ELASTIC = 8
+
+#: a row violated by more than this (the QP's units) at the bound-exact QP's point
+#: becomes elastic
+VIOL_TOL = 1e-9
+
 #: a KKT error up to this accepts a QP solution
 KKT_TOL = 1e-8
 
@@ -74,20 +85,39 @@ NEWTON_TOL = NEWTON_FAIL
 def kkt_error(h: Any, g: Any, a: Any, lba: Any, uba: Any, lbx: Any, ubx: Any, x: Any,
               lam_x: Any, lam_a: Any) -> Any:
     """KKT error of ``min 1/2 x'hx + g'x, lba <= ax <= uba, lbx <= x <= ubx`` at ``(x,
-    lam_x, lam_a)`` (CasADi's sign convention: positive multipliers on upper bounds):
-    ``max(primal infeasibility, (stationarity, complementarity) / (1 + |g| + |lam|))``
-    (infinity norms), ``inf`` if anything is not finite."""
-    ax = ca.mtimes(a, x)
+    lam_x, lam_a)`` (CasADi's sign convention: positive multipliers on upper bounds), the
+    largest of
+
+    * primal infeasibility (absolute: the QP's own units),
+    * stationarity per component, ``|r_i| / (sum_j |h_ij| + |g_i| + |(hx)_i| +
+      |(a'lam_a)_i| + |lam_x,i|)`` with ``r = hx + g + a'lam_a + lam_x``: each
+      variable's residual relative to the terms of its own row (``sum_j |h_ij|``: the
+      gradient change of a unit step, in place of an absolute 1 that would not scale
+      with the cost), so that the penalty in the slacks' rows (``c = 1e4`` by default)
+      does not loosen the moves' rows (a row of zeros has ``r_i = 0``: error 0),
+    * complementarity per constraint, ``|lam_j| min(gap_j, 1) / (1 + |lam_j|)`` (for the
+      wrong-signed part of each multiplier the gap is the other bound's, i.e. a
+      multiplier of the wrong sign counts in full),
+
+    ``inf`` if any value (point, multipliers or data) is NaN or the point or multipliers
+    are infinite (``fmax``/``mmax`` would drop a NaN)."""
+    hx, ax, atl = ca.mtimes(h, x), ca.mtimes(a, x), ca.mtimes(a.T, lam_a)
     v, lb, ub = ca.vertcat(x, ax), ca.vertcat(lbx, lba), ca.vertcat(ubx, uba)
     lam = ca.vertcat(lam_x, lam_a)
     pr = ca.mmax(ca.fmax(ca.fmax(lb - v, v - ub), 0))
-    st = ca.norm_inf(ca.mtimes(h, x) + g + ca.mtimes(a.T, lam_a) + lam_x)
-    comp = ca.mmax(ca.vertcat(ca.fmax(lam, 0) * ca.fmin(ub - v, 1),
-                              ca.fmax(-lam, 0) * ca.fmin(v - lb, 1)))
-    scale = 1 + ca.norm_inf(g) + ca.norm_inf(lam)
-    err = ca.fmax(pr, ca.fmax(st, comp) / scale)
+    r = hx + g + atl + lam_x
+    h_row = ca.mtimes(ca.fabs(h), ca.DM.ones(h.size2(), 1))
+    st_scale = h_row + ca.fabs(g) + ca.fabs(hx) + ca.fabs(atl) + ca.fabs(lam_x)
+    st = ca.mmax(ca.fabs(r) / ca.fmax(st_scale, np.finfo(float).tiny))
+    comp = ca.mmax((ca.fmax(lam, 0) * ca.fmin(ub - v, 1) + ca.fmax(-lam, 0)
+                    * ca.fmin(v - lb, 1)) / (1 + ca.fabs(lam)))
+    err = ca.fmax(pr, ca.fmax(st, comp))
     finite = ca.sum1(ca.fabs(ca.vertcat(v, lam))) < np.inf
-    return ca.if_else(finite, err, np.inf)
+    # NaN anywhere in the data (x <= inf is false only for NaN; comparisons give 0/1)
+    data = ca.vertcat(ca.vec(h.nz[:]) if h.nnz() else ca.DM(0, 1), g,
+                      ca.vec(a.nz[:]) if a.nnz() else ca.DM(0, 1), lb, ub, r)
+    no_nan = ca.mmin(ca.vertcat(ca.le(data, np.inf), 1))
+    return ca.if_else(ca.logic_and(finite, no_nan), err, np.inf)
 
 
 @dataclass(frozen=True)
@@ -134,6 +164,7 @@ def _feedback(transcription: Any, name: str, soft_qp: bool) -> ca.Function:
     nU, nx, p = lay.nu * lay.m, lay.nx, lay.p
     fb_in = fb.name_in()
     prep_sp = transcription.fns.prepare
+    nsl = sz.n_slack
     ins = {}
     for k in FEEDBACK_IN:
         if k in PREPARED:
@@ -142,26 +173,57 @@ def _feedback(transcription: Any, name: str, soft_qp: bool) -> ca.Function:
             ins[k] = ca.MX.sym("S", nx, p)
         else:
             ins[k] = ca.MX.sym(k, fb.sparsity_in(fb_in.index(k)))
+    ins["E"] = ca.MX.sym("E", nsl)
     args = {k: ins[k] for k in fb_in if k in ins}
     args["s0"] = ins["S"][:, 0]
     q = fb.call(args)
     h, g, a = q["h"], q["g"], q["a"]
     lba, uba, lbx, ubx = q["lba"], q["uba"], q["lbx"], q["ubx"]
-    nsl = sz.n_slack
+    E_next = ca.MX(0, 1)
     if soft_qp or nsl == 0:
         qp = ca.conic(f"{name}_qp", "qrqp", {"h": h.sparsity(), "a": a.sparsity()},
                       QRQP_OPTIONS)
         sol = qp(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         w, lam_x, lam_a = sol["x"], sol["lam_x"], sol["lam_a"]
-    else:  # the bound-exact QP over the moves; the slacks' multipliers from stationarity
-        hU, gU, aU = h[:nU, :nU], g[:nU], a[:, :nU]
+    else:  # the elastic QP over the moves (E = 0: bound-exact); the rest from it
+        E = ins["E"]
+        side = np.array([float(r[3]) for r in lay.rows])
+        hU, gU, aU, gs = h[:nU, :nU], g[:nU], a[:, :nU], g[nU:]
+        # elastic rows: no bound, their penalty c * violation linear in the moves
+        gE = gU + aU.T @ (ca.DM(side) * E * gs)
+        lbE, ubE, bnd = [], [], []
+        for r in range(nsl):
+            on = E[r] > 0.5
+            if side[r] > 0:  # upper row y <= b
+                bnd.append(uba[r])
+                lbE.append(lba[r])
+                ubE.append(ca.if_else(on, np.inf, uba[r]))
+            else:            # lower row y >= b
+                bnd.append(lba[r])
+                lbE.append(ca.if_else(on, -np.inf, lba[r]))
+                ubE.append(uba[r])
+        lbE, ubE, bnd = ca.vertcat(*lbE), ca.vertcat(*ubE), ca.vertcat(*bnd)
         qp = ca.conic(f"{name}_qp", "qrqp", {"h": hU.sparsity(), "a": aU.sparsity()},
                       QRQP_OPTIONS)
-        sol = qp(h=hU, g=gU, a=aU, lba=lba, uba=uba, lbx=lbx[:nU], ubx=ubx[:nU])
-        lam_a = sol["lam_a"]
-        side = -a[:, nU:] @ ca.DM.ones(nsl, 1)   # the slack columns are -side_r e_r
-        w = ca.vertcat(sol["x"], ca.DM.zeros(nsl, 1))
-        lam_x = ca.vertcat(sol["lam_x"], side * lam_a - g[nU:])
+        sol = qp(h=hU, g=gE, a=aU, lba=lbE, uba=ubE, lbx=lbx[:nU], ubx=ubx[:nU])
+        dU = sol["x"]
+        viol = ca.DM(side) * (aU @ dU - bnd)  # > 0: the row violated by the moves
+        slack = E * ca.fmax(viol, 0)
+        lam_a = sol["lam_a"] + ca.DM(side) * E * gs  # the slack QP's row multipliers
+        w = ca.vertcat(dU, slack)
+        lam_x = ca.vertcat(sol["lam_x"], ca.DM(side) * lam_a - gs)
+        # the next working set: a bound-exact row whose multiplier exceeds the penalty
+        # becomes elastic, an elastic row the moves do not violate becomes bound-exact
+        # again (so that the next QP is feasible: this point satisfies its rows); if
+        # this QP failed (infeasible: the point violates a bound-exact row or an input
+        # bound), every row becomes elastic (the generated code returns no outputs
+        # then; its driver sets that working set itself)
+        sl = ca.DM(side) * lam_a
+        box = ca.fmax(ca.fmax(lbx[:nU] - dU, dU - ubx[:nU]), 0)
+        failed = ca.logic_or(ca.mmax(ca.vertcat((1 - E) * viol, box, 0)) > VIOL_TOL,
+                             ca.sum1(ca.fabs(ca.vertcat(dU, sol["lam_a"]))) >= np.inf)
+        E_keep = ca.if_else(E > 0.5, viol >= -VIOL_TOL, sl > gs)
+        E_next = ca.if_else(failed, ca.DM.ones(nsl), E_keep)
     kkt = kkt_error(h, g, a, lba, uba, lbx, ubx, w, lam_x, lam_a)
     dUs = w[:nU]
     Us_new = ins["Us"] + ca.reshape(dUs, lay.nu, lay.m)
@@ -175,19 +237,30 @@ def _feedback(transcription: Any, name: str, soft_qp: bool) -> ca.Function:
         S_new = ca.horzcat(ins["x0"], S[:, 1:] + ca.reshape(dS, nx, p - 1))
     else:
         S_new = ins["x0"]
-    return ca.Function(name, [ins[k] for k in FEEDBACK_IN], [u, Us_new, S_new, kkt],
-                       list(FEEDBACK_IN), list(FEEDBACK_OUT))
+    outs = [u, Us_new, S_new, kkt]
+    if soft_qp:
+        return ca.Function(name, [ins[k] for k in FEEDBACK_IN], outs, list(FEEDBACK_IN),
+                           list(FEEDBACK_OUT))
+    return ca.Function(name, [ins[k] for k in ELASTIC_IN], [*outs, E_next],
+                       list(ELASTIC_IN), list(ELASTIC_OUT))
 
 
 def feedback_functions(transcription: Any, name: str = "nmpc_feedback"
                        ) -> tuple[ca.Function, ca.Function | None]:
-    """``(bound-exact feedback, soft feedback)`` (see the module docstring); the second is
-    None when the problem has no slacks (hard bounds: the QP is the bound-exact one)."""
+    """``(elastic feedback, soft feedback)`` (see the module docstring); the second is
+    None when the problem has no slacks (hard bounds: the QP is the bound-exact one, and
+    the first Function's ``E`` is empty)."""
     _check(transcription)
     hard = _feedback(transcription, name, soft_qp=False)
     soft = (_feedback(transcription, f"{name}_soft", soft_qp=True)
             if sizes(transcription).n_slack else None)
     return hard, soft
+
+
+def elastic_iterations(n_slack: int) -> int:
+    """The most elastic QPs one feedback solves (the first is the bound-exact QP):
+    ``max(MAX_ELASTIC, 2 n_slack + 2)`` with slacks, 1 without."""
+    return max(MAX_ELASTIC, 2 * n_slack + 2) if n_slack else 1
 
 
 def preparation_function(transcription: Any, name: str = "nmpc_prepare") -> ca.Function:
@@ -248,17 +321,27 @@ def prepared_state(transcription: Any) -> np.ndarray:
 
 
 def qp_solution(hard: ca.Function, soft: ca.Function | None, args: list[Any]
-                ) -> tuple[list[np.ndarray], int]:
-    """The feedback as the generated C runs it, in CasADi's virtual machine:
-    ``(outputs of the accepted Function, phase)`` (phase 1 bound-exact, 2 soft, 0
-    neither accepted: then the soft Function's outputs)."""
-    out = [np.asarray(v, dtype=float) for v in hard(*args)]
-    if out[3].item() <= KKT_TOL:
-        return out, 1
+                ) -> tuple[list[np.ndarray], int, int]:
+    """The feedback as the generated C runs it, in CasADi's virtual machine (``args``:
+    the :data:`FEEDBACK_IN` values): ``(outputs of the accepted Function, phase, number
+    of QPs solved)``; phase 1 bound-exact, 2 elastic, 3 slack QP, 0 none accepted (then
+    the slack QP's outputs, or the last elastic ones without slacks)."""
+    n_e = hard.size1_in("E")
+    E = np.zeros(n_e)
+    n_qp = 0
+    for it in range(elastic_iterations(n_e)):
+        out = [np.asarray(v, dtype=float) for v in hard(*args, E)]
+        n_qp += 1
+        if out[3].item() <= KKT_TOL:
+            return out[:4], 1 if it == 0 else 2, n_qp
+        E_next = np.ravel(out[4])
+        if np.array_equal(E_next, E):
+            break
+        E = E_next
     if soft is None:
-        return out, 0
+        return out[:4], 0, n_qp
     out = [np.asarray(v, dtype=float) for v in soft(*args)]
-    return out, 2 if out[3].item() <= KKT_TOL else 0
+    return out, 3 if out[3].item() <= KKT_TOL else 0, n_qp + 1
 
 
 def nmpc_functions(transcription: Any) -> list[ca.Function]:

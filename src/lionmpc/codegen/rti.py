@@ -11,16 +11,25 @@ memory (two buffers, swapped by the preparation; no allocation)::
                                  const double* v_set, const double* y_bias,
                                  const double* backoff, double* u);  /* at the sample */
     int  lionmpc_<name>_prepare(void);               /* after u is applied */
-    int  lionmpc_<name>_phase(void);   /* QP of the last feedback: 1 bound-exact, 2 soft */
+    int  lionmpc_<name>_phase(void);   /* QP of the last feedback: 1 bound-exact,
+                                          2 elastic, 3 slack QP, 0 none certified */
+    int  lionmpc_<name>_qp_count(void);  /* QPs the last feedback solved */
     double lionmpc_<name>_kkt(void);   /* its KKT error */
     double lionmpc_<name>_residual(void);  /* largest Newton residual of the preparation */
     int  lionmpc_<name>_get_state(double* state);
     void lionmpc_<name>_free(void);
 
-Return values: 0 success; ``feedback`` 1 when neither QP is accepted (``u`` untouched:
-apply the previous plan), ``prepare`` 1 when a Newton solve failed (the state is then
-invalid: re-initialize from a converged solve), -1 init failed, -2 called out of order
-(``feedback`` needs a prepared state, ``prepare`` a feedback before it). The state
+The feedback solves the QPs of :func:`lionmpc.codegen.nmpc.qp_solution` (the bound-exact
+QP, the elastic sequence, the slack QP) until one is certified by its KKT error.
+
+Return values: 0 success; ``feedback`` 1 when no QP is certified, ``prepare`` 1 when a
+Newton solve failed; -1 init failed, -2 called out of order (``feedback`` needs a
+prepared state, ``prepare`` a successful feedback before it). **After a failure (1) the
+controller holds no valid state**: ``u`` is untouched, ``feedback``, ``prepare`` and
+``get_state`` return -2 until ``init``. The caller applies its own safe input for that
+sample (e.g. the next move of the last accepted plan, or a zero current) and
+re-initializes from a converged solve (:func:`c_closed_loop` applies the Python
+controller's input and re-initializes from its preparation). The state
 (``LIONMPC_<NAME>_STATE_SIZE`` doubles) is ``rho0, Jx, Ju, yb0, Yx, Yu, Tx, Tu, t, Us, S,
 K`` column-major (:func:`lionmpc.codegen.nmpc.prepared_state`); ``x0`` is the model state
 (``nx``), ``v_set`` the setpoints (``nv`` x ``p``, column-major), ``y_bias`` / ``backoff``
@@ -49,6 +58,7 @@ from lionmpc.codegen.nmpc import (
     NEWTON_TOL,
     PREPARED,
     RTISizes,
+    elastic_iterations,
     feedback_functions,
     preparation_function,
     prepared_state,
@@ -94,7 +104,10 @@ def _api(name: str, fb: str, fbs: str | None, prep: str, sz: RTISizes,
     h = [f"/* {name}_rti.h: lionmpc RTI NMPC controller (generated; see docs/codegen.md).",
          " * Per sample: feedback (state in, input out), apply the input, then prepare.",
          " * Return values: 0 success, 1 failure (see lionmpc.codegen.rti), -1 init failed,",
-         " * -2 called out of order. Static memory only; not reentrant. */",
+         " * -2 called out of order. After a failure (1) the controller holds no valid",
+         " * state: apply a safe input of your own and call init (from a converged",
+         " * solve) before the next feedback; until then every call returns -2.",
+         " * Static memory only; not reentrant. */",
          f"#ifndef {up}_RTI_H", f"#define {up}_RTI_H", "#ifdef __cplusplus", 'extern "C" {',
          "#endif"]
     for k, v in (("NX", sz.nx), ("NU", sz.nu), ("P", sz.p), ("M", sz.m), ("NK", sz.nk),
@@ -107,14 +120,17 @@ def _api(name: str, fb: str, fbs: str | None, prep: str, sz: RTISizes,
           f"int lionmpc_{name}_feedback(const double* x0, const double* u_prev, "
           "const double* v_set, const double* y_bias, const double* backoff, double* u);",
           f"int lionmpc_{name}_prepare(void);", f"int lionmpc_{name}_phase(void);",
+          f"int lionmpc_{name}_qp_count(void);",
           f"double lionmpc_{name}_kkt(void);", f"double lionmpc_{name}_residual(void);",
           f"int lionmpc_{name}_get_state(double* state);", f"void lionmpc_{name}_free(void);",
           "#ifdef __cplusplus", "}", "#endif", f"#endif /* {up}_RTI_H */", ""]
     o_in = [offsets[k][0] for k in (*PREPARED, "Us", "S")]
     o_out = [offsets[k][0] for k in (*PREPARED, "Us", "S", "K")]
-    soft_call = (f"    rc = lionmpc_{fbs}(in, out);\n"
-                 f"    phase = (rc == 0 && kkt <= {KKT_TOL!r}) ? 2 : 0;" if fbs
-                 else "    phase = 0;")
+    soft_call = (f"  if (!phase) {{  /* last resort: the slack QP by qrqp */\n    ++n_qp;\n"
+                 f"    rc = lionmpc_{fbs}(in, out);\n"
+                 f"    if (rc == 0 && kkt <= {KKT_TOL!r}) phase = 3;\n  }}" if fbs else "")
+    nsl = sz.n_slack
+    n_it = elastic_iterations(nsl)
     init_soft = f" || lionmpc_{fbs}_init()" if fbs else ""
     free_soft = f"  lionmpc_{fbs}_free();\n" if fbs else ""
     c = f"""/* {name}_rti.c: lionmpc RTI NMPC controller (generated). */
@@ -127,8 +143,9 @@ static double* cur = state_a;
 static double* nxt = state_b;
 static double it_us[{max(sz.nu * sz.m, 1)}], it_s[{max(sz.nx * sz.p, 1)}];
 static double u_buf[{max(sz.nu, 1)}];
+static double e_a[{max(nsl, 1)}], e_b[{max(nsl, 1)}];  /* elastic working sets */
 static double kkt = 0.0, res = 0.0;
-static int phase = 0, ready = 0;  /* ready: 0 none, 1 prepared, 2 fed back */
+static int phase = 0, n_qp = 0, ready = 0;  /* ready: 0 none, 1 prepared, 2 fed back */
 static const int off_in[{len(o_in)}] = {{{", ".join(map(str, o_in))}}};
 static const int off_out[{len(o_out)}] = {{{", ".join(map(str, o_out))}}};
 
@@ -141,9 +158,9 @@ int lionmpc_{name}_init(const double* state) {{
 
 int lionmpc_{name}_feedback(const double* x0, const double* u_prev, const double* v_set,
                      const double* y_bias, const double* backoff, double* u) {{
-  const double* in[{len(o_in) + 5}];
-  double* out[4];
-  int i, rc;
+  const double* in[{len(o_in) + 6}];
+  double* out[5];
+  int i, it, same, rc;
   if (ready != 1) return -2;
   for (i = 0; i < {len(o_in)}; ++i) in[i] = cur + off_in[i];
   in[{len(o_in)}] = x0;
@@ -151,17 +168,37 @@ int lionmpc_{name}_feedback(const double* x0, const double* u_prev, const double
   in[{len(o_in) + 2}] = v_set;
   in[{len(o_in) + 3}] = y_bias;
   in[{len(o_in) + 4}] = backoff;
+  in[{len(o_in) + 5}] = e_a;
   out[0] = u_buf;
   out[1] = it_us;
   out[2] = it_s;
   out[3] = &kkt;
-  rc = lionmpc_{fb}(in, out);
-  if (rc == 0 && kkt <= {KKT_TOL!r}) {{
-    phase = 1;
-  }} else {{
-{soft_call}
+  out[4] = e_b;
+  for (i = 0; i < {nsl}; ++i) e_a[i] = 0.0;  /* the bound-exact QP first */
+  phase = 0;
+  n_qp = 0;
+  for (it = 0; it < {n_it}; ++it) {{  /* the elastic sequence */
+    ++n_qp;
+    rc = lionmpc_{fb}(in, out);
+    if (rc == 0 && kkt <= {KKT_TOL!r}) {{
+      phase = it ? 2 : 1;
+      break;
+    }}
+    if (rc != 0) {{  /* the QP failed (no outputs): every row elastic */
+      for (i = 0; i < {nsl}; ++i) e_b[i] = 1.0;
+    }}
+    same = 1;
+    for (i = 0; i < {nsl}; ++i) {{
+      if (e_b[i] != e_a[i]) same = 0;
+      e_a[i] = e_b[i];
+    }}
+    if (same) break;
   }}
-  if (!phase) return 1;
+{soft_call}
+  if (!phase) {{  /* no certified QP: the prepared state is stale, re-initialize */
+    ready = 0;
+    return 1;
+  }}
   for (i = 0; i < {sz.nu}; ++i) u[i] = u_buf[i];
   ready = 2;
   return 0;
@@ -191,6 +228,7 @@ int lionmpc_{name}_prepare(void) {{
 }}
 
 int lionmpc_{name}_phase(void) {{ return phase; }}
+int lionmpc_{name}_qp_count(void) {{ return n_qp; }}
 double lionmpc_{name}_kkt(void) {{ return kkt; }}
 double lionmpc_{name}_residual(void) {{ return res; }}
 
@@ -285,8 +323,8 @@ class CRTIController:
         self.lib = ctypes.CDLL(str(Path(library).resolve()))
         self.exp, self.sizes, n = exp, exp.sizes, exp.name
         self._f = {k: getattr(self.lib, f"lionmpc_{n}_{k}") for k in
-                   ("init", "feedback", "prepare", "phase", "kkt", "residual", "get_state",
-                    "free")}
+                   ("init", "feedback", "prepare", "phase", "qp_count", "kkt", "residual",
+                    "get_state", "free")}
         for k in ("kkt", "residual"):
             self._f[k].restype = ctypes.c_double
         self._f["free"].restype = None
@@ -327,6 +365,11 @@ class CRTIController:
     @property
     def phase(self) -> int:
         return int(self._f["phase"]())
+
+    @property
+    def qp_count(self) -> int:
+        """QPs the last feedback solved (elastic sequence and slack QP)."""
+        return int(self._f["qp_count"]())
 
     @property
     def kkt(self) -> float:
