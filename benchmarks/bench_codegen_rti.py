@@ -78,7 +78,8 @@ def run(form: str, steps: int, opt: str, repeat: int) -> None:
     active = int(np.sum(np.abs(res.y_con_max[1:, i_v] - cfg.output_bounds["V"][1]) <= 2e-3))
     print(f"closed loop {steps} samples: max rel |du| {np.max(rel):.2e}; C statuses "
           f"{sorted(set(res.status_feedback[1:]))}/{sorted(set(res.status_prepare[1:]))}, "
-          f"QP phases {sorted(set(res.phase[1:]))}; V bound active in {active} plans")
+          f"QP phases {sorted(set(res.phase[1:]))}, QPs per feedback max "
+          f"{int(np.max(res.n_qp[1:]))}; V bound active in {active} plans")
     print(f"  C feedback      [ms] {_stats(res.t_feedback[1:])}")
     print(f"  Python feedback [ms] {_stats(res.t_py_feedback[1:])}")
     print(f"  C prepare       [ms] {_stats(res.t_prepare[1:])}")

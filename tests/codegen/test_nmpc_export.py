@@ -57,6 +57,7 @@ def test_c_rti_controller_applies_the_python_inputs_on_a_closed_loop(
     # every C step succeeded and solved the bound-exact QP (certified by its KKT error)
     assert np.all(res.status_feedback[1:] == 0) and np.all(res.status_prepare[1:] == 0)
     assert np.all(res.phase[1:] == 1) and np.all(res.kkt[1:] <= KKT_TOL)
+    assert np.all(res.n_qp[1:] == 1)  # the bound-exact QP only
     # the loop has both regimes: 11 samples on the upper current bound, then the z bound
     # limits the input (from sample 10 on, where the z bound enters the plan: there qrqp
     # on the slack QP had failed)

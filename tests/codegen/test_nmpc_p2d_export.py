@@ -41,6 +41,7 @@ def test_c_rti_step_drives_the_p2d_plant_with_the_python_inputs(tmp_path):
     assert all(s.startswith("rti") for s in res.py_status[1:]), res.py_status
     assert np.all(res.status_feedback[1:] == 0) and np.all(res.status_prepare[1:] == 0)
     assert np.all(res.phase[1:] == 1) and np.all(res.kkt[1:] <= KKT_TOL)
+    assert np.all(res.n_qp[1:] == 1)  # the bound-exact QP only
     # the 4.2 V bound is active in the plan (predicted V at its bound; RTI: within the
     # linearization error, measured 0.005-1.6 mV above) from sample 6 on: 24 samples,
     # with the current falling from 63 to 7 A/m^2

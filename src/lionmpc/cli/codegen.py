@@ -8,7 +8,7 @@ outputs ``xf``, ``zf`` and ``residual`` (the largest collocation residual: the s
 valid when it is below 1e-8). ``--what nmpc`` exports the whole real-time-iteration
 NMPC step of the paper study's ``--formulation`` (``transcription="sqp"``, ``rti=True``,
 on the study's controller model; :mod:`lionmpc.codegen.rti`): the feedback (the
-bound-exact QP, the soft QP as its fallback, each certified by its KKT error) and the
+bound-exact QP, then elastic QPs, then the slack QP, each certified by its KKT error) and the
 preparation of the next sample (Newton solves, sensitivities, condensing), behind the
 controller API ``NAME_rti.h`` (``lionmpc_NAME_init(state)``, ``lionmpc_NAME_feedback(x0,
 u_prev, v_set, y_bias, backoff, u)``, ``lionmpc_NAME_prepare()``; static memory).

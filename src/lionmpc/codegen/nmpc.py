@@ -7,8 +7,9 @@ plan, shift, Newton solves, linearization and condensing). This module writes bo
 CasADi Functions without Python in them (``fast_newton``, ``qrqp``), so that
 :func:`lionmpc.codegen.rti.export_rti` can generate the whole step as C:
 
-* :func:`feedback_functions`: ``(prepared..., Us, S, x0, u_prev, v_set, y_bias, backoff)
-  -> (u, Us_new, S_new, kkt)``, twice: the *bound-exact* QP and the *soft* QP (below);
+* :func:`feedback_functions`: the *elastic* feedback ``(prepared..., Us, S, x0, u_prev,
+  v_set, y_bias, backoff, E) -> (u, Us_new, S_new, kkt, E_next)`` and the *slack-QP*
+  feedback (the same without ``E``, ``E_next``);
 * :func:`preparation_function`: ``(Us, S, K) -> (prepared..., Us, S, K, res)``.
 
 **The QP.** The transcription's QP has one slack per bound row with the exact L1 penalty
@@ -21,19 +22,31 @@ whose removal restores regularity (``Sing 2``, no index) and stopped at its iter
 QP's own sparsity; the same QP with dense matrices happened to succeed). Adding
 curvature to the slacks does not help (it then fails on 7-14 of 19 samples, and
 reports success with wrong solutions at large curvature). Instead the feedback solves
+a sequence of QPs over the moves only (strictly convex when the condensed residual
+Jacobian has full column rank), for a working set ``E`` of *elastic* rows:
 
-1. the *bound-exact* QP: the same QP without slacks (rows as hard constraints), strictly
-   convex in the moves when the condensed residual Jacobian has full column rank; by the
-   exact-penalty argument, when it is feasible and its row multipliers are at most
-   ``c``, ``(dU, s = 0)`` with slack multipliers ``side * lam - c`` satisfies the soft
-   QP's KKT conditions: it *is* the soft QP's solution (unique in ``dU``);
-2. only if that certificate fails (linearized bounds infeasible, or a multiplier above
-   ``c``), the soft QP itself by ``qrqp``.
+1. ``E`` empty, the *bound-exact* QP: every row a hard constraint. By the exact-penalty
+   argument, when it is feasible and its row multipliers are at most ``c``, ``(dU, s =
+   0)`` with slack multipliers ``side * lam - c`` satisfies the slack QP's KKT
+   conditions: it *is* the slack QP's solution (unique in ``dU``);
+2. otherwise the *elastic* QPs (an exact-penalty active set): a row in ``E`` has no
+   bound, its penalty ``c * side * (y_r - b_r)`` enters the gradient (its slack is the
+   violation, its multiplier ``c``); the next ``E`` adds the bound-exact rows whose
+   multiplier exceeds ``c`` and drops the elastic rows the moves do not violate (so the
+   next QP is feasible: the current point satisfies its rows); a failed QP (infeasible
+   bound-exact rows) releases every row. At most :func:`elastic_iterations` QPs; the
+   sequence stops when ``E`` repeats;
+3. only if none is certified, the slack QP itself by ``qrqp``.
 
-Each returns ``kkt``, the soft QP's KKT error at the returned point (primal infeasibility,
-and stationarity and complementarity relative to ``1 + |g| + |lam|``; ``inf`` for non-finite
-values): qrqp's own success flag is not trusted (it is not returned by generated code, and
-qrqp claimed success on wrong points in the experiments above). ``kkt <= 1e-8`` accepts.
+Each returns ``kkt``, the slack QP's KKT error at the returned point (:func:`kkt_error`:
+primal infeasibility, stationarity per component relative to its own row's terms,
+complementarity; ``inf`` for NaN or infinite values): qrqp's own success flag is not
+trusted (it is not returned by generated code, and qrqp claimed success on wrong points
+in the experiments above). ``kkt <= 1e-8`` accepts. Measured on the thin film (5
+penalties 1e-3..1e4, 8 initial states, 3 back-offs, 2 state errors: 240 feedbacks):
+every one certified by phase 1 (30) or 2 (210, with 2-6 QPs), ``|dU - qpOASES| <=
+1.4e-14``; before (qrqp on the slack QP as phase 2) the feedback failed on 6 of the
+review's 20 (penalty 1e-2..1e4, 5 initial states), all with penalty <= 1.
 
 ``u`` is the input to apply (the first move in input units, clipped to the input bounds as
 :class:`~lionmpc.control.NMPC` clips it), ``Us_new``/``S_new`` the iterate after the
@@ -325,7 +338,10 @@ def qp_solution(hard: ca.Function, soft: ca.Function | None, args: list[Any]
     """The feedback as the generated C runs it, in CasADi's virtual machine (``args``:
     the :data:`FEEDBACK_IN` values): ``(outputs of the accepted Function, phase, number
     of QPs solved)``; phase 1 bound-exact, 2 elastic, 3 slack QP, 0 none accepted (then
-    the slack QP's outputs, or the last elastic ones without slacks)."""
+    the slack QP's outputs, or the last elastic ones without slacks). One difference:
+    where qrqp fails, the generated code returns no outputs and its driver releases
+    every row, here ``E_next`` does so when the failed QP's point violates a bound-exact
+    row or an input bound (a failure at a feasible point keeps the multipliers' rule)."""
     n_e = hard.size1_in("E")
     E = np.zeros(n_e)
     n_qp = 0

@@ -393,7 +393,8 @@ class CRTIController:
 class CLoopResult:
     """:func:`c_closed_loop`: per sample ``k`` the input the C controller applied
     (``u_c``; sample 0: the Python start-up solve's), the Python controller's (``u_py``),
-    their C statuses and QP phases (sample 0: -1), the Python statuses, the C times, the
+    their C statuses, QP phases and QP counts (sample 0: -1), the Python statuses, the C
+    times, the
     plant's largest output values over each interval (``y_max``, plant output order) and
     the Python plan's predicted extremes over the constraint points (``y_con_max``,
     ``y_con_min``, controller model output order)."""
@@ -403,6 +404,7 @@ class CLoopResult:
     status_feedback: np.ndarray
     status_prepare: np.ndarray
     phase: np.ndarray
+    n_qp: np.ndarray
     kkt: np.ndarray
     py_status: list[str]
     t_feedback: np.ndarray
@@ -444,7 +446,8 @@ def c_closed_loop(controller: Any, c_ctrl: CRTIController, plant: Any, x0: np.nd
     x = np.ravel(np.asarray(x0, dtype=float))
     z = model.consistent_algebraic(x, u_prev, z0)
     zero_b = np.zeros(sz.nb)
-    rec: dict[str, list] = {k: [] for k in ("u_c", "u_py", "sf", "sp", "ph", "kkt", "py",
+    rec: dict[str, list] = {k: [] for k in ("u_c", "u_py", "sf", "sp", "ph", "nq", "kkt",
+                                            "py",
                                             "tf", "tp", "tpf", "tpp", "ymax", "ycmax",
                                             "ycmin")}
     for k in range(n_steps):
@@ -462,18 +465,18 @@ def c_closed_loop(controller: Any, c_ctrl: CRTIController, plant: Any, x0: np.nd
         rec["ycmin"].append(np.min(y_con, axis=0) if y_con is not None else nan_y)
         if k == 0:
             c_ctrl.init(prepared_state(controller.transcription))
-            u, sf, sp, ph, kk, tf, tp = u_py, -1, -1, -1, np.nan, np.nan, np.nan
+            u, sf, sp, ph, nq, kk, tf, tp = u_py, -1, -1, -1, -1, np.nan, np.nan, np.nan
         else:
             v_set = np.asarray(prob.setpoint_horizon(t), dtype=float).T
             u_c, sf = c_ctrl.feedback(xh, u_prev, v_set, zero_b, zero_b)
-            ph, kk, tf = c_ctrl.phase, c_ctrl.kkt, c_ctrl.t_feedback
+            ph, nq, kk, tf = c_ctrl.phase, c_ctrl.qp_count, c_ctrl.kkt, c_ctrl.t_feedback
             sp = c_ctrl.prepare() if sf == 0 else -2
             tp = c_ctrl.t_prepare if sf == 0 else np.nan
             u = u_c if sf == 0 else u_py
             if sp != 0:  # re-initialize from the Python controller's preparation
                 c_ctrl.init(prepared_state(controller.transcription))
         for key, v in (("u_c", u), ("u_py", u_py), ("sf", sf), ("sp", sp), ("ph", ph),
-                       ("kkt", kk), ("tf", tf), ("tp", tp)):
+                       ("nq", nq), ("kkt", kk), ("tf", tf), ("tp", tp)):
             rec[key].append(v)
         Xs, Zs, z_start = plant.step_dense(x, z, u)
         y = [np.asarray(h(x, z_start, u)).ravel()] + [np.asarray(h(xs, zs, u)).ravel()
@@ -484,7 +487,8 @@ def c_closed_loop(controller: Any, c_ctrl: CRTIController, plant: Any, x0: np.nd
     return CLoopResult(
         u_c=np.array(rec["u_c"]), u_py=np.array(rec["u_py"]),
         status_feedback=np.array(rec["sf"]), status_prepare=np.array(rec["sp"]),
-        phase=np.array(rec["ph"]), kkt=np.array(rec["kkt"]), py_status=rec["py"],
+        phase=np.array(rec["ph"]), n_qp=np.array(rec["nq"]), kkt=np.array(rec["kkt"]),
+        py_status=rec["py"],
         t_feedback=np.array(rec["tf"]), t_prepare=np.array(rec["tp"]),
         t_py_feedback=np.array(rec["tpf"]), t_py_prepare=np.array(rec["tpp"]),
         y_max=np.array(rec["ymax"]), y_con_max=np.array(rec["ycmax"]),
