@@ -293,7 +293,8 @@ def test_nmpc_functions_are_the_feedbacks_and_the_preparation(tf_model):
     assert fns[1].name_out() == ["u", "Us_new", "S_new", "kkt"]
     assert preparation_function(tr).name_out()[-4:] == ["Us_next", "S_next", "K_next", "res"]
     hard_only = NMPC(tf_model, dataclasses.replace(CFG, soft_constraints=False))
-    assert feedback_functions(hard_only.transcription)[1] is None
+    hard, soft = feedback_functions(hard_only.transcription)
+    assert soft is None and hard.size1_in("E") == 0  # hard bounds: no elastic rows
 
 
 def test_wrong_controllers_are_refused_before_any_work(tf_model, tmp_path):
