@@ -1,0 +1,362 @@
+"""Compiled plant simulation with the simplified-Newton Radau IIA step, falling back to IDAS.
+
+:class:`CompiledSimulator` has the interface of :class:`~lionmpc.models.simulator.
+Simulator` (``step``, ``step_dense``, ``simulate``, ``dt``, ``t_sub``, ``model``) but
+advances the DAE with the compiled step of :mod:`lionmpc.codegen.stepper` (one Jacobian
+and two sparse LU factorizations per finite element, ``iterations`` simplified Newton
+iterations, all in one C function). A step is accepted when its Newton residual is at
+most ``RadauSettings.newton_tol`` and its embedded error estimate at most 1; otherwise
+the interval is split into twice as many elements, up to ``max_elements``; if that
+fails too, or the states are not finite, the interval is done by IDAS (the accurate
+default :class:`IntegratorOptions`) and the reason is recorded in
+:attr:`CompiledSimulator.fallbacks` and logged (``lionmpc.codegen``). Opt-in: the
+default plant stays IDAS. Accuracy and timings: docs/codegen.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lionmpc.codegen.integrators import compiled_initializer, function_cache
+from lionmpc.codegen.stepper import ITERATIONS_RANGE, radau_iia_tableau, simplified_radau_step
+from lionmpc.models.dae import ConsistencyError, DAEModel
+from lionmpc.models.simulator import (
+    IntegratorOptions,
+    SimulationError,
+    Simulator,
+    check_sampling,
+)
+
+LOG = logging.getLogger("lionmpc.codegen")
+#: Step-size control (RADAU5's): safety factor, largest shrink and growth per step.
+SAFETY, SHRINK_MAX, GROW_MAX = 0.9, 0.2, 4.0
+#: Shortest step [s] before a step counts as failed (IDAS fallback).
+H_MIN = 1e-6
+_NODES = np.append(0.0, radau_iia_tableau()["c"])
+
+
+def dense_basis(s: np.ndarray) -> np.ndarray:
+    """``B (len(s), 3)``: the stage increments' collocation polynomial at the fractions
+    ``s`` of the step is ``B @ Z`` (Lagrange through ``(0, 0), (c_i, Z_i)``)."""
+    s = np.atleast_1d(np.asarray(s, dtype=float))
+    B = np.ones((s.size, 3))
+    for j in range(1, 4):
+        for m in range(4):
+            if m != j:
+                B[:, j - 1] *= (s - _NODES[m]) / (_NODES[j] - _NODES[m])
+    return B
+
+
+@dataclass
+class Step:
+    """An accepted step: from ``w0 = (x0, z0)`` at ``t0`` [s] over ``h`` [s], stage
+    increments ``Z (3, n)``; :meth:`at` interpolates (order 3 collocation polynomial)."""
+
+    t0: float
+    h: float
+    w0: np.ndarray
+    Z: np.ndarray
+
+    @property
+    def end(self) -> np.ndarray:
+        """The state at ``t0 + h`` (the last stage: Radau IIA is stiffly accurate)."""
+        return self.w0 + self.Z[2]
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        """States ``w (len(t), n)`` at the times ``t`` [s] in ``[t0, t0 + h]``."""
+        return self.w0[None, :] + dense_basis((np.asarray(t) - self.t0) / self.h) @ self.Z
+
+
+@dataclass(frozen=True)
+class RadauSettings:
+    """Settings of the compiled simplified-Newton Radau IIA step.
+
+    Attributes:
+        iterations: simplified Newton iterations per element (unrolled), in [1, 30].
+        abstol, reltol: tolerances of the embedded error estimate (scaled model
+            variables), in [1e-14, 0.1].
+        newton_tol: largest accepted Newton residual (state units: x rows times the
+            element length, z rows as ``g``), in [1e-14, 0.1].
+        compiler: the C compiler (name on ``PATH`` or a path); without a working one
+            the step runs in CasADi's virtual machine (same results, about 10x slower).
+        cache_dir: folder of the compiled library (None: ``$LIONMPC_CACHE_DIR``, else
+            ``~/.cache/lionmpc``).
+    """
+
+    iterations: int = 4
+    abstol: float = 1e-5
+    reltol: float = 1e-5
+    newton_tol: float = 1e-5
+    compiler: str = "gcc"
+    cache_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        lo, hi = ITERATIONS_RANGE
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or not (
+                lo <= self.iterations <= hi):
+            raise ValueError(f"RadauSettings.iterations must be an integer in [{lo}, {hi}], "
+                             f"got {self.iterations!r}")
+        for name in ("abstol", "reltol", "newton_tol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (
+                    1e-14 <= v <= 0.1):
+                raise ValueError(f"RadauSettings.{name} must be in [1e-14, 0.1], got {v!r}")
+        if not isinstance(self.compiler, str) or not self.compiler:
+            raise ValueError(f"RadauSettings.compiler must be a non-empty string, "
+                             f"got {self.compiler!r}")
+        if self.cache_dir is not None and not isinstance(self.cache_dir, str):
+            raise ValueError(f"RadauSettings.cache_dir must be a path string or None, "
+                             f"got {self.cache_dir!r}")
+
+
+@dataclass
+class StepperStats:
+    """Work counters of a compiled stepper: ``calls`` of the compiled step, ``rejected``
+    element attempts (residual or error too large), ``fallbacks`` to IDAS."""
+
+    calls: int = 0
+    rejected: int = 0
+    fallbacks: int = 0
+    reasons: list[str] = field(default_factory=list)
+
+
+class RadauStepper:
+    """The compiled step ``(x0, z0, u, h, Z_guess) -> (xf, zf, residual, error,
+    contraction, Z)`` of ``model`` (see :func:`~lionmpc.codegen.stepper.
+    simplified_radau_step`), compiled through the disk cache (uncompiled, with the
+    reason in :attr:`messages`, without a compiler).
+
+    ``pivot_point``: ``(x, z, u)`` where the static pivot order is chosen (a state in
+    the middle of the operating range; it must not depend on the run, or every run
+    compiles again).
+    """
+
+    def __init__(self, model: DAEModel, pivot_point: tuple, settings: RadauSettings | None
+                 = None) -> None:
+        if not isinstance(model, DAEModel):
+            raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
+        settings = settings or RadauSettings()
+        if not isinstance(settings, RadauSettings):
+            raise TypeError(f"settings must be RadauSettings, got {type(settings).__name__}")
+        self.model = model
+        self.settings = settings
+        self.n = model.nx + model.nz
+        f = simplified_radau_step(model, pivot_point, settings.iterations)
+        cache = function_cache(settings.cache_dir, settings.compiler)
+        self.compiled = cache.available
+        self.messages = list(cache.messages)
+        self.f = cache.compile(f, ())
+        self.stats = StepperStats()
+
+    def __call__(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, h: float,
+                 Z_guess: np.ndarray | None = None, w_jac: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray]:
+        """One element of length ``h`` [s]: ``(xf, zf, residual, error, contraction,
+        Z (3, n))`` as NumPy values (``Z_guess`` None: zeros; ``w_jac`` None:
+        ``(x, z)``)."""
+        self.stats.calls += 1
+        zg = np.zeros(3 * self.n) if Z_guess is None else np.ravel(Z_guess)
+        wj = np.concatenate([x, z]) if w_jac is None else w_jac
+        xf, zf, res, err, th, Z = self.f(x, z, u, h, zg, wj, self.settings.abstol,
+                                         self.settings.reltol)
+        return (np.asarray(xf).ravel(), np.asarray(zf).ravel(), float(res), float(err),
+                float(th), np.asarray(Z).reshape(3, self.n))
+
+    def predict(self, last: Step | None, h: float) -> np.ndarray | None:
+        """Starting stage increments for a step of ``h`` after ``last``: its collocation
+        polynomial extrapolated (RADAU5's starting values); None: zeros."""
+        if last is None:
+            return None
+        r = h / last.h
+        B = dense_basis(1.0 + r * _NODES[1:])
+        return B @ last.Z - last.Z[2][None, :]
+
+    def attempt(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, h: float,
+                guess: np.ndarray | None) -> tuple[np.ndarray, float, float, str]:
+        """One step of ``h`` [s] with a Jacobian refresh when Newton is too slow: the
+        first call uses ``J(x, z)``; if its residual is above ``newton_tol`` but it
+        contracted (ratio < 1), a second call continues from its iterate with the
+        Jacobian at its end state. Returns ``(Z (3, n), residual, error, why)`` with
+        ``why`` empty when converged."""
+        xf, zf, res, err, th, Z = self(x, z, u, h, guess)
+        tol = self.settings.newton_tol
+        if not (math.isfinite(res) and res <= tol) and math.isfinite(res) and th < 1.0 \
+                and np.all(np.isfinite(Z)):
+            xf, zf, res, err, th, Z = self(x, z, u, h, Z, np.concatenate([xf, zf]))
+        if not (math.isfinite(res) and res <= tol and np.all(np.isfinite(Z))):
+            self.stats.rejected += 1
+            return Z, res, err, (f"Newton residual {res:.2e} > {tol:g} (contraction "
+                                 f"{th:.2f}) at h = {h:.3g} s")
+        return Z, res, err, ""
+
+    def try_step(self, w: np.ndarray, u: np.ndarray, t: float, h: float,
+                 last: Step | None) -> tuple[Step | None, float, str]:
+        """One adaptive step from ``w`` at ``t`` [s] with length ``h``: ``(step, h_next,
+        why)``; ``step`` None (rejected: ``why`` says why, ``h_next`` is shorter) or the
+        accepted :class:`Step` with the next step length by RADAU5's controller."""
+        nx = self.model.nx
+        Z, _, err, why = self.attempt(w[:nx], w[nx:], u, h, self.predict(last, h))
+        if why or not math.isfinite(err) or err > 1.0:
+            if not why:
+                self.stats.rejected += 1
+                why = f"error estimate {err:.3g} > 1 at h = {h:.3g} s"
+            shrink = 0.25 if not math.isfinite(err) or "Newton" in why else max(
+                SHRINK_MAX, SAFETY * err ** -0.25)
+            return None, h * shrink, why
+        factor = GROW_MAX if err <= 0 else min(GROW_MAX, max(SHRINK_MAX, SAFETY * err ** -0.25))
+        return Step(t, h, w, Z), h * factor, ""
+
+    def advance(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, T: float, h: float,
+                last: Step | None = None, t0: float = 0.0, max_steps: int = 10000
+                ) -> tuple[list[Step], float]:
+        """Adaptive steps from ``(x, z)`` at ``t0`` over ``T`` [s] (first try ``h``).
+        Returns ``(steps, h_next)``; ``SimulationError`` with the reason when the step
+        falls below :data:`H_MIN` or ``max_steps`` attempts are made."""
+        w = np.concatenate([x, z])
+        steps: list[Step] = []
+        t, t_end = t0, t0 + T
+        h_next = h
+        for _ in range(max_steps):
+            if t >= t_end - 1e-12 * max(1.0, abs(t_end)):
+                return steps, h_next
+            h = min(h_next, t_end - t)
+            if t_end - t - h < 1e-3 * h:  # no sliver at the end
+                h = t_end - t
+            step, h_new, why = self.try_step(w, u, t, h, last)
+            if step is None:
+                if h_new < H_MIN:
+                    raise SimulationError(f"Radau step below {H_MIN:g} s at t = {t:.6g} s "
+                                          f"({why})")
+                h_next = h_new
+                continue
+            steps.append(step)
+            last = step
+            w = step.end
+            t += h
+            h_next = max(h_new, h_next) if h < h_next else h_new  # a clipped last step
+        raise SimulationError(f"{max_steps} Radau step attempts did not reach t = {t_end:g} s")
+
+
+def p2d_pivot_point(cell: Any) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """The pivot point of a P2D cell's stepper: the rested cell at 50 % SOC under a 1C
+    charge (fixed, so that the compiled step is built once per cell)."""
+    x, z = cell.initial_state(50.0)
+    return x, z, [float(cell.params.one_c_current)]
+
+
+class CompiledSimulator:
+    """Plant simulator on the compiled Radau IIA step (opt-in; module docstring).
+
+    Args:
+        model: the plant model.
+        dt: sampling interval [s], in [1e-6, 1e7].
+        pivot_point: ``(x, z, u)`` for the static pivot order (:class:`RadauStepper`).
+        settings: :class:`RadauSettings`.
+        fallback: options of the IDAS fallback (default: the accurate
+            ``IntegratorOptions()``).
+        substeps: dense output points per interval (:meth:`step_dense`), as in
+            :class:`Simulator`; between the Radau steps the states come from the
+            collocation polynomial (order 3; ``z`` there is not re-solved).
+    """
+
+    def __init__(self, model: DAEModel, dt: float, pivot_point: tuple,
+                 settings: RadauSettings | None = None,
+                 fallback: IntegratorOptions | None = None, substeps: int = 1) -> None:
+        if not isinstance(model, DAEModel):
+            raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
+        check_sampling(dt, substeps)
+        if fallback is not None and not isinstance(fallback, IntegratorOptions):
+            raise TypeError(f"fallback must be IntegratorOptions, got "
+                            f"{type(fallback).__name__}")
+        self.model = model
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.t_sub = self.dt * np.arange(1, self.substeps + 1) / self.substeps
+        self.stepper = RadauStepper(model, pivot_point, settings)
+        self.fallback_options = fallback or IntegratorOptions()
+        self._idas: Simulator | None = None
+        self._init: Any = None
+        self._h = self.dt  # first try of the next step (carried over, RADAU5-like)
+        #: Reasons of the intervals done by IDAS instead (empty: none).
+        self.fallbacks: list[str] = []
+
+    @property
+    def stats(self) -> StepperStats:
+        """Work counters (compiled calls, rejected steps, IDAS fallbacks)."""
+        return self.stepper.stats
+
+    def _consistent(self, x: np.ndarray, u: np.ndarray, z: Any) -> np.ndarray:
+        """``z`` consistent with ``(x, u)`` (compiled Newton, else
+        :meth:`DAEModel.consistent_algebraic`), as :class:`Simulator` does."""
+        if self._init is None:
+            self._init = compiled_initializer(self.model, self.stepper.settings.compiler,
+                                              self.stepper.settings.cache_dir) or False
+        if self._init:
+            zc, res = self._init(np.ravel(z), x, u)
+            zc, res = np.asarray(zc).ravel(), float(res)
+            if math.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(zc)):
+                return zc
+        try:
+            return self.model.consistent_algebraic(x, u, z)
+        except ConsistencyError as err:
+            raise SimulationError(str(err)) from err
+
+    def step_dense(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`Simulator.step_dense`: ``(X (substeps, nx), Z (substeps, nz),
+        z_start)``, ``z_start`` consistent with ``u`` at the interval start."""
+        x = np.ravel(np.asarray(x, dtype=float))
+        u = np.ravel(np.asarray(u, dtype=float))
+        z = self._consistent(x, u, z)
+        return self._advance(x, z, u)
+
+    def step(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one interval: ``(x_next, z_next)``; ``z`` is made consistent with
+        ``u`` first (see :meth:`step_dense`)."""
+        X, Z, _ = self.step_dense(x, z, u)
+        return X[-1], Z[-1]
+
+    def _advance(self, x: np.ndarray, z: np.ndarray, u: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        nx = self.model.nx
+        try:
+            steps, self._h = self.stepper.advance(x, z, u, self.dt, self._h)
+        except SimulationError as err:
+            reason = f"compiled Radau step failed ({err}): IDAS instead"
+            self.fallbacks.append(reason)
+            self.stats.fallbacks += 1
+            self.stats.reasons.append(reason)
+            LOG.warning("%s: %s", self.model.name, reason)
+            self._h = self.dt
+            if self._idas is None:
+                self._idas = Simulator(self.model, self.dt, self.fallback_options,
+                                       self.substeps)
+            return self._idas.step_dense(x, z, u)
+        ends = np.array([st.t0 + st.h for st in steps])
+        W = np.empty((self.substeps, nx + self.model.nz))
+        for k, t in enumerate(self.t_sub):
+            i = min(int(np.searchsorted(ends, t - 1e-9 * self.dt)), len(steps) - 1)
+            st = steps[i]
+            W[k] = st.end if abs(ends[i] - t) <= 1e-9 * self.dt else st.at([t])[0]
+        return W[:, :nx], W[:, nx:], z
+
+    def simulate(self, x0: Any, z0: Any, u_sequence: Any
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Open loop over ``len(u_sequence)`` intervals: ``(t, X, Z)`` as
+        :meth:`Simulator.simulate`."""
+        U = np.atleast_2d(np.asarray(u_sequence, dtype=float))
+        if U.shape[1] != self.model.nu and U.shape[0] == self.model.nu:
+            U = U.T
+        x = np.ravel(np.asarray(x0, dtype=float))
+        z = self.model.consistent_algebraic(x, U[0], z0)
+        X, Z = [x], [z]
+        for u in U:
+            x, z = self.step(x, z, u)
+            X.append(x)
+            Z.append(z)
+        return self.dt * np.arange(len(X)), np.array(X), np.array(Z)

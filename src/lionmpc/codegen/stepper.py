@@ -1,0 +1,169 @@
+"""A simplified-Newton Radau IIA step (3 stages, order 5) as one code-generable SX Function.
+
+``simplified_radau_step(model, iterations)`` builds ``(x0, z0, u, h) -> (xf, zf,
+residual, error, contraction)``: one step of length ``h`` [s] of the 3-stage Radau IIA
+method (stiffly accurate, L-stable) for the semi-explicit index-1 DAE
+``M w' = F(w, u)``, ``w = (x, z)``, ``M = diag(I, 0)``, solved by the *simplified*
+Newton iteration of Hairer & Wanner's RADAU5: the Jacobian ``J = dF/dw`` is evaluated
+once (at ``w_jac``, normally ``(x0, z0)``), and the stage system is decoupled by the eigenvectors of
+``A^{-1}`` into one real and one complex ``n x n`` system
+
+    (gamma / h M - J) and ((alpha + i beta) / h M - J),     n = nx + nz,
+
+each factorized ONCE per step (sparse LU with a static pivot order,
+:mod:`lionmpc.codegen.sparse_lu`) and reused by all ``iterations`` Newton iterations.
+The iterations are unrolled (a fixed count, no branches): the whole step is straight-
+line arithmetic that ``CodeGenerator`` writes as C without allocation.
+
+Outputs besides the state:
+
+* ``residual``: infinity norm of the collocation equations after the last iteration,
+  the x rows times ``h`` (model units, like the z rows' ``g``); a step is valid when it
+  is small (the caller's tolerance);
+* ``error``: RADAU5's embedded error estimate, refined (``err = E1^{-1} (F(w0 + e0) +
+  f2)``, ``e0 = E1^{-1} (F(w0) + f2)``, ``f2 = M sum_i e_i Z_i / h``), RMS of the x
+  components scaled by ``abstol + reltol |x0|`` (inputs): 1 or below when the local
+  error is within the tolerances;
+* ``contraction``: ratio of the last two Newton increments (infinity norm): near 1
+  or above, the iteration does not converge (a new Jacobian, or a shorter step).
+
+``z0`` enters only as the initial guess of the stages (and, through ``w_jac``, the
+Jacobian), so it need not be consistent with ``u``.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.codegen.sparse_lu import factorize, pivot_order
+from lionmpc.models.dae import DAEModel
+
+#: Allowed Newton iterations per step (unrolled in the generated code).
+ITERATIONS_RANGE = (1, 30)
+SQ6 = float(np.sqrt(6.0))
+#: RADAU5's error-estimate weights (Hairer & Wanner, ``ESTRAD``: DD1, DD2, DD3).
+ERROR_WEIGHTS = (-(13.0 + 7.0 * SQ6) / 3.0, (-13.0 + 7.0 * SQ6) / 3.0, -1.0 / 3.0)
+
+
+def radau_iia_tableau() -> dict[str, np.ndarray | float]:
+    """The 3-stage Radau IIA coefficients and the real block diagonalization of
+    ``A^{-1} = T diag(gamma, [[alpha, beta], [-beta, alpha]]) T^{-1}``."""
+    c = np.array([(4.0 - SQ6) / 10.0, (4.0 + SQ6) / 10.0, 1.0])
+    A = np.array([[(88.0 - 7.0 * SQ6) / 360.0, (296.0 - 169.0 * SQ6) / 1800.0,
+                   (-2.0 + 3.0 * SQ6) / 225.0],
+                  [(296.0 + 169.0 * SQ6) / 1800.0, (88.0 + 7.0 * SQ6) / 360.0,
+                   (-2.0 - 3.0 * SQ6) / 225.0],
+                  [(16.0 - SQ6) / 36.0, (16.0 + SQ6) / 36.0, 1.0 / 9.0]])
+    Ai = np.linalg.inv(A)
+    ev, V = np.linalg.eig(Ai)
+    ir = int(np.argmin(np.abs(ev.imag)))
+    ic = next(i for i in range(3) if i != ir and ev[i].imag > 0)
+    T = np.column_stack([V[:, ir].real, V[:, ic].real, V[:, ic].imag])
+    Lam = np.linalg.solve(T, Ai @ T)
+    return {"c": c, "A": A, "Ainv": Ai, "T": T, "Tinv": np.linalg.inv(T),
+            "gamma": float(Lam[0, 0]), "alpha": float(Lam[1, 1]), "beta": float(Lam[1, 2])}
+
+
+def _pivots(J: ca.Function, w: np.ndarray, u: np.ndarray, h: float, shift: float,
+            Msel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Static pivot order of ``shift / h M - J(w, u)`` on the pattern of the symbolic
+    Jacobian plus the diagonal (SuperLU with partial pivoting at this point)."""
+    Jn = J(w, u)
+    Jd = np.asarray(ca.DM(Jn).full())
+    pat = np.asarray(ca.DM(Jn.sparsity(), 1).full()) != 0
+    pat |= np.eye(len(w), dtype=bool)
+    E = np.where(pat, -Jd, 0.0) + np.diag(shift / h * Msel)
+    E[pat & (E == 0)] = 1e-300  # keep structural entries SuperLU would drop
+    return pivot_order(E)
+
+
+def simplified_radau_step(model: DAEModel, pivot_point: tuple, iterations: int = 4,
+                          pivot_h: float = 10.0, name: str | None = None) -> ca.Function:
+    """``(x0, z0, u, h, Z_guess, w_jac, abstol, reltol) -> (xf, zf, residual, error,
+    contraction, Z)``
+    (module docstring); ``Z_guess`` / ``Z``: the stage increments ``W_i - w0`` stacked
+    (``3 (nx + nz)``; zeros: the constant guess); ``w_jac``: the point ``(x, z)`` of the
+    Jacobian (``(x0, z0)`` normally; a retry passes the last iterate's end state, a
+    new Jacobian like RADAU5's after a slow contraction).
+
+    Args:
+        model: the DAE (index 1, semi-explicit).
+        pivot_point: ``(x, z, u)``, a representative state and input at which the static
+            pivot order is chosen (SuperLU, partial pivoting).
+        iterations: simplified Newton iterations (unrolled), in [1, 30].
+        pivot_h: step length [s] at which the pivot order is chosen.
+        name: function name (default ``<model>_sradau<iterations>``).
+    """
+    if not isinstance(model, DAEModel):
+        raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
+    lo, hi = ITERATIONS_RANGE
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or not (
+            lo <= iterations <= hi):
+        raise ValueError(f"iterations must be an integer in [{lo}, {hi}], got {iterations!r}")
+    if not (isinstance(pivot_h, int | float) and np.isfinite(pivot_h) and pivot_h > 0):
+        raise ValueError(f"pivot_h must be a finite number > 0 [s], got {pivot_h!r}")
+    tab = radau_iia_tableau()
+    Ai, T, Ti = tab["Ainv"], tab["T"], tab["Tinv"]
+    gam, al, be = tab["gamma"], tab["alpha"], tab["beta"]
+    nx, nz, nu = model.nx, model.nz, model.nu
+    n = nx + nz
+    Msel = np.r_[np.ones(nx), np.zeros(nz)]
+    w = ca.SX.sym("w", n)
+    us = ca.SX.sym("u", nu)
+    ode, alg = model.dae_function(w[:nx], w[nx:], us)
+    Fexpr = ca.vertcat(ode, alg)
+    Fw = ca.Function("F", [w, us], [Fexpr])
+    Jexpr = ca.jacobian(Fexpr, w)
+    Jw = ca.Function("J", [w, us], [Jexpr])
+    xp, zp, up = (np.ravel(np.asarray(v, dtype=float)) for v in pivot_point)
+    rows, cols = _pivots(Jw, np.r_[xp, zp], up, float(pivot_h), gam, Msel)
+
+    x0, z0 = ca.SX.sym("x0", nx), ca.SX.sym("z0", nz)
+    u, h = ca.SX.sym("u", nu), ca.SX.sym("h")
+    w_jac = ca.SX.sym("w_jac", n)
+    abstol, reltol = ca.SX.sym("abstol"), ca.SX.sym("reltol")
+    w0 = ca.vertcat(x0, z0)
+    J = Jw(w_jac, u)
+    Mh = ca.SX(ca.Sparsity.diag(n), 0)  # pattern holder for the diagonal
+    Md = ca.diag(ca.SX(ca.DM(Msel)))
+    pattern = J.sparsity() + Mh.sparsity()
+    negJ = ca.project(-J, pattern)
+    E1 = ca.project(gam / h * Md, pattern) + negJ
+    E2r = ca.project(al / h * Md, pattern) + negJ
+    E2i = -be / h * Md  # Lambda = [[alpha, beta], [-beta, alpha]]: (E2r - i beta/h M)
+    lu1 = factorize(E1, None, rows, cols)
+    lu2 = factorize(E2r, E2i, rows, cols)
+    Mv = ca.DM(Msel)
+    Zg = ca.SX.sym("Z_guess", 3 * n)
+    Z = [Zg[i * n:(i + 1) * n] for i in range(3)]
+    F0 = Fw(w0, u)
+    incr = []
+    for it in range(iterations + 1):
+        Fs = [Fw(w0 + Z[i], u) for i in range(3)]
+        r = [Fs[i] - (1.0 / h) * sum(Ai[i, j] * (Mv * Z[j]) for j in range(3) if Ai[i, j])
+             for i in range(3)]
+        if it == iterations:  # x rows times h: state units, like the z rows' g
+            residual = ca.norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:]) for ri in r]))
+            break
+        rt = [sum(Ti[i, j] * r[j] for j in range(3)) for i in range(3)]
+        d1 = lu1.solve(rt[0])
+        d2, d3 = lu2.solve((rt[1], rt[2]))
+        dW = [d1, d2, d3]
+        dZ = [sum(T[i, j] * dW[j] for j in range(3)) for i in range(3)]
+        Z = [Z[i] + dZ[i] for i in range(3)]
+        incr.append(ca.norm_inf(ca.vertcat(*dZ)))
+    contraction = incr[-1] / ca.fmax(incr[-2], 1e-300) if len(incr) > 1 else ca.SX(0)
+    e = ERROR_WEIGHTS
+    f2 = (1.0 / h) * (Mv * (e[0] * Z[0] + e[1] * Z[1] + e[2] * Z[2]))
+    cont = lu1.solve(F0 + f2)
+    cont = lu1.solve(Fw(w0 + cont, u) + f2)  # RADAU5's refined estimate (stiff-proof)
+    wf = w0 + Z[2]
+    scale = abstol + reltol * ca.fabs(x0)
+    error = ca.sqrt(ca.sumsqr(cont[:nx] / scale) / nx)
+    nm = name or f"{model.name}_sradau{iterations}"
+    return ca.Function(nm, [x0, z0, u, h, Zg, w_jac, abstol, reltol],
+                       [wf[:nx], wf[nx:], residual, error, contraction, ca.vertcat(*Z)],
+                       ["x0", "z0", "u", "h", "Z_guess", "w_jac", "abstol", "reltol"],
+                       ["xf", "zf", "residual", "error", "contraction", "Z"])
+
