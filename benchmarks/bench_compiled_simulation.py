@@ -11,8 +11,12 @@ Variants (N = 3 per region, full radial solid model, n_r = 10, Table AIII cell):
 * ``jit,no calc_ic``: (30 s plant step only) ``idas+jit`` without IDAS's own
   consistent initialization (``extra={"calc_ic": False}``; the Simulator makes z
   consistent before every step anyway);
-* ``radau E``: (30 s plant step only) the code-generated Radau IIA stepper, degree 3,
-  ``E`` finite elements per 30 s, compiled (``lionmpc.codegen.radau_step``).
+* ``radau E``: (30 s plant step only) the code-generated full-Newton Radau IIA stepper,
+  degree 3, ``E`` finite elements per 30 s, compiled (``lionmpc.codegen.radau_step``);
+* ``sradau``: the compiled simplified-Newton Radau IIA method (one Jacobian and one
+  real + one complex static-pivot sparse LU per step, 4 unrolled iterations, RADAU5
+  step-size control at tolerance 1e-5): ``lionmpc.codegen.compiled_cc`` for the 3C
+  charge, ``lionmpc.codegen.CompiledSimulator`` for the 30 s plant step (no CC-CV).
 
 Workloads: full 63 A/m^2 (3C) charge SOC 0 % -> 4.2 V (``simulate_cc``, output every
 10 s), CC-CV to C/20, one 30 s plant step from a mid-charge state. Printed: median, p95
@@ -35,6 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from lionmpc.codegen.cache import FunctionCache
+from lionmpc.codegen.plant import CompiledSimulator, RadauSettings, p2d_pivot_point
+from lionmpc.codegen.protocol import compiled_cc
 from lionmpc.codegen.radau import radau_step
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, simulate_cc, simulate_cccv
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
@@ -74,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--pybamm", action="store_true", help="also time PyBaMM's DFN")
-    ap.add_argument("--elements", type=int, nargs="*", default=[1, 2],
+    ap.add_argument("--elements", type=int, nargs="*", default=[1],
                     help="Radau finite elements per 30 s step to time")
     args = ap.parse_args(argv)
     cell = P2DCell(discretization=P2DDiscretization(n_p=3, n_s=3, n_n=3, solid="full",
@@ -105,6 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         xs, zs = sim.step(x, z, [63.0])
         dv_step = 1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])["V"] - v_ref)
         print(f"[{name}] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
+              f"cut-off at {sol.t[-1]:.4f} s, "
               f"vs PyBaMM reference RMS {rms:.3f} / max {mx:.3f} mV; 30 s step |dV| vs "
               f"IDAS 1e-10 {dv_step:.5f} mV")
     no_ic = dataclasses.replace(variants["idas+jit"], extra={**DEFAULT_OPTIONS.extra,
@@ -114,6 +121,21 @@ def main(argv: list[str] | None = None) -> None:
     xs, zs = sim.step(x, z, [63.0])
     print(f"[jit,no calc_ic] accuracy: 30 s step |dV| vs IDAS 1e-10 "
           f"{1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])['V'] - v_ref):.5f} mV")
+    settings = RadauSettings()
+    charge["sradau"] = lambda: compiled_cc(cell, 63.0, 0.0, v_max=4.2, settings=settings)
+    sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=settings)
+    t = ref_cc.t[ref_cc.t <= sol.t[-1]]
+    dv_idas = 1e3 * float(np.max(np.abs(np.interp(t, sol.t, sol.V)
+                                        - np.interp(t, ref_cc.t, ref_cc.V))))
+    rms, mx = _pybamm_error(sol)
+    csim = CompiledSimulator(dae, 30.0, p2d_pivot_point(cell), settings)
+    steps["sradau"] = lambda s=csim: s.step(x, z, [63.0])
+    xs, zs = csim.step(x, z, [63.0])
+    dv_step = 1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])["V"] - v_ref)
+    print(f"[sradau] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
+          f"vs PyBaMM reference RMS {rms:.3f} / max {mx:.3f} mV, cut-off at "
+          f"{sol.t[-1]:.4f} s (IDAS 1e-10: {ref_cc.t[-1]:.4f} s), {sol.stats}; 30 s step "
+          f"|dV| vs IDAS 1e-10 {dv_step:.5f} mV ({csim.stats})")
     cache = FunctionCache()
     for e in args.elements:
         step = cache.compile(radau_step(dae, 30.0, e, 3, name=f"bench_radau{e}"), ())
@@ -130,12 +152,15 @@ def main(argv: list[str] | None = None) -> None:
         for k, st in _interleaved(funs, n).items():
             rows[k][wl] = st
     base = rows["idas"]
+    jit = rows["idas+jit"]
     print(f"\n{'variant':15s} {'workload':15s} {'median':>9s} {'p95':>9s} {'max':>9s} "
-          f"{'idas/this':>10s}   [ms; machine loaded by other jobs: compare ratios]")
+          f"{'idas/this':>10s} {'jit/this':>9s}   [ms; machine loaded by other jobs: "
+          "compare ratios]")
     for name, r in rows.items():
         for wl, s in r.items():
             print(f"{name:15s} {wl:15s} {1e3 * s['median']:9.3f} {1e3 * s['p95']:9.3f} "
-                  f"{1e3 * s['max']:9.3f} {base[wl]['median'] / s['median']:10.2f}")
+                  f"{1e3 * s['max']:9.3f} {base[wl]['median'] / s['median']:10.2f} "
+                  f"{jit[wl]['median'] / s['median']:9.2f}")
     if args.pybamm:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         import pybamm_reference as pr

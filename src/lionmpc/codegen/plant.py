@@ -21,8 +21,10 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.cache import CompileError
 from lionmpc.codegen.integrators import compiled_initializer, function_cache
 from lionmpc.codegen.stepper import ITERATIONS_RANGE, radau_iia_tableau, simplified_radau_step
 from lionmpc.models.dae import ConsistencyError, DAEModel
@@ -138,7 +140,7 @@ class RadauStepper:
     """
 
     def __init__(self, model: DAEModel, pivot_point: tuple, settings: RadauSettings | None
-                 = None) -> None:
+                 = None, _function: ca.Function | None = None) -> None:
         if not isinstance(model, DAEModel):
             raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
         settings = settings or RadauSettings()
@@ -146,13 +148,33 @@ class RadauStepper:
             raise TypeError(f"settings must be RadauSettings, got {type(settings).__name__}")
         self.model = model
         self.settings = settings
+        self.pivot_point = pivot_point
         self.n = model.nx + model.nz
-        f = simplified_radau_step(model, pivot_point, settings.iterations)
         cache = function_cache(settings.cache_dir, settings.compiler)
         self.compiled = cache.available
         self.messages = list(cache.messages)
-        self.f = cache.compile(f, ())
+        if _function is None:
+            f = simplified_radau_step(model, pivot_point, settings.iterations)
+            try:
+                _function = cache.compile(f, ())
+            except CompileError as err:  # noted, runs in CasADi's virtual machine
+                self.compiled = False
+                self.messages.append(f"compiled Radau step runs uncompiled: {err}")
+                LOG.warning("%s", self.messages[-1])
+                _function = f
+        self.f = _function
         self.stats = StepperStats()
+        # zero-copy evaluation through NumPy buffers (saves the DM conversions)
+        self._buf, self._eval = self.f.buffer()
+        self._in = [np.zeros(self.f.size1_in(i) * self.f.size2_in(i))
+                    for i in range(self.f.n_in())]
+        self._out = [np.zeros(self.f.size1_out(i) * self.f.size2_out(i))
+                     for i in range(self.f.n_out())]
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._buf.set_res(i, memoryview(a))
+        self._in[6][0], self._in[7][0] = settings.abstol, settings.reltol
 
     def __call__(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, h: float,
                  Z_guess: np.ndarray | None = None, w_jac: np.ndarray | None = None
@@ -161,12 +183,32 @@ class RadauStepper:
         Z (3, n))`` as NumPy values (``Z_guess`` None: zeros; ``w_jac`` None:
         ``(x, z)``)."""
         self.stats.calls += 1
-        zg = np.zeros(3 * self.n) if Z_guess is None else np.ravel(Z_guess)
-        wj = np.concatenate([x, z]) if w_jac is None else w_jac
-        xf, zf, res, err, th, Z = self.f(x, z, u, h, zg, wj, self.settings.abstol,
-                                         self.settings.reltol)
-        return (np.asarray(xf).ravel(), np.asarray(zf).ravel(), float(res), float(err),
-                float(th), np.asarray(Z).reshape(3, self.n))
+        a = self._in
+        a[0][:], a[1][:], a[2][:], a[3][0] = x, z, u, h
+        if Z_guess is None:
+            a[4][:] = 0.0
+        else:
+            a[4][:] = np.ravel(Z_guess)
+        if w_jac is None:
+            a[5][:self.model.nx], a[5][self.model.nx:] = x, z
+        else:
+            a[5][:] = w_jac
+        self._eval()
+        o = self._out
+        return (o[0].copy(), o[1].copy(), float(o[2][0]), float(o[3][0]), float(o[4][0]),
+                o[5].reshape(3, self.n).copy())
+
+    def retuned(self, settings: RadauSettings) -> RadauStepper:
+        """A stepper with other run-time settings (tolerances) sharing this one's
+        compiled function (``iterations``, ``compiler`` and ``cache_dir`` must match)."""
+        old = self.settings
+        if (settings.iterations, settings.compiler, settings.cache_dir) != (
+                old.iterations, old.compiler, old.cache_dir):
+            raise ValueError("retuned: iterations, compiler and cache_dir must be those of "
+                             "the compiled function")
+        twin = RadauStepper(self.model, self.pivot_point, settings, _function=self.f)
+        twin.compiled, twin.messages = self.compiled, list(self.messages)
+        return twin
 
     def predict(self, last: Step | None, h: float) -> np.ndarray | None:
         """Starting stage increments for a step of ``h`` after ``last``: its collocation
@@ -263,11 +305,14 @@ class CompiledSimulator:
         substeps: dense output points per interval (:meth:`step_dense`), as in
             :class:`Simulator`; between the Radau steps the states come from the
             collocation polynomial (order 3; ``z`` there is not re-solved).
+        stepper: an existing :class:`RadauStepper` of ``model`` to use (then
+            ``pivot_point`` and ``settings`` are its own).
     """
 
     def __init__(self, model: DAEModel, dt: float, pivot_point: tuple,
                  settings: RadauSettings | None = None,
-                 fallback: IntegratorOptions | None = None, substeps: int = 1) -> None:
+                 fallback: IntegratorOptions | None = None, substeps: int = 1,
+                 stepper: RadauStepper | None = None) -> None:
         if not isinstance(model, DAEModel):
             raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
         check_sampling(dt, substeps)
@@ -278,7 +323,9 @@ class CompiledSimulator:
         self.dt = float(dt)
         self.substeps = int(substeps)
         self.t_sub = self.dt * np.arange(1, self.substeps + 1) / self.substeps
-        self.stepper = RadauStepper(model, pivot_point, settings)
+        if stepper is not None and stepper.model is not model:
+            raise ValueError("stepper must be a RadauStepper of the same model")
+        self.stepper = stepper or RadauStepper(model, pivot_point, settings)
         self.fallback_options = fallback or IntegratorOptions()
         self._idas: Simulator | None = None
         self._init: Any = None

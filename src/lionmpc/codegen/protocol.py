@@ -41,6 +41,7 @@ from lionmpc.models.p2d.simulate.events import (
     first_fired,
     voltage_events,
 )
+from lionmpc.models.p2d.simulate.integrators import _outputs_map
 from lionmpc.models.p2d.simulate.protocols import (
     _check_cell,
     _check_current,
@@ -66,7 +67,13 @@ def radau_stepper(cell: P2DCell, settings: RadauSettings | None = None) -> Radau
     key = ("radau_stepper", cell.dae.name, repr(settings))
     st = cell._cache.get(key)
     if st is None:
-        st = RadauStepper(cell.dae, p2d_pivot_point(cell), settings)
+        base_key = ("radau_stepper", cell.dae.name, settings.iterations, settings.compiler,
+                    settings.cache_dir)
+        base = cell._cache.get(base_key)
+        if base is None:
+            base = RadauStepper(cell.dae, p2d_pivot_point(cell), settings)
+            cell._cache[base_key] = base
+        st = base.retuned(settings)
         cell._cache[key] = st
     return st
 
@@ -76,6 +83,7 @@ class _Run:
 
     def __init__(self, cell: P2DCell, I_app: float, events: list, dt_out: float,
                  rec: Recorder) -> None:
+        self.cell = cell
         self.dae = cell.dae
         self.uu = np.array([float(I_app)])
         self.events = events
@@ -85,12 +93,10 @@ class _Run:
         self.nx = self.dae.nx
 
     def outputs(self, W: np.ndarray) -> np.ndarray:
-        """Outputs ``Y (len(W), ny)`` at the states ``W (k, n)``."""
-        f = self.dae.output_function
-        if len(W) == 1:
-            return np.asarray(f(W[0, :self.nx], W[0, self.nx:], self.uu)).reshape(1, -1)
-        Y = f.map(len(W))(W[:, :self.nx].T, W[:, self.nx:].T, self.uu)
-        return np.asarray(Y).T
+        """Outputs ``Y (len(W), ny)`` at the states ``W (k, n)`` (the protocols' buffered
+        mapped output function, cached on the cell)."""
+        f = _outputs_map(self.cell, self.dae, len(W))
+        return f(W[:, :self.nx].T, W[:, self.nx:].T, float(self.uu[0])).T
 
     def g(self, Y: np.ndarray) -> np.ndarray:
         """Event values ``(n_events, len(Y))``."""

@@ -1,0 +1,217 @@
+"""The simplified-Newton Radau IIA stepper (codegen.stepper, codegen.sparse_lu), its plant
+(codegen.plant.CompiledSimulator) and protocol (codegen.protocol.compiled_cc), against
+IDAS at tolerance 1e-10 on the same model and the converged PyBaMM DFN reference.
+
+The P2D tests run the stepper uncompiled (a compiler that does not exist: CasADi's
+virtual machine evaluates the same SX expressions the C code is generated from), so
+that they do not spend minutes in gcc; a small model checks compiled == uncompiled.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lionmpc.codegen.plant import (
+    CompiledSimulator,
+    RadauSettings,
+    RadauStepper,
+    dense_basis,
+    p2d_pivot_point,
+)
+from lionmpc.codegen.protocol import compiled_cc, radau_stepper
+from lionmpc.codegen.sparse_lu import factorize, pivot_order
+from lionmpc.codegen.stepper import radau_iia_tableau, simplified_radau_step
+from lionmpc.models.p2d import P2DCell, P2DDiscretization, simulate_cc
+from lionmpc.models.simulator import IntegratorOptions, Simulator
+from lionmpc.models.thinfilm import thin_film_initial_state, thin_film_model
+
+REF = IntegratorOptions(abstol=1e-10, reltol=1e-10, max_num_steps=200000)
+DATA = Path(__file__).resolve().parents[1] / "data"
+needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="no gcc on PATH")
+
+
+def _vm(tmp: Path | None = None, **kw) -> RadauSettings:
+    return RadauSettings(compiler="lionmpc-no-such-cc", **kw)
+
+
+@pytest.fixture(scope="module")
+def cell() -> P2DCell:
+    return P2DCell(discretization=P2DDiscretization(n_p=3, n_s=3, n_n=3, solid="full",
+                                                    n_r=10))
+
+
+@pytest.fixture(scope="module")
+def stepper(cell) -> RadauStepper:
+    return radau_stepper(cell, _vm())
+
+
+@pytest.fixture(scope="module")
+def mid_charge(cell):
+    x, z = simulate_cc(cell, 63.0, 0.0, t_max=300.0).final_state
+    return x, cell.dae.consistent_algebraic(x, [63.0], z)
+
+
+# ----- the pieces --------------------------------------------------------------------------
+def _random_matrix(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    A = sp.random(n, n, density=0.3, random_state=rng).toarray() * rng.normal(size=(n, n))
+    A += np.diag(rng.uniform(0.1, 1.0, n) * rng.choice([-1, 1], n))
+    return A[rng.permutation(n)]  # rows permuted: pivoting is needed
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(2, 14), seed=st.integers(0, 2**31 - 1))
+def test_static_lu_solves_like_dense_lapack(n, seed):
+    """Real and complex: the SX factors solve the system they were built for, to
+    round-off relative to the conditioning (numpy.linalg.solve as the reference)."""
+    A = _random_matrix(n, seed)
+    B = np.diag(np.random.default_rng(seed + 1).uniform(0.5, 2.0, n))
+    rows, cols = pivot_order(A)
+    As = ca.SX.sym("A", ca.Sparsity.dense(n, n))
+    b = ca.SX.sym("b", n)
+    lu = factorize(As, None, rows, cols)
+    x = np.asarray(ca.Function("f", [As, b], [lu.solve(b)])(A, np.arange(1.0, n + 1)))
+    ref = np.linalg.solve(A, np.arange(1.0, n + 1))
+    cond = np.linalg.cond(A)
+    assert np.max(np.abs(x.ravel() - ref)) <= 1e-12 * cond * max(1.0, np.max(np.abs(ref)))
+    Bi = ca.SX(ca.DM(B))  # complex: A + i B (imaginary part on the diagonal)
+    lu_c = factorize(As, ca.project(Bi, As.sparsity()), rows, cols)
+    xr, xi = ca.Function("g", [As, b], list(lu_c.solve((b, None))))(A, np.ones(n))
+    ref_c = np.linalg.solve(A + 1j * B, np.ones(n))
+    got = np.asarray(xr).ravel() + 1j * np.asarray(xi).ravel()
+    cond_c = np.linalg.cond(A + 1j * B)
+    assert np.max(np.abs(got - ref_c)) <= 1e-12 * cond_c * max(1.0, np.max(np.abs(ref_c)))
+
+
+def test_pivot_order_must_fit_the_sparsity():
+    A = ca.SX.sym("A", ca.Sparsity.diag(3))
+    with pytest.raises(ValueError, match="structurally zero pivot"):
+        factorize(A, None, np.array([1, 0, 2]), np.arange(3))
+    with pytest.raises(ValueError, match="square"):
+        factorize(ca.SX.sym("B", 2, 3), None, np.arange(2), np.arange(2))
+
+
+def test_tableau_block_diagonalizes_the_inverse_of_A():
+    tab = radau_iia_tableau()
+    Lam = np.array([[tab["gamma"], 0, 0], [0, tab["alpha"], tab["beta"]],
+                    [0, -tab["beta"], tab["alpha"]]])
+    assert np.allclose(tab["T"] @ Lam @ tab["Tinv"], tab["Ainv"], atol=1e-12)
+    # Hairer-Wanner's values of the real eigenvalue and the complex pair of A^-1
+    assert tab["gamma"] == pytest.approx(3.637834252744496, abs=1e-12)
+    assert complex(tab["alpha"], tab["beta"]) == pytest.approx(
+        complex(2.681082873627752, 3.050430199247411), abs=1e-12)
+    # the collocation polynomial interpolates the stages: B(c_j) = e_j
+    assert np.allclose(dense_basis(tab["c"]), np.eye(3), atol=1e-13)
+
+
+def test_bad_settings_are_refused_before_anything_is_built(cell):
+    for kw, word in ((dict(iterations=0), "iterations"), (dict(abstol=0.0), "abstol"),
+                     (dict(newton_tol=1.0), "newton_tol"), (dict(compiler=""), "compiler"),
+                     (dict(cache_dir=3), "cache_dir")):
+        with pytest.raises(ValueError, match=word):
+            RadauSettings(**kw)
+    with pytest.raises(ValueError, match="iterations"):
+        simplified_radau_step(cell.dae, p2d_pivot_point(cell), iterations=31)
+    with pytest.raises(ValueError, match="dt"):
+        CompiledSimulator(cell.dae, -1.0, p2d_pivot_point(cell))
+
+
+# ----- the P2D plant step and protocol ------------------------------------------------------
+def test_no_compiler_runs_uncompiled_and_says_so(stepper):
+    assert not stepper.compiled
+    assert any("no C compiler" in m for m in stepper.messages)
+
+
+def test_plant_step_matches_tight_idas(cell, stepper, mid_charge):
+    """One 30 s step at 3C mid-charge, and steps from rest into +-3C (input jumps)."""
+    dae = cell.dae
+    x0, z0 = cell.initial_state(20.0)
+    for x, z, u in ((*mid_charge, 63.0), (x0, z0, 63.0), (x0, z0, -63.0)):
+        sim = CompiledSimulator(dae, 30.0, None, stepper=stepper)
+        xr, zr = Simulator(dae, 30.0, REF).step(x, z, [u])
+        xs, zs = sim.step(x, z, [u])
+        dv = abs(dae.evaluate_outputs(xs, zs, [u])["V"] - dae.evaluate_outputs(xr, zr, [u])["V"])
+        # measured 0.093 uV (mid-charge, 2 compiled calls), 0.068 / 0.10 uV (jumps from rest,
+        # adaptive steps); bound 1 uV: 10x margin, and below the IDAS default's 0.64 uV
+        assert dv < 1e-6, (u, dv)
+        assert np.max(np.abs(xs - xr)) < 1e-5  # measured <= 5e-7 (scaled states)
+        assert not sim.fallbacks
+
+
+def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
+    pd = pytest.importorskip("pandas")
+    sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=_vm())
+    ref = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=REF)
+    assert sol.reason == ref.reason == "v_max reached"
+    assert sol.stats["fallbacks"] == 0 and sol.stats["integrator_calls"] < 200
+    # cut-off time: measured 0.3 ms early; bound 5 ms (the IDAS default's is ~4 ms)
+    assert abs(sol.t[-1] - ref.t[-1]) < 5e-3
+    assert sol.V[-1] == pytest.approx(4.2, abs=1e-5)  # on the event, to its tolerance
+    t = ref.t[ref.t <= sol.t[-1]]
+    dv = np.max(np.abs(np.interp(t, sol.t, sol.V) - np.interp(t, ref.t, ref.V)))
+    # measured 61 uV (tolerance 1e-5; the dense output between steps included), bound
+    # 100 uV: still 5x below the 0.5 mV target and 2x below the spatial error's RMS
+    assert dv < 1e-4
+    data = pd.read_csv(DATA / "pybamm_charge_63.csv")
+    tr = data["Time [s]"].to_numpy()
+    tt = tr[(tr >= 30.0) & (tr <= min(tr[-1], sol.t[-1]))]
+    err = np.interp(tt, sol.t, sol.V) - np.interp(tt, tr, data["Cell voltage [V]"])
+    # against the converged DFN: measured RMS 0.2007 mV, the IDAS default's 0.201 mV;
+    # bound: the target 0.5 mV, and no more than 10 uV above the default
+    assert np.sqrt(np.mean(err ** 2)) < min(5e-4, 0.201e-3 + 1e-5)
+
+
+def test_plant_falls_back_to_idas_loudly(cell, stepper, mid_charge, caplog):
+    """A Newton tolerance that cannot be met: every step is rejected down to the
+    shortest step, the interval is done by IDAS, the reason is kept and logged."""
+    x, z = mid_charge
+    strict = stepper.retuned(_vm(newton_tol=1e-14))
+    sim = CompiledSimulator(cell.dae, 30.0, None, stepper=strict)
+    with caplog.at_level(logging.WARNING, logger="lionmpc.codegen"):
+        xs, zs = sim.step(x, z, [63.0])
+    xr, zr = Simulator(cell.dae, 30.0).step(x, z, [63.0])
+    assert np.array_equal(xs, xr) and np.array_equal(zs, zr)  # IDAS, default options
+    assert len(sim.fallbacks) == 1 and sim.stats.fallbacks == 1
+    assert "Newton residual" in sim.fallbacks[0] and "IDAS instead" in sim.fallbacks[0]
+    assert "IDAS instead" in caplog.text
+
+
+def test_protocol_falls_back_to_idas_and_keeps_the_data(cell, stepper):
+    strict = _vm(newton_tol=1e-14)
+    sol = compiled_cc(cell, 63.0, 0.0, t_max=60.0, settings=strict)
+    ref = simulate_cc(cell, 63.0, 0.0, t_max=60.0)
+    assert sol.stats["fallbacks"] == 1
+    assert any("compiled Radau failed" in r and "IDAS for the rest" in r
+               for _, r in sol.events)
+    assert sol.reason == ref.reason == "t_max"
+    assert np.allclose(sol.t, ref.t) and np.max(np.abs(sol.V - ref.V)) < 1e-9
+
+
+@needs_gcc
+def test_compiled_step_equals_uncompiled(tmp_path):
+    """The thin-film DAE (small: compiles in seconds): the C function and the virtual
+    machine give the same step to round-off."""
+    model = thin_film_model()
+    x0, z0 = thin_film_initial_state(model, 0.05, 1.0)
+    point = (x0, z0, [1.0])
+    compiled = RadauStepper(model, point, RadauSettings(cache_dir=str(tmp_path)))
+    plain = RadauStepper(model, point, _vm())
+    assert compiled.compiled and not plain.compiled
+    a = compiled(x0, z0, np.array([1.0]), 5.0)
+    b = plain(x0, z0, np.array([1.0]), 5.0)
+    for u, v in zip(a, b, strict=True):
+        assert np.allclose(u, v, rtol=1e-12, atol=1e-14)
+    sim = CompiledSimulator(model, 5.0, point, RadauSettings(cache_dir=str(tmp_path)))
+    ref = Simulator(model, 5.0, REF)
+    xs, zs = sim.step(x0, z0, [1.0])
+    xr, zr = ref.step(x0, z0, [1.0])
+    assert abs(xs[0] - xr[0]) < 1e-6 and abs(zs[0] - zr[0]) < 1e-6
