@@ -24,6 +24,11 @@ and max [ms] and the ratio of medians against ``idas``; the accuracy of every va
 against IDAS at tolerance 1e-10 on the same model (max |dV|) and against the converged
 PyBaMM DFN reference of tests/data (V RMS / max from t = 30 s). ``--pybamm`` also times
 PyBaMM's DFN (IDAKLU, default mesh, solve only, in this process) and prints the ratios.
+``--factorizations`` first times, in isolation, the factorization of the Newton matrices
+(102 unknowns ``gamma / h M - J`` of one stage or BDF step, and the 306 of the full
+3-stage Radau system) with CasADi's CSparse LU, sparse QR and LAPACK LU, SciPy's splu
+and dense LU, and the static-pivot SX LU of ``lionmpc.codegen.sparse_lu`` compiled
+(the real block and the complex one of the simplified Newton): the floor.
 """
 
 from __future__ import annotations
@@ -76,10 +81,83 @@ def _pybamm_error(sol) -> tuple[float, float]:
     return 1e3 * float(np.sqrt(np.mean(dv ** 2))), 1e3 * float(np.max(np.abs(dv)))
 
 
+def _best_of(fun: Callable[[], object], n: int) -> float:
+    """Median [s] of ``n`` calls (after one warm-up)."""
+    fun()
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fun()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def factorization_floor(cell: P2DCell, x: np.ndarray, z: np.ndarray, n: int = 200) -> None:
+    """Print the factorization times of the Newton matrices at a mid-charge state."""
+    import casadi as ca
+    import scipy.linalg as sl
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spl
+
+    from lionmpc.codegen.sparse_lu import factorize, pivot_order
+    from lionmpc.codegen.stepper import radau_iia_tableau
+
+    dae = cell.dae
+    tab = radau_iia_tableau()
+    w = ca.vertcat(dae.x, dae.z)
+    Jf = ca.Function("J", [dae.x, dae.z, dae.u],
+                     [ca.jacobian(ca.vertcat(dae.ode, dae.alg), w)])
+    J = Jf(x, z, 63.0)
+    Jd = np.asarray(ca.DM(J).full())
+    nx, nn = dae.nx, dae.nx + dae.nz
+    h = 30.0
+    Msel = np.r_[np.ones(nx), np.zeros(dae.nz)]
+    pattern = J.sparsity() + ca.Sparsity.diag(nn)
+    E1 = ca.DM(pattern, 0) + ca.DM(np.diag(tab["gamma"] / h * Msel)) - ca.DM(J)
+    E1 = ca.project(E1, pattern)
+    B = ca.DM(np.kron(np.eye(3), np.diag(Msel)) - h * np.kron(tab["A"], Jd))
+    B = ca.sparsify(B)
+    rows = []
+    for label, M in (("102 (gamma/h M - J)", E1), ("306 (full Radau system)", B)):
+        for plugin in ("csparse", "qr", "lapacklu"):
+            ls = ca.Linsol("ls", plugin, M.sparsity())
+            ls.sfact(M)
+            rows.append((label, f"CasADi Linsol {plugin} nfact",
+                         _best_of(lambda ls=ls, M=M: ls.nfact(M), n)))
+        Ms = sp.csc_matrix(np.asarray(M.full()))
+        rows.append((label, "SciPy splu", _best_of(lambda Ms=Ms: spl.splu(Ms), n)))
+        Md = np.asarray(M.full())
+        rows.append((label, "SciPy dense lu_factor",
+                     _best_of(lambda Md=Md: sl.lu_factor(Md), n)))
+    Js = ca.SX.sym("J", J.sparsity())
+    Mdg = ca.diag(ca.SX(ca.DM(Msel)))
+    negJ = ca.project(-Js, pattern)
+    r_, c_ = pivot_order(np.asarray(E1.full()))
+    lu1 = factorize(ca.project(tab["gamma"] / h * Mdg, pattern) + negJ, None, r_, c_)
+    lu2 = factorize(ca.project(tab["alpha"] / h * Mdg, pattern) + negJ,
+                    -tab["beta"] / h * Mdg, r_, c_)
+    outs = []  # every factor entry (real and imaginary parts): nothing is pruned
+    for lu in (lu1, lu2):
+        entries = [e for row in lu.lower for _, e in row] + [
+            e for row in lu.upper for _, e in row] + list(lu.inv_pivot)
+        outs += [part for e in entries for part in e if part is not None]
+    f = ca.Function("static_lu_pair", [Js], [ca.vertcat(*outs)])
+    fc = FunctionCache().compile(f, ())
+    Jnz = J.nonzeros()
+    rows.append(("102 real + 102 complex", "static-pivot SX LU, compiled "
+                 f"({f.n_instructions()} instructions, nnz(L+U) {lu1.nnz})",
+                 _best_of(lambda: fc(Jnz), n)))
+    print(f"\nfactorization floor (median of {n}, machine loaded: compare within the table)")
+    for label, what, tm in rows:
+        print(f"  {label:24s} {what:62s} {1e6 * tm:9.1f} us")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--pybamm", action="store_true", help="also time PyBaMM's DFN")
+    ap.add_argument("--factorizations", action="store_true",
+                    help="time the Newton-matrix factorizations in isolation first")
     ap.add_argument("--elements", type=int, nargs="*", default=[1],
                     help="Radau finite elements per 30 s step to time")
     args = ap.parse_args(argv)
@@ -93,6 +171,8 @@ def main(argv: list[str] | None = None) -> None:
     ref_cc = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=REF)
     x, z = simulate_cc(cell, 63.0, 0.0, t_max=300.0).final_state
     z = dae.consistent_algebraic(x, [63.0], z)
+    if args.factorizations:
+        factorization_floor(cell, x, z)
     x_ref, z_ref = Simulator(dae, 30.0, REF).step(x, z, [63.0])
     v_ref = dae.evaluate_outputs(x_ref, z_ref, [63.0])["V"]
     i_cut = cell.params.one_c_current / 20.0

@@ -109,8 +109,12 @@ def test_tableau_block_diagonalizes_the_inverse_of_A():
     assert tab["gamma"] == pytest.approx(3.637834252744496, abs=1e-12)
     assert complex(tab["alpha"], tab["beta"]) == pytest.approx(
         complex(2.681082873627752, 3.050430199247411), abs=1e-12)
-    # the collocation polynomial interpolates the stages: B(c_j) = e_j
+    # the collocation polynomial interpolates the stages: B(c_j) = e_j, and reproduces
+    # any cubic through 0 (here s^3 - 2 s^2 + s/2) exactly
     assert np.allclose(dense_basis(tab["c"]), np.eye(3), atol=1e-13)
+    s = np.linspace(0.0, 1.5, 7)
+    cubic = lambda v: v ** 3 - 2 * v ** 2 + v / 2  # noqa: E731
+    assert np.allclose(dense_basis(s) @ cubic(tab["c"]), cubic(s), atol=1e-13)
 
 
 def test_bad_settings_are_refused_before_anything_is_built(cell):

@@ -1,16 +1,21 @@
 """Compiled plant simulation with the simplified-Newton Radau IIA step, falling back to IDAS.
 
+:class:`RadauStepper` wraps the compiled step of :mod:`lionmpc.codegen.stepper` (one
+Jacobian and one real + one complex static-pivot sparse LU per step, ``iterations``
+simplified Newton iterations, all in one C function called through NumPy buffers) with
+RADAU5's strategy around it: a step whose Newton residual is above
+``RadauSettings.newton_tol`` but contracting is continued once with a new Jacobian at
+its iterate; a step whose residual stays too large, or whose embedded error estimate
+exceeds 1, is retried shorter; accepted steps set the next length (RADAU5's
+controller) and the next Newton guess (their collocation polynomial, extrapolated).
+
 :class:`CompiledSimulator` has the interface of :class:`~lionmpc.models.simulator.
-Simulator` (``step``, ``step_dense``, ``simulate``, ``dt``, ``t_sub``, ``model``) but
-advances the DAE with the compiled step of :mod:`lionmpc.codegen.stepper` (one Jacobian
-and two sparse LU factorizations per finite element, ``iterations`` simplified Newton
-iterations, all in one C function). A step is accepted when its Newton residual is at
-most ``RadauSettings.newton_tol`` and its embedded error estimate at most 1; otherwise
-the interval is split into twice as many elements, up to ``max_elements``; if that
-fails too, or the states are not finite, the interval is done by IDAS (the accurate
-default :class:`IntegratorOptions`) and the reason is recorded in
-:attr:`CompiledSimulator.fallbacks` and logged (``lionmpc.codegen``). Opt-in: the
-default plant stays IDAS. Accuracy and timings: docs/codegen.md.
+Simulator` (``step``, ``step_dense``, ``simulate``, ``dt``, ``t_sub``, ``model``): each
+interval is covered by such adaptive steps (the length carried over between intervals).
+When the step length falls below :data:`H_MIN` (or states are not finite) the interval
+is done by IDAS (the accurate default :class:`IntegratorOptions`) and the reason is
+recorded in :attr:`CompiledSimulator.fallbacks` and logged (``lionmpc.codegen``).
+Opt-in: the default plant stays IDAS. Accuracy and timings: docs/codegen.md.
 """
 
 from __future__ import annotations
@@ -43,16 +48,21 @@ H_MIN = 1e-6
 _NODES = np.append(0.0, radau_iia_tableau()["c"])
 
 
+def _basis_coefficients() -> np.ndarray:
+    """``C (3, 3)`` with ``B(s) = [s, s^2, s^3] @ C``: the Lagrange basis through
+    ``(0, 0), (c_i, e_i)`` (the polynomial vanishes at 0, so it has no constant term)."""
+    V = np.vander(_NODES[1:], 4, increasing=True)[:, 1:]
+    return np.linalg.inv(V)
+
+
+_BASIS = _basis_coefficients()
+
+
 def dense_basis(s: np.ndarray) -> np.ndarray:
     """``B (len(s), 3)``: the stage increments' collocation polynomial at the fractions
     ``s`` of the step is ``B @ Z`` (Lagrange through ``(0, 0), (c_i, Z_i)``)."""
-    s = np.atleast_1d(np.asarray(s, dtype=float))
-    B = np.ones((s.size, 3))
-    for j in range(1, 4):
-        for m in range(4):
-            if m != j:
-                B[:, j - 1] *= (s - _NODES[m]) / (_NODES[j] - _NODES[m])
-    return B
+    s = np.atleast_1d(np.asarray(s, dtype=float))[:, None]
+    return np.hstack([s, s * s, s * s * s]) @ _BASIS
 
 
 @dataclass
@@ -91,10 +101,10 @@ class RadauSettings:
             ``~/.cache/lionmpc``).
     """
 
-    iterations: int = 4
+    iterations: int = 6
     abstol: float = 1e-5
     reltol: float = 1e-5
-    newton_tol: float = 1e-5
+    newton_tol: float = 1e-4
     compiler: str = "gcc"
     cache_dir: str | None = None
 

@@ -12,8 +12,9 @@ into plain C, without any allocation at run time.
 
 ``status`` is the largest collocation residual (infinity norm) over the elements,
 re-evaluated after Newton: a step is valid when it is at most the tolerance (the
-caller checks, e.g. :class:`~lionmpc.codegen.plant.CompiledSimulator` falls back to
-IDAS otherwise).
+caller checks). Full Newton (a new Jacobian and sparse QR per iteration) makes it
+exact but slow; the simplified-Newton variant for simulation is
+:mod:`lionmpc.codegen.stepper` (:class:`~lionmpc.codegen.plant.CompiledSimulator`).
 """
 
 from __future__ import annotations
