@@ -19,7 +19,9 @@ Variants (N = 3 per region, full radial solid model, n_r = 10, Table AIII cell):
   charge, ``lionmpc.codegen.CompiledSimulator`` for the 30 s plant step (no CC-CV).
 
 Workloads: full 63 A/m^2 (3C) charge SOC 0 % -> 4.2 V (``simulate_cc``, output every
-10 s), CC-CV to C/20, one 30 s plant step from a mid-charge state. Printed: median, p95
+10 s), CC-CV to C/20, one 30 s plant step from a mid-charge state (at the same input,
+and after an input change 63 -> 60 A/m^2 as in a closed loop). ``sradau 1e-4`` is the
+compiled Radau at tolerance 1e-4 (its errors are printed). Printed: median, p95
 and max [ms] and the ratio of medians against ``idas``; the accuracy of every variant
 against IDAS at tolerance 1e-10 on the same model (max |dV|) and against the converged
 PyBaMM DFN reference of tests/data (V RMS / max from t = 30 s). ``--pybamm`` also times
@@ -143,10 +145,9 @@ def factorization_floor(cell: P2DCell, x: np.ndarray, z: np.ndarray, n: int = 20
         outs += [part for e in entries for part in e if part is not None]
     f = ca.Function("static_lu_pair", [Js], [ca.vertcat(*outs)])
     fc = FunctionCache().compile(f, ())
-    Jnz = J.nonzeros()
     rows.append(("102 real + 102 complex", "static-pivot SX LU, compiled "
                  f"({f.n_instructions()} instructions, nnz(L+U) {lu1.nnz})",
-                 _best_of(lambda: fc(Jnz), n)))
+                 _best_of(lambda: fc(J), n)))
     print(f"\nfactorization floor (median of {n}, machine loaded: compare within the table)")
     for label, what, tm in rows:
         print(f"  {label:24s} {what:62s} {1e6 * tm:9.1f} us")
@@ -175,14 +176,20 @@ def main(argv: list[str] | None = None) -> None:
         factorization_floor(cell, x, z)
     x_ref, z_ref = Simulator(dae, 30.0, REF).step(x, z, [63.0])
     v_ref = dae.evaluate_outputs(x_ref, z_ref, [63.0])["V"]
+    # a closed loop's step: the input changes at the interval start (63 -> 60 A/m^2)
+    x_ch, z_ch = Simulator(dae, 30.0, REF).step(x, z, [60.0])
+    v_ch = dae.evaluate_outputs(x_ch, z_ch, [60.0])["V"]
     i_cut = cell.params.one_c_current / 20.0
-    charge, cccv, steps = {}, {}, {}
+    charge, cccv, steps, changes = {}, {}, {}, {}
     for name, opts in variants.items():
         charge[name] = lambda o=opts: simulate_cc(cell, 63.0, 0.0, v_max=4.2, options=o)
         cccv[name] = lambda o=opts: simulate_cccv(cell, 63.0, 4.2, 0.0, i_cut=i_cut,
                                                   options=o)
         sim = Simulator(dae, 30.0, opts)
         steps[name] = lambda s=sim: s.step(x, z, [63.0])
+        changes[name] = lambda s=sim: s.step(x, z, [60.0])
+        xc, zc = sim.step(x, z, [60.0])
+        dv_ch = 1e3 * abs(dae.evaluate_outputs(xc, zc, [60.0])["V"] - v_ch)
         sol = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=opts)
         t = ref_cc.t[ref_cc.t <= sol.t[-1]]
         dv_idas = 1e3 * float(np.max(np.abs(np.interp(t, sol.t, sol.V)
@@ -193,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{name}] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
               f"cut-off at {sol.t[-1]:.4f} s, "
               f"vs PyBaMM reference RMS {rms:.3f} / max {mx:.3f} mV; 30 s step |dV| vs "
-              f"IDAS 1e-10 {dv_step:.5f} mV")
+              f"IDAS 1e-10 {dv_step:.5f} mV, after 63 -> 60 A/m^2 {dv_ch:.5f} mV")
     no_ic = dataclasses.replace(variants["idas+jit"], extra={**DEFAULT_OPTIONS.extra,
                                                               "calc_ic": False})
     sim = Simulator(dae, 30.0, no_ic)
@@ -201,21 +208,29 @@ def main(argv: list[str] | None = None) -> None:
     xs, zs = sim.step(x, z, [63.0])
     print(f"[jit,no calc_ic] accuracy: 30 s step |dV| vs IDAS 1e-10 "
           f"{1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])['V'] - v_ref):.5f} mV")
-    settings = RadauSettings()
-    charge["sradau"] = lambda: compiled_cc(cell, 63.0, 0.0, v_max=4.2, settings=settings)
-    sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=settings)
-    t = ref_cc.t[ref_cc.t <= sol.t[-1]]
-    dv_idas = 1e3 * float(np.max(np.abs(np.interp(t, sol.t, sol.V)
-                                        - np.interp(t, ref_cc.t, ref_cc.V))))
-    rms, mx = _pybamm_error(sol)
-    csim = CompiledSimulator(dae, 30.0, p2d_pivot_point(cell), settings)
-    steps["sradau"] = lambda s=csim: s.step(x, z, [63.0])
-    xs, zs = csim.step(x, z, [63.0])
-    dv_step = 1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])["V"] - v_ref)
-    print(f"[sradau] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
-          f"vs PyBaMM reference RMS {rms:.3f} / max {mx:.3f} mV, cut-off at "
-          f"{sol.t[-1]:.4f} s (IDAS 1e-10: {ref_cc.t[-1]:.4f} s), {sol.stats}; 30 s step "
-          f"|dV| vs IDAS 1e-10 {dv_step:.5f} mV ({csim.stats})")
+    for label, tol in (("sradau", 1e-5), ("sradau 1e-4", 1e-4)):
+        settings = RadauSettings(abstol=tol, reltol=tol)
+        charge[label] = lambda s=settings: compiled_cc(cell, 63.0, 0.0, v_max=4.2, settings=s)
+        sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=settings)
+        t = ref_cc.t[ref_cc.t <= sol.t[-1]]
+        dv_idas = 1e3 * float(np.max(np.abs(np.interp(t, sol.t, sol.V)
+                                            - np.interp(t, ref_cc.t, ref_cc.V))))
+        rms, mx = _pybamm_error(sol)
+        csim = CompiledSimulator(dae, 30.0, p2d_pivot_point(cell), settings)
+        steps[label] = lambda s=csim: s.step(x, z, [63.0])
+        changes[label] = lambda s=csim: s.step(x, z, [60.0])
+        c0 = csim.stats.calls
+        xs, zs = csim.step(x, z, [63.0])
+        c1 = csim.stats.calls
+        xc, zc = csim.step(x, z, [60.0])
+        c2 = csim.stats.calls
+        dv_step = 1e3 * abs(dae.evaluate_outputs(xs, zs, [63.0])["V"] - v_ref)
+        dv_ch = 1e3 * abs(dae.evaluate_outputs(xc, zc, [60.0])["V"] - v_ch)
+        print(f"[{label}] accuracy: 3C charge max |dV| vs IDAS 1e-10 {dv_idas:.4f} mV, "
+              f"vs PyBaMM reference RMS {rms:.4f} / max {mx:.3f} mV, cut-off at "
+              f"{sol.t[-1]:.4f} s (IDAS 1e-10: {ref_cc.t[-1]:.4f} s), {sol.stats}; 30 s "
+              f"step |dV| vs IDAS 1e-10 {dv_step:.5f} mV ({c1 - c0} compiled calls), after "
+              f"63 -> 60 A/m^2 {dv_ch:.5f} mV ({c2 - c1} calls)")
     cache = FunctionCache()
     for e in args.elements:
         step = cache.compile(radau_step(dae, 30.0, e, 3, name=f"bench_radau{e}"), ())
@@ -225,10 +240,11 @@ def main(argv: list[str] | None = None) -> None:
         steps[f"radau {e}"] = lambda s=step: s(x, z, 63.0)
         print(f"[radau {e}] accuracy: 30 s step |dV| vs IDAS 1e-10 {dv:.5f} mV "
               f"(collocation residual {float(res):.1e})")
-    rows: dict[str, dict[str, dict[str, float]]] = {k: {} for k in steps}
+    rows: dict[str, dict[str, dict[str, float]]] = {k: {} for k in {**steps, **charge}}
     for wl, funs, n in (("3C charge", charge, args.repeats),
                         ("CC-CV to C/20", cccv, max(3, args.repeats // 4)),
-                        ("30 s step", steps, 5 * args.repeats)):
+                        ("30 s step", steps, 5 * args.repeats),
+                        ("30 s, 63->60", changes, 5 * args.repeats)):
         for k, st in _interleaved(funs, n).items():
             rows[k][wl] = st
     base = rows["idas"]
@@ -247,7 +263,8 @@ def main(argv: list[str] | None = None) -> None:
 
         full = pr.time_full_charge(None, max(3, args.repeats // 4))
         stepping = pr.time_stepping(None)
-        for wl, p in (("3C charge", full), ("30 s step", stepping)):
+        for wl, p in (("3C charge", full), ("30 s step", stepping),
+                      ("30 s, 63->60", stepping)):
             for name, r in rows.items():
                 if wl in r:
                     print(f"PyBaMM DFN (IDAKLU, default mesh, CasADi functions not JIT) "

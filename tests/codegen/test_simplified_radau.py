@@ -144,8 +144,9 @@ def test_plant_step_matches_tight_idas(cell, stepper, mid_charge):
         xr, zr = Simulator(dae, 30.0, REF).step(x, z, [u])
         xs, zs = sim.step(x, z, [u])
         dv = abs(dae.evaluate_outputs(xs, zs, [u])["V"] - dae.evaluate_outputs(xr, zr, [u])["V"])
-        # measured 0.093 uV (mid-charge, 2 compiled calls), 0.068 / 0.10 uV (jumps from rest,
-        # adaptive steps); bound 1 uV: 10x margin, and below the IDAS default's 0.64 uV
+        # measured 0.44 uV (mid-charge, one compiled call), 0.067 / 0.26 uV (jumps from
+        # rest, ~20 adaptive attempts); bound 1 uV: 2.3x margin, and the same order as the
+        # IDAS default's 0.64 uV on this step
         assert dv < 1e-6, (u, dv)
         assert np.max(np.abs(xs - xr)) < 1e-5  # measured <= 5e-7 (scaled states)
         assert not sim.fallbacks
@@ -156,8 +157,9 @@ def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
     sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=_vm())
     ref = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=REF)
     assert sol.reason == ref.reason == "v_max reached"
+    # measured 56 compiled calls (8 rejected attempts); 200 bounds a runaway controller
     assert sol.stats["fallbacks"] == 0 and sol.stats["integrator_calls"] < 200
-    # cut-off time: measured 0.3 ms early; bound 5 ms (the IDAS default's is ~4 ms)
+    # cut-off time: measured 0.12 ms early; bound 5 ms (the IDAS default's is 3.7 ms late)
     assert abs(sol.t[-1] - ref.t[-1]) < 5e-3
     assert sol.V[-1] == pytest.approx(4.2, abs=1e-5)  # on the event, to its tolerance
     t = ref.t[ref.t <= sol.t[-1]]

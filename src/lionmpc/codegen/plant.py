@@ -43,6 +43,9 @@ from lionmpc.models.simulator import (
 LOG = logging.getLogger("lionmpc.codegen")
 #: Step-size control (RADAU5's): safety factor, largest shrink and growth per step.
 SAFETY, SHRINK_MAX, GROW_MAX = 0.9, 0.2, 4.0
+#: A step proposed to end within this factor of the interval end is stretched to it
+#: (the error estimate still checks it): one step instead of a step and a sliver.
+STRETCH = 1.25
 #: Shortest step [s] before a step counts as failed (IDAS fallback).
 H_MIN = 1e-6
 _NODES = np.append(0.0, radau_iia_tableau()["c"])
@@ -278,7 +281,7 @@ class RadauStepper:
             if t >= t_end - 1e-12 * max(1.0, abs(t_end)):
                 return steps, h_next
             h = min(h_next, t_end - t)
-            if t_end - t - h < 1e-3 * h:  # no sliver at the end
+            if t_end - t <= STRETCH * h:  # reach the end in one step rather than two
                 h = t_end - t
             step, h_new, why = self.try_step(w, u, t, h, last)
             if step is None:
@@ -373,9 +376,14 @@ class CompiledSimulator:
         return self._advance(x, z, u)
 
     def step(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Advance one interval: ``(x_next, z_next)``; ``z`` is made consistent with
-        ``u`` first (see :meth:`step_dense`)."""
-        X, Z, _ = self.step_dense(x, z, u)
+        """Advance one interval: ``(x_next, z_next)``. Unlike :meth:`step_dense` (and
+        IDAS), ``z`` is not made consistent with ``u`` first: Radau IIA solves the
+        algebraic equations at its stages and uses ``z`` only as the Newton guess and
+        Jacobian point (about a third of a plant step saved; the IDAS fallback makes
+        it consistent itself)."""
+        x = np.ravel(np.asarray(x, dtype=float))
+        u = np.ravel(np.asarray(u, dtype=float))
+        X, Z, _ = self._advance(x, np.ravel(np.asarray(z, dtype=float)), u)
         return X[-1], Z[-1]
 
     def _advance(self, x: np.ndarray, z: np.ndarray, u: np.ndarray
