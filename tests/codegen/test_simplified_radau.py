@@ -220,4 +220,6 @@ def test_compiled_step_equals_uncompiled(tmp_path):
     ref = Simulator(model, 5.0, REF)
     xs, zs = sim.step(x0, z0, [1.0])
     xr, zr = ref.step(x0, z0, [1.0])
-    assert abs(xs[0] - xr[0]) < 1e-6 and abs(zs[0] - zr[0]) < 1e-6
+    # measured 3e-14 (y) and 1.3e-12 V (z) in one compiled call (IDAS's default: 3.5e-12 /
+    # 3.0e-12); bound 1e-9
+    assert abs(xs[0] - xr[0]) < 1e-9 and abs(zs[0] - zr[0]) < 1e-9
