@@ -152,6 +152,30 @@ def test_plant_step_matches_tight_idas(cell, stepper, mid_charge):
         assert not sim.fallbacks
 
 
+def test_plant_in_a_closed_loop_like_sequence_matches_tight_idas(cell, stepper, mid_charge):
+    """Four 30 s intervals with a new current each (63, 50, 40, 55 A/m^2), as a plant in
+    a closed loop sees them, and the dense output between samples."""
+    dae = cell.dae
+    x, z = mid_charge
+    U = [[63.0], [50.0], [40.0], [55.0]]
+    sim = CompiledSimulator(dae, 30.0, None, stepper=stepper, substeps=3)
+    _, X, Z = sim.simulate(x, z, U)
+    _, Xr, Zr = Simulator(dae, 30.0, REF).simulate(x, z, U)
+    V = [dae.evaluate_outputs(X[k], Z[k], U[max(k - 1, 0)])["V"] for k in range(len(X))]
+    Vr = [dae.evaluate_outputs(Xr[k], Zr[k], U[max(k - 1, 0)])["V"] for k in range(len(X))]
+    # measured max 0.44 uV and 4.5e-6 in the scaled states; bounds 1 uV and 2e-5
+    assert np.max(np.abs(np.subtract(V, Vr))) < 1e-6
+    assert np.max(np.abs(X - Xr)) < 2e-5 and not sim.fallbacks
+    Xd, Zd, _ = sim.step_dense(X[1], Z[1], [50.0])
+    Xe, Ze, _ = Simulator(dae, 30.0, REF, substeps=3).step_dense(Xr[1], Zr[1], [50.0])
+    assert Xd.shape == Xe.shape == (3, dae.nx) and Zd.shape == Ze.shape == (3, dae.nz)
+    dv = [abs(dae.evaluate_outputs(Xd[k], Zd[k], [50.0])["V"]
+              - dae.evaluate_outputs(Xe[k], Ze[k], [50.0])["V"]) for k in range(3)]
+    # at 10 and 20 s the states come from the collocation polynomial (z interpolated):
+    # measured 0.52 / 0.57 / 0.08 uV; bound 2 uV
+    assert max(dv) < 2e-6
+
+
 def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
     pd = pytest.importorskip("pandas")
     sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=_vm())

@@ -43,6 +43,7 @@ from lionmpc.models.p2d.simulate.events import (
 )
 from lionmpc.models.p2d.simulate.integrators import _outputs_map
 from lionmpc.models.p2d.simulate.protocols import (
+    MAX_POINTS,
     _check_cell,
     _check_current,
     _check_times,
@@ -173,13 +174,19 @@ def compiled_cc(
 ) -> P2DSolution:
     """Constant current ``I_app`` [A/m^2] (positive charges) until a cut-off or
     ``t_max`` [s], on the compiled Radau IIA stepper (arguments and result as
-    :func:`lionmpc.models.p2d.simulate_cc`; ``settings``: :class:`RadauSettings`)."""
+    :func:`lionmpc.models.p2d.simulate_cc`; ``settings``: :class:`RadauSettings`).
+    Unlike :func:`~lionmpc.models.p2d.simulate_cc` there is no interrupt guard (a run
+    takes milliseconds) and the output points are capped at
+    :data:`~lionmpc.models.p2d.simulate.protocols.MAX_POINTS` by ``t_max / dt_out``."""
     _check_cell(cell)
     t_max, dt_out = _check_times(t_max, dt_out)
     I_app = _check_current(cell, "I_app", I_app)
     if v_max is not None and v_min is not None and not v_min < v_max:
         raise ValueError(f"v_min must be below v_max, got v_min = {v_min!r}, "
                          f"v_max = {v_max!r}")
+    if t_max / dt_out > MAX_POINTS:
+        raise ValueError(f"t_max / dt_out = {t_max / dt_out:.0f} output points, more than "
+                         f"{MAX_POINTS}: raise dt_out")
     stepper = radau_stepper(cell, settings)
     x, z = _start(cell, soc0, x0, z0)
     rec = Recorder(cell)
