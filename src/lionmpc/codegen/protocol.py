@@ -24,8 +24,11 @@ import logging
 import math
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.cache import CompileError
+from lionmpc.codegen.integrators import function_cache
 from lionmpc.codegen.plant import (
     H_MIN,
     RadauSettings,
@@ -41,7 +44,7 @@ from lionmpc.models.p2d.simulate.events import (
     first_fired,
     voltage_events,
 )
-from lionmpc.models.p2d.simulate.integrators import _outputs_map
+from lionmpc.models.p2d.simulate.integrators import _OutputsMap
 from lionmpc.models.p2d.simulate.protocols import (
     MAX_POINTS,
     _check_cell,
@@ -79,12 +82,29 @@ def radau_stepper(cell: P2DCell, settings: RadauSettings | None = None) -> Radau
     return st
 
 
+def _compiled_outputs(cell: P2DCell, settings: RadauSettings
+                      ) -> tuple[ca.Function, dict[int, _OutputsMap]]:
+    """The model's output function compiled through the cache (as it is without a
+    compiler) and a dict for its buffered maps, kept on the cell."""
+    key = ("radau_outputs", cell.dae.name, settings.compiler, settings.cache_dir)
+    entry = cell._cache.get(key)
+    if entry is None:
+        f = cell.dae.output_function
+        try:
+            f = function_cache(settings.cache_dir, settings.compiler).compile(f, ())
+        except CompileError as err:
+            LOG.warning("%s: output function runs uncompiled (%s)", cell.dae.name, err)
+        entry = cell._cache[key] = (f, {})
+    return entry
+
+
 class _Run:
     """Output grid, events and recording of one run."""
 
     def __init__(self, cell: P2DCell, I_app: float, events: list, dt_out: float,
-                 rec: Recorder) -> None:
+                 rec: Recorder, settings: RadauSettings) -> None:
         self.cell = cell
+        self.output_function, self._maps = _compiled_outputs(cell, settings)
         self.dae = cell.dae
         self.uu = np.array([float(I_app)])
         self.events = events
@@ -94,9 +114,12 @@ class _Run:
         self.nx = self.dae.nx
 
     def outputs(self, W: np.ndarray) -> np.ndarray:
-        """Outputs ``Y (len(W), ny)`` at the states ``W (k, n)`` (the protocols' buffered
-        mapped output function, cached on the cell)."""
-        f = _outputs_map(self.cell, self.dae, len(W))
+        """Outputs ``Y (len(W), ny)`` at the states ``W (k, n)`` (the output function
+        compiled through the cache, mapped and buffered; cached on the cell)."""
+        k = len(W)
+        f = self._maps.get(k)
+        if f is None:
+            f = self._maps[k] = _OutputsMap(self.output_function.map(k))
         return f(W[:, :self.nx].T, W[:, self.nx:].T, float(self.uu[0])).T
 
     def g(self, Y: np.ndarray) -> np.ndarray:
@@ -192,7 +215,7 @@ def compiled_cc(
     rec = Recorder(cell)
     z = _record_initial(cell.dae, x, z, I_app, rec)
     events = domain_events() + voltage_events(v_max, v_min)
-    run = _Run(cell, I_app, events, dt_out, rec)
+    run = _Run(cell, I_app, events, dt_out, rec, stepper.settings)
     calls0, rej0 = stepper.stats.calls, stepper.stats.rejected
     w = np.concatenate([x, z])
     t, h, last = 0.0, min(H_FIRST, t_max), None
