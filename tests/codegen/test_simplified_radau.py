@@ -144,8 +144,8 @@ def test_plant_step_matches_tight_idas(cell, stepper, mid_charge):
         xr, zr = Simulator(dae, 30.0, REF).step(x, z, [u])
         xs, zs = sim.step(x, z, [u])
         dv = abs(dae.evaluate_outputs(xs, zs, [u])["V"] - dae.evaluate_outputs(xr, zr, [u])["V"])
-        # measured 0.44 uV (mid-charge, one compiled call), 0.067 / 0.26 uV (jumps from
-        # rest, ~20 adaptive attempts); bound 1 uV: 2.3x margin, and the same order as the
+        # measured 0.44 uV (mid-charge, one compiled call), 0.061 / 0.26 uV (jumps from
+        # rest, ~20 compiled calls); bound 1 uV: 2.3x margin, and the same order as the
         # IDAS default's 0.64 uV on this step
         assert dv < 1e-6, (u, dv)
         assert np.max(np.abs(xs - xr)) < 1e-5  # measured <= 5e-7 (scaled states)
@@ -172,7 +172,7 @@ def test_plant_in_a_closed_loop_like_sequence_matches_tight_idas(cell, stepper, 
     dv = [abs(dae.evaluate_outputs(Xd[k], Zd[k], [50.0])["V"]
               - dae.evaluate_outputs(Xe[k], Ze[k], [50.0])["V"]) for k in range(3)]
     # at 10 and 20 s the states come from the collocation polynomial (z interpolated):
-    # measured 0.52 / 0.57 / 0.08 uV; bound 2 uV
+    # measured 0.85 / 0.19 / 0.10 uV; bound 2 uV
     assert max(dv) < 2e-6
 
 
@@ -181,14 +181,14 @@ def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
     sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=_vm())
     ref = simulate_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, options=REF)
     assert sol.reason == ref.reason == "v_max reached"
-    # measured 56 compiled calls (8 rejected attempts); 200 bounds a runaway controller
+    # measured 57 compiled calls (8 rejected attempts); 200 bounds a runaway controller
     assert sol.stats["fallbacks"] == 0 and sol.stats["integrator_calls"] < 200
-    # cut-off time: measured 0.12 ms early; bound 5 ms (the IDAS default's is 3.7 ms late)
+    # cut-off time: measured 0.23 ms early; bound 5 ms (the IDAS default's is 3.7 ms late)
     assert abs(sol.t[-1] - ref.t[-1]) < 5e-3
     assert sol.V[-1] == pytest.approx(4.2, abs=1e-5)  # on the event, to its tolerance
     t = ref.t[ref.t <= sol.t[-1]]
     dv = np.max(np.abs(np.interp(t, sol.t, sol.V) - np.interp(t, ref.t, ref.V)))
-    # measured 61 uV (tolerance 1e-5; the dense output between steps included), bound
+    # measured 51 uV (tolerance 1e-5; the dense output between steps included), bound
     # 100 uV: still 5x below the 0.5 mV target and 2x below the spatial error's RMS
     assert dv < 1e-4
     data = pd.read_csv(DATA / "pybamm_charge_63.csv")

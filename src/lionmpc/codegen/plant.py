@@ -177,6 +177,7 @@ class RadauStepper:
                 _function = f
         self.f = _function
         self.stats = StepperStats()
+        self._rejected: tuple[float, float, float] | None = None  # (t, h, error)
         # zero-copy evaluation through NumPy buffers (saves the DM conversions)
         self._buf, self._eval = self.f.buffer()
         self._in = [np.zeros(self.f.size1_in(i) * self.f.size2_in(i))
@@ -261,9 +262,20 @@ class RadauStepper:
             if not why:
                 self.stats.rejected += 1
                 why = f"error estimate {err:.3g} > 1 at h = {h:.3g} s"
-            shrink = 0.25 if not math.isfinite(err) or "Newton" in why else max(
-                SHRINK_MAX, SAFETY * err ** -0.25)
+            if not math.isfinite(err) or "Newton" in why:
+                shrink = 0.25
+            else:
+                shrink = max(SHRINK_MAX, SAFETY * err ** -0.25)
+                prev = self._rejected
+                if prev is not None and prev[0] == t and prev[1] > h and prev[2] > err:
+                    # a second rejection of this step: the estimate's observed order in
+                    # h (after a current change it is ~1.5, not 4: order reduction)
+                    # sets the next length, instead of the nominal exponent
+                    p = min(4.0, max(1.0, math.log(prev[2] / err) / math.log(prev[1] / h)))
+                    shrink = max(SHRINK_MAX, min(shrink, SAFETY * err ** (-1.0 / p)))
+                self._rejected = (t, h, err)
             return None, h * shrink, why
+        self._rejected = None
         factor = GROW_MAX if err <= 0 else min(GROW_MAX, max(SHRINK_MAX, SAFETY * err ** -0.25))
         return Step(t, h, w, Z), h * factor, ""
 
