@@ -15,7 +15,7 @@ Variants (N = 3 per region, full radial solid model, n_r = 10, Table AIII cell):
   degree 3, ``E`` finite elements per 30 s, compiled (``lionmpc.codegen.radau_step``);
 * ``sradau``: the compiled simplified-Newton Radau IIA method (one Jacobian and one
   real + one complex static-pivot sparse LU per step, 4 unrolled iterations, RADAU5
-  step-size control at tolerance 1e-5): ``lionmpc.codegen.compiled_cc`` for the 3C
+  step-size control at tolerance 1e-5): ``lionmpc.codegen.protocol.compiled_cc`` for the 3C
   charge, ``lionmpc.codegen.CompiledSimulator`` for the 30 s plant step (no CC-CV).
 
 Workloads: full 63 A/m^2 (3C) charge SOC 0 % -> 4.2 V (``simulate_cc``, output every

@@ -39,7 +39,8 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="no gcc on PATH")
 
 
-def _vm(tmp: Path | None = None, **kw) -> RadauSettings:
+def _vm(**kw) -> RadauSettings:
+    """Settings whose compiler does not exist: the stepper runs uncompiled."""
     return RadauSettings(compiler="lionmpc-no-such-cc", **kw)
 
 

@@ -200,7 +200,9 @@ def compiled_cc(
     :func:`lionmpc.models.p2d.simulate_cc`; ``settings``: :class:`RadauSettings`).
     Unlike :func:`~lionmpc.models.p2d.simulate_cc` there is no interrupt guard (a run
     takes milliseconds) and the output points are capped at
-    :data:`~lionmpc.models.p2d.simulate.protocols.MAX_POINTS` by ``t_max / dt_out``."""
+    :data:`~lionmpc.models.p2d.simulate.protocols.MAX_POINTS` by ``t_max / dt_out``.
+    The first call for a cell compiles its stepper (about 0.23 M instructions of C,
+    minutes of ``gcc``; then loaded from the disk cache in any process)."""
     _check_cell(cell)
     t_max, dt_out = _check_times(t_max, dt_out)
     I_app = _check_current(cell, "I_app", I_app)
