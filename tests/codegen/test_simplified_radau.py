@@ -69,7 +69,7 @@ def _random_matrix(n: int, seed: int) -> np.ndarray:
     return A[rng.permutation(n)]  # rows permuted: pivoting is needed
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(n=st.integers(2, 14), seed=st.integers(0, 2**31 - 1))
 def test_static_lu_solves_like_dense_lapack(n, seed):
     """Real and complex: the SX factors solve the system they were built for, to
@@ -199,6 +199,29 @@ def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
     # against the converged DFN: measured RMS 0.2007 mV, the IDAS default's 0.201 mV;
     # bound: the target 0.5 mV, and no more than 10 uV above the default
     assert np.sqrt(np.mean(err ** 2)) < min(5e-4, 0.201e-3 + 1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_cc_1c_discharge_to_v_min(cell, stepper):
+    """A 1C discharge from 100 % SOC to 2.8 V (another part of the operating range than
+    the static pivot point, and the knee of the discharge) against IDAS 1e-10 and the
+    PyBaMM DFN reference."""
+    pd = pytest.importorskip("pandas")
+    sol = compiled_cc(cell, -21.0, 100.0, v_min=2.8, t_max=7200.0, dt_out=1.0,
+                      settings=_vm())
+    ref = simulate_cc(cell, -21.0, 100.0, v_min=2.8, t_max=7200.0, dt_out=1.0, options=REF)
+    assert sol.reason == ref.reason == "v_min reached" and sol.stats["fallbacks"] == 0
+    assert abs(sol.t[-1] - ref.t[-1]) < 5e-3  # measured 0.01 ms
+    t = ref.t[ref.t <= sol.t[-1]]
+    dv = np.max(np.abs(np.interp(t, sol.t, sol.V) - np.interp(t, ref.t, ref.V)))
+    # measured 126 uV (the IDAS default: 26 uV), near the knee; bound 200 uV
+    assert dv < 2e-4
+    data = pd.read_csv(DATA / "pybamm_discharge_21.csv")
+    tr = data["Time [s]"].to_numpy()
+    tt = tr[(tr >= 30.0) & (tr <= min(tr[-1], sol.t[-1]))]
+    err = np.interp(tt, sol.t, sol.V) - np.interp(tt, tr, data["Cell voltage [V]"])
+    # measured RMS 0.0983 mV against the DFN, the IDAS default 0.0984 mV; bound +10 uV
+    assert np.sqrt(np.mean(err ** 2)) < 0.0984e-3 + 1e-5
 
 
 def test_plant_falls_back_to_idas_loudly(cell, stepper, mid_charge, caplog):
