@@ -20,6 +20,7 @@ Opt-in: the default plant stays IDAS. Accuracy and timings: docs/codegen.md.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import numbers
@@ -355,6 +356,8 @@ class CompiledSimulator:
         self._idas: Simulator | None = None
         self._init: Any = None
         self._h = self.dt  # first try of the next step (carried over, RADAU5-like)
+        self._h_change = self.dt  # first try after an input change (learnt)
+        self._g_norm: Any = None
         #: Reasons of the intervals done by IDAS instead (empty: none).
         self.fallbacks: list[str] = []
 
@@ -384,8 +387,9 @@ class CompiledSimulator:
         z_start)``, ``z_start`` consistent with ``u`` at the interval start."""
         x = np.ravel(np.asarray(x, dtype=float))
         u = np.ravel(np.asarray(u, dtype=float))
-        z = self._consistent(x, u, z)
-        return self._advance(x, z, u)
+        changed = self._input_changed(x, np.ravel(np.asarray(z, dtype=float)), u)
+        z = self._consistent(x, u, z) if changed else np.ravel(np.asarray(z, dtype=float))
+        return self._advance(x, z, u, changed)
 
     def step(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
         """Advance one interval: ``(x_next, z_next)``. Unlike :meth:`step_dense` (and
@@ -395,14 +399,37 @@ class CompiledSimulator:
         it consistent itself)."""
         x = np.ravel(np.asarray(x, dtype=float))
         u = np.ravel(np.asarray(u, dtype=float))
-        X, Z, _ = self._advance(x, np.ravel(np.asarray(z, dtype=float)), u)
+        z = np.ravel(np.asarray(z, dtype=float))
+        X, Z, _ = self._advance(x, z, u, self._input_changed(x, z, u))
         return X[-1], Z[-1]
 
-    def _advance(self, x: np.ndarray, z: np.ndarray, u: np.ndarray
+    def _input_changed(self, x: np.ndarray, z: np.ndarray, u: np.ndarray) -> bool:
+        """``z`` is not consistent with ``(x, u)`` (|g|_inf > 1e-6): the input jumped at
+        the interval start (compiled residual norm, from the cache)."""
+        if self._g_norm is None:
+            m = self.model
+            f = ca.Function(f"{m.name}_alg_norm", [m.x, m.z, m.u], [ca.norm_inf(m.alg)])
+            settings = self.stepper.settings
+            with contextlib.suppress(CompileError):  # uncompiled then: same value
+                f = function_cache(settings.cache_dir, settings.compiler).compile(f, ())
+            self._g_norm = f
+        return float(self._g_norm(x, z, u)) > 1e-6
+
+    def _advance(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, changed: bool
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The interval by adaptive Radau steps. After an input change the first step
+        tries the length that the first step after the previous change took (the
+        transient of a current change needs ~10 s steps; learnt, not fixed), else the
+        length carried over from the last step."""
         nx = self.model.nx
+        rejected = self.stats.rejected
         try:
-            steps, self._h = self.stepper.advance(x, z, u, self.dt, self._h)
+            steps, h_next = self.stepper.advance(x, z, u, self.dt,
+                                                 self._h_change if changed else self._h)
+            self._h = h_next
+            if changed:
+                grow = 1.1 if self.stats.rejected == rejected else 1.0
+                self._h_change = min(self.dt, grow * steps[0].h)
         except SimulationError as err:
             reason = f"compiled Radau step failed ({err}): IDAS instead"
             self.fallbacks.append(reason)
