@@ -89,6 +89,29 @@ class Step:
         return self.w0[None, :] + dense_basis((np.asarray(t) - self.t0) / self.h) @ self.Z
 
 
+class _Buffered:
+    """Zero-copy evaluation of a CasADi function through NumPy buffers (saves the DM
+    conversions, tens of microseconds per call of the P2D step)."""
+
+    def __init__(self, f: ca.Function) -> None:
+        self.f = f  # keep the function alive as long as its buffer
+        self._buf, self._eval = f.buffer()
+        self.inputs = [np.zeros(f.size1_in(i) * f.size2_in(i)) for i in range(f.n_in())]
+        self.outputs = [np.zeros(f.size1_out(i) * f.size2_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.inputs):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self._buf.set_res(i, memoryview(a))
+
+    def __call__(self, *args: Any) -> list[np.ndarray]:
+        """Evaluate at ``args`` (given in order; fewer: the rest keep their values);
+        the outputs are the buffers themselves (copy what is kept)."""
+        for a, v in zip(self.inputs, args, strict=False):
+            a[:] = v
+        self._eval()
+        return self.outputs
+
+
 @dataclass(frozen=True)
 class RadauSettings:
     """Settings of the compiled simplified-Newton Radau IIA step.
@@ -179,16 +202,8 @@ class RadauStepper:
         self.f = _function
         self.stats = StepperStats()
         self._rejected: tuple[float, float, float] | None = None  # (t, h, error)
-        # zero-copy evaluation through NumPy buffers (saves the DM conversions)
-        self._buf, self._eval = self.f.buffer()
-        self._in = [np.zeros(self.f.size1_in(i) * self.f.size2_in(i))
-                    for i in range(self.f.n_in())]
-        self._out = [np.zeros(self.f.size1_out(i) * self.f.size2_out(i))
-                     for i in range(self.f.n_out())]
-        for i, a in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(a))
-        for i, a in enumerate(self._out):
-            self._buf.set_res(i, memoryview(a))
+        self._fb = _Buffered(self.f)
+        self._in = self._fb.inputs
         self._in[6][0], self._in[7][0] = settings.abstol, settings.reltol
 
     def __call__(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, h: float,
@@ -208,8 +223,7 @@ class RadauStepper:
             a[5][:self.model.nx], a[5][self.model.nx:] = x, z
         else:
             a[5][:] = w_jac
-        self._eval()
-        o = self._out
+        o = self._fb()
         return (o[0].copy(), o[1].copy(), float(o[2][0]), float(o[3][0]), float(o[4][0]),
                 o[5].reshape(3, self.n).copy())
 
@@ -412,8 +426,8 @@ class CompiledSimulator:
             settings = self.stepper.settings
             with contextlib.suppress(CompileError):  # uncompiled then: same value
                 f = function_cache(settings.cache_dir, settings.compiler).compile(f, ())
-            self._g_norm = f
-        return float(self._g_norm(x, z, u)) > 1e-6
+            self._g_norm = _Buffered(f)
+        return float(self._g_norm(x, z, u)[0][0]) > 1e-6
 
     def _advance(self, x: np.ndarray, z: np.ndarray, u: np.ndarray, changed: bool
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
