@@ -164,7 +164,8 @@ def test_plant_in_a_closed_loop_like_sequence_matches_tight_idas(cell, stepper, 
     _, Xr, Zr = Simulator(dae, 30.0, REF).simulate(x, z, U)
     V = [dae.evaluate_outputs(X[k], Z[k], U[max(k - 1, 0)])["V"] for k in range(len(X))]
     Vr = [dae.evaluate_outputs(Xr[k], Zr[k], U[max(k - 1, 0)])["V"] for k in range(len(X))]
-    # measured max 0.44 uV and 4.5e-6 in the scaled states; bounds 1 uV and 2e-5
+    # measured max 0.44 uV and 4.5e-6 in the scaled states (23 compiled calls for the
+    # four intervals); bounds 1 uV and 2e-5
     assert np.max(np.abs(np.subtract(V, Vr))) < 1e-6
     assert np.max(np.abs(X - Xr)) < 2e-5 and not sim.fallbacks
     Xd, Zd, _ = sim.step_dense(X[1], Z[1], [50.0])
@@ -173,7 +174,7 @@ def test_plant_in_a_closed_loop_like_sequence_matches_tight_idas(cell, stepper, 
     dv = [abs(dae.evaluate_outputs(Xd[k], Zd[k], [50.0])["V"]
               - dae.evaluate_outputs(Xe[k], Ze[k], [50.0])["V"]) for k in range(3)]
     # at 10 and 20 s the states come from the collocation polynomial (z interpolated):
-    # measured 0.85 / 0.19 / 0.10 uV; bound 2 uV
+    # measured 0.90 / 0.17 / 0.13 uV; bound 2 uV
     assert max(dv) < 2e-6
 
 

@@ -11,7 +11,9 @@ controller) and the next Newton guess (their collocation polynomial, extrapolate
 
 :class:`CompiledSimulator` has the interface of :class:`~lionmpc.models.simulator.
 Simulator` (``step``, ``step_dense``, ``simulate``, ``dt``, ``t_sub``, ``model``): each
-interval is covered by such adaptive steps (the length carried over between intervals).
+interval is covered by such adaptive steps (the length carried over between intervals;
+after an input change, detected as ``z`` inconsistent with the new ``u``, the first step
+tries the length the first step after the previous change took).
 When the step length falls below :data:`H_MIN` (or states are not finite) the interval
 is done by IDAS (the accurate default :class:`IntegratorOptions`) and the reason is
 recorded in :attr:`CompiledSimulator.fallbacks` and logged (``lionmpc.codegen``).
