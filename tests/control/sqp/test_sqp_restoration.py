@@ -5,8 +5,6 @@ IPOPT at its first linearization."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -44,21 +42,26 @@ STRESS = ChargeConfig(params="paper-controller", plant="paper", v_min=2.8, v_max
                       soc0=0.0, t_max=120.0)
 
 
+#: IPOPT collocation's current at step 1 of STRESS [A/m^2] (two runs of the collocation
+#: transcription, and the old SQP's IPOPT fallback there: 97.70088062 / 97.70088061;
+#: IPOPT needs 59-166 iterations on this step, so the test does not rerun it under load)
+I_STEP1_IPOPT = 97.70088061
+
+
 @pytest.mark.slow
 def test_stress_point_restored_same_optimum_as_collocation(tmp_path, capfd):
     """Step 1 of the stress study's (p, m, dt) = (8, 1, 60 s) charge: the shifted plan (its
     one move held 8 minutes) has no solution in its last interval (the negative particle
     surface saturates); the old SQP fell back to IPOPT there. Restored (plan scaled toward
     the safe input) it converges by SQP to IPOPT collocation's current (measured
-    difference below 1e-5 A/m^2; 1e-3 allowed: the study's "same optimum")."""
-    runs = {}
-    for tr in ("collocation", "sqp"):
-        res = run_charge(dataclasses.replace(STRESS, transcription=tr), tmp_path / tr).result
-        runs[tr] = res
-    sqp, coll = runs["sqp"], runs["collocation"]
+    difference 4e-9 A/m^2; 1e-3 allowed: the study's "same optimum") with the plating
+    bound active at the horizon's end (IPOPT: 6e-12 V)."""
+    sqp = run_charge(STRESS, tmp_path / "sqp").result
     assert len(sqp.status) == 2 and not np.any(sqp.fallback)
     assert all(s.startswith("sqp: converged") for s in sqp.status), sqp.status
     assert "scaled toward the safe input" in sqp.status[1]
     assert "fallback" not in " ".join(sqp.status)
-    np.testing.assert_allclose(sqp.u, coll.u, atol=1e-3)
+    assert abs(sqp.u[1, 0] - I_STEP1_IPOPT) <= 1e-3
+    eta = sqp.y_pred[1][:, list(sqp.output_names).index("eta_plating")]
+    assert abs(eta[-1]) <= 1e-6 and eta.min() >= -1e-6  # on the bound, not past it
     assert "Input 0" not in capfd.readouterr().out

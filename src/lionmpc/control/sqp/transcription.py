@@ -99,6 +99,7 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
+from lionmpc.control.sqp.buffered import Buffered
 from lionmpc.control.sqp.functions import (
     RTI_FUNCTIONS,
     SOLVE_FUNCTIONS,
@@ -172,6 +173,9 @@ class SQPTranscription(Transcription):
             names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
             self.fns, self.jit_messages = compiled(self.fns, names)
         self.lay = self.fns.layout
+        # the converged SQP's chained intervals, evaluated into NumPy arrays
+        self._linearize_b = Buffered(self.fns.linearize)
+        self._simulate = Buffered(self.fns.simulate)
         self.num = Numerics(self.fns, problem)
         fb = self.fns.feedback
         self._qp_solver = qp_solver
@@ -320,8 +324,7 @@ class SQPTranscription(Transcription):
                ) -> dict[str, np.ndarray]:
         """The outputs of ``simulate`` (``values_only``) or ``linearize`` as arrays
         (unchecked: a failed Newton solve shows in ``res``)."""
-        fn = self.fns.simulate if values_only else self.fns.linearize
-        return {k: np.asarray(v) for k, v in zip(fn.name_out(), fn(Kg, x0, Us), strict=True)}
+        return (self._simulate if values_only else self._linearize_b).named(Kg, x0, Us)
 
     def _restored(self, it: Iterate, x0: np.ndarray,
                   ) -> tuple[tuple[Iterate, dict[str, np.ndarray], Evaluation], float] | None:
@@ -397,6 +400,13 @@ class SQPTranscription(Transcription):
                     ok = small or phi <= phi0 - ARMIJO * alpha * decrease + 1e-10 * abs(phi0)
                 except (IntervalFailure, RuntimeError):
                     ok, trial = False, None
+                if not ok and alpha == 1.0 and trial is not None and self.lay.n_rows:
+                    soc, tq = self._second_order(prep, prep_t, it, dUs, x0, u_prev, v_set,
+                                                 bias, backoff, nu_pen, phi0 - ARMIJO
+                                                 * decrease + 1e-10 * abs(phi0))
+                    t_qp += tq
+                    if soc is not None:
+                        (trial, prep_t, ev_t), ok = soc, True
                 if ok or alpha <= ALPHA_MIN:
                     break
                 alpha *= 0.5
@@ -413,6 +423,37 @@ class SQPTranscription(Transcription):
                     t_qp, n_ls
         return it, ev, f"sqp: not converged in max_iter = {cfg.max_iter} iteration(s)", \
             cfg.max_iter, False, t_qp, n_ls
+
+    def _second_order(self, prep: dict, prep_t: dict, it: Iterate, dUs: np.ndarray,
+                      x0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
+                      bias: np.ndarray, backoff: np.ndarray, nu_pen: float, phi_max: float,
+                      ) -> tuple[tuple[Iterate, dict, Evaluation] | None, float]:
+        """Second-order correction of a rejected full step (Nocedal & Wright, 18.3): the
+        QP again with each bound row's linearization shifted by its nonlinear error at
+        the full step (``y(U + dU) - y(U) - Y_u dU``), its step taken if the merit
+        decreases below ``phi_max`` (the full step's Armijo level). (corrected point or
+        None, QP time.)
+
+        Why: where a bound is active and curved (eta_plating at the stress limit), the
+        full Gauss-Newton step overshoots it by the curvature, the L1 merit rejects it
+        and halving steps creep back (5-7 backtracks per step, measured); the corrected
+        step lands on the bound. The optimum is unchanged: only which trial points are
+        taken (the convergence test is the QP step at the linearization)."""
+        lay = self.lay
+        nU = lay.nu * lay.m
+        e = prep_t["yb0"] - prep["yb0"] - prep["Yu"] @ dUs.reshape(-1, 1)
+        qp, _, tq = self._solve_qp({**prep, "yb0": prep["yb0"] + e}, it, x0, u_prev, v_set,
+                                   bias, backoff)
+        if qp is None:
+            return None, tq
+        d2 = qp["x"][:nU]
+        Kg = it.K + np.einsum("kij,j->ki", prep["dK"].reshape(lay.nk, lay.p, nU), d2)
+        try:
+            trial = self._linearize(Kg, x0, it.Us + d2.reshape(lay.nu, lay.m, order="F"))
+        except (IntervalFailure, RuntimeError):
+            return None, tq
+        phi, _ = self.num.merit(trial[2], trial[0], u_prev, v_set, bias, backoff, nu_pen)
+        return (trial if phi <= phi_max else None), tq
 
     def _model_value(self, qp: dict, rho_new: np.ndarray) -> float:
         """The QP model of the merit function at the step (the linearized defects and,

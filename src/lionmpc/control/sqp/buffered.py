@@ -1,0 +1,74 @@
+"""Evaluation of a CasADi Function into preallocated NumPy arrays.
+
+``Function.buffer()`` binds the Function's inputs and outputs to fixed memory: a call
+copies the arguments into it, runs the Function and reads the outputs, without the
+``DM`` objects of an ordinary call and their conversion (``np.asarray(DM)``: 1.1 ms for
+the 297 x 64 ``dK`` of ``linearize`` at p = 8, m = 8; 1.7 ms of a 22 ms call over all
+its outputs, measured on the stress study's (8, 8, 10 s) point).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+
+class Buffered:
+    """``fn`` called with NumPy arguments, returning NumPy arrays (copies, dense, the
+    shapes of ``fn``'s outputs); the values are those of ``fn(*args)`` (same machine
+    code: the Function's own evaluation).
+
+    Every input must be dense (a symbol of the SQP's Functions); a sparse output is
+    scattered into a dense array (its structural zeros 0).
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise ValueError(f"{fn.name()}: input {fn.name_in(i)} is sparse; Buffered "
+                                 "needs dense inputs")
+        self._buf, self._eval = fn.buffer()
+        self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+        self._shape = [fn.size_out(i) for i in range(fn.n_out())]
+        self._scatter: list[Any] = []
+        for i in range(fn.n_out()):
+            sp = fn.sparsity_out(i)
+            if sp.is_dense():
+                self._scatter.append(None)
+            else:
+                rows, cols = sp.get_triplet()
+                self._scatter.append((np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)))
+        self.names = fn.name_out()
+
+    def __call__(self, *args: Any) -> list[np.ndarray]:
+        if len(args) != len(self._args):
+            raise TypeError(f"{self.fn.name()} takes {len(self._args)} arguments, "
+                            f"got {len(args)}")
+        for i, (a, v) in enumerate(zip(self._args, args, strict=True)):
+            v = np.asarray(v, dtype=float)
+            if v.size != a.size:
+                raise ValueError(f"{self.fn.name()}: input {self.fn.name_in(i)} needs "
+                                 f"{self.fn.size_in(i)}, got shape {v.shape}")
+            a[:] = v.ravel(order="F")
+        self._eval()
+        out = []
+        for r, shape, sc in zip(self._res, self._shape, self._scatter, strict=True):
+            if sc is None:
+                out.append(r.reshape(shape, order="F").copy())
+            else:
+                M = np.zeros(shape)
+                M[sc[0], sc[1]] = r
+                out.append(M)
+        return out
+
+    def named(self, *args: Any) -> dict[str, np.ndarray]:
+        """The outputs by name."""
+        return dict(zip(self.names, self(*args), strict=True))
