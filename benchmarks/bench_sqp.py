@@ -25,6 +25,7 @@ collocation; the QP solvers (qpOASES against HPIPM) on the same QPs; a thin-film
 The machine may be loaded: compare the ratios (all variants run in this process).
 
     python benchmarks/bench_sqp.py [--quick] [--skip-loops] [--cold] [--forms IV,V,VI]
+    python benchmarks/bench_sqp.py --stress [SPEC]   (the stress study's points only)
 """
 
 from __future__ import annotations
@@ -197,6 +198,91 @@ def thin_film() -> None:
           f"{1e3 * out['sqp']:.2f} ms, ratio {out['collocation'] / out['sqp']:.2f}")
 
 
+#: the stress study's points (p, m, dt [s]) measured by ``--stress`` (nominal plant)
+STRESS_POINTS = ((8, 1, 60.0), (2, 1, 60.0), (4, 2, 30.0), (8, 8, 10.0))
+#: SQPTranscription class switches per variant; "sqp-before": without the warm-start
+#: restoration, the second-order correction and the NumPy buffers (the SQP before them:
+#: a warm start without interval solutions falls back to IPOPT)
+STRESS_VARIANTS: dict[str, dict[str, object] | None] = {
+    "sqp-before": {"restore_scales": (), "second_order": False, "buffered": False},
+    "sqp": {}, "collocation": None}
+
+
+def stress(spec_file: str) -> None:
+    """The stress study's points (``examples/sweeps/stress-tuning.toml``, nominal plant)
+    with the SQP with and without its globalization/evaluation changes and with IPOPT
+    collocation, as the sweep worker runs them: steps that fell back to IPOPT, SQP
+    iterations of the converged steps, ``linearize`` calls, solve time over the loop,
+    median / p95 / max step, ratios against "sqp-before", max |dU| against collocation."""
+    import re
+
+    import lionmpc.control
+    from lionmpc.sweep import worker
+    from lionmpc.sweep.spec import load_spec
+
+    spec = load_spec(spec_file)
+    run_loop = lionmpc.control.run_closed_loop
+    got: dict[str, object] = {}
+
+    def spy(*a: object, **k: object):
+        got["res"] = run_loop(*a, **k)
+        return got["res"]
+
+    calls = {"linearize": 0}
+    lin = SQPTranscription._linearize
+
+    def counted(self, *a: object, **k: object):
+        if not k.get("values_only", False):
+            calls["linearize"] += 1
+        return lin(self, *a, **k)
+
+    lionmpc.control.run_closed_loop = spy  # type: ignore[assignment]
+    SQPTranscription._linearize = counted  # type: ignore[method-assign]
+    print("stress study points, nominal plant (steps; fallbk: steps that fell back to IPOPT; "
+          "iter: SQP iterations of the converged steps; lin: linearize calls) [ms]")
+    print(f"{'point':13s} {'variant':11s} {'steps':>5s} {'fallbk':>6s} {'iter':>5s} "
+          f"{'lin':>5s} {'solve s':>7s} {'median':>8s} {'p95':>8s} {'max':>8s} "
+          f"{'s/before':>8s} {'max|dU|':>9s}")
+    try:
+        for pt in STRESS_POINTS:
+            point = next(q for q in spec.points().points for ax in [dict(q.axes)]
+                         if (ax["tuning.p"], ax["tuning.m"], ax["tuning.dt [s]"]) == pt
+                         and ax["mismatch.Ds_p [%]"] == 0.0 and ax["mismatch.k_p [%]"] == 0.0)
+            runs = {}
+            for name, switches in STRESS_VARIANTS.items():
+                task = point.task()
+                if switches is None:
+                    task["config"] = {**task["config"], "transcription": "collocation"}
+                saved = {k: getattr(SQPTranscription, k) for k in (switches or {})}
+                for k, v in (switches or {}).items():
+                    setattr(SQPTranscription, k, v)
+                calls["linearize"] = 0
+                try:
+                    worker.run_point(task, worker.WorkerCache())
+                finally:
+                    for k, v in saved.items():
+                        setattr(SQPTranscription, k, v)
+                runs[name] = (got["res"], calls["linearize"])
+            ref = runs["collocation"][0]
+            before = float(np.sum(runs["sqp-before"][0].solve_time))
+            for name, (res, n_lin) in runs.items():
+                st = res.status
+                its = [int(m.group(1)) for x in st
+                       for m in [re.search(r"converged in (\d+) it", x)] if m]
+                fb = sum(1 for x in st if "fallback" in x or "converged in" not in x) \
+                    if name != "collocation" else 0
+                t = stats(res.solve_time)
+                k = min(res.n_steps, ref.n_steps)
+                print(f"{pt!s:13s} {name:11s} {res.n_steps:5d} {fb:6d} {sum(its):5d} "
+                      f"{n_lin:5d} {np.sum(res.solve_time):7.2f} {1e3 * t['median']:8.2f} "
+                      f"{1e3 * t['p95']:8.2f} {1e3 * t['max']:8.2f} "
+                      f"{np.sum(res.solve_time) / before:8.3f} "
+                      f"{np.max(np.abs(res.u[:k] - ref.u[:k])):9.2e}", flush=True)
+    finally:
+        lionmpc.control.run_closed_loop = run_loop  # type: ignore[assignment]
+        SQPTranscription._linearize = lin  # type: ignore[method-assign]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="10-step loops, p up to 8")
@@ -204,7 +290,15 @@ def main() -> None:
     ap.add_argument("--cold", action="store_true",
                     help="jit variants compile into a fresh temporary cache")
     ap.add_argument("--forms", default="IV,V,VI", help="formulations of the closed loops")
+    ap.add_argument("--stress", nargs="?", const="examples/sweeps/stress-tuning.toml",
+                    default=None, metavar="SPEC",
+                    help="only the stress study's points (SQP with/without restoration, "
+                         "second-order correction and buffers; collocation)")
     args = ap.parse_args()
+    if args.stress:
+        print("SQP benchmark, stress points (the machine may be loaded: read the ratios)")
+        stress(args.stress)
+        return
     if args.cold:
         os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="lionmpc-bench-sqp-")
     study = P2DStudy()
