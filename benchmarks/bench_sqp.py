@@ -25,7 +25,7 @@ collocation; the QP solvers (qpOASES against HPIPM) on the same QPs; a thin-film
 The machine may be loaded: compare the ratios (all variants run in this process).
 
     python benchmarks/bench_sqp.py [--quick] [--skip-loops] [--cold] [--forms IV,V,VI]
-    python benchmarks/bench_sqp.py --stress [SPEC]   (the stress study's points only)
+    python benchmarks/bench_sqp.py --stress [SPEC] [--points "8,8,10;2,1,60"] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -208,12 +208,13 @@ STRESS_VARIANTS: dict[str, dict[str, object] | None] = {
     "sqp": {}, "collocation": None}
 
 
-def stress(spec_file: str) -> None:
+def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> None:
     """The stress study's points (``examples/sweeps/stress-tuning.toml``, nominal plant)
     with the SQP with and without its globalization/evaluation changes and with IPOPT
     collocation, as the sweep worker runs them: steps that fell back to IPOPT, SQP
     iterations of the converged steps, ``linearize`` calls, solve time over the loop,
-    median / p95 / max step, ratios against "sqp-before", max |dU| against collocation."""
+    median / p95 / max step, ratios against "sqp-before", max |dU| against collocation.
+    ``rounds`` > 1: the variants again in reverse order, alternating (load drifts)."""
     import re
 
     import lionmpc.control
@@ -244,12 +245,13 @@ def stress(spec_file: str) -> None:
           f"{'lin':>5s} {'solve s':>7s} {'median':>8s} {'p95':>8s} {'max':>8s} "
           f"{'s/before':>8s} {'max|dU|':>9s}")
     try:
-        for pt in STRESS_POINTS:
+        for pt, rnd in ((q, r) for q in points for r in range(rounds)):
             point = next(q for q in spec.points().points for ax in [dict(q.axes)]
                          if (ax["tuning.p"], ax["tuning.m"], ax["tuning.dt [s]"]) == pt
                          and ax["mismatch.Ds_p [%]"] == 0.0 and ax["mismatch.k_p [%]"] == 0.0)
             runs = {}
-            for name, switches in STRESS_VARIANTS.items():
+            order = list(STRESS_VARIANTS.items())
+            for name, switches in (order if rnd % 2 == 0 else order[::-1]):
                 task = point.task()
                 if switches is None:
                     task["config"] = {**task["config"], "transcription": "collocation"}
@@ -263,6 +265,7 @@ def stress(spec_file: str) -> None:
                     for k, v in saved.items():
                         setattr(SQPTranscription, k, v)
                 runs[name] = (got["res"], calls["linearize"])
+            runs = {k: runs[k] for k in STRESS_VARIANTS}
             ref = runs["collocation"][0]
             before = float(np.sum(runs["sqp-before"][0].solve_time))
             for name, (res, n_lin) in runs.items():
@@ -294,10 +297,15 @@ def main() -> None:
                     default=None, metavar="SPEC",
                     help="only the stress study's points (SQP with/without restoration, "
                          "second-order correction and buffers; collocation)")
+    ap.add_argument("--points", default=None, help='with --stress: "p,m,dt;p,m,dt"')
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="with --stress: repeat each point, variant order alternating")
     args = ap.parse_args()
     if args.stress:
         print("SQP benchmark, stress points (the machine may be loaded: read the ratios)")
-        stress(args.stress)
+        pts = tuple(tuple(float(v) if i == 2 else int(v) for i, v in enumerate(q.split(",")))
+                    for q in args.points.split(";")) if args.points else STRESS_POINTS
+        stress(args.stress, pts, args.rounds)
         return
     if args.cold:
         os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="lionmpc-bench-sqp-")

@@ -21,7 +21,11 @@ class Buffered:
     code: the Function's own evaluation).
 
     Every input must be dense (a symbol of the SQP's Functions); a sparse output is
-    scattered into a dense array (its structural zeros 0).
+    scattered into a dense array (its structural zeros 0). One buffer per instance: not
+    for concurrent calls from several threads (a controller is not shared that way).
+    Unlike an ordinary call, a failure inside ``fn`` does not raise (CasADi's buffer
+    returns what was computed): the caller checks the values (the SQP checks every
+    interval's Newton residual and the finiteness of its outputs).
     """
 
     def __init__(self, fn: ca.Function) -> None:

@@ -22,7 +22,12 @@ only the solver differs:
   (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2); otherwise
   (``max_iter``, the deadline, a failed QP or Newton solve) the IPOPT collocation solve of
   the same problem is the fallback, and ``StepSolution.status`` says why
-  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``).
+  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``);
+* a warm start whose intervals have no Newton solution (a failed interval solve is an
+  ``IntervalFailure`` naming the first failed interval and its residual, never a CasADi
+  error) is first restored by scaling the moves toward the safe input, and a full step
+  the merit rejects gets a second-order correction before the backtracking
+  (:mod:`lionmpc.control.sqp.converged`, with the stress study's numbers).
 
 Measured (``benchmarks/bench_sqp.py``, P2D study, whole charges / the servo run): the
 same closed loop as IPOPT collocation within max |dU| 1.2e-4 A/m^2 (IV), 1.6e-4 (V); on
