@@ -201,11 +201,13 @@ def thin_film() -> None:
 #: the stress study's points (p, m, dt [s]) measured by ``--stress`` (nominal plant)
 STRESS_POINTS = ((8, 1, 60.0), (2, 1, 60.0), (4, 2, 30.0), (8, 8, 10.0))
 #: SQPTranscription class switches per variant; "sqp-before": without the warm-start
-#: restoration, the second-order correction and the NumPy buffers (the SQP before them:
-#: a warm start without interval solutions falls back to IPOPT)
+#: restoration, the second-order correction, the NumPy buffers and linearize's Newton
+#: correction (the SQP before them: a warm start without interval solutions falls back
+#: to IPOPT); "sqp-no-nc": all but the Newton correction
 STRESS_VARIANTS: dict[str, dict[str, object] | None] = {
-    "sqp-before": {"restore_scales": (), "second_order": False, "buffered": False},
-    "sqp": {}, "collocation": None}
+    "sqp-before": {"restore_scales": (), "second_order": False, "buffered": False,
+                   "newton_correction": False},
+    "sqp-no-nc": {"newton_correction": False}, "sqp": {}, "collocation": None}
 
 
 def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> None:

@@ -46,11 +46,14 @@ class ConvergedSQP:
 
     #: the warm-start restoration's scalings toward the safe input (``()``: none, a warm
     #: start without interval solutions falls back to IPOPT), the second-order
-    #: correction, NumPy-buffered evaluation: on by default; ``benchmarks/bench_sqp.py
-    #: --stress`` turns them off on the class to measure without them in one process
+    #: correction, NumPy-buffered evaluation, the last Newton step of ``linearize`` on the
+    #: sensitivities' factorization (read when the Functions are built): on by default;
+    #: ``benchmarks/bench_sqp.py --stress`` turns them off on the class to measure
+    #: without them in one process
     restore_scales: tuple[float, ...] = RESTORE_SCALES
     second_order: bool = True
     buffered: bool = True
+    newton_correction: bool = True
 
     config: Any
     problem: Any

@@ -53,6 +53,16 @@ from lionmpc.models.dae import DAEModel
 #: (:data:`NEWTON_FAIL`) turns it into an ``IntervalFailure`` with its reason
 NEWTON_OPTIONS = {"abstol": 1e-10, "abstolStep": 1e-14, "max_iter": 30, "error_on_fail": False}
 
+#: the Newton tolerance inside ``linearize``: the rootfinder stops at 1e-8, then one more
+#: Newton step with the factorization of dR/dK that the sensitivities need anyway (one
+#: QR, the residual as one more right-hand side) takes the residual to ~1e-16 (Newton's
+#: quadratic rate; checked: ``res`` is the residual after that step, and a solve above
+#: :data:`NEWTON_FAIL` fails). The iterate is the same as the rootfinder's at 1e-10
+#: with its next iteration, one factorization fewer whenever the residual was between
+#: 1e-10 and 1e-8 after the penultimate one; the sensitivities are taken 1e-8 (in K)
+#: from the root instead of 1e-10 (relative effect on the QP's Jacobians ~1e-8)
+NEWTON_LIN_ABSTOL = 1e-8
+
 #: an interval whose Newton residual stays above this failed (the rootfinder returns its
 #: last iterate without raising: ``error_on_fail`` False)
 NEWTON_FAIL = 1e-7
@@ -189,9 +199,20 @@ def compiled(fns: SQPFunctions, names: tuple[str, ...], cache: Any = None,
     return dataclasses.replace(fns, **out), [*fc.messages, *notes]
 
 
+def _res_norm(R: Any) -> Any:
+    """``max |R|``, infinite if any entry is NaN (``fmax`` alone would drop a NaN)."""
+    total = ca.sum1(R)
+    return ca.if_else(total == total, ca.norm_inf(R), np.inf)
+
+
 def build_functions(model: DAEModel, problem: ResolvedProblem,
-                    newton: str = "fast_newton") -> SQPFunctions:
+                    newton: str = "fast_newton", newton_correction: bool = True,
+                    ) -> SQPFunctions:
     """Build the SQP's Functions for ``problem`` on ``model``.
+
+    ``newton_correction``: ``linearize``'s interval solves stop at
+    :data:`NEWTON_LIN_ABSTOL` and take their last Newton step on the sensitivities'
+    factorization (default); False: the rootfinder to 1e-10, then the sensitivities.
 
     Condensing: with ``ds_i = Tx_i dx0 + Tu_i dUs + t_i`` (``ds_0 = dx0 = x0 - s_0``,
     ``ds_{i+1} = A_i ds_i + B_i dU_i + c_i`` with the defects ``c_i = x_end_i - s_{i+1}``)
@@ -219,7 +240,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
     Kg, s, u = ca.MX.sym("Kg", nk), ca.MX.sym("s", nx), ca.MX.sym("u", nu)
     K = rf(Kg, ca.vertcat(s, u))
     Rk, x_end, Y = eq(K, s, u)
-    res = ca.norm_inf(Rk)
+    res = _res_norm(Rk)
     one = ca.Function("interval", [Kg, s, u], [K, x_end, Y, res])
     evaluate = one.map("evaluate", "serial", p, [], [])
 
@@ -232,16 +253,30 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
                       Y_sx[cidx, n])
     jac = ca.Function("interval_jac", [Ksx, ssx, usx],
                       [ca.jacobian(R_sx, Ksx), ca.jacobian(R_sx, qsx),
-                       ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx)])
-    RK, Rq, oK, oq = jac(K, s, u)
+                       ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx), R_sx])
+    RK, Rq, oK, oq, _ = jac(K, s, u)
     J_all = oq - oK @ ca.solve(RK, Rq, "qr")
     lin = ca.Function("interval_lin", [Kg, s, u], [K, x_end, Y, res, J_all])
-    # directional version: sensitivities along the seeds D (nx + nu, nd) only
+    # directional version: sensitivities along the seeds D (nx + nu, nd) only, with the
+    # last Newton step on the sensitivities' factorization (NEWTON_LIN_ABSTOL)
     nd = nu * m
     Dq = ca.MX.sym("D", nx + nu, nd)
-    dK = -ca.solve(RK, Rq @ Dq, "qr")
-    lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
-                          [K, x_end, Y, res, oq @ Dq + oK @ dK, dK])
+    if newton_correction:
+        rf_lin = ca.rootfinder("interval_newton_lin", newton,
+                               {"x": Ksx, "p": ca.vertcat(ssx, usx), "g": R},
+                               {**NEWTON_OPTIONS, "abstol": NEWTON_LIN_ABSTOL})
+        K2 = rf_lin(Kg, ca.vertcat(s, u))
+        RK2, Rq2, oK2, oq2, R2 = jac(K2, s, u)
+        sol = ca.solve(RK2, ca.horzcat(R2, Rq2 @ Dq), "qr")
+        K3 = K2 - sol[:, 0]
+        dK = -sol[:, 1:]
+        Rk3, x_end3, Y3 = eq(K3, s, u)
+        lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
+                              [K3, x_end3, Y3, _res_norm(Rk3), oq2 @ Dq + oK2 @ dK, dK])
+    else:
+        dK = -ca.solve(RK, Rq @ Dq, "qr")
+        lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
+                              [K, x_end, Y, res, oq @ Dq + oK @ dK, dK])
     lin_map = lin.map("linearize", "serial", p, [], [])
 
     nb = len(bidx)

@@ -165,7 +165,8 @@ class SQPTranscription(ConvergedSQP, Transcription):
                  newton: str = "fast_newton") -> None:
         super().__init__(model, problem)
         cfg = self.config
-        self.fns: SQPFunctions = build_functions(model, problem, newton)
+        self.fns: SQPFunctions = build_functions(model, problem, newton,
+                                                 newton_correction=self.newton_correction)
         #: what the compilation (``NMPCConfig.jit``) reported (no compiler, failures)
         self.jit_messages: list[str] = []
         if cfg.jit:
