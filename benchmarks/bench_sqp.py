@@ -214,8 +214,9 @@ def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> No
     """The stress study's points (``examples/sweeps/stress-tuning.toml``, nominal plant)
     with the SQP with and without its globalization/evaluation changes and with IPOPT
     collocation, as the sweep worker runs them: steps that fell back to IPOPT, SQP
-    iterations of the converged steps, ``linearize`` calls, solve time over the loop,
-    median / p95 / max step, ratios against "sqp-before", max |dU| against collocation.
+    iterations of the converged steps, ``linearize`` calls, solve (wall) time over the
+    loop, median / p95 / max step, CPU time of the solves (process time: robust to other
+    load) and its ratio against "sqp-before", max |dU| against collocation.
     ``rounds`` > 1: the variants again in reverse order, alternating (load drifts)."""
     import re
 
@@ -239,13 +240,34 @@ def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> No
             calls["linearize"] += 1
         return lin(self, *a, **k)
 
+    # CPU time of the NMPC solves (process time: robust to the other load on the machine;
+    # the outermost solve only, the IPOPT fallback is inside the SQP's)
+    from lionmpc.control.collocation import DirectCollocation
+
+    cpu = {"s": 0.0, "depth": 0}
+    solves = {cls: cls.solve for cls in (SQPTranscription, DirectCollocation)}
+
+    def timed(cls):
+        def solve(self, *a: object, **k: object):
+            cpu["depth"] += 1
+            t0 = time.process_time()
+            try:
+                return solves[cls](self, *a, **k)
+            finally:
+                cpu["depth"] -= 1
+                if cpu["depth"] == 0:
+                    cpu["s"] += time.process_time() - t0
+        return solve
+
     lionmpc.control.run_closed_loop = spy  # type: ignore[assignment]
     SQPTranscription._linearize = counted  # type: ignore[method-assign]
+    for cls in solves:
+        cls.solve = timed(cls)  # type: ignore[method-assign]
     print("stress study points, nominal plant (steps; fallbk: steps that fell back to IPOPT; "
           "iter: SQP iterations of the converged steps; lin: linearize calls) [ms]")
     print(f"{'point':13s} {'variant':11s} {'steps':>5s} {'fallbk':>6s} {'iter':>5s} "
           f"{'lin':>5s} {'solve s':>7s} {'median':>8s} {'p95':>8s} {'max':>8s} "
-          f"{'s/before':>8s} {'max|dU|':>9s}")
+          f"{'cpu s':>7s} {'cpu/bef':>8s} {'max|dU|':>9s}")
     try:
         for pt, rnd in ((q, r) for q in points for r in range(rounds)):
             point = next(q for q in spec.points().points for ax in [dict(q.axes)]
@@ -261,16 +283,17 @@ def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> No
                 for k, v in (switches or {}).items():
                     setattr(SQPTranscription, k, v)
                 calls["linearize"] = 0
+                cpu["s"] = 0.0
                 try:
                     worker.run_point(task, worker.WorkerCache())
                 finally:
                     for k, v in saved.items():
                         setattr(SQPTranscription, k, v)
-                runs[name] = (got["res"], calls["linearize"])
+                runs[name] = (got["res"], calls["linearize"], cpu["s"])
             runs = {k: runs[k] for k in STRESS_VARIANTS}
             ref = runs["collocation"][0]
-            before = float(np.sum(runs["sqp-before"][0].solve_time))
-            for name, (res, n_lin) in runs.items():
+            before = runs["sqp-before"][2]
+            for name, (res, n_lin, cpu_s) in runs.items():
                 st = res.status
                 its = [int(m.group(1)) for x in st
                        for m in [re.search(r"converged in (\d+) it", x)] if m]
@@ -281,11 +304,13 @@ def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> No
                 print(f"{pt!s:13s} {name:11s} {res.n_steps:5d} {fb:6d} {sum(its):5d} "
                       f"{n_lin:5d} {np.sum(res.solve_time):7.2f} {1e3 * t['median']:8.2f} "
                       f"{1e3 * t['p95']:8.2f} {1e3 * t['max']:8.2f} "
-                      f"{np.sum(res.solve_time) / before:8.3f} "
+                      f"{cpu_s:7.2f} {cpu_s / before:8.3f} "
                       f"{np.max(np.abs(res.u[:k] - ref.u[:k])):9.2e}", flush=True)
     finally:
         lionmpc.control.run_closed_loop = run_loop  # type: ignore[assignment]
         SQPTranscription._linearize = lin  # type: ignore[method-assign]
+        for cls, fn in solves.items():
+            cls.solve = fn  # type: ignore[method-assign]
 
 
 def main() -> None:

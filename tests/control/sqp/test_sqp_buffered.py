@@ -33,6 +33,9 @@ def test_same_values_as_the_call():
         if kept is None:
             kept, x_kept = got["s"], x
     np.testing.assert_array_equal(kept.ravel(), np.sin(x_kept))  # a copy, not the buffer
+    D = b.dm("D")  # the last call's sparse output with its own sparsity
+    assert D.sparsity() == f.sparsity_out("D")
+    np.testing.assert_array_equal(np.asarray(D), np.diag(x))
 
 
 def test_wrong_argument_named():

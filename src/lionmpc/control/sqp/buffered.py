@@ -76,3 +76,9 @@ class Buffered:
     def named(self, *args: Any) -> dict[str, np.ndarray]:
         """The outputs by name."""
         return dict(zip(self.names, self(*args), strict=True))
+
+    def dm(self, name: str) -> ca.DM:
+        """Output ``name`` of the last call as a ``DM`` with the output's sparsity (for
+        a sparse argument of another Function: no dense-to-sparse projection there)."""
+        i = self.names.index(name)
+        return ca.DM(self.fn.sparsity_out(i), self._res[i])

@@ -176,6 +176,7 @@ class SQPTranscription(ConvergedSQP, Transcription):
         # the converged SQP's chained intervals, evaluated into NumPy arrays
         self._linearize_b = Buffered(self.fns.linearize)
         self._simulate = Buffered(self.fns.simulate)
+        self._feedback = Buffered(self.fns.feedback)
         self.num = Numerics(self.fns, problem)
         fb = self.fns.feedback
         self._qp_solver = qp_solver
@@ -229,10 +230,14 @@ class SQPTranscription(ConvergedSQP, Transcription):
                   v_set: np.ndarray, bias: np.ndarray, backoff: np.ndarray,
                   ) -> tuple[dict[str, np.ndarray] | None, str, float]:
         """The condensed QP at the sample's data: (solution or None, status, wall time)."""
-        fb = self.fns.feedback
         args = [prep[k] for k in ("rho0", "Jx", "Ju", "yb0", "Yx", "Yu")]
-        qd = fb(*args, it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff)
-        q = dict(zip(fb.name_out(), qd, strict=True))
+        args += [it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff]
+        if self.buffered:
+            fb = self._feedback
+            q: dict[str, Any] = fb.named(*args)
+            q["h"], q["a"] = fb.dm("h"), fb.dm("a")
+        else:
+            q = dict(zip(self.fns.feedback.name_out(), self.fns.feedback(*args), strict=True))
         t0 = time.perf_counter()
         try:
             sol = self._qp(h=q["h"], g=q["g"], a=q["a"], lba=q["lba"], uba=q["uba"],
