@@ -57,8 +57,17 @@ Newton solve takes 2-5 iterations from the shifted guess, each a Jacobian evalua
 each for the sensitivities. Tried and not faster there: ``newton`` with ``csparse``
 (sparse LU) or ``qr``, KINSOL (modified Newton, factorization reuse), SciPy's SuperLU
 (2.1-2.4 ms per factorization), dense LU; guesses shifted by the node change; a looser
-Newton tolerance (1e-8) saves 0-1 iteration of 2-5. The QR factorizations bound the
-converged SQP.
+Newton tolerance (1e-8) saves 0-1 iteration of 2-5 (now taken: ``linearize`` stops its
+Newton solves at 1e-8 and takes their last step on the sensitivities' factorization,
+:data:`~lionmpc.control.sqp.functions.NEWTON_LIN_ABSTOL`: the residual after it ~1e-12,
+the outputs within 1e-9 of the 1e-10 solve). The QR factorizations bound the converged
+SQP. On the stress study's (8, 8, 10 s) point (``benchmarks/bench_sqp.py --stress``):
+467 calls per charge, 86 % of the solve time in ``linearize``; from the warm guesses
+3 Newton iterations per interval make 2/3 of a call (101.7 ms against 34.1 ms from the
+solution, loaded machine); the conversion of its outputs (``np.asarray(DM)``, 1.1 ms for
+``dK`` alone) and of the QP's data are avoided by evaluating into NumPy buffers
+(:class:`~lionmpc.control.sqp.buffered.Buffered`; feedback + QP call 0.32 ms against
+1.79 ms).
 
 Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
 with ``rti``, ``prepare`` and ``evaluate``) compiled by :class:`lionmpc.codegen.
