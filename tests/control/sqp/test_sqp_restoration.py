@@ -37,6 +37,24 @@ def test_failed_newton_solve_is_an_interval_failure_without_dump(tf_model, tf_x0
     assert "Input 0" not in out.out + out.err and "rootfinder" not in out.out + out.err
 
 
+def test_unrestorable_warm_start_falls_back_with_its_reason(tf_model, tf_x0z0):
+    """A warm start whose interval 1 cannot be solved at any scaling (a NaN guess): the
+    status names the interval and the scalings tried, and IPOPT collocation's solution is
+    the step (the same problem: the cold SQP's optimum to 1e-5, as in test_sqp_thinfilm)."""
+    tr = NMPC(tf_model, BASE).transcription
+    v = np.full((BASE.p, 1), 0.2)
+    sol = tr.solve(*tf_x0z0, np.array([0.0]), v)
+    w = Iterate.unpack(np.asarray(sol.w), tr.lay)
+    w.K[:, :] = np.nan  # every interval's guess (the shift moves interval 2's to 1)
+    sol.w = w.pack()
+    bad = tr.solve(*tf_x0z0, np.array([0.0]), v, warm=sol)
+    assert bad.success
+    assert "interval 0 did not converge" in bad.status, bad.status
+    assert "also with the plan scaled toward the safe input by (0.9" in bad.status
+    assert "fallback ipopt: Solve_Succeeded" in bad.status
+    np.testing.assert_allclose(bad.U, sol.U, atol=1e-5)
+
+
 STRESS = ChargeConfig(params="paper-controller", plant="paper", v_min=2.8, v_max=4.2,
                       i_max=168.0, eta_min=0.0, p=8, m=1, dt=60.0, transcription="sqp",
                       soc0=0.0, t_max=120.0)

@@ -97,7 +97,10 @@ class ConvergedSQP:
         Kg = it.K.copy()
         for theta in self.restore_scales:
             Us = us_safe + theta * (it.Us - us_safe)
-            out = self._chain(Kg, x0, Us, False)
+            try:
+                out = self._chain(Kg, x0, Us, False)
+            except RuntimeError:  # unbuffered evaluation: a CasADi error, try the next
+                continue
             trial = Iterate(np.asarray(Us, dtype=float).copy(), out["S"], out["K"])
             try:
                 return (trial, out, evaluation(out, trial)), theta
