@@ -18,8 +18,16 @@ Formulation V, nominal plant; before: the same process with the three switches o
   old ones, whose failed steps were IPOPT's);
 * where the plating bound is active and curved, the full Gauss-Newton step overshoots it
   and the merit rejects it: the restored steps took 8-10 iterations with 5-7 halvings;
-  with the second-order correction 4-5 (SQP iterations over the three charges 166 / 108
+  with the second-order correction 4-6 (SQP iterations over the three charges 166 / 108
   / 165 -> 140 / 84 / 139).
+
+CPU time of the NMPC solves over the charge against "before" (IPOPT's fallback steps
+included; process time, two rounds, variant order alternating, heavily loaded 2-core
+machine), with the NumPy buffers and ``linearize``'s Newton correction as well:
+(8, 1, 60 s) 0.59 / 0.58, (2, 1, 60 s) 0.70 / 0.73, (4, 2, 30 s) 0.17 / 0.60 (the 0.17:
+one IPOPT fallback step of the old SQP took 22 s), (8, 8, 10 s; no fallbacks before
+either) 0.77 / 0.71 (buffers alone 0.80 / 0.80). IPOPT collocation on the same points:
+1.6-2.2x "before" at p = 8, 1.1-1.3x at p = 2 and 4.
 """
 
 from __future__ import annotations
