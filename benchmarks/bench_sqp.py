@@ -25,6 +25,7 @@ collocation; the QP solvers (qpOASES against HPIPM) on the same QPs; a thin-film
 The machine may be loaded: compare the ratios (all variants run in this process).
 
     python benchmarks/bench_sqp.py [--quick] [--skip-loops] [--cold] [--forms IV,V,VI]
+    python benchmarks/bench_sqp.py --stress [SPEC] [--points "8,8,10;2,1,60"] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -197,6 +198,121 @@ def thin_film() -> None:
           f"{1e3 * out['sqp']:.2f} ms, ratio {out['collocation'] / out['sqp']:.2f}")
 
 
+#: the stress study's points (p, m, dt [s]) measured by ``--stress`` (nominal plant)
+STRESS_POINTS = ((8, 1, 60.0), (2, 1, 60.0), (4, 2, 30.0), (8, 8, 10.0))
+#: SQPTranscription class switches per variant; "sqp-before": without the warm-start
+#: restoration, the second-order correction, the NumPy buffers and linearize's Newton
+#: correction (the SQP before them: a warm start without interval solutions falls back
+#: to IPOPT); "sqp-no-nc": all but the Newton correction
+STRESS_VARIANTS: dict[str, dict[str, object] | None] = {
+    "sqp-before": {"restore_scales": (), "second_order": False, "buffered": False,
+                   "newton_correction": False},
+    "sqp-no-nc": {"newton_correction": False}, "sqp": {}, "collocation": None}
+
+
+def stress(spec_file: str, points: tuple = STRESS_POINTS, rounds: int = 1) -> None:
+    """The stress study's points (``examples/sweeps/stress-tuning.toml``, nominal plant)
+    with the SQP with and without its globalization/evaluation changes and with IPOPT
+    collocation, as the sweep worker runs them: steps that fell back to IPOPT, SQP
+    iterations of the converged steps, ``linearize`` calls, solve (wall) time over the
+    loop, median / p95 / max step, CPU time of the solves (process time: robust to other
+    load) and its ratio against "sqp-before", max |dU| against collocation.
+    ``rounds`` > 1: the variants again in reverse order, alternating (load drifts)."""
+    import re
+
+    import lionmpc.control
+    from lionmpc.sweep import worker
+    from lionmpc.sweep.spec import load_spec
+
+    spec = load_spec(spec_file)
+    run_loop = lionmpc.control.run_closed_loop
+    got: dict[str, object] = {}
+
+    def spy(*a: object, **k: object):
+        got["res"] = run_loop(*a, **k)
+        return got["res"]
+
+    calls = {"linearize": 0}
+    lin = SQPTranscription._linearize
+
+    def counted(self, *a: object, **k: object):
+        if not k.get("values_only", False):
+            calls["linearize"] += 1
+        return lin(self, *a, **k)
+
+    # CPU time of the NMPC solves (process time: robust to the other load on the machine;
+    # the outermost solve only, the IPOPT fallback is inside the SQP's)
+    from lionmpc.control.collocation import DirectCollocation
+
+    cpu = {"s": 0.0, "depth": 0}
+    solves = {cls: cls.solve for cls in (SQPTranscription, DirectCollocation)}
+
+    def timed(cls):
+        def solve(self, *a: object, **k: object):
+            cpu["depth"] += 1
+            t0 = time.process_time()
+            try:
+                return solves[cls](self, *a, **k)
+            finally:
+                cpu["depth"] -= 1
+                if cpu["depth"] == 0:
+                    cpu["s"] += time.process_time() - t0
+        return solve
+
+    lionmpc.control.run_closed_loop = spy  # type: ignore[assignment]
+    SQPTranscription._linearize = counted  # type: ignore[method-assign]
+    for cls in solves:
+        cls.solve = timed(cls)  # type: ignore[method-assign]
+    print("stress study points, nominal plant (steps; fallbk: steps that fell back to IPOPT; "
+          "iter: SQP iterations of the converged steps; lin: linearize calls) [ms]")
+    print(f"{'point':13s} {'variant':11s} {'steps':>5s} {'fallbk':>6s} {'iter':>5s} "
+          f"{'lin':>5s} {'solve s':>7s} {'median':>8s} {'p95':>8s} {'max':>8s} "
+          f"{'cpu s':>7s} {'cpu/bef':>8s} {'max|dU|':>9s}")
+    try:
+        for pt, rnd in ((q, r) for q in points for r in range(rounds)):
+            point = next(q for q in spec.points().points for ax in [dict(q.axes)]
+                         if (ax["tuning.p"], ax["tuning.m"], ax["tuning.dt [s]"]) == pt
+                         and ax["mismatch.Ds_p [%]"] == 0.0 and ax["mismatch.k_p [%]"] == 0.0)
+            runs = {}
+            order = list(STRESS_VARIANTS.items())
+            for name, switches in (order if rnd % 2 == 0 else order[::-1]):
+                task = point.task()
+                if switches is None:
+                    task["config"] = {**task["config"], "transcription": "collocation"}
+                saved = {k: getattr(SQPTranscription, k) for k in (switches or {})}
+                for k, v in (switches or {}).items():
+                    setattr(SQPTranscription, k, v)
+                calls["linearize"] = 0
+                cpu["s"] = 0.0
+                try:
+                    worker.run_point(task, worker.WorkerCache())
+                finally:
+                    for k, v in saved.items():
+                        setattr(SQPTranscription, k, v)
+                runs[name] = (got["res"], calls["linearize"], cpu["s"])
+            runs = {k: runs[k] for k in STRESS_VARIANTS}
+            ref = runs["collocation"][0]
+            before = runs["sqp-before"][2]
+            for name, (res, n_lin, cpu_s) in runs.items():
+                st = res.status
+                its = [int(m.group(1)) for x in st
+                       for m in [re.search(r"converged in (\d+) it", x)] if m]
+                fb = sum(1 for x in st if "fallback" in x or "converged in" not in x) \
+                    if name != "collocation" else 0
+                t = stats(res.solve_time)
+                k = min(res.n_steps, ref.n_steps)
+                print(f"{pt!s:13s} {name:11s} {res.n_steps:5d} {fb:6d} {sum(its):5d} "
+                      f"{n_lin:5d} {np.sum(res.solve_time):7.2f} {1e3 * t['median']:8.2f} "
+                      f"{1e3 * t['p95']:8.2f} {1e3 * t['max']:8.2f} "
+                      f"{cpu_s:7.2f} {cpu_s / before:8.3f} "
+                      f"{np.max(np.abs(res.u[:k] - ref.u[:k])):9.2e}", flush=True)
+    finally:
+        lionmpc.control.run_closed_loop = run_loop  # type: ignore[assignment]
+        SQPTranscription._linearize = lin  # type: ignore[method-assign]
+        for cls, fn in solves.items():
+            cls.solve = fn  # type: ignore[method-assign]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="10-step loops, p up to 8")
@@ -204,7 +320,20 @@ def main() -> None:
     ap.add_argument("--cold", action="store_true",
                     help="jit variants compile into a fresh temporary cache")
     ap.add_argument("--forms", default="IV,V,VI", help="formulations of the closed loops")
+    ap.add_argument("--stress", nargs="?", const="examples/sweeps/stress-tuning.toml",
+                    default=None, metavar="SPEC",
+                    help="only the stress study's points (SQP with/without restoration, "
+                         "second-order correction and buffers; collocation)")
+    ap.add_argument("--points", default=None, help='with --stress: "p,m,dt;p,m,dt"')
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="with --stress: repeat each point, variant order alternating")
     args = ap.parse_args()
+    if args.stress:
+        print("SQP benchmark, stress points (the machine may be loaded: read the ratios)")
+        pts = tuple(tuple(float(v) if i == 2 else int(v) for i, v in enumerate(q.split(",")))
+                    for q in args.points.split(";")) if args.points else STRESS_POINTS
+        stress(args.stress, pts, args.rounds)
+        return
     if args.cold:
         os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="lionmpc-bench-sqp-")
     study = P2DStudy()

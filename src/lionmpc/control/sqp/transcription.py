@@ -22,7 +22,12 @@ only the solver differs:
   (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2); otherwise
   (``max_iter``, the deadline, a failed QP or Newton solve) the IPOPT collocation solve of
   the same problem is the fallback, and ``StepSolution.status`` says why
-  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``).
+  (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``);
+* a warm start whose intervals have no Newton solution (a failed interval solve is an
+  ``IntervalFailure`` naming the first failed interval and its residual, never a CasADi
+  error) is first restored by scaling the moves toward the safe input, and a full step
+  the merit rejects gets a second-order correction before the backtracking
+  (:mod:`lionmpc.control.sqp.converged`, with the stress study's numbers).
 
 Measured (``benchmarks/bench_sqp.py``, P2D study, whole charges / the servo run): the
 same closed loop as IPOPT collocation within max |dU| 1.2e-4 A/m^2 (IV), 1.6e-4 (V); on
@@ -52,8 +57,17 @@ Newton solve takes 2-5 iterations from the shifted guess, each a Jacobian evalua
 each for the sensitivities. Tried and not faster there: ``newton`` with ``csparse``
 (sparse LU) or ``qr``, KINSOL (modified Newton, factorization reuse), SciPy's SuperLU
 (2.1-2.4 ms per factorization), dense LU; guesses shifted by the node change; a looser
-Newton tolerance (1e-8) saves 0-1 iteration of 2-5. The QR factorizations bound the
-converged SQP.
+Newton tolerance (1e-8) saves 0-1 iteration of 2-5 (now taken: ``linearize`` stops its
+Newton solves at 1e-8 and takes their last step on the sensitivities' factorization,
+:data:`~lionmpc.control.sqp.functions.NEWTON_LIN_ABSTOL`: the residual after it ~1e-12,
+the outputs within 1e-9 of the 1e-10 solve). The QR factorizations bound the converged
+SQP. On the stress study's (8, 8, 10 s) point (``benchmarks/bench_sqp.py --stress``):
+467 calls per charge, 86 % of the solve time in ``linearize``; from the warm guesses
+3 Newton iterations per interval make 2/3 of a call (101.7 ms against 34.1 ms from the
+solution, loaded machine); the conversion of its outputs (``np.asarray(DM)``, 1.1 ms for
+``dK`` alone) and of the QP's data are avoided by evaluating into NumPy buffers
+(:class:`~lionmpc.control.sqp.buffered.Buffered`; feedback + QP call 0.32 ms against
+1.79 ms).
 
 Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
 with ``rti``, ``prepare`` and ``evaluate``) compiled by :class:`lionmpc.codegen.
@@ -99,6 +113,8 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
+from lionmpc.control.sqp.buffered import Buffered
+from lionmpc.control.sqp.converged import ConvergedSQP
 from lionmpc.control.sqp.functions import (
     RTI_FUNCTIONS,
     SOLVE_FUNCTIONS,
@@ -117,13 +133,6 @@ from lionmpc.control.sqp.iterate import (
 from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import make_integrator
-
-#: Armijo constant and the smallest step of the line search
-ARMIJO, ALPHA_MIN = 1e-4, 1e-3
-
-#: restoration of a warm start without Newton solutions: the scalings of the moves toward
-#: the safe input tried in turn (see ``SQPTranscription._restored``)
-RESTORE_SCALES = (0.9, 0.75, 0.5, 0.25, 0.0)
 
 #: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
 QP_OPTIONS: dict[str, dict[str, Any]] = {
@@ -158,20 +167,25 @@ class _Prepared:
     source: StepSolution | None = None
 
 
-class SQPTranscription(Transcription):
+class SQPTranscription(ConvergedSQP, Transcription):
     """Structure-exploiting Gauss-Newton SQP over multiple shooting (see the module)."""
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem, qp_solver: str = "qpoases",
                  newton: str = "fast_newton") -> None:
         super().__init__(model, problem)
         cfg = self.config
-        self.fns: SQPFunctions = build_functions(model, problem, newton)
+        self.fns: SQPFunctions = build_functions(model, problem, newton,
+                                                 newton_correction=self.newton_correction)
         #: what the compilation (``NMPCConfig.jit``) reported (no compiler, failures)
         self.jit_messages: list[str] = []
         if cfg.jit:
             names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
             self.fns, self.jit_messages = compiled(self.fns, names)
         self.lay = self.fns.layout
+        # the converged SQP's chained intervals, evaluated into NumPy arrays
+        self._linearize_b = Buffered(self.fns.linearize)
+        self._simulate = Buffered(self.fns.simulate)
+        self._feedback = Buffered(self.fns.feedback)
         self.num = Numerics(self.fns, problem)
         fb = self.fns.feedback
         self._qp_solver = qp_solver
@@ -225,10 +239,14 @@ class SQPTranscription(Transcription):
                   v_set: np.ndarray, bias: np.ndarray, backoff: np.ndarray,
                   ) -> tuple[dict[str, np.ndarray] | None, str, float]:
         """The condensed QP at the sample's data: (solution or None, status, wall time)."""
-        fb = self.fns.feedback
         args = [prep[k] for k in ("rho0", "Jx", "Ju", "yb0", "Yx", "Yu")]
-        qd = fb(*args, it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff)
-        q = dict(zip(fb.name_out(), qd, strict=True))
+        args += [it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff]
+        if self.buffered:
+            fb = self._feedback
+            q: dict[str, Any] = fb.named(*args)
+            q["h"], q["a"] = fb.dm("h"), fb.dm("a")
+        else:
+            q = dict(zip(self.fns.feedback.name_out(), self.fns.feedback(*args), strict=True))
         t0 = time.perf_counter()
         try:
             sol = self._qp(h=q["h"], g=q["g"], a=q["a"], lba=q["lba"], uba=q["uba"],
@@ -306,123 +324,6 @@ class SQPTranscription(Transcription):
             U=expand_plan(self.num.plan(it.Us)[: lay.m], lay.p), y_pred=ev.Y[:, cols].T,
             t_con=self._t_con, y_con=ev.Y[:, self._con_cols].T, objective=obj,
             max_slack=float(viol.max()) if viol.size else 0.0, w=it.pack(), **kw)
-
-    # -- the converged SQP ----------------------------------------------------------------
-    def _linearize(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray, values_only: bool
-                   = False) -> tuple[Iterate, dict[str, np.ndarray], Evaluation]:
-        """The chained intervals from ``x0`` under ``Us`` and their linearization (not
-        with ``values_only``)."""
-        prep = self._chain(Kg, x0, Us, values_only)
-        it = Iterate(np.asarray(Us, dtype=float).copy(), prep["S"], prep["K"])
-        return it, prep, evaluation(prep, it)
-
-    def _chain(self, Kg: np.ndarray, x0: np.ndarray, Us: np.ndarray, values_only: bool,
-               ) -> dict[str, np.ndarray]:
-        """The outputs of ``simulate`` (``values_only``) or ``linearize`` as arrays
-        (unchecked: a failed Newton solve shows in ``res``)."""
-        fn = self.fns.simulate if values_only else self.fns.linearize
-        return {k: np.asarray(v) for k, v in zip(fn.name_out(), fn(Kg, x0, Us), strict=True)}
-
-    def _restored(self, it: Iterate, x0: np.ndarray,
-                  ) -> tuple[tuple[Iterate, dict[str, np.ndarray], Evaluation], float] | None:
-        """Restoration of a warm start whose chained intervals have no Newton solution:
-        the moves scaled toward the safe input (``u_safe + theta (U - u_safe)``, theta in
-        :data:`RESTORE_SCALES`) until every interval solves; the intervals that solved in
-        a trial give the next trial's guesses. None if none does.
-
-        Why: a shifted plan holds its last move one interval longer; at the stress limit
-        (168 A/m^2, dt 60 s, p 8) that held current drives the last interval's negative
-        particle surface past saturation, where the collocation equations have no real
-        solution (Newton's residual stalls at O(1) also with a line search), so no
-        rootfinder setting or guess can linearize there; a lower current can."""
-        us_safe = (self.problem.u_safe / self.problem.u_scale)[:, None]
-        Kg = it.K.copy()
-        for theta in RESTORE_SCALES:
-            Us = us_safe + theta * (it.Us - us_safe)
-            out = self._chain(Kg, x0, Us, False)
-            trial = Iterate(np.asarray(Us, dtype=float).copy(), out["S"], out["K"])
-            try:
-                return (trial, out, evaluation(out, trial)), theta
-            except IntervalFailure as exc:
-                Kg[:, :exc.interval] = out["K"][:, :exc.interval]
-        return None
-
-    def _sqp(self, it: Iterate, x0: np.ndarray, u_prev: np.ndarray, v_set: np.ndarray,
-             bias: np.ndarray, backoff: np.ndarray, t_start: float,
-             ) -> tuple[Iterate, Evaluation | None, str, int, bool, float, int]:
-        """Gauss-Newton SQP with line search from the moves of ``it`` (its collocation
-        unknowns as Newton guesses), the nodes chained from ``x0``.
-
-        Returns (iterate, its evaluation, status, iterations, converged, QP time,
-        backtracking steps)."""
-        cfg, num = self.config, self.num
-        nu_pen, t_qp, n_ls = 0.0, 0.0, 0
-        tol = 100.0 * cfg.tol
-        nU = self.lay.nu * self.lay.m
-        note = ""
-        try:
-            it, prep, ev = self._linearize(it.K, x0, it.Us)
-        except (IntervalFailure, RuntimeError) as exc:
-            restored = self._restored(it, x0)
-            if restored is None:
-                return it, None, f"sqp: {exc} at the warm start, also with the plan scaled " \
-                    f"toward the safe input by {RESTORE_SCALES}", 0, False, t_qp, n_ls
-            (it, prep, ev), theta = restored
-            note = f" (from the plan scaled toward the safe input by {theta:g}: {exc} at " \
-                "the warm start)"
-        for k in range(1, cfg.max_iter + 1):
-            qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
-            t_qp += tq
-            if qp is None:
-                return it, ev, f"sqp: {status} at iteration {k}", k, False, t_qp, n_ls
-            dUs = qp["x"][:nU]
-            rho_new = qp["rho"] + prep["Ju"] @ dUs
-            if not num.soft:  # hard rows: the merit's weight above their multipliers
-                nu_pen = max(nu_pen, 1.1 * float(np.max(np.abs(qp["lam_a"]), initial=0.0)))
-            phi0, _ = num.merit(ev, it, u_prev, v_set, bias, backoff, nu_pen)
-            decrease = max(phi0 - self._model_value(qp, rho_new), 0.0)
-            small = float(np.max(np.abs(dUs), initial=0.0)) <= tol
-            alpha = 1.0
-            while True:
-                Us = it.Us + alpha * dUs.reshape(self.lay.nu, self.lay.m, order="F")
-                # Newton guesses predicted to first order (one iteration or two each)
-                Kg = it.K + alpha * np.einsum("kij,j->ki", prep["dK"].reshape(
-                    self.lay.nk, self.lay.p, nU), dUs)
-                try:
-                    # the last step (below the tolerance) needs no derivatives
-                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us, values_only=small)
-                    phi, _ = num.merit(ev_t, trial, u_prev, v_set, bias, backoff, nu_pen)
-                    # a step below the tolerance is taken whole: its merit change is
-                    # rounding (the Newton solves' 1e-10)
-                    ok = small or phi <= phi0 - ARMIJO * alpha * decrease + 1e-10 * abs(phi0)
-                except (IntervalFailure, RuntimeError):
-                    ok, trial = False, None
-                if ok or alpha <= ALPHA_MIN:
-                    break
-                alpha *= 0.5
-                n_ls += 1
-            if trial is None:
-                return it, ev, f"sqp: Newton failed along the step at iteration {k}", k, \
-                    False, t_qp, n_ls
-            it, prep, ev = trial, prep_t, ev_t
-            if small:
-                return it, ev, f"sqp: converged in {k} iteration(s){note}", k, True, t_qp, \
-                    n_ls
-            if time.perf_counter() - t_start > cfg.deadline:
-                return it, ev, f"sqp: deadline reached after {k} iteration(s)", k, False, \
-                    t_qp, n_ls
-        return it, ev, f"sqp: not converged in max_iter = {cfg.max_iter} iteration(s)", \
-            cfg.max_iter, False, t_qp, n_ls
-
-    def _model_value(self, qp: dict, rho_new: np.ndarray) -> float:
-        """The QP model of the merit function at the step (the linearized defects and,
-        hard, bound rows are met by the QP's step)."""
-        cfg = self.config
-        val = cfg.cost_scale * float(rho_new @ rho_new)
-        if self.num.soft:
-            nU = self.lay.nu * self.lay.m
-            val += cfg.cost_scale * cfg.soft_penalty * float(np.sum(qp["x"][nU:]))
-        return val
 
     # -- the interface --------------------------------------------------------------------
     def solve(
