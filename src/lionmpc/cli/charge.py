@@ -41,7 +41,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         unit = f" [{opt.unit}]" if opt.unit else ""
         default = "derived / off" if opt.default is None else repr(opt.default)
         kw: dict[str, Any] = {"dest": opt.key, "default": None,
-                              "help": f"{opt.help}{unit} (default {default})"}
+                              "help": f"{opt.help}{unit} (default {default})".replace("%", "%%")}
         if opt.choices:
             kw["choices"] = opt.choices
         if opt.kind is bool:  # --flag / --no-flag
