@@ -10,7 +10,7 @@ import pytest
 
 from lionmpc.codegen import FunctionCache
 from lionmpc.control import NMPC, ConfigurationError, run_closed_loop
-from lionmpc.control.compiled import CompiledCollocation
+from lionmpc.control.compiled import _OUT, CompiledCollocation
 from lionmpc.models.simulator import IntegratorOptions, Simulator
 from lionmpc.models.thinfilm import thin_film_initial_state
 from lionmpc.studies.thinfilm import ThinFilmStudy
@@ -75,27 +75,88 @@ def test_compiled_plan_is_the_default_solves_optimum(tf_model, fast):
     assert sol.success and sol.status.startswith("Solve_Succeeded (jit, compiled;"), sol.status
 
 
-def test_fallback_to_shooting_when_the_compiled_solve_fails(tf_model, cache):
-    """Forced failure: one SQP iteration (max_iter = 1) from the cold start cannot meet
-    the KKT check at an interior optimum; the step is the default solve's, said so."""
-    ctrl = NMPC(tf_model, dataclasses.replace(FAST, max_iter=1))
-    tr = ctrl.transcription
-    assert tr.fallback.config.transcription == "shooting"
-    assert tr.fallback.config.max_iter == 100  # the default's budget, not the forced 1
-    sol = _solve(ctrl, tf_model, 0.89)
-    assert sol.status.startswith("jit collocation: KKT "), sol.status
-    assert sol.status.endswith("fallback shooting: Solve_Succeeded"), sol.status
-    ref = _solve(NMPC(tf_model, DEFAULT), tf_model, 0.89)
-    # the fallback is the default solve of the same step: same arithmetic
-    np.testing.assert_allclose(sol.U, ref.U, atol=1e-12, rtol=0)
-    assert sol.w.size == tr.fallback._lbx.size  # shooting's decision vector
-    # next step warm-started from the fallback's (shooting-shaped) solution: the guess
-    # is a simulation; a failing trigger is caught the same way
-    tr._res[0][:] = np.nan
-    tr._trigger = lambda: None  # the "compiled call" leaves NaN in its results
-    nxt = _solve(ctrl, tf_model, 0.9, u_prev=float(sol.U[0, 0]), warm=sol)
-    assert nxt.status.startswith("jit collocation: non-finite solution"), nxt.status
-    assert nxt.success
+def _uncompiled(cfg):
+    """The same configuration with ``jit=False``: what the compiled step must agree with."""
+    return dataclasses.replace(cfg, jit=False)
+
+
+def _corrupt(tr, output: str, calls: set[int]):
+    """Let the compiled call of ``tr`` leave NaN in its result ``output`` at the given call
+    numbers (0-based), the rest untouched (forces a failed compiled solve)."""
+    trigger, count, k = tr._trigger, iter(range(10**6)), _OUT.index(output)
+
+    def corrupted():
+        trigger()
+        if next(count) in calls:
+            tr._res[k][0] = np.nan
+
+    tr._trigger = corrupted
+
+
+def test_soft_bound_kkt_failure_is_redone_uncompiled_like_jit_false(
+        tf_model, tf_plant_model, cache):
+    """The case of benchmarks/bench_thinfilm.py's ``soft z bound``: I_max 2, a soft
+    ``z <= 0.46`` V, 40 steps. At one step qrqp's QP fails (KKT stationarity 0.0226:
+    the degenerate QPs of one slack per row); the compiled solve's check catches it, the
+    uncompiled solve of the same step fails too (Search_Direction_Becomes_Too_Small) and
+    the NMPC's fallback input is applied: the jit=False loop, step for step."""
+    cfg = dataclasses.replace(FAST, output_bounds={"z": (-np.inf, 0.46)})
+    x0, z0 = thin_film_initial_state(tf_plant_model, STUDY.y0)
+    plant = Simulator(tf_plant_model, STUDY.dt)
+    jit = NMPC(tf_model, cfg)
+    a = run_closed_loop(jit, plant, x0, z0, 40, u0=0.0)
+    b = run_closed_loop(NMPC(tf_model, _uncompiled(cfg)), plant, x0, z0, 40, u0=0.0)
+    redone = [k for k, s in enumerate(a.status) if s.startswith("jit collocation: KKT ")]
+    assert len(redone) == 1 and jit.transcription.redone == 1, a.status  # measured: step 36
+    k = redone[0]
+    assert a.status[k].endswith(f"; solved uncompiled: {b.status[k]}"), a.status[k]
+    assert not b.success[k] and not a.success[k]
+    np.testing.assert_array_equal(a.fallback, b.fallback)
+    assert list(np.flatnonzero(a.fallback)) == [k]
+    # compiled against uncompiled arithmetic: measured 0.0; 1e-12 x I_max
+    np.testing.assert_allclose(a.u, b.u, atol=1e-12 * 2.0, rtol=0)
+    np.testing.assert_allclose(a.plan, b.plan, atol=1e-12 * 2.0, rtol=0)
+
+
+@pytest.mark.parametrize("output", ["lam_x", "lam_g", "w"])
+def test_a_nan_in_the_compiled_solution_fails_the_acceptance(tf_model, fast, output):
+    """CasADi's fmax/mmax drop NaN, so a NaN multiplier does not show in the KKT
+    residuals: every output is checked for finiteness (before: lam_x/lam_g were not)."""
+    tr = NMPC(tf_model, FAST).transcription  # a new controller: its own trigger
+    _corrupt(tr, output, {0})
+    sol = _solve_tr(tr, tf_model, 0.85)
+    assert sol.status.startswith(f"jit collocation: non-finite {output}; solved "
+                                 "uncompiled: Solve_Succeeded"), sol.status
+    ref = _solve(NMPC(tf_model, _uncompiled(FAST)), tf_model, 0.85)
+    np.testing.assert_array_equal(sol.U, ref.U)
+    assert np.all(np.isfinite(sol.lam_x)) and np.all(np.isfinite(sol.lam_g))
+
+
+def _solve_tr(tr, model, y, u_prev=0.0, warm=None):
+    x0, z0 = thin_film_initial_state(model, y)
+    return tr.solve(x0, z0, np.array([u_prev]), tr.problem.setpoint_horizon(0.0), warm=warm)
+
+
+def test_jit_and_uncompiled_loops_give_the_same_plans(tf_model, tf_plant_model, cache):
+    """jit=True against jit=False on a 12-step loop of the study in which the compiled
+    solves of steps 3 and 7 fail (NaN multipliers, forced): same plans at every step."""
+    x0, z0 = thin_film_initial_state(tf_plant_model, STUDY.y0)
+    plant = Simulator(tf_plant_model, STUDY.dt)
+    jit = NMPC(tf_model, FAST)
+    _corrupt(jit.transcription, "lam_g", {3, 7})
+    a = run_closed_loop(jit, plant, x0, z0, 12, u0=0.0)
+    b = run_closed_loop(NMPC(tf_model, _uncompiled(FAST)), plant, x0, z0, 12, u0=0.0)
+    redone = [k for k, s in enumerate(a.status) if "solved uncompiled" in s]
+    assert redone == [3, 7], a.status
+    assert not a.fallback.any() and not b.fallback.any()
+    # compiled against uncompiled arithmetic (gcc -O2, no fast-math): measured 0.0 on
+    # this loop; 1e-12 x I_max for a compiler that reorders
+    np.testing.assert_allclose(a.plan, b.plan, atol=1e-12 * 2.0, rtol=0)
+    np.testing.assert_allclose(a.u, b.u, atol=1e-12 * 2.0, rtol=0)
+    # iterations: none reported by the compiled solves, an empty cell in the table
+    frame = a.to_frame()
+    it = frame["NMPC iterations [-]"].to_numpy()
+    assert np.isnan(it[0]) and not np.isnan(it[3]) and it[3] >= 1
 
 
 def test_no_compiler_runs_the_same_step_uncompiled(tf_model, fast, tmp_path):
@@ -111,8 +172,11 @@ def test_no_compiler_runs_the_same_step_uncompiled(tf_model, fast, tmp_path):
     b = fast.transcription.solve(x0, z0, np.zeros(1), v_set)
     assert a.success and b.success
     assert a.status.startswith("Solve_Succeeded (jit, uncompiled;"), a.status
-    # same algorithm, compiled or not (gcc may reorder floating point): 1e-10
-    np.testing.assert_allclose(a.U, b.U, atol=1e-10, rtol=0)
+    # same algorithm, compiled or not: measured 0.0 in U and in the whole decision vector
+    # at the four STATES (gcc -O2 without -ffast-math keeps the operations and their order;
+    # x86-64 without -march has no FMA to contract); 1e-12 x I_max leaves room for a
+    # compiler or target that contracts multiply-adds
+    np.testing.assert_allclose(a.U, b.U, atol=1e-12 * 2.0, rtol=0)
 
 
 def test_study_closed_loop_same_as_default(tf_model, tf_plant_model, fast):

@@ -14,18 +14,26 @@ once per step through ``casadi.Function.buffer`` (arguments and results written 
 place into NumPy arrays): converting NumPy arrays to ``casadi.DM`` and back costs about
 15-25 us per argument (measured), more than the compiled solve of the thin film.
 
-Acceptance [decision]: generated code reports no solver statistics, so every compiled
-solution is checked: finite, the call's return code 0, and the KKT residuals
-(stationarity ``|grad f + J_g^T lam_g + lam_x|_inf``, primal infeasibility of ``g`` and
-the bounds, complementarity ``|lam| min(distance to the bound, 1)``) each at most
+Acceptance [decision]: ``jit`` changes the speed, not the result. Generated code reports
+no solver statistics (no success flag, no iteration count: ``error_on_fail`` is ignored by
+the generated ``sqpmethod``, return code 0 either way, checked), so a compiled solution is
+accepted only when it passes the uncompiled solver's own convergence test, recomputed:
+the call's return code 0, every output finite (the decision vector, objective,
+multipliers ``lam_x``/``lam_g``, predictions and residuals: CasADi's ``fmax``/``mmax``
+drop NaN, so a NaN multiplier would not show in the residuals) and the KKT residuals
+(stationarity ``|grad f + J_g^T lam_g + lam_x|_inf``, sqpmethod's ``du_inf`` against
+``tol_du``; primal infeasibility of ``g`` and the bounds, its ``pr_inf`` against
+``tol_pr``; complementarity ``|lam| min(distance to the bound, 1)``) each at most
 :data:`KKT_FACTOR` ``* NMPCConfig.tol``. Otherwise the step is solved again by the
-default transcription, single shooting over IDAS (:class:`~lionmpc.control.shooting.
-SingleShooting`, same configuration and solver), and ``StepSolution.status`` says why
-(``"jit collocation: KKT stationarity 0.0226 > 1e-07; fallback shooting:
-Solve_Succeeded"``; also logged to ``lionmpc.control``); a solve that passes says
+UNCOMPILED solver of the same NLP (:meth:`DirectCollocation.solve`: same problem, same
+guess, same options), whose own success flag decides, exactly as with ``jit=False``;
+``StepSolution.status`` says why (``"jit collocation: KKT stationarity 0.0226 > 1e-08;
+solved uncompiled: Search_Direction_Becomes_Too_Small"``; also logged to
+``lionmpc.control``). So both settings accept the same solutions, up to the round-off of
+the recomputed residuals at the tolerance. A compiled solve that passes says
 ``"Solve_Succeeded (jit, compiled; KKT residual 2.8e-13)"`` (``uncompiled`` without a
-compiler). ``StepSolution.iterations`` is -1 for these solves (generated code does not
-report it).
+compiler) and has ``StepSolution.iterations`` -1 (not reported; the closed loop's table
+writes an empty cell).
 
 Without a C compiler the same Function runs in CasADi's virtual machine (same results,
 slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
@@ -59,7 +67,6 @@ failed at 4 steps, without a fallback). The first build compiles for 3-7 s (gcc 
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import logging
 import time
@@ -69,15 +76,17 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.collocation import DirectCollocation
-from lionmpc.control.problem import ConfigurationError, NMPCConfig, ResolvedProblem
+from lionmpc.control.problem import ConfigurationError, ResolvedProblem
 from lionmpc.control.transcription import StepSolution
 from lionmpc.models.dae import DAEModel
 
 LOG = logging.getLogger("lionmpc.control")
 
 #: a compiled solution is accepted when each KKT residual is <= KKT_FACTOR * tol [decision:
-#: margin for the residuals being recomputed outside the solver, in a different order]
-KKT_FACTOR = 10.0
+#: 1, sqpmethod's own test (``du_inf < tol_du``, ``pr_inf < tol_pr``), so a compiled
+#: solution is never accepted where the uncompiled solver would report a failure; the
+#: residuals of accepted thin-film solves are 1e-16-1e-12, far from the threshold]
+KKT_FACTOR = 1.0
 
 _OUT = ("w", "f", "lam_x", "lam_g", "y_pred", "y_con", "kkt")
 
@@ -94,8 +103,8 @@ class CompiledCollocation(DirectCollocation):
     Attributes:
         jit_messages: what the compilation reported (no compiler, a failed build).
         compiled: the step runs as machine code (False: in CasADi's virtual machine).
-        fallback: the transcription that solves a step the compiled solver did not
-            (single shooting, IDAS).
+        redone: steps whose compiled solve failed the acceptance and were solved again
+            uncompiled (a count).
     """
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem, cache: Any = None) -> None:
@@ -128,11 +137,7 @@ class CompiledCollocation(DirectCollocation):
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
         self._args[2][:], self._args[3][:] = self._lbx, self._ubx
-        fcfg = dataclasses.replace(cfg, transcription="shooting", jit=False,
-                                   max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
-        from lionmpc.control.shooting import SingleShooting
-
-        self.fallback = SingleShooting(model, fcfg.resolve(model))
+        self.redone = 0
         self._kkt_tol = KKT_FACTOR * cfg.tol
         self._mode = "jit, compiled" if self.compiled else "jit, uncompiled"
         # index maps of the per-step Python (about half of a compiled thin-film step)
@@ -242,15 +247,17 @@ class CompiledCollocation(DirectCollocation):
         reason = ""
         if ret != 0:
             reason = f"the compiled step returned {ret}"
-        elif not (np.all(np.isfinite(w)) and np.all(np.isfinite(kkt))):
-            reason = "non-finite solution"
+        elif not all(np.all(np.isfinite(r)) for r in self._res):
+            bad = [n for n, r in zip(_OUT, self._res, strict=True)
+                   if not np.all(np.isfinite(r))]
+            reason = f"non-finite {', '.join(bad)}"
         elif kkt.max() > self._kkt_tol:
             names = ("stationarity", "infeasibility", "complementarity")
             k = int(np.argmax(kkt))
             reason = f"KKT {names[k]} {kkt[k]:.3g} > {self._kkt_tol:.3g}"
         if reason:
-            return self._fall_back(reason, elapsed, x0, z0, u_prev, v_set, warm, y_bias,
-                                   backoff)
+            return self._solve_uncompiled(reason, elapsed, x0, z0, u_prev, v_set, warm,
+                                          y_bias, backoff)
         w = w.copy()
         ny = len(self.model.outputs)
         U = (w[self._u_slice].reshape(cfg.m, -1) * prob.u_scale)[self._plan_rows]
@@ -264,14 +271,17 @@ class CompiledCollocation(DirectCollocation):
             w=w, lam_x=lam_x.copy(), lam_g=lam_g.copy(),
         )
 
-    def _fall_back(self, reason: str, elapsed: float, x0: np.ndarray, z0: np.ndarray,
-                   u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
-                   y_bias: np.ndarray | None, backoff: np.ndarray | None) -> StepSolution:
-        """The default transcription's solve of this step; the compiled attempt's time
-        counts in its ``solve_time`` and its reason leads the status."""
-        LOG.warning("jit collocation step failed (%s): solving by single shooting", reason)
-        sol = self.fallback.solve(x0, z0, u_prev, v_set, warm=warm, y_bias=y_bias,
-                                  backoff=backoff)
+    def _solve_uncompiled(self, reason: str, elapsed: float, x0: np.ndarray, z0: np.ndarray,
+                          u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
+                          y_bias: np.ndarray | None, backoff: np.ndarray | None
+                          ) -> StepSolution:
+        """The step solved again by the uncompiled solver of the same NLP (what
+        ``jit=False`` runs), whose success flag decides; the compiled attempt's time counts
+        in its ``solve_time`` and its reason leads the status."""
+        LOG.warning("jit collocation step failed (%s): solving it again uncompiled", reason)
+        self.redone += 1
+        sol = DirectCollocation.solve(self, x0, z0, u_prev, v_set, warm=warm, y_bias=y_bias,
+                                      backoff=backoff)
         sol.solve_time += elapsed
-        sol.status = f"jit collocation: {reason}; fallback shooting: {sol.status}"
+        sol.status = f"jit collocation: {reason}; solved uncompiled: {sol.status}"
         return sol

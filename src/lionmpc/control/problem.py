@@ -110,16 +110,23 @@ class NMPCConfig:
             QP alone (``StepSolution.solve_time`` is that delay). Opt-in: its deviation
             from the converged optimum is stated in :mod:`lionmpc.control.sqp`.
         jit: compile the transcription's CasADi Functions to machine code through the
-            disk cache :class:`lionmpc.codegen.FunctionCache` (same results; without a C
-            compiler they run uncompiled, slower, and the reason is logged). With
-            ``transcription="sqp"``: the SQP's Functions (the first build compiles for one
-            to three minutes on the P2D, loaded machine; later runs load the cached
-            libraries, about 0.1 s each; measured gain in :mod:`lionmpc.control.sqp`).
-            With ``transcription="collocation"`` and ``solver="sqpmethod"``: the whole
-            solver (``sqpmethod`` with ``qrqp``, the predictions and a KKT check) as one
-            compiled Function called once per step; a step whose KKT check fails is
-            solved again by single shooting (:mod:`lionmpc.control.compiled`, measured
-            there). Other combinations raise (IDAS and IPOPT cannot be generated as C).
+            disk cache :class:`lionmpc.codegen.FunctionCache`. One meaning: only the speed
+            changes; the results are those of ``jit=False`` to round-off, and a compiled
+            solve that fails is redone uncompiled. Without a C compiler the Functions run
+            uncompiled (slower; the reason is logged). With ``transcription="sqp"``: the
+            SQP's Functions (the first build compiles for one to three minutes on the P2D,
+            loaded machine; later runs load the cached libraries, about 0.1 s each;
+            measured gain in :mod:`lionmpc.control.sqp`). With
+            ``transcription="collocation"`` and ``solver="sqpmethod"``: the whole solver
+            (``sqpmethod`` with ``qrqp``, the predictions and the KKT residuals) as one
+            compiled Function called once per step; generated code reports no success
+            flag, so a compiled solution is accepted when it passes sqpmethod's own
+            convergence test recomputed (KKT residuals <= ``tol``, everything finite),
+            otherwise the step is solved again by the uncompiled solver, whose success
+            flag decides as with ``jit=False`` (:mod:`lionmpc.control.compiled`, measured
+            there). Other combinations raise: IPOPT cannot be generated as C, nor can the
+            IDAS inside single shooting (its residual and Jacobian Functions can:
+            ``integrator=IntegratorOptions(jit=True)``).
         solver: NLP solver: ``"ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP; with
             qpOASES subproblems in single shooting). IPOPT is the default of both
             transcriptions because it is the robust one on the P2D: in single shooting
@@ -273,8 +280,12 @@ class NMPCConfig:
                 "jit (compiled Functions) needs transcription='sqp', or "
                 "transcription='collocation' with solver='sqpmethod' (the whole solver "
                 f"compiled); got transcription={self.transcription!r}, solver={self.solver!r}"
-                + (" (IDAS, inside single shooting, cannot be generated as C)"
-                   if self.transcription == "shooting" else ""))
+                + ("; single shooting solves through IDAS, which cannot be generated as "
+                   "C: to compile IDAS's residual and Jacobian Functions use "
+                   "integrator=IntegratorOptions(jit=True) with jit=False"
+                   if self.transcription == "shooting" else
+                   "; IPOPT cannot be generated as C: use solver='sqpmethod'"
+                   if self.solver == "ipopt" else ""))
         if self.solver not in ("ipopt", "sqpmethod"):
             raise ConfigurationError(f"solver must be 'ipopt' or 'sqpmethod', got "
                                      f"{self.solver!r}")

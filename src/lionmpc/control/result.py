@@ -324,7 +324,9 @@ class ClosedLoopResult:
         model's outputs at the estimate (the same instant); ``Back-off <label>`` the
         tightening of each bounded output's bounds; ``Estimator <key>`` the estimator's
         diagnostics (output feedback); ``NMPC plan i <input>`` is the optimizer's raw
-        (unclipped) move i of the step's plan.
+        (unclipped) move i of the step's plan. ``NMPC iterations [-]`` is NaN (an empty
+        cell in the CSV) where the solver reported no count (``iterations`` -1: the
+        compiled collocation step, :mod:`lionmpc.control.compiled`).
         """
         import pandas as pd
 
@@ -339,7 +341,8 @@ class ClosedLoopResult:
             cols[f"Setpoint {self.output_labels.get(name, name)}"] = self.setpoint[:, j]
         cols["NMPC solve time [s]"] = self.solve_time
         cols["Step time [s]"] = self.step_time
-        cols["NMPC iterations [-]"] = self.iterations
+        it = np.asarray(self.iterations)
+        cols["NMPC iterations [-]"] = np.where(it < 0, np.nan, it) if np.any(it < 0) else it
         cols["NMPC status"] = self.status
         cols["NMPC success"] = self.success
         cols["Fallback input used"] = self.fallback
