@@ -12,6 +12,16 @@ feedback) in this process, one after the other:
   simulation of the first interval after every solve: most of ``NMPC.step`` here);
 * ``ipopt``: the default with IPOPT instead of sqpmethod (the earlier baseline).
 
+Then the named case ``soft z bound`` (:data:`SOFT`): I_max 2 with a soft ``z <= 0.46`` V
+bound, 40 steps, prediction check off, for ``default``, ``jit`` and ``jit=False`` (the
+same collocation/sqpmethod uncompiled): per case the failed solves (steps and status),
+the NMPC fallback steps, the compiled solves redone uncompiled and |dU| against the
+default and between jit and jit=False (which must be equal: ``NMPCConfig.jit`` changes
+only the speed). Measured: one qrqp failure (step 36, KKT stationarity 0.0226) in both
+collocation loops, redone uncompiled in the jit loop, failing there too, so the NMPC
+fallback at step 36 in both; the default failed at step 24; jit vs jit=False 0.0, vs
+the default 3.5e-7.
+
 Printed per case: the NLP solve time per step (``StepSolution.solve_time``, the study's
 "NMPC step") as median, p95 and max, the whole ``NMPC.step`` (solve + prediction check
 with IDAS) median, the ratios of the medians against the default, the largest |dU| of
@@ -84,6 +94,39 @@ def closed_loop(case: str, I_max: float) -> dict:
             "fallbacks": int(res.fallback.sum())}
 
 
+#: the named soft-bound case: (I_max, output bounds, closed-loop steps)
+SOFT = (2.0, {"z": (-np.inf, 0.46)}, 40)
+
+
+def soft_bound_case() -> None:
+    """The ``soft z bound`` loops (module docstring): failures, fallbacks, redone solves."""
+    I_max, bounds, n = SOFT
+    base = dataclasses.replace(STUDY.config(I_max), output_bounds=bounds,
+                               prediction_check="off")
+    fast = dataclasses.replace(dataclasses.replace(STUDY, jit=True).config(I_max),
+                               output_bounds=bounds, prediction_check="off")
+    x0, z0 = thin_film_initial_state(PLANT, STUDY.y0)
+    runs = {}
+    print(f"soft z bound: I_max {I_max:g}, z <= {bounds['z'][1]:g} V, {n} steps, "
+          "prediction check off")
+    for case, cfg in (("default", base), ("jit", fast),
+                      ("jit=False", dataclasses.replace(fast, jit=False))):
+        ctrl = NMPC(MODEL, cfg)
+        res = run_closed_loop(ctrl, Simulator(PLANT, STUDY.dt), x0, z0, n, u0=0.0)
+        runs[case] = res
+        failed = [k for k in range(n) if not res.success[k]]
+        redone = getattr(ctrl.transcription, "redone", 0)
+        why = sorted({res.status[k].rsplit(": ", 1)[-1] for k in failed})
+        print(f"  {case:10s} failed solves at {failed} ({why}), NMPC fallback at "
+              f"{np.flatnonzero(res.fallback).tolist()}, redone uncompiled {redone}, "
+              f"median solve {fmt_time(float(np.median(res.solve_time)))}")
+    ref = runs["default"].u
+    print(f"  max |dU|: jit vs default {np.abs(runs['jit'].u - ref).max():.1e}, jit=False "
+          f"vs default {np.abs(runs['jit=False'].u - ref).max():.1e}, jit vs jit=False "
+          f"{np.abs(runs['jit'].u - runs['jit=False'].u).max():.1e} (plans "
+          f"{np.abs(runs['jit'].plan - runs['jit=False'].plan).max():.1e})")
+
+
 def accuracy(I_max: float, default_run) -> None:
     """Plans at every state of the default's loop against two tight references."""
     base = dataclasses.replace(STUDY.config(I_max), prediction_check="off")
@@ -147,6 +190,7 @@ def main() -> None:
                   f"{r['fallbacks']:>3d}")
         if args.accuracy:
             accuracy(I_max, ref["res"])
+    soft_bound_case()
     print("step: the whole NMPC.step (solve + the prediction check, IDAS at 1e-8), median")
     print(f"one simulation call (100 s, IDAS): {fmt_time(t_sim)}  "
           f"(paper {PAPER_SIMULATION_S * 1e3:.1f} ms: {PAPER_SIMULATION_S / t_sim:.0f}x faster)")

@@ -57,11 +57,16 @@ Plans at every state of the default's loop: within 1e-9 x I_max of sqpmethod col
 1e-12 (tol 1e-12); the default's own plans are 4-5e-6 x I_max from both (its BFGS stops at
 the stationarity tolerance 1e-8 on an objective of curvature ~1e-3), so against the
 default |dU| <= 5.3e-6 x I_max, the plant's y within 3.1e-7. No fallback in these loops.
-With a soft output bound active (thin film, ``z <= 0.46`` V, setpoint 0.9, 40 steps) qrqp
-failed at 5 steps (stationarity 0.02-3.6e3: the degenerate QPs of one slack per row, see
-:mod:`lionmpc.control.shooting`); the check caught each, shooting solved them and the
-closed loop stayed within 2.2e-7 of the default's (the uncompiled collocation with qrqp
-failed at 4 steps, without a fallback). The first build compiles for 3-7 s (gcc -O2,
+With a soft output bound active (the ``soft z bound`` case of
+``benchmarks/bench_thinfilm.py``: I_max 2, ``z <= 0.46`` V, 40 steps, prediction check
+off; tested in tests/control/test_compiled.py) qrqp failed at 1 of 40 steps (step 36,
+KKT stationarity 0.0226: the degenerate QPs of one slack per row, see
+:mod:`lionmpc.control.shooting`); the check caught it, the uncompiled solve of that step failed too
+(``Search_Direction_Becomes_Too_Small``) and the NMPC's fallback input was applied, as in
+the ``jit=False`` loop, whose applied currents and plans are the same (difference 0.0).
+The default (single shooting) also failed at 1 step (step 24, the same status); the
+applied currents of the two differ by at most 3.5e-7 (1.7e-7 x I_max).
+The first build compiles for 3-7 s (gcc -O2,
 174 kB library, one for every input bound); later builds load it (0.2 s).
 """
 
