@@ -16,7 +16,7 @@ CFG = NMPCConfig(p=3, m=2, dt=100.0, controlled=("y", "z"), setpoint=(0.5, 0.42)
                  u_bounds=(0.0, 3.0), solver="sqpmethod", prediction_check="off")
 
 
-@pytest.mark.parametrize("transcription", ["shooting", "collocation"])
+@pytest.mark.parametrize("transcription", ["shooting", "collocation", "sqp"])
 def test_objective_is_the_tracking_cost_of_the_prediction(tf_model, tf_x0z0, transcription):
     ctrl = NMPC(tf_model, dataclasses.replace(CFG, transcription=transcription))
     v_set = ctrl.problem.setpoint_horizon(0.0)
