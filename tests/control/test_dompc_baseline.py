@@ -24,12 +24,13 @@ with warnings.catch_warnings():  # do-mpc warns at import about its uninstalled 
     warnings.simplefilter("ignore", UserWarning)
     pytest.importorskip("do_mpc")
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_dompc.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "_dompc_controller.py"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_dompc", BENCH)
+    """benchmarks/_dompc_controller.py (``DoMPCController``), by file path."""
+    spec = importlib.util.spec_from_file_location("_dompc_controller", BENCH)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -110,9 +111,18 @@ def test_unused_variables_cause_the_hessian_regularization(bench, tf_model, tf_x
     assert not np.any(reg[True]) and not np.any(reg["lionmpc"])
 
 
-def test_ipopt_options_are_lionmpcs(bench, tf_model):
+def test_dompc_gets_lionmpcs_ipopt_options(bench, tf_model):
+    """What do-mpc received (its ``settings.nlpsol_opts``, the dict it passes to
+    ``casadi.nlpsol``) against what lionmpc's own collocation transcription passes to
+    IPOPT for the same configuration; ``ipopt="do-mpc"`` must differ (the check can fail)."""
     cfg = dataclasses.replace(_tf_config(3), solver_options={"record_time": True})
-    assert bench.lionmpc_ipopt_options(cfg) == NMPC(tf_model, cfg).transcription._nlp_options()
+    lion = NMPC(tf_model, cfg).transcription._nlp_options()
+    got = dict(bench.DoMPCController(tf_model, cfg).mpc.settings.nlpsol_opts)
+    assert {k: got.get(k) for k in lion} == lion
+    # do-mpc adds only its own output suppression on top (print_level 0 etc., as lionmpc)
+    assert set(got) - set(lion) <= {"ipopt.print_level", "ipopt.sb", "print_time"}, got
+    own = dict(bench.DoMPCController(tf_model, cfg, ipopt="do-mpc").mpc.settings.nlpsol_opts)
+    assert own.get("ipopt.mu_init") != lion["ipopt.mu_init"]
 
 
 def test_unsupported_settings_refused_before_building(bench, tf_model):
