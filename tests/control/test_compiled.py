@@ -15,7 +15,9 @@ from lionmpc.models.simulator import IntegratorOptions, Simulator
 from lionmpc.models.thinfilm import thin_film_initial_state
 from lionmpc.studies.thinfilm import ThinFilmStudy
 
-STUDY = ThinFilmStudy()
+#: the study's single-shooting solve (``jit=False``: the paper's method, the study's
+#: default before the compiled step was; an independent reference here)
+STUDY = ThinFilmStudy(jit=False)
 DEFAULT = dataclasses.replace(STUDY.config(2.0), prediction_check="off")
 FAST = dataclasses.replace(dataclasses.replace(STUDY, jit=True).config(2.0),
                            prediction_check="off")
@@ -43,8 +45,8 @@ def _solve(ctrl, model, y, u_prev=0.0, warm=None):
                                     ctrl.problem.setpoint_horizon(0.0), warm=warm)
 
 
-def test_compiled_plan_is_the_default_solves_optimum(tf_model, fast):
-    """The compiled step's plan against (a) the default solve (single shooting, IDAS,
+def test_compiled_plan_is_the_shooting_solves_optimum(tf_model, fast):
+    """The compiled step's plan against (a) the shooting solve (single shooting, IDAS,
     BFGS sqpmethod at tol 1e-8) and (b) a tight one (IDAS at 1e-12, sqpmethod tol 1e-12),
     both independent of the collocation and of the compiled code."""
     if not fast.transcription.compiled:
@@ -58,7 +60,7 @@ def test_compiled_plan_is_the_default_solves_optimum(tf_model, fast):
         assert sol.success and sol.iterations == -1, sol.status
         assert sol.status.startswith("Solve_Succeeded (jit, compiled;"), sol.status
         ref = _solve(default, tf_model, y)
-        # measured up to 3.5e-6 x I_max (the default's BFGS stops at its stationarity
+        # measured up to 3.5e-6 x I_max (shooting's BFGS stops at its stationarity
         # tolerance 1e-8 on an objective of curvature ~1e-3): 1e-5 x I_max
         np.testing.assert_allclose(sol.U, ref.U, atol=1e-5 * 2.0, rtol=0)
         # measured 6e-10 x I_max against the tight solve: 1e-8 x I_max
@@ -179,16 +181,16 @@ def test_no_compiler_runs_the_same_step_uncompiled(tf_model, fast, tmp_path):
     np.testing.assert_allclose(a.U, b.U, atol=1e-12 * 2.0, rtol=0)
 
 
-def test_study_closed_loop_same_as_default(tf_model, tf_plant_model, fast):
+def test_study_closed_loop_same_as_shooting(tf_model, tf_plant_model, fast):
     """A 20-step loop of the study (plant W + 10 %): same applied currents and plant
-    trajectory as the default solve's loop, no fallback."""
+    trajectory as the shooting solve's loop, no fallback."""
     x0, z0 = thin_film_initial_state(tf_plant_model, STUDY.y0)
     plant = Simulator(tf_plant_model, STUDY.dt)
     fast.reset()
     a = run_closed_loop(fast, plant, x0, z0, 20, u0=0.0)
     b = run_closed_loop(NMPC(tf_model, DEFAULT), plant, x0, z0, 20, u0=0.0)
     assert not a.fallback.any() and not b.fallback.any()
-    # measured 5.3e-6 x I_max (the default's convergence, above): 2e-5 x I_max
+    # measured 5.3e-6 x I_max (shooting's convergence, above): 2e-5 x I_max
     np.testing.assert_allclose(a.u, b.u, atol=2e-5 * 2.0, rtol=0)
     # measured 2.3e-7 in the plant's mole fraction: 2e-6
     np.testing.assert_allclose(a.output("y"), b.output("y"), atol=2e-6, rtol=0)

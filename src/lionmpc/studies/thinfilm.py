@@ -44,21 +44,41 @@ class ThinFilmStudy:
         y0: initial mole fraction [-].
         n_steps: closed-loop steps (n_steps * dt seconds).
         substeps: plant output points per interval.
-        jit: the fast step (opt-in): the same problem by direct collocation (Radau,
-            degree 4), the whole ``sqpmethod``/``qrqp`` solver compiled and called once per
-            step, warm-started from the shifted previous solution, single shooting as the
-            fallback (``NMPCConfig.jit``, :mod:`lionmpc.control.compiled`). Measured
-            (``benchmarks/bench_thinfilm.py``, 50-step loops, loaded machine: ratios): the
-            median solve 0.006-0.019 of the default's over three runs (122-198 us against
-            8.7-25 ms);
-            its plans within 1e-8 x I_max of tight references (sqpmethod at tol 1e-12 on
-            shooting over IDAS at 1e-12, and on degree-9 collocation), where the default's
-            are 4-5e-6 x I_max from them (its BFGS stops at the stationarity tolerance
-            1e-8 on an objective of curvature ~1e-3), so the applied current differs from
-            the default's by up to 5.3e-6 x I_max and the plant's y by up to 3.1e-7.
-            Not the default [decision]: that change of the study's applied current
-            exceeds the 1e-6 its outputs may change by, although it is the default's
-            inexactness; the first build also compiles (3-7 s; cached afterwards).
+        jit: the NLP solve (default True [decision, below]): the same problem by direct
+            collocation (Radau, degree 4), the whole ``sqpmethod``/``qrqp`` solver
+            compiled and called once per step, warm-started from the shifted previous
+            solution; a compiled solve that fails is redone uncompiled
+            (``NMPCConfig.jit``, :mod:`lionmpc.control.compiled`). ``False``: the paper's
+            method, single shooting over IDAS with CasADi's (BFGS) ``sqpmethod`` at
+            tol 1e-8.
+
+    Default [decision, measured; ``benchmarks/bench_thinfilm.py --accuracy`` and the same
+    comparison with tightened shooting tolerances, plans at every state of the 50-step
+    loops, I_max 2 and 3, against sqpmethod at tol 1e-12 on shooting over IDAS at 1e-12;
+    loaded machine, so time ratios]: "defaults are the accurate settings", and the
+    compiled collocation is both the accurate and the fast one:
+
+    ==============================  ==================  ==================  ===========
+    solve                           max abs(dU)/I_max   median solve time   failed
+                                    vs the reference    / shooting tol 1e-8 solves
+    ==============================  ==================  ==================  ===========
+    shooting, tol 1e-8 (was)        4.0-5.2e-6          1                   0
+    shooting, tol 1e-10             6.1-6.5e-7          1.3-5.9             0
+    shooting, tol 1e-12             6.1-6.5e-7          2.2-10              2-8 of 50
+    shooting, tol 1e-10, IDAS 1e-10 4.7-7.0e-8          2.1-8.8             0
+    jit collocation (default)       0.95-0.99e-8        0.008-0.025         0
+    ==============================  ==================  ==================  ===========
+
+    Tightening the shooting tolerance stops at IDAS's accuracy (6e-7 x I_max at its
+    default tolerances), costs 1.3-10x and fails more often (BFGS "search direction too
+    small" below 1e-10); the collocation plans are within 1e-8 x I_max at 0.008-0.025 of
+    the time (no compiler: the same Function uncompiled, 0.010-0.026 of it). The switch
+    changed the study's (``reproduce thinfilm``) applied current by up to
+    5.3e-6 x I_max and the plant's y by up to 3.1e-7, toward the optimum. The first run
+    compiles the step for 3-7 s (gcc -O2; later runs load the cached library, 0.2 s);
+    without a C compiler it runs uncompiled (tested). The paper's Table III timing is
+    for its method (fmincon SQP + ode15s, single shooting): ``jit=False`` is the
+    like-for-like comparison.
     """
 
     I_max: tuple[float, ...] = (2.0, 3.0)
@@ -72,11 +92,12 @@ class ThinFilmStudy:
     y0: float = 0.05
     n_steps: int = 50
     substeps: int = 5
-    jit: bool = False
+    jit: bool = True
 
     def config(self, I_max: float) -> NMPCConfig:
-        """The NMPC configuration of Formulation III for one current bound (``jit``: the
-        compiled collocation step, see the class docstring)."""
+        """The NMPC configuration of Formulation III for one current bound (``jit``, the
+        default: the compiled collocation step; ``jit=False``: single shooting; see the
+        class docstring)."""
         cfg = NMPCConfig(p=self.p, m=self.m, dt=self.dt, controlled="y", setpoint=self.y_set,
                          Q=self.Q, R=self.R, u_bounds=(0.0, I_max), solver="sqpmethod")
         if self.jit:
