@@ -39,10 +39,10 @@ Without a C compiler the same Function runs in CasADi's virtual machine (same re
 slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
 ``lionmpc.codegen`` log).
 
-Measured on the thin film (paper Formulation III, ``ThinFilmStudy(jit=True)``,
+Measured on the thin film (paper Formulation III, ``ThinFilmStudy()``, whose default it is,
 ``benchmarks/bench_thinfilm.py``: 50-step closed loops, I_max 2 and 3, one process, a
 machine loaded by other jobs (load 5-8 on 2 cores), so ratios; three runs): median solve
-122-198 us against the default solve's 8.7-25 ms (single shooting over IDAS, BFGS
+122-198 us against single shooting's 8.7-25 ms (``ThinFilmStudy(jit=False)``: IDAS, BFGS
 sqpmethod), i.e. 0.006-0.019 of it; without a compiler 181-292 us (0.010-0.026). p95
 0.26-8 ms: the first step (no warm start: an IDAS simulation as the guess, 4 ms) and the
 machine's load. The whole ``NMPC.step`` is about 1 ms, most of it the controller's
@@ -52,11 +52,12 @@ arguments and precomputed shift maps took it from 190 to 159 us median), which i
 compiling gains only 1.4-1.7x over the virtual machine: the speed comes from the
 transcription (exact Hessian SQP on an SX NLP: 2-4 iterations, no IDAS) and from one
 buffered call per step.
-Plans at every state of the default's loop: within 1e-9 x I_max of sqpmethod collocation
+Plans at every state of shooting's loop: within 1e-9 x I_max of sqpmethod collocation
 (degree 9 x 2 elements, tol 1e-12) and 1e-8 x I_max of sqpmethod shooting over IDAS at
-1e-12 (tol 1e-12); the default's own plans are 4-5e-6 x I_max from both (its BFGS stops at
-the stationarity tolerance 1e-8 on an objective of curvature ~1e-3), so against the
-default |dU| <= 5.3e-6 x I_max, the plant's y within 3.1e-7. No fallback in these loops.
+1e-12 (tol 1e-12); shooting's own plans are 4-5e-6 x I_max from both (its BFGS stops at
+the stationarity tolerance 1e-8 on an objective of curvature ~1e-3), so against
+shooting |dU| <= 5.3e-6 x I_max, the plant's y within 3.1e-7. No NMPC fallback in these
+loops.
 With a soft output bound active (the ``soft z bound`` case of
 ``benchmarks/bench_thinfilm.py``: I_max 2, ``z <= 0.46`` V, 40 steps, prediction check
 off; tested in tests/control/test_compiled.py) qrqp failed at 1 of 40 steps (step 36,
@@ -64,7 +65,7 @@ KKT stationarity 0.0226: the degenerate QPs of one slack per row, see
 :mod:`lionmpc.control.shooting`); the check caught it, the uncompiled solve of that step failed too
 (``Search_Direction_Becomes_Too_Small``) and the NMPC's fallback input was applied, as in
 the ``jit=False`` loop, whose applied currents and plans are the same (difference 0.0).
-The default (single shooting) also failed at 1 step (step 24, the same status); the
+Single shooting also failed at 1 step (step 24, the same status); the
 applied currents of the two differ by at most 3.5e-7 (1.7e-7 x I_max).
 The first build compiles for 3-7 s (gcc -O2,
 174 kB library, one for every input bound); later builds load it (0.2 s).
