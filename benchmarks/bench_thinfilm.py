@@ -33,6 +33,10 @@ references, both sqpmethod at tol 1e-12: single shooting over IDAS at 1e-12, and
 collocation of degree 9 x 2 elements (IPOPT at 1e-12 was not one: its barrier leaves a move
 at the zero bound 4e-8 inside and shifts the others by 1.4e-6 x I_max). Their "Search
 direction too small" stops (they cannot go below round-off) are counted, not rejected.
+Also with ``--accuracy``: shooting at tightened tolerances (sqpmethod tol 1e-10 and
+1e-12, and 1e-10 with IDAS at 1e-10) at the same states, with their time against
+shooting's and their failures (the numbers of the study's default decision,
+:mod:`lionmpc.studies.thinfilm`).
 
     python benchmarks/bench_thinfilm.py [--accuracy]
 """
@@ -130,7 +134,10 @@ def soft_bound_case() -> None:
 
 
 def accuracy(I_max: float, shooting_run) -> None:
-    """Plans at every state of shooting's loop against two tight references."""
+    """Plans at every state of shooting's loop against two tight references; also
+    shooting with tightened tolerances (the alternative to the compiled step as the
+    study's accurate default, ``lionmpc.studies.thinfilm``): their |dU|, median solve
+    time against shooting's re-solve at tol 1e-8, and unsuccessful solves."""
     base = dataclasses.replace(SHOOTING.config(I_max), prediction_check="off")
     tight = IntegratorOptions(abstol=1e-12, reltol=1e-12)
     solvers = {
@@ -140,8 +147,14 @@ def accuracy(I_max: float, shooting_run) -> None:
             base, transcription="collocation", collocation_degree=9, collocation_elements=2,
             tol=1e-12)),
         "jit": NMPC(MODEL, dataclasses.replace(STUDY.config(I_max), prediction_check="off")),
+        "shooting tol 1e-8": NMPC(MODEL, base),
+        "shooting tol 1e-10": NMPC(MODEL, dataclasses.replace(base, tol=1e-10)),
+        "shooting tol 1e-12": NMPC(MODEL, dataclasses.replace(base, tol=1e-12)),
+        "shooting tol 1e-10, IDAS 1e-10": NMPC(MODEL, dataclasses.replace(
+            base, tol=1e-10, integrator=IntegratorOptions(abstol=1e-10, reltol=1e-10))),
     }
     plans = {k: [] for k in solvers}
+    times = {k: [] for k in solvers}
     warm = dict.fromkeys(solvers)
     stops = dict.fromkeys(solvers, 0)
     res = shooting_run
@@ -153,6 +166,7 @@ def accuracy(I_max: float, shooting_run) -> None:
             warm[name] = sol
             stops[name] += not sol.success
             plans[name].append(sol.U[:, 0])
+            times[name].append(sol.solve_time)
     P = {k: np.array(v) for k, v in plans.items()}
     P["shooting"] = res.plan[:, :, 0]
     r1, r2 = P["ref shooting"], P["ref collocation"]
@@ -160,9 +174,13 @@ def accuracy(I_max: float, shooting_run) -> None:
           f"other {np.abs(r1 - r2).max() / I_max:.1e} (unsuccessful stops: shooting "
           f"{stops['ref shooting']}, collocation {stops['ref collocation']}; jit "
           f"{stops['jit']})")
-    for name in ("shooting", "jit"):
-        print(f"    {name:8s} vs ref shooting {np.abs(P[name] - r1).max() / I_max:.1e}, "
-              f"vs ref collocation {np.abs(P[name] - r2).max() / I_max:.1e}")
+    t_ref = float(np.median(times["shooting tol 1e-8"]))
+    for name in ("shooting", "jit", *(n for n in solvers if n.startswith("shooting "))):
+        extra = "" if name == "shooting" else (
+            f"; median solve {float(np.median(times[name])) / t_ref:.3f} x shooting's, "
+            f"unsuccessful {stops[name]}")
+        print(f"    {name:30s} vs ref shooting {np.abs(P[name] - r1).max() / I_max:.1e}, "
+              f"vs ref collocation {np.abs(P[name] - r2).max() / I_max:.1e}{extra}")
 
 
 def main() -> None:
