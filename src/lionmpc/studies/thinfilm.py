@@ -52,9 +52,9 @@ class ThinFilmStudy:
             method, single shooting over IDAS with CasADi's (BFGS) ``sqpmethod`` at
             tol 1e-8.
 
-    Default [decision, measured; ``benchmarks/bench_thinfilm.py --accuracy`` and the same
-    comparison with tightened shooting tolerances, plans at every state of the 50-step
-    loops, I_max 2 and 3, against sqpmethod at tol 1e-12 on shooting over IDAS at 1e-12;
+    Default [decision, measured; ``benchmarks/bench_thinfilm.py --accuracy``: plans at
+    every state of shooting's 50-step loops, I_max 2 and 3, against sqpmethod at tol 1e-12
+    on shooting over IDAS at 1e-12 (and degree-9 collocation, the same to 1e-8); two runs,
     loaded machine, so time ratios]: "defaults are the accurate settings", and the
     compiled collocation is both the accurate and the fast one:
 
@@ -63,15 +63,15 @@ class ThinFilmStudy:
                                     vs the reference    / shooting tol 1e-8 solves
     ==============================  ==================  ==================  ===========
     shooting, tol 1e-8 (was)        4.0-5.2e-6          1                   0
-    shooting, tol 1e-10             6.1-6.5e-7          1.3-5.9             0
-    shooting, tol 1e-12             6.1-6.5e-7          2.2-10              2-8 of 50
-    shooting, tol 1e-10, IDAS 1e-10 4.7-7.0e-8          2.1-8.8             0
-    jit collocation (default)       0.95-0.99e-8        0.008-0.025         0
+    shooting, tol 1e-10             6.1-6.5e-7          1.2-6.2             0
+    shooting, tol 1e-12             6.1-6.5e-7          1.7-12              2-8 of 50
+    shooting, tol 1e-10, IDAS 1e-10 4.7-7.0e-8          1.6-9.2             0
+    jit collocation (default)       0.95-0.99e-8        0.005-0.025         0
     ==============================  ==================  ==================  ===========
 
     Tightening the shooting tolerance stops at IDAS's accuracy (6e-7 x I_max at its
-    default tolerances), costs 1.3-10x and fails more often (BFGS "search direction too
-    small" below 1e-10); the collocation plans are within 1e-8 x I_max at 0.008-0.025 of
+    default tolerances), costs 1.2-12x and fails more often (BFGS "search direction too
+    small" at tol 1e-12); the collocation plans are within 1e-8 x I_max at 0.005-0.025 of
     the time (no compiler: the same Function uncompiled, 0.010-0.026 of it). The switch
     changed the study's (``reproduce thinfilm``) applied current by up to
     5.3e-6 x I_max and the plant's y by up to 3.1e-7, toward the optimum. The first run
