@@ -198,9 +198,10 @@ def test_study_closed_loop_same_as_shooting(tf_model, tf_plant_model, fast):
 
 def test_jit_combinations_that_cannot_compile_raise():
     with pytest.raises(ConfigurationError, match=r"jit .* transcription='collocation' with "
-                       r"solver='sqpmethod'.*IDAS"):
+                       r"solver='sqpmethod'.*IDAS.*integrator=IntegratorOptions\(jit=True\)"):
         dataclasses.replace(DEFAULT, jit=True)  # shooting
-    with pytest.raises(ConfigurationError, match=r"jit .*solver='ipopt'"):
+    with pytest.raises(ConfigurationError, match=r"jit .*solver='ipopt'.*IPOPT cannot be "
+                       r"generated as C: use solver='sqpmethod'"):
         dataclasses.replace(DEFAULT, transcription="collocation", solver="ipopt", jit=True)
 
 
