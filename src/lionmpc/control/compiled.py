@@ -14,27 +14,35 @@ once per step through ``casadi.Function.buffer`` (arguments and results written 
 place into NumPy arrays): converting NumPy arrays to ``casadi.DM`` and back costs about
 15-25 us per argument (measured), more than the compiled solve of the thin film.
 
-Acceptance [decision]: generated code reports no solver statistics, so every compiled
-solution is checked: finite, the call's return code 0, and the KKT residuals
-(stationarity ``|grad f + J_g^T lam_g + lam_x|_inf``, primal infeasibility of ``g`` and
-the bounds, complementarity ``|lam| min(distance to the bound, 1)``) each at most
+Acceptance [decision]: ``jit`` changes the speed, not the result. Generated code reports
+no solver statistics (no success flag, no iteration count: ``error_on_fail`` is ignored by
+the generated ``sqpmethod``, return code 0 either way, checked), so a compiled solution is
+accepted only when it passes the uncompiled solver's own convergence test, recomputed:
+the call's return code 0, every output finite (the decision vector, objective,
+multipliers ``lam_x``/``lam_g``, predictions and residuals: CasADi's ``fmax``/``mmax``
+drop NaN, so a NaN multiplier would not show in the residuals) and the KKT residuals
+(stationarity ``|grad f + J_g^T lam_g + lam_x|_inf``, sqpmethod's ``du_inf`` against
+``tol_du``; primal infeasibility of ``g`` and the bounds, its ``pr_inf`` against
+``tol_pr``; complementarity ``|lam| min(distance to the bound, 1)``) each at most
 :data:`KKT_FACTOR` ``* NMPCConfig.tol``. Otherwise the step is solved again by the
-default transcription, single shooting over IDAS (:class:`~lionmpc.control.shooting.
-SingleShooting`, same configuration and solver), and ``StepSolution.status`` says why
-(``"jit collocation: KKT stationarity 0.0226 > 1e-07; fallback shooting:
-Solve_Succeeded"``; also logged to ``lionmpc.control``); a solve that passes says
+UNCOMPILED solver of the same NLP (:meth:`DirectCollocation.solve`: same problem, same
+guess, same options), whose own success flag decides, exactly as with ``jit=False``;
+``StepSolution.status`` says why (``"jit collocation: KKT stationarity 0.0226 > 1e-08;
+solved uncompiled: Search_Direction_Becomes_Too_Small"``; also logged to
+``lionmpc.control``). So both settings accept the same solutions, up to the round-off of
+the recomputed residuals at the tolerance. A compiled solve that passes says
 ``"Solve_Succeeded (jit, compiled; KKT residual 2.8e-13)"`` (``uncompiled`` without a
-compiler). ``StepSolution.iterations`` is -1 for these solves (generated code does not
-report it).
+compiler) and has ``StepSolution.iterations`` -1 (not reported; the closed loop's table
+writes an empty cell).
 
 Without a C compiler the same Function runs in CasADi's virtual machine (same results,
 slower; the reason is in :attr:`CompiledCollocation.jit_messages` and the
 ``lionmpc.codegen`` log).
 
-Measured on the thin film (paper Formulation III, ``ThinFilmStudy(jit=True)``,
+Measured on the thin film (paper Formulation III, ``ThinFilmStudy()``, whose default it is,
 ``benchmarks/bench_thinfilm.py``: 50-step closed loops, I_max 2 and 3, one process, a
 machine loaded by other jobs (load 5-8 on 2 cores), so ratios; three runs): median solve
-122-198 us against the default solve's 8.7-25 ms (single shooting over IDAS, BFGS
+122-198 us against single shooting's 8.7-25 ms (``ThinFilmStudy(jit=False)``: IDAS, BFGS
 sqpmethod), i.e. 0.006-0.019 of it; without a compiler 181-292 us (0.010-0.026). p95
 0.26-8 ms: the first step (no warm start: an IDAS simulation as the guess, 4 ms) and the
 machine's load. The whole ``NMPC.step`` is about 1 ms, most of it the controller's
@@ -44,22 +52,27 @@ arguments and precomputed shift maps took it from 190 to 159 us median), which i
 compiling gains only 1.4-1.7x over the virtual machine: the speed comes from the
 transcription (exact Hessian SQP on an SX NLP: 2-4 iterations, no IDAS) and from one
 buffered call per step.
-Plans at every state of the default's loop: within 1e-9 x I_max of sqpmethod collocation
+Plans at every state of shooting's loop: within 1e-9 x I_max of sqpmethod collocation
 (degree 9 x 2 elements, tol 1e-12) and 1e-8 x I_max of sqpmethod shooting over IDAS at
-1e-12 (tol 1e-12); the default's own plans are 4-5e-6 x I_max from both (its BFGS stops at
-the stationarity tolerance 1e-8 on an objective of curvature ~1e-3), so against the
-default |dU| <= 5.3e-6 x I_max, the plant's y within 3.1e-7. No fallback in these loops.
-With a soft output bound active (thin film, ``z <= 0.46`` V, setpoint 0.9, 40 steps) qrqp
-failed at 5 steps (stationarity 0.02-3.6e3: the degenerate QPs of one slack per row, see
-:mod:`lionmpc.control.shooting`); the check caught each, shooting solved them and the
-closed loop stayed within 2.2e-7 of the default's (the uncompiled collocation with qrqp
-failed at 4 steps, without a fallback). The first build compiles for 3-7 s (gcc -O2,
+1e-12 (tol 1e-12); shooting's own plans are 4-5e-6 x I_max from both (its BFGS stops at
+the stationarity tolerance 1e-8 on an objective of curvature ~1e-3), so against
+shooting |dU| <= 5.3e-6 x I_max, the plant's y within 3.1e-7. No NMPC fallback in these
+loops.
+With a soft output bound active (the ``soft z bound`` case of
+``benchmarks/bench_thinfilm.py``: I_max 2, ``z <= 0.46`` V, 40 steps, prediction check
+off; tested in tests/control/test_compiled.py) qrqp failed at 1 of 40 steps (step 36,
+KKT stationarity 0.0226: the degenerate QPs of one slack per row, see
+:mod:`lionmpc.control.shooting`); the check caught it, the uncompiled solve of that step failed too
+(``Search_Direction_Becomes_Too_Small``) and the NMPC's fallback input was applied, as in
+the ``jit=False`` loop, whose applied currents and plans are the same (difference 0.0).
+Single shooting also failed at 1 step (step 24, the same status); the
+applied currents of the two differ by at most 3.5e-7 (1.7e-7 x I_max).
+The first build compiles for 3-7 s (gcc -O2,
 174 kB library, one for every input bound); later builds load it (0.2 s).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import logging
 import time
@@ -69,15 +82,17 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.collocation import DirectCollocation
-from lionmpc.control.problem import ConfigurationError, NMPCConfig, ResolvedProblem
+from lionmpc.control.problem import ConfigurationError, ResolvedProblem
 from lionmpc.control.transcription import StepSolution
 from lionmpc.models.dae import DAEModel
 
 LOG = logging.getLogger("lionmpc.control")
 
 #: a compiled solution is accepted when each KKT residual is <= KKT_FACTOR * tol [decision:
-#: margin for the residuals being recomputed outside the solver, in a different order]
-KKT_FACTOR = 10.0
+#: 1, sqpmethod's own test (``du_inf < tol_du``, ``pr_inf < tol_pr``), so a compiled
+#: solution is never accepted where the uncompiled solver would report a failure; the
+#: residuals of accepted thin-film solves are 1e-16-1e-12, far from the threshold]
+KKT_FACTOR = 1.0
 
 _OUT = ("w", "f", "lam_x", "lam_g", "y_pred", "y_con", "kkt")
 
@@ -94,8 +109,8 @@ class CompiledCollocation(DirectCollocation):
     Attributes:
         jit_messages: what the compilation reported (no compiler, a failed build).
         compiled: the step runs as machine code (False: in CasADi's virtual machine).
-        fallback: the transcription that solves a step the compiled solver did not
-            (single shooting, IDAS).
+        redone: steps whose compiled solve failed the acceptance and were solved again
+            uncompiled (a count).
     """
 
     def __init__(self, model: DAEModel, problem: ResolvedProblem, cache: Any = None) -> None:
@@ -128,11 +143,7 @@ class CompiledCollocation(DirectCollocation):
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
         self._args[2][:], self._args[3][:] = self._lbx, self._ubx
-        fcfg = dataclasses.replace(cfg, transcription="shooting", jit=False,
-                                   max_iter=max(cfg.max_iter, NMPCConfig.max_iter))
-        from lionmpc.control.shooting import SingleShooting
-
-        self.fallback = SingleShooting(model, fcfg.resolve(model))
+        self.redone = 0
         self._kkt_tol = KKT_FACTOR * cfg.tol
         self._mode = "jit, compiled" if self.compiled else "jit, uncompiled"
         # index maps of the per-step Python (about half of a compiled thin-film step)
@@ -242,15 +253,17 @@ class CompiledCollocation(DirectCollocation):
         reason = ""
         if ret != 0:
             reason = f"the compiled step returned {ret}"
-        elif not (np.all(np.isfinite(w)) and np.all(np.isfinite(kkt))):
-            reason = "non-finite solution"
+        elif not all(np.all(np.isfinite(r)) for r in self._res):
+            bad = [n for n, r in zip(_OUT, self._res, strict=True)
+                   if not np.all(np.isfinite(r))]
+            reason = f"non-finite {', '.join(bad)}"
         elif kkt.max() > self._kkt_tol:
             names = ("stationarity", "infeasibility", "complementarity")
             k = int(np.argmax(kkt))
             reason = f"KKT {names[k]} {kkt[k]:.3g} > {self._kkt_tol:.3g}"
         if reason:
-            return self._fall_back(reason, elapsed, x0, z0, u_prev, v_set, warm, y_bias,
-                                   backoff)
+            return self._solve_uncompiled(reason, elapsed, x0, z0, u_prev, v_set, warm,
+                                          y_bias, backoff)
         w = w.copy()
         ny = len(self.model.outputs)
         U = (w[self._u_slice].reshape(cfg.m, -1) * prob.u_scale)[self._plan_rows]
@@ -264,14 +277,17 @@ class CompiledCollocation(DirectCollocation):
             w=w, lam_x=lam_x.copy(), lam_g=lam_g.copy(),
         )
 
-    def _fall_back(self, reason: str, elapsed: float, x0: np.ndarray, z0: np.ndarray,
-                   u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
-                   y_bias: np.ndarray | None, backoff: np.ndarray | None) -> StepSolution:
-        """The default transcription's solve of this step; the compiled attempt's time
-        counts in its ``solve_time`` and its reason leads the status."""
-        LOG.warning("jit collocation step failed (%s): solving by single shooting", reason)
-        sol = self.fallback.solve(x0, z0, u_prev, v_set, warm=warm, y_bias=y_bias,
-                                  backoff=backoff)
+    def _solve_uncompiled(self, reason: str, elapsed: float, x0: np.ndarray, z0: np.ndarray,
+                          u_prev: np.ndarray, v_set: np.ndarray, warm: StepSolution | None,
+                          y_bias: np.ndarray | None, backoff: np.ndarray | None
+                          ) -> StepSolution:
+        """The step solved again by the uncompiled solver of the same NLP (what
+        ``jit=False`` runs), whose success flag decides; the compiled attempt's time counts
+        in its ``solve_time`` and its reason leads the status."""
+        LOG.warning("jit collocation step failed (%s): solving it again uncompiled", reason)
+        self.redone += 1
+        sol = DirectCollocation.solve(self, x0, z0, u_prev, v_set, warm=warm, y_bias=y_bias,
+                                      backoff=backoff)
         sol.solve_time += elapsed
-        sol.status = f"jit collocation: {reason}; fallback shooting: {sol.status}"
+        sol.status = f"jit collocation: {reason}; solved uncompiled: {sol.status}"
         return sol
