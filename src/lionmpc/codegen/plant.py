@@ -41,6 +41,7 @@ from lionmpc.models.simulator import (
     SimulationError,
     Simulator,
     check_sampling,
+    open_loop,
 )
 
 LOG = logging.getLogger("lionmpc.codegen")
@@ -469,14 +470,4 @@ class CompiledSimulator:
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Open loop over ``len(u_sequence)`` intervals: ``(t, X, Z)`` as
         :meth:`Simulator.simulate`."""
-        U = np.atleast_2d(np.asarray(u_sequence, dtype=float))
-        if U.shape[1] != self.model.nu and U.shape[0] == self.model.nu:
-            U = U.T
-        x = np.ravel(np.asarray(x0, dtype=float))
-        z = self.model.consistent_algebraic(x, U[0], z0)
-        X, Z = [x], [z]
-        for u in U:
-            x, z = self.step(x, z, u)
-            X.append(x)
-            Z.append(z)
-        return self.dt * np.arange(len(X)), np.array(X), np.array(Z)
+        return open_loop(self, x0, z0, u_sequence)

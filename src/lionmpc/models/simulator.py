@@ -253,15 +253,24 @@ class Simulator:
         Returns ``(t, X, Z)`` with ``t`` [s] of shape (N+1,), ``X`` (N+1, nx), ``Z`` (N+1, nz);
         row k of Z is the algebraic state at the end of interval k (row 0: initial).
         """
-        U = np.atleast_2d(np.asarray(u_sequence, dtype=float))
-        if U.shape[1] != self.model.nu and U.shape[0] == self.model.nu:
-            U = U.T
-        x = np.ravel(np.asarray(x0, dtype=float))
-        z = self.model.consistent_algebraic(x, U[0], z0)
-        X, Z = [x], [z]
-        for u in U:
-            x, z = self.step(x, z, u)
-            X.append(x)
-            Z.append(z)
-        t = self.dt * np.arange(len(X))
-        return t, np.array(X), np.array(Z)
+        return open_loop(self, x0, z0, u_sequence)
+
+
+def open_loop(sim: Any, x0: Any, z0: Any, u_sequence: Any
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The open-loop simulation of any stepper with ``model``, ``dt`` [s] and
+    ``step(x, z, u) -> (x, z)`` (:meth:`Simulator.simulate`,
+    ``lionmpc.codegen.CompiledSimulator.simulate``): ``(t, X, Z)``, ``t`` [s] (N+1,),
+    ``X`` (N+1, nx), ``Z`` (N+1, nz); row k of Z is the algebraic state at the end of
+    interval k (row 0: initial, made consistent with the first input)."""
+    U = np.atleast_2d(np.asarray(u_sequence, dtype=float))
+    if U.shape[1] != sim.model.nu and U.shape[0] == sim.model.nu:
+        U = U.T
+    x = np.ravel(np.asarray(x0, dtype=float))
+    z = sim.model.consistent_algebraic(x, U[0], z0)
+    X, Z = [x], [z]
+    for u in U:
+        x, z = sim.step(x, z, u)
+        X.append(x)
+        Z.append(z)
+    return sim.dt * np.arange(len(X)), np.array(X), np.array(Z)
