@@ -182,11 +182,21 @@ def test_a_plant_outside_the_domain_fails_the_run():
     # Chen2020 at the default 3C: its electrolyte is depleted within ~40 s (CC-CV stops
     # there on the domain event); the closed loop's plant goes on to c < 0, and the
     # study must say so instead of reporting a completed charge
-    study = P2DStudy.quick(plant_params="chen2020", t_max=90.0)
+    #
+    # The premise needs the controller to charge at 3C. Its first (cold-start) IPOPT solve
+    # is hard here: the horizon's prediction crosses c = 0. Measured over 40 repeats of
+    # the same solve in one process, 39-100+ iterations, chaotic in 1-ulp differences
+    # of the mapped initial state: 2/40 hit the default max_iter = 100 and 1/40 still
+    # failed at 1000. A failed first step applies the safe input (0 A/m2, recorded),
+    # and the plant rests. CI once saw two such steps in a row, leaving c at 61 mol/m3
+    # after 90 s. So max_iter = 3000 (IPOPT's own default), and 150 s (5 steps): the
+    # plant leaves the domain ~50 s into its first 3C step, even after 2 failed steps.
+    study = P2DStudy.quick(plant_params="chen2020", t_max=150.0, max_iter=3000)
     assert study.I_max == pytest.approx(3 * study.plant.params.one_c_current)
     run = run_nmpc(study, "IV", time_sim_call=False)
     c = run.frame["Plant Minimum electrolyte concentration [mol.m-3]"].to_numpy()
-    assert c.min() < 1.0  # the premise, measured -9 mol/m3
+    steps = [r for r in run.closed_loop.reason if r]
+    assert c.min() < 1.0, f"premise (measured -5 mol/m3) not met; fallbacks: {steps}"
     assert run.health.outcome == "failed"
     assert "left the model's domain" in run.health.detail
     assert "electrolyte" in run.health.detail
