@@ -184,13 +184,14 @@ def test_a_plant_outside_the_domain_fails_the_run():
     # study must say so instead of reporting a completed charge
     #
     # The premise needs the controller to charge at 3C. Its first (cold-start) IPOPT solve
-    # is hard here: the horizon's prediction crosses c = 0. Measured over 40 repeats of
-    # the same solve in one process, 39-100+ iterations, chaotic in 1-ulp differences
-    # of the mapped initial state: 2/40 hit the default max_iter = 100 and 1/40 still
-    # failed at 1000. A failed first step applies the safe input (0 A/m2, recorded),
-    # and the plant rests. CI once saw two such steps in a row, leaving c at 61 mol/m3
-    # after 90 s. So max_iter = 3000 (IPOPT's own default), and 150 s (5 steps): the
-    # plant leaves the domain ~50 s into its first 3C step, even after 2 failed steps.
+    # is hard here: the horizon's prediction crosses c = 0. With SciPy's barycentric
+    # state map (random node order: the mapped state differed in the last bit between
+    # calls) 40 repeats took 39-100+ iterations: 2/40 hit the default max_iter = 100 and
+    # 1/40 still failed at 1000; the first step then applied the safe input (0 A/m2) and
+    # CI once saw two such steps in a row (c 61 mol/m3 after 90 s). The map is now
+    # deterministic (84 iterations every time, close to 100), so max_iter = 3000 (IPOPT's
+    # own default) and 150 s (5 steps): the plant leaves the domain ~50 s into its first
+    # 3C step, even after 2 failed steps.
     study = P2DStudy.quick(plant_params="chen2020", t_max=150.0, max_iter=3000)
     assert study.I_max == pytest.approx(3 * study.plant.params.one_c_current)
     run = run_nmpc(study, "IV", time_sim_call=False)

@@ -29,9 +29,9 @@ plant's surface stoichiometries there (a model without them drops them).
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import BarycentricInterpolator
 
 from lionmpc.models.p2d import P2DCell
+from lionmpc.models.p2d.discretization import lagrange_interpolation_matrix
 
 
 class P2DStateMap:
@@ -55,6 +55,10 @@ class P2DStateMap:
         self.plant, self.model = plant, model
         self._identity = (dp.solid == dm.solid and (dp.solid == "fast" or dp.n_r == dm.n_r)
                           and plant.layout == model.layout)
+        # radial collocation -> radial collocation: the plant's interior nodes and
+        # surface to the model's interior nodes, one fixed matrix for every particle
+        self._radial = (lagrange_interpolation_matrix(plant.radial.u, model.radial.u[:-1])
+                        if model.radial is not None and not self._identity else None)
 
     def __call__(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._identity:
@@ -80,10 +84,7 @@ class P2DStateMap:
             else:
                 m_p = plant.radial.m
                 th = np.asarray(x)[xs_p[f"sol_{r}"]].reshape(-1, m_p)  # row: one particle
-                nodes = plant.radial.u
-                block = np.concatenate([
-                    BarycentricInterpolator(nodes, np.append(th_k, ths_k))(model.radial.u[:-1])
-                    for th_k, ths_k in zip(th, th_surf, strict=True)])
+                block = (np.column_stack([th, th_surf]) @ self._radial.T).ravel()
             x_new[xs_m[f"sol_{r}"]] = block
         return x_new, self._map_z(prof, np.asarray(z))
 

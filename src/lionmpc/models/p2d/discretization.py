@@ -57,6 +57,24 @@ def lagrange_differentiation_matrices(nodes: np.ndarray) -> tuple[np.ndarray, np
     return D1, D2
 
 
+def lagrange_interpolation_matrix(nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``M`` (len(points), len(nodes)) with ``M @ f(nodes) = p(points)`` for the
+    polynomial ``p`` through ``(nodes, f(nodes))``: the Lagrange basis by its product
+    formula (exact where a point is a node).
+
+    Why not SciPy's ``BarycentricInterpolator``: it permutes the nodes at random for its
+    weights, so two calls differ in the last bit; the NMPC's first IPOPT solve from such
+    a state is chaotic in that bit on hard problems (Chen2020 at 3C: 39-100+ iterations
+    over 40 repeats), which made identical runs differ."""
+    nodes, points = np.asarray(nodes, dtype=float), np.asarray(points, dtype=float)
+    M = np.ones((points.size, nodes.size))
+    for k, xk in enumerate(nodes):
+        for j, xj in enumerate(nodes):
+            if j != k:
+                M[:, k] *= (points - xj) / (xk - xj)
+    return M
+
+
 @dataclass(frozen=True)
 class RegionGrid:
     """Collocation grid of one region mapped to ``xi in [0, 1]``.
