@@ -40,6 +40,7 @@ from lionmpc.models.p2d.model import P2DCell
 from lionmpc.models.p2d.simulate import simulate_cc
 from lionmpc.models.p2d.simulate.events import (
     REASON_T_MAX,
+    IllinoisBracket,
     domain_events,
     first_fired,
     voltage_events,
@@ -154,39 +155,26 @@ def _locate(run: _Run, stepper: RadauStepper, step: Step, which: list[int],
     def G_end(st: Step) -> float:
         return float(np.max(run.g(run.outputs(st.end[None, :]))[which, 0]))
 
-    lo, hi, Ga, Gb = 0.0, 1.0, G_poly(0.0), G_end(step)
-    side = 0
+    br = IllinoisBracket(0.0, 1.0, G_poly(0.0), G_end(step))
+    s = 1.0
     for _ in range(40):  # on the polynomial: cheap
-        s = lo - Ga * (hi - lo) / (Gb - Ga)
+        s = br.point()
         Gm = G_poly(s)
         if abs(Gm) <= 0.1 * tol:
             break
-        if Gm >= 0:
-            hi, Gb = s, Gm
-            Ga = Ga / 2.0 if side == 1 else Ga
-            side = 1
-        else:
-            lo, Ga = s, Gm
-            Gb = Gb / 2.0 if side == -1 else Gb
-            side = -1
-    best, lo, hi, Ga, Gb = step, 0.0, 1.0, G_poly(0.0), G_end(step)
-    side = 0
+        br.update(s, Gm)
+    best, br = step, IllinoisBracket(0.0, 1.0, G_poly(0.0), G_end(step))
     for _ in range(LOCATE_STEPS):  # Illinois on recomputed steps
         st, _, _ = stepper.try_step(step.w0, run.uu, step.t0, s * step.h, last)
         if st is None:  # Newton failed on a shorter step than one that converged
             break
         Gm = G_end(st)
         if Gm >= 0:
-            best, hi, Gb = st, s, Gm
+            best = st
             if Gm <= tol:
                 break
-            Ga = Ga / 2.0 if side == 1 else Ga
-            side = 1
-        else:
-            lo, Ga = s, Gm
-            Gb = Gb / 2.0 if side == -1 else Gb
-            side = -1
-        s = lo - Ga * (hi - lo) / (Gb - Ga)
+        br.update(s, Gm)
+        s = br.point()
     return best
 
 

@@ -35,6 +35,7 @@ from lionmpc.models.p2d.simulate.events import (
     REASON_INTERRUPTED,
     REASON_WORK,
     Event,
+    IllinoisBracket,
     domain_reason,
     first_fired,
 )
@@ -190,33 +191,25 @@ class _Integration:
             return xf, zf, float(np.max(self.g(self.output(xf, zf))[which]))
 
         try:
-            lo, hi = 0.0, 1.0
             _, _, Ga = g_at(0.0, z_a)
             xe, ze, Gb = g_at(1.0, z_b)
             if not Ga < 0 <= Gb:
                 return None
-            side = 0
+            br = IllinoisBracket(0.0, 1.0, Ga, Gb)
             for _ in range(30):  # Illinois on the interpolation fraction
-                frac = lo - Ga * (hi - lo) / (Gb - Ga)
+                frac = br.point()
                 xm, zm, Gm = g_at(frac, z_a + frac * (z_b - z_a))
+                if Gm >= 0 or abs(Gm) <= tol:
+                    xe, ze = xm, zm
                 if abs(Gm) <= tol:  # on the crossing to the event tolerance
-                    xe, ze, hi = xm, zm, frac
+                    br.hi = frac
                     break
-                if Gm >= 0:
-                    xe, ze, hi, Gb = xm, zm, frac, Gm
-                    if side == 1:
-                        Ga /= 2.0
-                    side = 1
-                else:
-                    lo, Ga = frac, Gm
-                    if side == -1:
-                        Gb /= 2.0
-                    side = -1
+                br.update(frac, Gm)
             else:
                 return None
         except ConsistencyError:
             return None
-        return xe, ze, dt * (col - 1 + hi) / _LOCATE_K
+        return xe, ze, dt * (col - 1 + br.hi) / _LOCATE_K
 
     def _locate_iterative(self, x: np.ndarray, z: np.ndarray, dt: float, which: list[int],
                           end: tuple[np.ndarray, np.ndarray] | None
@@ -240,32 +233,21 @@ class _Integration:
             xb, zb = end
             Gb = float(np.max(self.g(self.output(xb, zb))[which]))
         best = (xb, zb, dt)
-        lo, hi = 0.0, dt
-        side = 0
+        br = IllinoisBracket(0.0, dt, Ga, Gb)
         for _ in range(40):
-            if hi - lo < 1e-6 * max(dt, 1.0) or (best[0] is not None and 0.0 <= Gb <= tol):
+            if br.hi - br.lo < 1e-6 * max(dt, 1.0) or (best[0] is not None
+                                                       and 0.0 <= br.g_hi <= tol):
                 break
-            hm = (lo - Ga * (hi - lo) / (Gb - Ga) if math.isfinite(Gb) and Gb > Ga
-                  else 0.5 * (lo + hi))
-            hm = min(max(hm, lo + 1e-3 * (hi - lo)), hi - 1e-3 * (hi - lo))
+            hm = br.point(guard=1e-3)
             try:
                 xm, zm, Gm = at(hm)
             except RuntimeError:  # the crossing lies before a failure: treat as fired
                 xm = zm = None
                 Gm = math.inf
-            if Gm < 0:
-                lo, Ga = hm, Gm
-                if side == -1 and math.isfinite(Gb):
-                    Gb /= 2.0
-                side = -1
-            else:
-                if xm is not None:
-                    best = (xm, zm, hm)
-                    Gb = Gm
-                hi = hm
-                if side == 1:
-                    Ga /= 2.0
-                side = 1
+            if xm is not None and Gm >= 0:
+                best = (xm, zm, hm)
+            br.update(hm, Gm)
+        lo = br.lo
         if best[0] is None:  # no valid state on the fired side: the last one before it
             if lo > 0:
                 try:

@@ -10,6 +10,7 @@ SOC 0 %, whose surface stoichiometry is negative, and its voltage -66 V, at t = 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -97,3 +98,47 @@ def first_fired(events: list[Event], fired: list[int]) -> int:
         if is_domain(events[i][0]):
             return i
     return fired[0]
+
+
+class IllinoisBracket:
+    """The bracket of an event crossing searched by the Illinois method (regula falsi
+    whose retained end's value is halved when the same end is kept twice running): ``G``
+    negative at ``lo`` and ``>= 0`` at ``hi``. Shared by every event location of the P2D
+    protocols (IDAS and compiled stepper), which differ only in what ``G(s)`` costs and
+    when they stop.
+
+    Args:
+        lo, hi: the bracket [any unit: a fraction of a step, a step length in s].
+        g_lo, g_hi: ``G`` there (``g_hi`` may be ``inf``: a failed evaluation on the
+            fired side; :meth:`point` then bisects and :meth:`update` never halves it).
+    """
+
+    def __init__(self, lo: float, hi: float, g_lo: float, g_hi: float) -> None:
+        self.lo, self.hi, self.g_lo, self.g_hi = float(lo), float(hi), float(g_lo), float(g_hi)
+        self._side = 0
+
+    def point(self, guard: float = 0.0) -> float:
+        """The next trial: the secant root of the bracket (its midpoint when ``G(hi)`` is
+        not finite or not above ``G(lo)``), kept ``guard`` (a fraction of the width) away
+        from both ends."""
+        lo, hi, ga, gb = self.lo, self.hi, self.g_lo, self.g_hi
+        s = lo - ga * (hi - lo) / (gb - ga) if math.isfinite(gb) and gb > ga else 0.5 * (lo + hi)
+        if guard > 0.0:
+            s = min(max(s, lo + guard * (hi - lo)), hi - guard * (hi - lo))
+        return s
+
+    def update(self, s: float, g: float) -> None:
+        """Shrink the bracket to the side of ``s`` where the sign changes (``g`` is
+        ``G(s)``; ``inf`` keeps ``G(hi)`` as it was: no value to bracket with)."""
+        if g >= 0:
+            self.hi = s
+            if math.isfinite(g):
+                self.g_hi = g
+            if self._side == 1:
+                self.g_lo /= 2.0
+            self._side = 1
+        else:
+            self.lo, self.g_lo = s, g
+            if self._side == -1 and math.isfinite(self.g_hi):
+                self.g_hi /= 2.0
+            self._side = -1
