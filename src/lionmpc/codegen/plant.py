@@ -40,6 +40,7 @@ from lionmpc.models.simulator import (
     IntegratorOptions,
     SimulationError,
     Simulator,
+    check_compiler_options,
     check_sampling,
     open_loop,
 )
@@ -149,12 +150,7 @@ class RadauSettings:
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (
                     1e-14 <= v <= 0.1):
                 raise ValueError(f"RadauSettings.{name} must be in [1e-14, 0.1], got {v!r}")
-        if not isinstance(self.compiler, str) or not self.compiler:
-            raise ValueError(f"RadauSettings.compiler must be a non-empty string, "
-                             f"got {self.compiler!r}")
-        if self.cache_dir is not None and not isinstance(self.cache_dir, str):
-            raise ValueError(f"RadauSettings.cache_dir must be a path string or None, "
-                             f"got {self.cache_dir!r}")
+        check_compiler_options("RadauSettings", self.compiler, self.cache_dir)
 
 
 @dataclass

@@ -45,6 +45,17 @@ class SimulationError(RuntimeError):
     """The DAE integrator failed (e.g. the state left the model's domain)."""
 
 
+def check_compiler_options(owner: str, compiler: Any, cache_dir: Any) -> None:
+    """The compiler and disk-cache options of a compiled path (``IntegratorOptions``,
+    ``RadauSettings``): a non-empty compiler name, a cache folder path or None; a
+    ``ValueError`` naming ``owner.field`` otherwise."""
+    if not isinstance(compiler, str) or not compiler:
+        raise ValueError(f"{owner}.compiler must be a non-empty string, got {compiler!r}")
+    if cache_dir is not None and not isinstance(cache_dir, str):
+        raise ValueError(f"{owner}.cache_dir must be a path string or None, "
+                         f"got {cache_dir!r}")
+
+
 @dataclass(frozen=True)
 class IntegratorOptions:
     """Options of the DAE integrator.
@@ -106,12 +117,7 @@ class IntegratorOptions:
                                  f"[{lo}, {hi}], got {v!r}")
         if not isinstance(self.jit, bool):
             raise ValueError(f"IntegratorOptions.jit must be True or False, got {self.jit!r}")
-        if not isinstance(self.compiler, str) or not self.compiler:
-            raise ValueError(f"IntegratorOptions.compiler must be a non-empty string, "
-                             f"got {self.compiler!r}")
-        if self.cache_dir is not None and not isinstance(self.cache_dir, str):
-            raise ValueError(f"IntegratorOptions.cache_dir must be a path string or None, "
-                             f"got {self.cache_dir!r}")
+        check_compiler_options("IntegratorOptions", self.compiler, self.cache_dir)
         if not isinstance(self.extra, dict):
             raise ValueError(f"IntegratorOptions.extra must be a dict, got {self.extra!r}")
 
