@@ -178,6 +178,18 @@ def test_plant_in_a_closed_loop_like_sequence_matches_tight_idas(cell, stepper, 
     assert max(dv) < 2e-6
 
 
+def _voltage_errors(pd, sol, ref, reference_csv: str) -> tuple[float, float]:
+    """(max |V - V_IDAS| over the reference run up to the compiled run's end [V], RMS
+    of V against the PyBaMM DFN file's cell voltage from 30 s on [V])."""
+    t = ref.t[ref.t <= sol.t[-1]]
+    dv = float(np.max(np.abs(np.interp(t, sol.t, sol.V) - np.interp(t, ref.t, ref.V))))
+    data = pd.read_csv(DATA / reference_csv)
+    tr = data["Time [s]"].to_numpy()
+    tt = tr[(tr >= 30.0) & (tr <= min(tr[-1], sol.t[-1]))]
+    err = np.interp(tt, sol.t, sol.V) - np.interp(tt, tr, data["Cell voltage [V]"])
+    return dv, float(np.sqrt(np.mean(err ** 2)))
+
+
 def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
     pd = pytest.importorskip("pandas")
     sol = compiled_cc(cell, 63.0, 0.0, v_max=4.2, dt_out=1.0, settings=_vm())
@@ -188,18 +200,13 @@ def test_compiled_cc_charge_matches_tight_idas_and_pybamm(cell, stepper):
     # cut-off time: measured 0.23 ms early; bound 5 ms (the IDAS default's is 3.7 ms late)
     assert abs(sol.t[-1] - ref.t[-1]) < 5e-3
     assert sol.V[-1] == pytest.approx(4.2, abs=1e-5)  # on the event, to its tolerance
-    t = ref.t[ref.t <= sol.t[-1]]
-    dv = np.max(np.abs(np.interp(t, sol.t, sol.V) - np.interp(t, ref.t, ref.V)))
+    dv, rms = _voltage_errors(pd, sol, ref, "pybamm_charge_63.csv")
     # measured 51 uV (tolerance 1e-5; the dense output between steps included), bound
     # 100 uV: still 5x below the 0.5 mV target and 2x below the spatial error's RMS
     assert dv < 1e-4
-    data = pd.read_csv(DATA / "pybamm_charge_63.csv")
-    tr = data["Time [s]"].to_numpy()
-    tt = tr[(tr >= 30.0) & (tr <= min(tr[-1], sol.t[-1]))]
-    err = np.interp(tt, sol.t, sol.V) - np.interp(tt, tr, data["Cell voltage [V]"])
     # against the converged DFN: measured RMS 0.2007 mV, the IDAS default's 0.201 mV;
     # bound: the target 0.5 mV, and no more than 10 uV above the default
-    assert np.sqrt(np.mean(err ** 2)) < min(5e-4, 0.201e-3 + 1e-5)
+    assert rms < min(5e-4, 0.201e-3 + 1e-5)
 
 
 @pytest.mark.slow
@@ -213,16 +220,11 @@ def test_compiled_cc_1c_discharge_to_v_min(cell, stepper):
     ref = simulate_cc(cell, -21.0, 100.0, v_min=2.8, t_max=7200.0, dt_out=1.0, options=REF)
     assert sol.reason == ref.reason == "v_min reached" and sol.stats["fallbacks"] == 0
     assert abs(sol.t[-1] - ref.t[-1]) < 5e-3  # measured 0.01 ms
-    t = ref.t[ref.t <= sol.t[-1]]
-    dv = np.max(np.abs(np.interp(t, sol.t, sol.V) - np.interp(t, ref.t, ref.V)))
+    dv, rms = _voltage_errors(pd, sol, ref, "pybamm_discharge_21.csv")
     # measured 126 uV (the IDAS default: 26 uV), near the knee; bound 200 uV
     assert dv < 2e-4
-    data = pd.read_csv(DATA / "pybamm_discharge_21.csv")
-    tr = data["Time [s]"].to_numpy()
-    tt = tr[(tr >= 30.0) & (tr <= min(tr[-1], sol.t[-1]))]
-    err = np.interp(tt, sol.t, sol.V) - np.interp(tt, tr, data["Cell voltage [V]"])
     # measured RMS 0.0983 mV against the DFN, the IDAS default 0.0984 mV; bound +10 uV
-    assert np.sqrt(np.mean(err ** 2)) < 0.0984e-3 + 1e-5
+    assert rms < 0.0984e-3 + 1e-5
 
 
 def test_plant_falls_back_to_idas_loudly(cell, stepper, mid_charge, caplog):
