@@ -52,6 +52,7 @@ from lionmpc.codegen.radau import radau_step
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, simulate_cc, simulate_cccv
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import IntegratorOptions, Simulator
+from lionmpc.studies._report import median_time
 
 REF = IntegratorOptions(abstol=1e-10, reltol=1e-10, max_num_steps=200000)
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
@@ -81,17 +82,6 @@ def _pybamm_error(sol) -> tuple[float, float]:
     t = t_ref[(t_ref >= 30.0) & (t_ref <= min(t_ref[-1], sol.t[-1]))]
     dv = np.interp(t, sol.t, sol.V) - np.interp(t, t_ref, ref["Cell voltage [V]"])
     return 1e3 * float(np.sqrt(np.mean(dv ** 2))), 1e3 * float(np.max(np.abs(dv)))
-
-
-def _best_of(fun: Callable[[], object], n: int) -> float:
-    """Median [s] of ``n`` calls (after one warm-up)."""
-    fun()
-    ts = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fun()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def factorization_floor(cell: P2DCell, x: np.ndarray, z: np.ndarray, n: int = 200) -> None:
@@ -125,12 +115,12 @@ def factorization_floor(cell: P2DCell, x: np.ndarray, z: np.ndarray, n: int = 20
             ls = ca.Linsol("ls", plugin, M.sparsity())
             ls.sfact(M)
             rows.append((label, f"CasADi Linsol {plugin} nfact",
-                         _best_of(lambda ls=ls, M=M: ls.nfact(M), n)))
+                         median_time(lambda ls=ls, M=M: ls.nfact(M), repeats=n)))
         Ms = sp.csc_matrix(np.asarray(M.full()))
-        rows.append((label, "SciPy splu", _best_of(lambda Ms=Ms: spl.splu(Ms), n)))
+        rows.append((label, "SciPy splu", median_time(lambda Ms=Ms: spl.splu(Ms), repeats=n)))
         Md = np.asarray(M.full())
         rows.append((label, "SciPy dense lu_factor",
-                     _best_of(lambda Md=Md: sl.lu_factor(Md), n)))
+                     median_time(lambda Md=Md: sl.lu_factor(Md), repeats=n)))
     Js = ca.SX.sym("J", J.sparsity())
     Mdg = ca.diag(ca.SX(ca.DM(Msel)))
     negJ = ca.project(-Js, pattern)
@@ -147,7 +137,7 @@ def factorization_floor(cell: P2DCell, x: np.ndarray, z: np.ndarray, n: int = 20
     fc = FunctionCache().compile(f, ())
     rows.append(("102 real + 102 complex", "static-pivot SX LU, compiled "
                  f"({f.n_instructions()} instructions, nnz(L+U) {lu1.nnz})",
-                 _best_of(lambda: fc(J), n)))
+                 median_time(lambda: fc(J), repeats=n)))
     print(f"\nfactorization floor (median of {n}, machine loaded: compare within the table)")
     for label, what, tm in rows:
         print(f"  {label:24s} {what:62s} {1e6 * tm:9.1f} us")

@@ -15,23 +15,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import statistics
-import time
-from collections.abc import Callable
 
 from lionmpc.models.p2d import P2DCell, P2DDiscretization, simulate_cc
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import IntegratorOptions, Simulator
-
-
-def _median(fun: Callable[[], object], repeats: int) -> float:
-    fun()  # warm-up (builds integrators)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fun()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+from lionmpc.studies._report import median_time
 
 
 def bench_full_charge(solid: str = "fast", repeats: int = 20,
@@ -39,8 +27,8 @@ def bench_full_charge(solid: str = "fast", repeats: int = 20,
     """Median seconds of one 3C charge SOC 0 % -> 4.2 V (N = 3)."""
     cell = P2DCell(discretization=P2DDiscretization(n_p=3, n_s=3, n_n=3, solid=solid,
                                                     n_r=n_r))
-    return _median(lambda: simulate_cc(cell, 63.0, 0.0, v_max=4.2, options=options),
-                   repeats)
+    return median_time(lambda: simulate_cc(cell, 63.0, 0.0, v_max=4.2, options=options),
+                       repeats=repeats)
 
 
 def bench_step_30s(solid: str = "fast", repeats: int = 50,
@@ -50,8 +38,8 @@ def bench_step_30s(solid: str = "fast", repeats: int = 50,
     cell = P2DCell(discretization=P2DDiscretization(solid=solid, n_r=n_r))
     x, z = simulate_cc(cell, 63.0, 0.0, t_max=300.0).final_state
     sim = Simulator(cell.dae, 30.0, options or DEFAULT_OPTIONS)
-    step = _median(lambda: sim.step(x, z, [63.0]), repeats)
-    init = _median(lambda: cell.dae.consistent_algebraic(x, [63.0], z), repeats)
+    step = median_time(lambda: sim.step(x, z, [63.0]), repeats=repeats)
+    init = median_time(lambda: cell.dae.consistent_algebraic(x, [63.0], z), repeats=repeats)
     return step, init
 
 
