@@ -58,6 +58,12 @@ class DAEModel:
         x_names, z_names, u_names: optional names of the individual entries.
         name: model name.
         parameters: the parameter object the model was built from (kept for reference).
+        operating_point: ``(x, z, u)``, a representative state and input of the model
+            (numbers; ``z`` need not be consistent with ``u``), or None. Used where a
+            numeric point is needed when a solver is built, before any state is known:
+            the static pivot orders of the compiled simplified-Newton SQP intervals
+            (:mod:`lionmpc.control.sqp.simplified`). P2D cells set their rested state
+            at 50 % SOC with a 1C charge current (as ``codegen.plant.p2d_pivot_point``).
     """
 
     x: ca.SX
@@ -72,6 +78,7 @@ class DAEModel:
     u_names: Sequence[str] = ()
     name: str = "dae"
     parameters: Any = None
+    operating_point: tuple[Any, Any, Any] | None = None
 
     def __post_init__(self) -> None:
         x = _column(self.x, "x")
@@ -94,6 +101,17 @@ class DAEModel:
             names = getattr(self, attr)
             if names and len(names) != n:
                 raise ModelError(f"{attr} has {len(names)} names for {n} entries")
+        if self.operating_point is not None:
+            op = self.operating_point
+            sizes = (x.numel(), z.numel(), u.numel())
+            if not isinstance(op, tuple | list) or len(op) != 3:
+                raise ModelError("operating_point must be a tuple (x, z, u)")
+            vals = tuple(np.ravel(np.asarray(v, dtype=float)) for v in op)
+            for nm, v, n in zip(("x", "z", "u"), vals, sizes, strict=True):
+                if v.size != n or not np.all(np.isfinite(v)):
+                    raise ModelError(f"operating_point {nm} must be {n} finite numbers, "
+                                     f"got {v.size}")
+            object.__setattr__(self, "operating_point", vals)
         # Building the functions checks that no free symbols remain.
         try:
             _ = self.dae_function

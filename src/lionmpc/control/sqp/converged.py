@@ -62,6 +62,11 @@ class ConvergedSQP:
     second_order: bool = True
     buffered: bool = True
     newton_correction: bool = True
+    #: with ``jit``: ``linearize``/``simulate`` by the simplified Newton iteration of
+    #: Radau IIA, the exact path per interval where it does not converge
+    #: (:mod:`lionmpc.control.sqp.simplified`; needs ``DAEModel.operating_point`` and
+    #: one collocation element per interval)
+    simplified_newton: bool = True
 
     config: Any
     problem: Any

@@ -207,8 +207,13 @@ def _res_norm(R: Any) -> Any:
 
 def build_functions(model: DAEModel, problem: ResolvedProblem,
                     newton: str = "fast_newton", newton_correction: bool = True,
-                    ) -> SQPFunctions:
+                    simplified: Any = None) -> SQPFunctions:
     """Build the SQP's Functions for ``problem`` on ``model``.
+
+    ``simplified``: a :class:`~lionmpc.control.sqp.simplified.SimplifiedNewton`, or
+    None: ``linearize`` and ``simulate`` solve each interval by the simplified Newton
+    iteration and fall back to the exact path per interval where it did not converge
+    (:func:`~lionmpc.control.sqp.simplified.hybrid`); the other Functions are unchanged.
 
     ``newton_correction``: ``linearize``'s interval solves stop at
     :data:`NEWTON_LIN_ABSTOL` and take their last Newton step on the sensitivities'
@@ -278,6 +283,14 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
                               [K, x_end, Y, res, oq @ Dq + oK @ dK, dK])
     lin_map = lin.map("linearize", "serial", p, [], [])
+    one_chain = one
+    if simplified is not None:
+        from lionmpc.control.sqp.simplified import hybrid, simplified_interval
+
+        lin_s, one_s = simplified_interval(model, problem, eq, nd, simplified.pivot_point,
+                                           simplified.iterations, simplified.refinements)
+        lin_dir = hybrid(lin_s, lin_dir, "interval_lin_dir_hybrid")
+        one_chain = hybrid(one_s, one, "interval_hybrid")
 
     nb = len(bidx)
     nv = len(cidx)
@@ -409,14 +422,14 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         ["rho0", "Jx", "Ju", "yb0", "Yx", "Yu", "s0", "Us", "x0", "u_prev", "v_set",
          "y_bias", "backoff"],
         ["h", "g", "a", "lba", "uba", "lbx", "ubx", "rho"])
-    linearize = _sequential(problem, lay, one, lin_dir, LQ, LR, bidx, cidx)
+    linearize = _sequential(problem, lay, lin_dir, LQ, LR, bidx, cidx)
     # the chained intervals without derivatives (the converged SQP's last point)
     KgM2, x0c, Usc = ca.MX.sym("Kg", nk, p), ca.MX.sym("x0", nx), ca.MX.sym("Us", nu, m)
     Uc = ca.diag(us) @ Usc
     xc: Any = x0c
     outs_c: list[list] = [[], [], [], [], []]
     for i in range(p):
-        Kc, xe_c, Yc, rc = one(KgM2[:, i], xc, Uc[:, min(i, m - 1)])
+        Kc, xe_c, Yc, rc = one_chain(KgM2[:, i], xc, Uc[:, min(i, m - 1)])
         for lst, v in zip(outs_c, (Kc, xe_c, Yc, rc, xc), strict=True):
             lst.append(v)
         xc = xe_c
@@ -428,7 +441,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
     return SQPFunctions(lay, rf, evaluate, prepare, feedback, linearize, simulate)
 
 
-def _sequential(problem: ResolvedProblem, lay: Layout, one: ca.Function, lin_dir: ca.Function,
+def _sequential(problem: ResolvedProblem, lay: Layout, lin_dir: ca.Function,
                 LQ: np.ndarray, LR: np.ndarray, bidx: list[int], cidx: list[int],
                 ) -> ca.Function:
     """``linearize(Kg, x0, Us)``: the intervals chained from ``x0`` (each node the previous

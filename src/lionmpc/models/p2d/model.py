@@ -408,6 +408,8 @@ class P2DCell:
             u_names=["V"] if voltage_controlled else ["I_app"],
             name=f"{self.name}_cv" if voltage_controlled else self.name,
             parameters=self.params,
+            operating_point=(None if voltage_controlled or n_factors or params is not None
+                             else (*self.initial_state(50.0), [self.params.one_c_current])),
         )
 
     def _x_names(self) -> list[str]:

@@ -1,0 +1,308 @@
+"""The SQP interval solved by the simplified Newton iteration of Radau IIA (one Jacobian,
+the stage system decoupled by the eigenvectors of ``A^{-1}``), as straight-line SX.
+
+An interval of the SQP (one Radau IIA element of degree ``d``, see
+:func:`lionmpc.control.sqp.functions.interval_residual`) has the collocation unknowns
+``K = (X_1..X_d, Z_1..Z_d, Z_0)``. Written for the stage increments ``W_j - (s, .)``
+the stage equations are RADAU5's
+
+    G_j(W) = (1/h) sum_r Ainv[j, r] M (W_r - w_0) - F(W_j, u) = 0,   M = diag(I_nx, 0)
+
+(``Ainv = A^{-1}`` of the Radau IIA tableau: the transpose of the collocation
+derivative matrix), and the right limit ``g(s, Z_0, u) = 0`` is decoupled from them.
+With ONE Jacobian ``J = dF/dw`` for all stages, ``dG/dW = (1/h) Ainv (x) M - I (x) J``,
+and ``Ainv = T Lambda T^{-1}`` (``d`` even: ``d/2`` complex pairs; odd: one real root
+more) turns its solve into ``ceil(d/2)`` systems of size ``nx + nz``,
+
+    (lambda_k / h) M - J      (lambda_k = alpha_k - i beta_k, or real gamma),
+
+each factorized once (static pivot order, :mod:`lionmpc.codegen.sparse_lu`) and used by
+all iterations: ``iterations`` simplified Newton steps on ``K``, then ``refinements``
+steps of iterative refinement of the sensitivities ``dK = -R_K^{-1} R_q D`` (the exact
+``R_K`` times the iterate, the simplified matrix as the preconditioner: the implicit
+function theorem's derivatives at the root, converging at the rate of the Newton
+iteration). The right limit's ``g_z`` (nz x nz) the same way. All unrolled: no branch,
+no allocation.
+
+Which Jacobian: the stages' mean state of the guess (``K`` in), so the iteration's
+contraction is the variation of ``J`` over the interval, not its change over a step.
+The result is valid when the returned residual (``res``, max |R| as the exact path's)
+is small; the caller checks it and uses the exact Newton functions otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lionmpc.codegen.sparse_lu import StaticLU, factorize, pivot_order
+from lionmpc.control.problem import ResolvedProblem
+from lionmpc.models.dae import DAEModel
+
+#: compiler flags of the simplified Functions: -O1 (straight-line code of ~0.4 M
+#: instructions per interval: -O1 compiles it in ~90 s, -O2 takes minutes)
+SIMPLIFIED_FLAGS = ("-O1",)
+
+#: a simplified interval solve is accepted when its residual (max |R|) is at most the
+#: exact path's rootfinder tolerance (``functions.NEWTON_OPTIONS``, 1e-10) ...
+RES_TOL = 1e-10
+#: ... and its sensitivities' last refinement step at most this fraction of them (the
+#: remaining error is about ``rho / (1 - rho)`` times the last step, rho the contraction,
+#: 0.1-0.3 measured: at most ~4e-7 relative in the QP's Jacobians)
+SENS_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class SimplifiedNewton:
+    """Settings of the simplified-Newton SQP intervals.
+
+    Attributes:
+        pivot_point: ``(x, z, u)`` of the static pivot orders (:func:`pivot_orders`;
+            ``DAEModel.operating_point``).
+        iterations: simplified Newton iterations (unrolled), 1..30.
+        refinements: refinement steps of the sensitivities (unrolled), 1..30.
+    """
+
+    pivot_point: tuple
+    iterations: int = 8
+    refinements: int = 8
+
+    def __post_init__(self) -> None:
+        for nm in ("iterations", "refinements"):
+            v = getattr(self, nm)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 30:
+                raise ValueError(f"SimplifiedNewton.{nm} must be an integer in [1, 30], "
+                                 f"got {v!r}")
+
+
+def radau_decomposition(d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                         list[tuple[str, float, float]]]:
+    """``(Ainv, T, Tinv, blocks)`` of the degree-``d`` Radau IIA collocation:
+    ``Ainv`` (d, d) with ``G_j = (1/h) sum_r Ainv[j, r] (x_r - x_0) - f_j`` (CasADi's
+    Radau points and ``collocation_coeff``), ``T^{-1} Ainv T`` block diagonal with
+    ``blocks`` ``("real", gamma, 0)`` (1 x 1) or ``("pair", alpha, beta)``
+    (``[[alpha, beta], [-beta, alpha]]``), in the column order of ``T``."""
+    tau = ca.collocation_points(d, "radau")
+    C = np.asarray(ca.collocation_coeff(tau)[0])  # (d + 1, d): sum_r C[r, j] x_r = h f_j
+    Ainv = C[1:, :].T
+    ev, V = np.linalg.eig(Ainv)
+    cols, blocks = [], []
+    for i in np.argsort(-ev.imag):  # positive imaginary parts first, then real
+        lam = ev[i]
+        if abs(lam.imag) <= 1e-12 * abs(lam):
+            cols.append(V[:, i].real)
+            blocks.append(("real", float(lam.real), 0.0))
+        elif lam.imag > 0:
+            cols += [V[:, i].real, V[:, i].imag]
+            blocks.append(("pair", 0.0, 0.0))
+    T = np.column_stack(cols)
+    Tinv = np.linalg.inv(T)
+    Lam = Tinv @ Ainv @ T
+    k = 0
+    for b, kind in enumerate(blocks):
+        if kind[0] == "real":
+            k += 1
+            continue
+        blocks[b] = ("pair", float(Lam[k, k]), float(Lam[k, k + 1]))
+        k += 2
+    off = Lam.copy()
+    k = 0
+    for kind in blocks:
+        w = 1 if kind[0] == "real" else 2
+        off[k:k + w, k:k + w] = 0.0
+        k += w
+    if np.max(np.abs(off)) > 1e-9 * np.max(np.abs(Lam)):
+        raise ValueError(f"Radau IIA degree {d}: A^-1 is not block diagonalized")
+    return Ainv, T, Tinv, blocks
+
+
+def pivot_orders(model: DAEModel, pivot_point: tuple, h: float, shift: float,
+                 ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Static pivot orders (SuperLU, COLAMD, partial pivoting) of the stage matrix
+    ``shift / h M - J`` and of the right limit's ``g_z`` at the numeric point
+    ``pivot_point = (x, z, u)``, on their symbolic patterns plus the diagonal.
+
+    Why numeric: a P2D cell's ``J`` has entries over five orders of magnitude and
+    structurally zero diagonal entries in ``g_z`` (14 of 33 on the paper's cell), so
+    neither diagonal pivoting nor pivots chosen on random values of the pattern work
+    (measured: the iteration diverges from a guess 1.6e-2 off, residual 5e-2)."""
+    x, z, u = (np.ravel(np.asarray(v, dtype=float)) for v in pivot_point)
+    nx, nz = model.nx, model.nz
+    w = ca.SX.sym("w", nx + nz)
+    us = ca.SX.sym("u", model.nu)
+    ode, alg = model.dae_function(w[:nx], w[nx:], us)
+    Jsx = ca.jacobian(ca.vertcat(ode, alg), w)
+    Jn = ca.Function("J", [w, us], [Jsx])(np.r_[x, z], u)
+    pat = Jsx.sparsity() + ca.Sparsity.diag(nx + nz)
+    E = -np.asarray(ca.DM(ca.project(Jn, pat)).full()) + np.diag(
+        np.r_[np.full(nx, shift / h), np.zeros(nz)])
+    mask = np.asarray(ca.DM(pat, 1).full()) != 0
+    E[mask & (E == 0)] = 1e-300  # keep the structural entries SuperLU would drop
+    G = E[nx:, nx:] * -1.0
+    G[mask[nx:, nx:] & (G == 0)] = 1e-300
+    return pivot_order(E), pivot_order(G)
+
+
+def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Function,
+                        nd: int, pivot_point: tuple, iterations: int = 8,
+                        refinements: int = 8) -> tuple[ca.Function, ca.Function]:
+    """``(lin_dir, one)``: the SQP interval by the simplified Newton iteration (module
+    docstring), with the inputs and outputs of the exact path's
+    ``interval_lin_dir(Kg, s, u, D) -> (K, x_end, Y, res, J D, dK)`` (``nd`` seed
+    columns) and ``interval(Kg, s, u) -> (K, x_end, Y, res)``; SX throughout.
+
+    ``eq``: :func:`~lionmpc.control.sqp.functions.interval_residual` of the problem
+    (one element only); ``pivot_point``: ``(x, z, u)``, a representative state and
+    input for the static pivot orders (:func:`pivot_orders`)."""
+    cfg = problem.config
+    if cfg.collocation_elements != 1:
+        raise ValueError("the simplified interval needs collocation_elements = 1, got "
+                         f"{cfg.collocation_elements}")
+    d, h = cfg.collocation_degree, float(cfg.dt)
+    nx, nz, nu = model.nx, model.nz, model.nu
+    n = nx + nz
+    nk = n * d + nz
+    Ainv, T, Ti, blocks = radau_decomposition(d)
+    bidx = [int(i) for i in problem.bounded_index]
+    cidx = [int(i) for i in problem.controlled_index]
+    nb_pts = cfg.constraint_substeps
+
+    w = ca.SX.sym("w", n)
+    usym = ca.SX.sym("u", nu)
+    ode, alg = model.dae_function(w[:nx], w[nx:], usym)
+    Fw = ca.Function("F", [w, usym], [ca.vertcat(ode, alg)])
+    Jw = ca.Function("J", [w, usym], [ca.jacobian(ca.vertcat(ode, alg), w)])
+    gz_f = ca.Function("gz", [w, usym], [ca.jacobian(alg, w[nx:])])
+
+    Kg, s, u = ca.SX.sym("Kg", nk), ca.SX.sym("s", nx), ca.SX.sym("u", nu)
+    D = ca.SX.sym("D", nx + nu, nd)
+
+    def stages(K: Any) -> list[Any]:
+        X = ca.reshape(K[:nx * d], nx, d)
+        Z = ca.reshape(K[nx * d:n * d], nz, d)
+        return [ca.vertcat(X[:, j], Z[:, j]) for j in range(d)]
+
+    def pack(W: list[Any], z0: Any) -> Any:
+        return ca.vertcat(*[Wj[:nx] for Wj in W], *[Wj[nx:] for Wj in W], z0)
+
+    # one Jacobian at the guess's mean stage state; the right limit's g_z at its guess
+    Wg = stages(Kg)
+    w_mean = sum(Wg) / d
+    J = Jw(w_mean, u)
+    pattern = J.sparsity() + ca.Sparsity.diag(n)
+    Md = ca.diag(ca.SX(ca.DM(np.r_[np.ones(nx), np.zeros(nz)])))
+    negJ = ca.project(-J, pattern)
+    first = next(b for b in blocks)
+    (rows, cols), (r0, c0) = pivot_orders(model, pivot_point, h, first[1])
+    lus: list[StaticLU] = []
+    for kind, a, b in blocks:
+        Er = ca.project((a / h) * Md, pattern) + negJ
+        Ei = (-b / h) * Md if kind == "pair" else None
+        lus.append(factorize(Er, Ei, rows, cols))
+    z0g = Kg[n * d:]
+    G0 = ca.project(gz_f(ca.vertcat(s, z0g), u),
+                    ca.Sparsity.diag(nz) + gz_f.sparsity_out(0))
+    lu0 = factorize(G0, None, r0, c0)
+    mvec = ca.DM(np.r_[np.ones(nx), np.zeros(nz)])
+
+    def apply_inv(Rst: list[Any], r_lim: Any) -> tuple[list[Any], Any]:
+        """``(dW, dz0)`` = simplified ``G_W^{-1}`` / ``g_z^{-1}`` on the G-form right-hand
+        sides (stage list, right limit)."""
+        rt = [sum(Ti[i, j] * Rst[j] for j in range(d) if Ti[i, j] != 0) for i in range(d)]
+        out: list[Any] = []
+        k = 0
+        for lu, (kind, _a, _b) in zip(lus, blocks, strict=True):
+            if kind == "real":
+                out.append(lu.solve(rt[k]))
+                k += 1
+            else:
+                re, im = lu.solve((rt[k], rt[k + 1]))
+                out += [re, im]
+                k += 2
+        dW = [sum(T[i, j] * out[j] for j in range(d) if T[i, j] != 0) for i in range(d)]
+        return dW, lu0.solve(r_lim)
+
+    w0 = ca.vertcat(s, ca.SX.zeros(nz))
+
+    def g_form(W: list[Any], z0: Any) -> tuple[list[Any], Any]:
+        """``G_j`` (module docstring) and the right limit's ``g``."""
+        out = []
+        for j in range(d):
+            acc = sum(Ainv[j, r] * (mvec * (W[r] - w0)) for r in range(d) if Ainv[j, r])
+            out.append(acc / h - Fw(W[j], u))
+        return out, model.dae_function(s, z0, u)[1]
+
+    W, z0 = Wg, z0g
+    for _ in range(iterations):
+        Gs, gl = g_form(W, z0)
+        dW, dz0 = apply_inv(Gs, gl)
+        W = [W[j] - dW[j] for j in range(d)]
+        z0 = z0 - dz0
+    K = pack(W, z0)
+    R, x_end, Y = eq(K, s, u)
+    Rn = ca.norm_inf(R)
+    res = ca.if_else(ca.sum1(R) == ca.sum1(R), Rn, np.inf)
+    one = ca.Function("interval_simplified", [Kg, s, u], [K, x_end, Y, res],
+                      ["Kg", "s", "u"], ["K", "x_end", "Y", "res"])
+
+    # sensitivities: R_K dK = -R_q D by refinement, R's rows to the G-form: stage x rows
+    # / h, stage z rows * -1 (G = F-form), right-limit rows as they are
+    Ksx, ssx, usx = ca.SX.sym("K", nk), ca.SX.sym("s", nx), ca.SX.sym("u", nu)
+    R_sx, xe_sx, Y_sx = eq(Ksx, ssx, usx)
+    qsx = ca.vertcat(ssx, usx)
+    o_sx = ca.vertcat(xe_sx, ca.vec(Y_sx[bidx, :]) if bidx else ca.SX(0, 1),
+                      Y_sx[cidx, nb_pts])
+    jac = ca.Function("interval_jac", [Ksx, ssx, usx],
+                      [ca.jacobian(R_sx, Ksx), ca.jacobian(R_sx, qsx),
+                       ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx)])
+    RK, Rq, oK, oq = jac(K, s, u)
+    scale_st = np.r_[np.full(nx, 1.0 / h), -np.ones(nz)]
+
+    def precond(V: Any) -> Any:
+        """Simplified ``R_K^{-1}`` on the columns of ``V`` (nk, nd; rows as R's)."""
+        cols_out = []
+        for c in range(V.size2()):
+            v = V[:, c]  # residual layout: stage j's x rows, then its z rows
+            Rst = [ca.DM(scale_st) * v[j * n:(j + 1) * n] for j in range(d)]
+            dW, dz0 = apply_inv(Rst, v[n * d:])
+            # G = S R, so R_K^{-1} v = G_W^{-1} (S v); stages back to K's layout
+            cols_out.append(pack(dW, dz0))
+        return ca.horzcat(*cols_out)
+
+    B = Rq @ D
+    dK = -precond(B)
+    step: Any = ca.SX.zeros(nk, nd)
+    for _ in range(refinements):
+        step = precond(RK @ dK + B)
+        dK = dK - step
+    # the last refinement step relative to the sensitivities (their convergence)
+    sens = ca.mmax(ca.fabs(step)) / ca.fmax(ca.mmax(ca.fabs(dK)), 1e-300)
+    sens = ca.if_else(sens == sens, sens, np.inf)
+    lin_dir = ca.Function("interval_lin_dir_simplified", [Kg, s, u, D],
+                          [K, x_end, Y, res, oq @ D + oK @ dK, dK, sens],
+                          ["Kg", "s", "u", "D"], ["K", "x_end", "Y", "res", "J", "dK", "sens"])
+    return lin_dir, one
+
+
+def hybrid(simplified: ca.Function, exact: ca.Function, name: str) -> ca.Function:
+    """``exact``'s signature and outputs, computed by ``simplified`` where it converged
+    (``res`` <= :data:`RES_TOL` and, with sensitivities, ``sens`` <=
+    :data:`SENS_TOL`) and otherwise by ``exact`` (a conditional call: evaluated only
+    then), from the simplified iterate when its residual is below 1e-2 (closer than
+    the guess), else from the guess."""
+    n_out = exact.n_out()
+    args = [ca.MX.sym(exact.name_in(i), exact.sparsity_in(i)) for i in range(exact.n_in())]
+    outs = simplified(*args)
+    ok = outs[3] <= RES_TOL
+    if simplified.n_out() > n_out:
+        ok = ca.logic_and(ok, outs[n_out] <= SENS_TOL)
+    skip = ca.Function("skip", args, [ca.MX.zeros(exact.sparsity_out(i))
+                                      for i in range(n_out)])
+    exact_if = ca.Function.if_else(f"{name}_exact_if_needed", skip, exact)
+    guess = ca.if_else(outs[3] < 1e-2, outs[0], args[0])
+    ex = exact_if(ok, guess, *args[1:])
+    final = [ca.if_else(ok, outs[i], ex[i]) for i in range(n_out)]
+    return ca.Function(name, args, final, exact.name_in(), exact.name_out())

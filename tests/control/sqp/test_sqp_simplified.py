@@ -1,0 +1,188 @@
+"""The SQP interval by Radau IIA's simplified Newton iteration
+(:mod:`lionmpc.control.sqp.simplified`) against the exact Newton path on the P2D
+controller, uncompiled (CasADi's virtual machine)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+from sqp_cases import p2d_loop
+
+from lionmpc.codegen.plant import p2d_pivot_point
+from lionmpc.control.sqp.functions import NEWTON_FAIL, build_functions, interval_residual
+from lionmpc.control.sqp.iterate import Iterate
+from lionmpc.control.sqp.simplified import (
+    SimplifiedNewton,
+    radau_decomposition,
+    simplified_interval,
+)
+from lionmpc.models.dae import ModelError
+from lionmpc.studies.p2d_nmpc import P2DStudy
+
+
+def _radau_A(d: int) -> np.ndarray:
+    """Radau IIA's Butcher matrix from its definition, independent of CasADi:
+    ``A[i, j] = int_0^{c_i} l_j(t) dt`` with the Lagrange basis on the Radau IIA nodes
+    (roots of ``P_d(2t-1) - P_{d-1}(2t-1)``)."""
+    leg = np.polynomial.legendre
+    cd = np.zeros(d + 1)
+    cd[d], cd[d - 1] = 1.0, -1.0
+    c = np.sort((np.real(leg.legroots(cd)) + 1.0) / 2.0)
+    A = np.zeros((d, d))
+    for j in range(d):
+        others = np.delete(c, j)
+        num = np.atleast_1d(np.poly(others))
+        lj = np.polyint(num / np.prod(c[j] - others))
+        A[:, j] = np.polyval(lj, c) - np.polyval(lj, 0.0)
+    return A
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 4, 5])
+def test_radau_decomposition_block_diagonalizes_the_inverse_butcher_matrix(d):
+    Ainv, T, Tinv, blocks = radau_decomposition(d)
+    # the coefficient matrix is A^-1 of Radau IIA (built here from the nodes)
+    np.testing.assert_allclose(Ainv @ _radau_A(d), np.eye(d), atol=1e-10)
+    Lam = np.zeros((d, d))
+    k = 0
+    for kind, a, b in blocks:
+        if kind == "real":
+            Lam[k, k] = a
+            k += 1
+        else:
+            Lam[k:k + 2, k:k + 2] = [[a, b], [-b, a]]
+            k += 2
+    assert k == d and len(blocks) == (d + 1) // 2
+    np.testing.assert_allclose(T @ Lam @ Tinv, Ainv, atol=1e-9 * np.abs(Ainv).max())
+
+
+@pytest.fixture(scope="module")
+def p2d():
+    """The IV controller after 8 converged-SQP steps of the study's charge (at 63 A/m^2
+    by then) and the next step's shifted warm start, its first node moved by 1e-3
+    relative (a measured state differs from the prediction)."""
+    study = P2DStudy()
+    cells = study.cells()
+    _res, ctrl = p2d_loop(study, cells, "IV", 8, transcription="sqp")
+    tr = ctrl.transcription
+    it = Iterate.unpack(np.asarray(ctrl._last_good.w), tr.lay)
+    warm = tr.num.shifted(it, it.S[:, 1] * (1.0 + 1e-3))
+    cell = cells[1]
+    return cell, tr, interval_residual(cell.dae, tr.problem), warm
+
+
+def _exact_sensitivities(eq, K, s, u, D):
+    Ks, ss, us = ca.SX.sym("K", K.size), ca.SX.sym("s", s.size), ca.SX.sym("u", u.size)
+    R = eq(Ks, ss, us)[0]
+    f = ca.Function("f", [Ks, ss, us], [ca.jacobian(R, Ks), ca.jacobian(R, ca.vertcat(ss, us))])
+    RK, Rq = (np.asarray(ca.DM(v).full()) for v in f(K, s, u))
+    return -np.linalg.solve(RK, Rq @ D)
+
+
+def _output_jacobians(tr, eq, K, s, u):
+    """``(o_K, o_q)`` of the interval's outputs in ``lin_dir``'s order (x_end, bound rows
+    at the points, tracked output at the end)."""
+    lay, prob = tr.lay, tr.problem
+    bidx, cidx = list(prob.bounded_index), list(prob.controlled_index)
+    Ks, ss, us = ca.SX.sym("K", lay.nk), ca.SX.sym("s", lay.nx), ca.SX.sym("u", lay.nu)
+    _R, xe_s, Y_s = eq(Ks, ss, us)
+    o = ca.vertcat(xe_s, ca.vec(Y_s[bidx, :]), Y_s[cidx, lay.n])
+    fo = ca.Function("o", [Ks, ss, us], [ca.jacobian(o, Ks), ca.jacobian(o, ca.vertcat(ss, us))])
+    return (np.asarray(ca.DM(v).full()) for v in fo(K, s, u))
+
+
+def test_simplified_interval_reaches_the_exact_root_and_sensitivities(p2d):
+    cell, tr, eq, warm = p2d
+    lay = tr.lay
+    lin, one = simplified_interval(cell.dae, tr.problem, eq, lay.nu * lay.m,
+                                   p2d_pivot_point(cell))
+    D = np.zeros((lay.nx + lay.nu, lay.nu * lay.m))
+    D[lay.nx, 0] = 1.0  # the move direction
+    plan = tr.num.plan(warm.Us)
+    converged = []
+    for i in range(lay.p):
+        s, u, Kg = warm.S[:, i], plan[i], warm.K[:, i]
+        K_root = np.asarray(tr.fns.rootfinder(Kg, np.r_[s, u])).ravel()
+        assert float(np.max(np.abs(np.asarray(eq(K_root, s, u)[0])))) < 1e-10
+        K, x_end, _Y, res, JD, dK, sens = lin(Kg, s, u, D)
+        K = np.asarray(K).ravel()
+        # the values-only variant is the same iteration
+        K1, _xe, _Y1, res1 = one(Kg, s, u)
+        np.testing.assert_array_equal(np.asarray(K1).ravel(), K)
+        assert float(res1) == float(res)
+        if float(res) > 1e-10:
+            # not converged: the residual says so (the caller's failure threshold)
+            assert float(res) > NEWTON_FAIL, (i, float(res))
+            continue
+        converged.append(i)
+        assert float(sens) < 1e-6
+        assert np.max(np.abs(K - K_root)) < 1e-9
+        np.testing.assert_allclose(np.asarray(x_end).ravel(),
+                                   np.asarray(eq(K_root, s, u)[1]).ravel(), atol=1e-9)
+        # sensitivities against the implicit function theorem with a dense LU at the
+        # root; measured 1e-11 .. 3e-7 relative here with 6 refinements, bound 1e-6
+        dK_ex = _exact_sensitivities(eq, K_root, s, u, D)
+        assert np.max(np.abs(np.asarray(dK) - dK_ex)) < 1e-6 * np.max(np.abs(dK_ex))
+        oK, oq = _output_jacobians(tr, eq, K_root, s, u)
+        JD_ex = oq @ D + oK @ dK_ex
+        assert np.max(np.abs(np.asarray(JD) - JD_ex)) < 1e-6 * np.max(np.abs(JD_ex))
+    # the first p - 1 intervals' guesses are the last solution's (first moved by the
+    # node change): measured residuals ~1e-12 after 8 iterations. The last interval's
+    # guess repeats the previous last interval (0.38 off): not converged (1.6e-4)
+    assert converged[:lay.p - 1] == list(range(lay.p - 1))
+
+
+def test_too_few_iterations_show_in_the_residual(p2d):
+    """One iteration from the shifted warm start's first interval (1.6e-2 off) does
+    not converge: the returned residual says so (above the SQP's failure threshold)."""
+    cell, tr, eq, warm = p2d
+    lay = tr.lay
+    _lin, one = simplified_interval(cell.dae, tr.problem, eq, lay.nu * lay.m,
+                                    p2d_pivot_point(cell), iterations=1, refinements=1)
+    _K, _xe, _Y, res = one(warm.K[:, 0], warm.S[:, 0], tr.num.plan(warm.Us)[0])
+    assert float(res) > NEWTON_FAIL
+
+
+@pytest.mark.parametrize("iterations", [8, 1])
+def test_hybrid_linearize_and_simulate_equal_the_exact_functions(p2d, iterations):
+    """The hybrid chain (simplified where converged, the exact path per interval
+    elsewhere) gives the exact Functions' values and Jacobians, uncompiled: with 8
+    iterations the last interval falls back (its guess 0.38 off), with 1 all do."""
+    cell, tr, eq, warm = p2d
+    hyb = build_functions(cell.dae, tr.problem, simplified=SimplifiedNewton(
+        cell.dae.operating_point, iterations))
+    args = (warm.K, warm.S[:, 0], warm.Us)
+    names = tr.fns.linearize.name_out()
+    ex = {k: np.asarray(v) for k, v in zip(names, tr.fns.linearize(*args), strict=True)}
+    hy = {k: np.asarray(v) for k, v in zip(names, hyb.linearize(*args), strict=True)}
+    assert float(np.max(hy["res"])) <= 1e-10
+    # the same roots (both at most 1e-10 from them): values within 1e-9 (relative 1e-10
+    # for the outputs in mol/m^3: measured 2e-12), Jacobians within 1e-6 relative (the
+    # simplified sensitivities' acceptance: last refinement step 1e-6)
+    for k in ("K", "X_end", "Y", "S", "rho0", "yb0"):
+        np.testing.assert_allclose(hy[k], ex[k], rtol=1e-10, atol=1e-9, err_msg=k)
+    for k in ("Ju", "Yu", "dK"):
+        assert np.max(np.abs(hy[k] - ex[k])) <= 1e-6 * np.max(np.abs(ex[k])), k
+    # which path each interval took: the first interval's unknowns are the simplified
+    # iteration's to the bit when it converged (8 iterations), the exact path's else
+    _lin, one = simplified_interval(cell.dae, tr.problem, eq, tr.lay.nu * tr.lay.m,
+                                    cell.dae.operating_point, iterations)
+    K_s, _xe, _Y, res_s = one(warm.K[:, 0], warm.S[:, 0], tr.num.plan(warm.Us)[0])
+    took_simplified = np.array_equal(hy["K"][:, 0], np.asarray(K_s).ravel())
+    assert took_simplified == (float(res_s) <= 1e-10) == (iterations == 8)
+    sim_ex = tr.fns.simulate(*args)
+    sim_hy = hyb.simulate(*args)
+    for a, b in zip(sim_ex, sim_hy, strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-9)
+
+
+def test_operating_point_is_checked():
+    study = P2DStudy()
+    dae = study.cells()[1].dae
+    x, z, u = dae.operating_point
+    with pytest.raises(ModelError, match="operating_point z must be 33 finite numbers"):
+        dataclasses.replace(dae, operating_point=(x, z[:-1], u))
+    with pytest.raises(ModelError, match="operating_point x"):
+        dataclasses.replace(dae, operating_point=(x * np.nan, z, u))
