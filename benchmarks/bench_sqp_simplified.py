@@ -12,14 +12,11 @@ Variants (``linearize(Kg, x0, Us)``, p intervals chained):
 
 * ``exact VM`` / ``exact jit``: ``fast_newton`` rootfinders and one sparse QR of dR/dK
   per interval for the sensitivities (CasADi's virtual machine / compiled, gcc -O2);
-The shifted warm start is also given with its last interval's stage states translated
-by that interval's state change (the shift repeats the last interval: 0.38 off).
-
 * ``hybrid jit``: each interval by the simplified Newton iteration (one Jacobian,
-  ``ceil(d/2)`` static-pivot LUs of size nx + nz, 8 iterations and 8 refinement steps
-  of the sensitivities, unrolled), the exact path for an interval where it did not
-  converge (``SQPTranscription`` with ``jit``; gcc -O1, because -O2 takes minutes on
-  this much straight-line code); the compile times are printed.
+  ``ceil(d/2)`` static-pivot LUs of size nx + nz, 12 iterations and 8 refinement steps
+  of the sensitivities), the exact path for an interval where it did not
+  converge (``SQPTranscription`` with ``jit``; gcc ``SIMPLIFIED_FLAGS``, ``--flags``);
+  the compile times are printed.
 
 ``simulate`` (values only, the line search's last point) the same way.
 
@@ -43,8 +40,8 @@ import numpy as np
 from lionmpc.codegen.cache import FunctionCache
 from lionmpc.control import NMPC, run_closed_loop
 from lionmpc.control.sqp.functions import build_functions
-from lionmpc.control.sqp.iterate import Iterate, x_end_of
-from lionmpc.control.sqp.simplified import SimplifiedNewton
+from lionmpc.control.sqp.iterate import Iterate
+from lionmpc.control.sqp.simplified import SIMPLIFIED_FLAGS, SimplifiedNewton
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import Simulator
@@ -68,8 +65,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=50)
     ap.add_argument("--node-change", type=float, default=1e-3)
-    ap.add_argument("--iterations", type=int, default=8)
+    ap.add_argument("--iterations", type=int, default=12)
     ap.add_argument("--refinements", type=int, default=8)
+    ap.add_argument("--flags", default=" ".join(SIMPLIFIED_FLAGS),
+                    help="compiler flags of the hybrid Functions")
     ap.add_argument("--cache-dir", default=None,
                     help="compile into this folder (kept; default: a temporary one)")
     args = ap.parse_args()
@@ -100,10 +99,12 @@ def main() -> None:
         exact_sim = FunctionCache(cache_dir=d).compile(tr.fns.simulate, ())
         t_exact = time.perf_counter() - t0
         t0 = time.perf_counter()
-        hyb_jit = FunctionCache(cache_dir=d, flags=("-O1",)).compile(hyb.linearize, ())
-        hyb_sim = FunctionCache(cache_dir=d, flags=("-O1",)).compile(hyb.simulate, ())
+        flags = tuple(args.flags.split())
+        hyb_jit = FunctionCache(cache_dir=d, flags=flags).compile(hyb.linearize, ())
+        hyb_sim = FunctionCache(cache_dir=d, flags=flags).compile(hyb.simulate, ())
         t_simpl = time.perf_counter() - t0
-    print(f"compile (or cache load): exact -O2 {t_exact:.0f} s, hybrid -O1 {t_simpl:.0f} s")
+    print(f"compile (or cache load): exact -O2 {t_exact:.0f} s, hybrid {args.flags} "
+          f"{t_simpl:.0f} s")
     variants = {"exact VM": tr.fns.linearize, "exact jit": exact_jit, "hybrid jit": hyb_jit}
     sims = {"exact VM": tr.fns.simulate, "exact jit": exact_sim, "hybrid jit": hyb_sim}
     names = tr.fns.linearize.name_out()
@@ -112,13 +113,6 @@ def main() -> None:
         if change:
             sh = tr.num.shifted(it, it.S[:, 1] * (1.0 + change))
             cases[label] = (sh.K, sh.S[:, 0], sh.Us)
-            # the same with the repeated last interval's stage states translated by the
-            # node change (x_end - s of the last interval): a better guess for it
-            Kt = sh.K.copy()
-            step = x_end_of(it.K[:, -1:], lay).ravel() - it.S[:, -1]
-            for j in range(cfg.collocation_degree):
-                Kt[j * lay.nx:(j + 1) * lay.nx, -1] += step
-            cases["shifted, last interval translated"] = (Kt, sh.S[:, 0], sh.Us)
         else:
             cases[label] = (it.K, it.S[:, 0], it.Us)
     for label, inputs in cases.items():

@@ -15,6 +15,7 @@ from lionmpc.codegen.plant import p2d_pivot_point
 from lionmpc.control.sqp.functions import NEWTON_FAIL, build_functions, interval_residual
 from lionmpc.control.sqp.iterate import Iterate
 from lionmpc.control.sqp.simplified import (
+    RES_TOL,
     SimplifiedNewton,
     radau_decomposition,
     simplified_interval,
@@ -112,10 +113,9 @@ def test_simplified_interval_reaches_the_exact_root_and_sensitivities(p2d):
         K1, _xe, _Y1, res1 = one(Kg, s, u)
         np.testing.assert_array_equal(np.asarray(K1).ravel(), K)
         assert float(res1) == float(res)
-        if float(res) > 1e-10:
-            # not converged: the residual says so (the caller's failure threshold)
-            assert float(res) > NEWTON_FAIL, (i, float(res))
+        if float(res) > RES_TOL:  # not accepted: the hybrid takes the exact path
             continue
+        # accepted: at the root (a residual within RES_TOL means the root here)
         converged.append(i)
         assert float(sens) < 1e-6
         assert np.max(np.abs(K - K_root)) < 1e-9
@@ -129,9 +129,10 @@ def test_simplified_interval_reaches_the_exact_root_and_sensitivities(p2d):
         JD_ex = oq @ D + oK @ dK_ex
         assert np.max(np.abs(np.asarray(JD) - JD_ex)) < 1e-6 * np.max(np.abs(JD_ex))
     # the first p - 1 intervals' guesses are the last solution's (first moved by the
-    # node change): measured residuals ~1e-12 after 8 iterations. The last interval's
-    # guess repeats the previous last interval (0.38 off): not converged (1.6e-4)
-    assert converged[:lay.p - 1] == list(range(lay.p - 1))
+    # node change): residuals ~1e-12 after 8 iterations; the last interval's guess is
+    # the old last one translated: 1.7e-8 after 8, 7.5e-12 after the default 12
+    # (measured); all accepted
+    assert converged == list(range(lay.p))
 
 
 def test_too_few_iterations_show_in_the_residual(p2d):
@@ -172,10 +173,13 @@ def test_hybrid_linearize_and_simulate_equal_the_exact_functions(p2d, iterations
     K_s, _xe, _Y, res_s = one(warm.K[:, 0], warm.S[:, 0], tr.num.plan(warm.Us)[0])
     took_simplified = np.array_equal(hy["K"][:, 0], np.asarray(K_s).ravel())
     assert took_simplified == (float(res_s) <= 1e-10) == (iterations == 8)
-    sim_ex = tr.fns.simulate(*args)
-    sim_hy = hyb.simulate(*args)
-    for a, b in zip(sim_ex, sim_hy, strict=True):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-9)
+    # simulate from the warm start, and from the converged unknowns (the guess within
+    # RES_TOL: the hybrid's direct exact branch)
+    for Kg in (warm.K, ex["K"]):
+        sim_ex = tr.fns.simulate(Kg, *args[1:])
+        sim_hy = hyb.simulate(Kg, *args[1:])
+        for a, b in zip(sim_ex, sim_hy, strict=True):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-9)
 
 
 def test_operating_point_is_checked():

@@ -36,7 +36,6 @@ line search over ``linearize``/``simulate``.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -179,26 +178,6 @@ SOLVE_FUNCTIONS = ("linearize", "simulate", "feedback")
 RTI_FUNCTIONS = ("prepare", "evaluate")
 
 
-def compiled(fns: SQPFunctions, names: tuple[str, ...], cache: Any = None,
-             ) -> tuple[SQPFunctions, list[str]]:
-    """``fns`` with the Functions ``names`` compiled by a
-    :class:`lionmpc.codegen.FunctionCache` (``cache``; None: the default cache folder),
-    no derivatives generated (the SQP evaluates them numerically only), and the cache's
-    messages (no compiler: the Functions stay uncompiled, said there).
-
-    A compiled Function is a ``casadi.external``: it cannot be code-generated again."""
-    from lionmpc.codegen.cache import CompileError, FunctionCache
-
-    fc = cache if cache is not None else FunctionCache()
-    out, notes = {}, []
-    for nm in names:
-        try:
-            out[nm] = fc.compile(getattr(fns, nm), ())
-        except CompileError as err:  # recorded, the Function runs uncompiled
-            notes.append(f"{nm}: compilation failed ({str(err)[:200]}): runs uncompiled")
-    return dataclasses.replace(fns, **out), [*fc.messages, *notes]
-
-
 def _res_norm(R: Any) -> Any:
     """``max |R|``, infinite if any entry is NaN (``fmax`` alone would drop a NaN)."""
     total = ca.sum1(R)
@@ -290,7 +269,8 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         lin_s, one_s = simplified_interval(model, problem, eq, nd, simplified.pivot_point,
                                            simplified.iterations, simplified.refinements)
         lin_dir = hybrid(lin_s, lin_dir, "interval_lin_dir_hybrid")
-        one_chain = hybrid(one_s, one, "interval_hybrid")
+        res_g = ca.Function("guess_residual", [Ksx, ssx, usx], [_res_norm(R)])
+        one_chain = hybrid(one_s, one, "interval_hybrid", res_g)
 
     nb = len(bidx)
     nv = len(cidx)

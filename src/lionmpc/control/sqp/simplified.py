@@ -21,8 +21,10 @@ all iterations: ``iterations`` simplified Newton steps on ``K``, then ``refineme
 steps of iterative refinement of the sensitivities ``dK = -R_K^{-1} R_q D`` (the exact
 ``R_K`` times the iterate, the simplified matrix as the preconditioner: the implicit
 function theorem's derivatives at the root, converging at the rate of the Newton
-iteration). The right limit's ``g_z`` (nz x nz) the same way. All unrolled: no branch,
-no allocation.
+iteration). The right limit's ``g_z`` (nz x nz) the same way. Three SX Functions, the
+factorization, one iteration and one preconditioner application, called a fixed
+number of times from an MX Function (no branch: a fixed count), so the generated code
+holds each once (for the P2D controller, 66 states: ~30 k instructions per iteration).
 
 Which Jacobian: the stages' mean state of the guess (``K`` in), so the iteration's
 contraction is the variation of ``J`` over the interval, not its change over a step.
@@ -32,6 +34,7 @@ is small; the caller checks it and uses the exact Newton functions otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,9 +45,19 @@ from lionmpc.codegen.sparse_lu import StaticLU, factorize, pivot_order
 from lionmpc.control.problem import ResolvedProblem
 from lionmpc.models.dae import DAEModel
 
-#: compiler flags of the simplified Functions: -O1 (straight-line code of ~0.4 M
-#: instructions per interval: -O1 compiles it in ~90 s, -O2 takes minutes)
+#: compiler flags of the simplified Functions: -O1 (measured on the P2D controller,
+#: Formulation IV: linearize + simulate compile in 38 s at -O1, 91 s at -O2, which
+#: runs them 3-5 % faster)
 SIMPLIFIED_FLAGS = ("-O1",)
+
+#: the iterations and the refinement steps run in blocks of this many; a block after
+#: the first runs only while the residual after the last one is above NEWTON_EXIT
+#: (max |R|: one decade below the acceptance RES_TOL) / the last refinement step above
+#: REFINE_EXIT relative (three decades below the acceptance SENS_TOL), so a good guess
+#: (a trial point's, predicted by the sensitivities) takes one block
+BLOCK = 4
+NEWTON_EXIT = 1e-11
+REFINE_EXIT = 1e-9
 
 #: a simplified interval solve is accepted when its residual (max |R|) is at most the
 #: exact path's rootfinder tolerance (``functions.NEWTON_OPTIONS``, 1e-10) ...
@@ -62,12 +75,12 @@ class SimplifiedNewton:
     Attributes:
         pivot_point: ``(x, z, u)`` of the static pivot orders (:func:`pivot_orders`;
             ``DAEModel.operating_point``).
-        iterations: simplified Newton iterations (unrolled), 1..30.
-        refinements: refinement steps of the sensitivities (unrolled), 1..30.
+        iterations: simplified Newton iterations (a fixed count), 1..30.
+        refinements: refinement steps of the sensitivities (a fixed count), 1..30.
     """
 
     pivot_point: tuple
-    iterations: int = 8
+    iterations: int = 12
     refinements: int = 8
 
     def __post_init__(self) -> None:
@@ -147,7 +160,7 @@ def pivot_orders(model: DAEModel, pivot_point: tuple, h: float, shift: float,
 
 
 def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Function,
-                        nd: int, pivot_point: tuple, iterations: int = 8,
+                        nd: int, pivot_point: tuple, iterations: int = 12,
                         refinements: int = 8) -> tuple[ca.Function, ca.Function]:
     """``(lin_dir, one)``: the SQP interval by the simplified Newton iteration (module
     docstring), with the inputs and outputs of the exact path's
@@ -178,7 +191,6 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     gz_f = ca.Function("gz", [w, usym], [ca.jacobian(alg, w[nx:])])
 
     Kg, s, u = ca.SX.sym("Kg", nk), ca.SX.sym("s", nx), ca.SX.sym("u", nu)
-    D = ca.SX.sym("D", nx + nu, nd)
 
     def stages(K: Any) -> list[Any]:
         X = ca.reshape(K[:nx * d], nx, d)
@@ -205,7 +217,15 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     z0g = Kg[n * d:]
     G0 = ca.project(gz_f(ca.vertcat(s, z0g), u),
                     ca.Sparsity.diag(nz) + gz_f.sparsity_out(0))
-    lu0 = factorize(G0, None, r0, c0)
+    lus.append(factorize(G0, None, r0, c0))
+    # the factors are data: computed once (``factor``), passed to the iteration and the
+    # preconditioner Functions, which the MX graph calls repeatedly (their code is
+    # generated once: compile time and code size do not grow with the counts)
+    entries = _entries(lus)
+    factor_fn = ca.Function("simplified_factor", [Kg, s, u], [ca.vertcat(*entries)])
+    Lsym = ca.SX.sym("LU", len(entries))
+    lus_s = _with_entries(lus, Lsym)
+    lu_stage, lu0 = lus_s[:-1], lus_s[-1]
     mvec = ca.DM(np.r_[np.ones(nx), np.zeros(nz)])
 
     def apply_inv(Rst: list[Any], r_lim: Any) -> tuple[list[Any], Any]:
@@ -214,7 +234,7 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
         rt = [sum(Ti[i, j] * Rst[j] for j in range(d) if Ti[i, j] != 0) for i in range(d)]
         out: list[Any] = []
         k = 0
-        for lu, (kind, _a, _b) in zip(lus, blocks, strict=True):
+        for lu, (kind, _a, _b) in zip(lu_stage, blocks, strict=True):
             if kind == "real":
                 out.append(lu.solve(rt[k]))
                 k += 1
@@ -226,30 +246,33 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
         return dW, lu0.solve(r_lim)
 
     w0 = ca.vertcat(s, ca.SX.zeros(nz))
+    Kin = ca.SX.sym("K", nk)
+    W = stages(Kin)
+    z0 = Kin[n * d:]
+    Gs = []
+    for j in range(d):  # G_j (module docstring) and the right limit's g
+        acc = sum(Ainv[j, r] * (mvec * (W[r] - w0)) for r in range(d) if Ainv[j, r])
+        Gs.append(acc / h - Fw(W[j], u))
+    dW, dz0 = apply_inv(Gs, model.dae_function(s, z0, u)[1])
+    step_fn = ca.Function("simplified_iteration", [Kin, s, u, Lsym],
+                          [pack([W[j] - dW[j] for j in range(d)], z0 - dz0)])
+    # R's rows to the G-form: stage x rows / h, stage z rows * -1, right limit as is;
+    # G = S R, so R_K^{-1} v = G_W^{-1} (S v)
+    scale_st = ca.DM(np.r_[np.full(nx, 1.0 / h), -np.ones(nz)])
+    v = ca.SX.sym("v", nk)  # residual layout: stage j's x rows, then its z rows
+    dWv, dz0v = apply_inv([scale_st * v[j * n:(j + 1) * n] for j in range(d)], v[n * d:])
+    precond_fn = ca.Function("simplified_precond", [v, Lsym], [pack(dWv, dz0v)])
 
-    def g_form(W: list[Any], z0: Any) -> tuple[list[Any], Any]:
-        """``G_j`` (module docstring) and the right limit's ``g``."""
-        out = []
-        for j in range(d):
-            acc = sum(Ainv[j, r] * (mvec * (W[r] - w0)) for r in range(d) if Ainv[j, r])
-            out.append(acc / h - Fw(W[j], u))
-        return out, model.dae_function(s, z0, u)[1]
-
-    W, z0 = Wg, z0g
-    for _ in range(iterations):
-        Gs, gl = g_form(W, z0)
-        dW, dz0 = apply_inv(Gs, gl)
-        W = [W[j] - dW[j] for j in range(d)]
-        z0 = z0 - dz0
-    K = pack(W, z0)
-    R, x_end, Y = eq(K, s, u)
-    Rn = ca.norm_inf(R)
-    res = ca.if_else(ca.sum1(R) == ca.sum1(R), Rn, np.inf)
-    one = ca.Function("interval_simplified", [Kg, s, u], [K, x_end, Y, res],
+    KgM, sM, uM = ca.MX.sym("Kg", nk), ca.MX.sym("s", nx), ca.MX.sym("u", nu)
+    DM_ = ca.MX.sym("D", nx + nu, nd)
+    L = factor_fn(KgM, sM, uM)
+    K = _blocks(step_fn, eq, iterations, nk, nx, nu, Lsym.numel())(KgM, sM, uM, L)
+    R, x_end, Y = eq(K, sM, uM)
+    res = ca.if_else(ca.sum1(R) == ca.sum1(R), ca.norm_inf(R), np.inf)
+    one = ca.Function("interval_simplified", [KgM, sM, uM], [K, x_end, Y, res],
                       ["Kg", "s", "u"], ["K", "x_end", "Y", "res"])
 
-    # sensitivities: R_K dK = -R_q D by refinement, R's rows to the G-form: stage x rows
-    # / h, stage z rows * -1 (G = F-form), right-limit rows as they are
+    # sensitivities: R_K dK = -R_q D by refinement, the simplified matrix preconditioning
     Ksx, ssx, usx = ca.SX.sym("K", nk), ca.SX.sym("s", nx), ca.SX.sym("u", nu)
     R_sx, xe_sx, Y_sx = eq(Ksx, ssx, usx)
     qsx = ca.vertcat(ssx, usx)
@@ -258,51 +281,144 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     jac = ca.Function("interval_jac", [Ksx, ssx, usx],
                       [ca.jacobian(R_sx, Ksx), ca.jacobian(R_sx, qsx),
                        ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx)])
-    RK, Rq, oK, oq = jac(K, s, u)
-    scale_st = np.r_[np.full(nx, 1.0 / h), -np.ones(nz)]
+    RK, Rq, oK, oq = jac(K, sM, uM)
 
     def precond(V: Any) -> Any:
-        """Simplified ``R_K^{-1}`` on the columns of ``V`` (nk, nd; rows as R's)."""
-        cols_out = []
-        for c in range(V.size2()):
-            v = V[:, c]  # residual layout: stage j's x rows, then its z rows
-            Rst = [ca.DM(scale_st) * v[j * n:(j + 1) * n] for j in range(d)]
-            dW, dz0 = apply_inv(Rst, v[n * d:])
-            # G = S R, so R_K^{-1} v = G_W^{-1} (S v); stages back to K's layout
-            cols_out.append(pack(dW, dz0))
-        return ca.horzcat(*cols_out)
+        return ca.horzcat(*[precond_fn(V[:, c], L) for c in range(nd)])
 
-    B = Rq @ D
+    # refinement steps in blocks of BLOCK, each after the first only while the last
+    # step is above REFINE_EXIT relative to the sensitivities
+    dKs, RKs = ca.MX.sym("dK", nk, nd), ca.MX.sym("RK", RK.sparsity())
+    Bs, Ls = ca.MX.sym("B", nk, nd), ca.MX.sym("L", Lsym.numel())
+    d_k, step = dKs, ca.MX.zeros(nk, nd)
+    for _ in range(BLOCK):
+        step = ca.horzcat(*[precond_fn((RKs @ d_k + Bs)[:, c], Ls) for c in range(nd)])
+        d_k = d_k - step
+    rel = ca.mmax(ca.fabs(step)) / ca.fmax(ca.mmax(ca.fabs(d_k)), 1e-300)
+    rel = ca.if_else(rel == rel, rel, np.inf)
+    rs = ca.MX.sym("r")
+    refine = ca.Function("simplified_refine", [dKs, RKs, Bs, Ls, rs], [d_k, rel])
+    keep = ca.Function("simplified_refine_done", [dKs, RKs, Bs, Ls, rs], [dKs, rs])
+    cond = ca.Function.if_else("simplified_refine_if_needed", keep, refine)
+    B = Rq @ DM_
     dK = -precond(B)
-    step: Any = ca.SX.zeros(nk, nd)
-    for _ in range(refinements):
-        step = precond(RK @ dK + B)
-        dK = dK - step
-    # the last refinement step relative to the sensitivities (their convergence)
-    sens = ca.mmax(ca.fabs(step)) / ca.fmax(ca.mmax(ca.fabs(dK)), 1e-300)
-    sens = ca.if_else(sens == sens, sens, np.inf)
-    lin_dir = ca.Function("interval_lin_dir_simplified", [Kg, s, u, D],
-                          [K, x_end, Y, res, oq @ D + oK @ dK, dK, sens],
+    sens: Any = ca.MX(np.inf)
+    for b in range(-(-refinements // BLOCK)):
+        dK, sens = (refine if b == 0 else cond)(*([] if b == 0 else [sens <= REFINE_EXIT]),
+                                                dK, RK, B, L, sens)
+    lin_dir = ca.Function("interval_lin_dir_simplified", [KgM, sM, uM, DM_],
+                          [K, x_end, Y, res, oq @ DM_ + oK @ dK, dK, sens],
                           ["Kg", "s", "u", "D"], ["K", "x_end", "Y", "res", "J", "dK", "sens"])
     return lin_dir, one
 
 
-def hybrid(simplified: ca.Function, exact: ca.Function, name: str) -> ca.Function:
+def _blocks(step_fn: ca.Function, eq: ca.Function, iterations: int, nk: int, nx: int,
+            nu: int, nl: int) -> ca.Function:
+    """``(K, s, u, L) -> K``: ``iterations`` simplified Newton steps in blocks of
+    :data:`BLOCK`, each block after the first only while the residual after the last
+    one is above :data:`NEWTON_EXIT` (a conditional call)."""
+    K, s, u, L = (ca.MX.sym("K", nk), ca.MX.sym("s", nx), ca.MX.sym("u", nu),
+                  ca.MX.sym("L", nl))
+    sizes = [BLOCK] * (iterations // BLOCK) + ([iterations % BLOCK] if iterations % BLOCK
+                                               else [])
+    fns = []
+    for i, n in enumerate(sizes):
+        k: Any = K
+        for _ in range(n):
+            k = step_fn(k, s, u, L)
+        R = eq(k, s, u)[0]
+        r = ca.if_else(ca.sum1(R) == ca.sum1(R), ca.norm_inf(R), np.inf)
+        fns.append(ca.Function(f"simplified_block{i}", [K, s, u, L], [k, r]))
+    out, res = K, None
+    for i, f in enumerate(fns):
+        if i == 0:
+            out, res = f(out, s, u, L)
+            continue
+        done = ca.Function(f"simplified_block{i}_done", [K, s, u, L], [K, ca.MX(0)])
+        nxt = ca.Function.if_else(f"simplified_block{i}_if_needed", done, f)
+        out2, res2 = nxt(res <= NEWTON_EXIT, out, s, u, L)
+        res = ca.if_else(res <= NEWTON_EXIT, res, res2)
+        out = out2
+    return ca.Function("simplified_newton", [K, s, u, L], [out])
+
+
+def _entries(lus: list[StaticLU]) -> list[Any]:
+    """The SX entries of the factors (real parts, and imaginary where present), in the
+    order :func:`_with_entries` reads them."""
+    out: list[Any] = []
+
+    def add(e: Any) -> None:
+        out.append(e[0])
+        if e[1] is not None:
+            out.append(e[1])
+
+    for lu in lus:
+        for row in lu.lower:
+            for _k, e in row:
+                add(e)
+        for row in lu.upper:
+            for _j, e in row:
+                add(e)
+        for e in lu.inv_pivot:
+            add(e)
+    return out
+
+
+def _with_entries(lus: list[StaticLU], vec: Any) -> list[StaticLU]:
+    """Copies of ``lus`` whose entries are the elements of ``vec`` (the order of
+    :func:`_entries`)."""
+    pos = 0
+
+    def take(e: Any) -> Any:
+        nonlocal pos
+        re = vec[pos]
+        pos += 1
+        im = None
+        if e[1] is not None:
+            im = vec[pos]
+            pos += 1
+        return (re, im)
+
+    out = []
+    for lu in lus:
+        lower = [[(k, take(e)) for k, e in row] for row in lu.lower]
+        upper = [[(j, take(e)) for j, e in row] for row in lu.upper]
+        inv = [take(e) for e in lu.inv_pivot]
+        out.append(dataclasses.replace(lu, lower=lower, upper=upper, inv_pivot=inv))
+    return out
+
+
+def hybrid(simplified: ca.Function, exact: ca.Function, name: str,
+           residual: ca.Function | None = None) -> ca.Function:
     """``exact``'s signature and outputs, computed by ``simplified`` where it converged
     (``res`` <= :data:`RES_TOL` and, with sensitivities, ``sens`` <=
     :data:`SENS_TOL`) and otherwise by ``exact`` (a conditional call: evaluated only
     then), from the simplified iterate when its residual is below 1e-2 (closer than
-    the guess), else from the guess."""
+    the guess), else from the guess.
+
+    ``residual(Kg, s, u) -> max |R|`` given: a guess already within :data:`RES_TOL`
+    goes to ``exact`` directly (its Newton solve then stops at once; for the values-only
+    interval that is cheaper than the fixed iterations: 0.2 against 0.64 ms for p = 4,
+    measured)."""
     n_out = exact.n_out()
     args = [ca.MX.sym(exact.name_in(i), exact.sparsity_in(i)) for i in range(exact.n_in())]
-    outs = simplified(*args)
-    ok = outs[3] <= RES_TOL
+
+    def skip_of(f: ca.Function, nm: str) -> ca.Function:
+        return ca.Function(nm, args, [ca.MX.zeros(f.sparsity_out(i))
+                                      for i in range(f.n_out())])
+
+    direct: Any = ca.MX(0)
+    if residual is not None:
+        direct = residual(*args[:3]) <= RES_TOL
+        outs = ca.Function.if_else(f"{name}_simplified_if_needed",
+                                   skip_of(simplified, "skip_s"), simplified)(direct, *args)
+    else:
+        outs = simplified(*args)
+    ok = ca.logic_and(ca.logic_not(direct), outs[3] <= RES_TOL)
     if simplified.n_out() > n_out:
         ok = ca.logic_and(ok, outs[n_out] <= SENS_TOL)
-    skip = ca.Function("skip", args, [ca.MX.zeros(exact.sparsity_out(i))
-                                      for i in range(n_out)])
-    exact_if = ca.Function.if_else(f"{name}_exact_if_needed", skip, exact)
-    guess = ca.if_else(outs[3] < 1e-2, outs[0], args[0])
+    exact_if = ca.Function.if_else(f"{name}_exact_if_needed", skip_of(exact, "skip"), exact)
+    guess = ca.if_else(ca.logic_and(ca.logic_not(direct), outs[3] < 1e-2), outs[0], args[0])
     ex = exact_if(ok, guess, *args[1:])
     final = [ca.if_else(ok, outs[i], ex[i]) for i in range(n_out)]
     return ca.Function(name, args, final, exact.name_in(), exact.name_out())

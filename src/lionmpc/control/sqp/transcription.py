@@ -115,13 +115,13 @@ import numpy as np
 from lionmpc.codegen.cache import FunctionCache
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.sqp.buffered import Buffered
+from lionmpc.control.sqp.compile import compiled
 from lionmpc.control.sqp.converged import ConvergedSQP
 from lionmpc.control.sqp.functions import (
     RTI_FUNCTIONS,
     SOLVE_FUNCTIONS,
     SQPFunctions,
     build_functions,
-    compiled,
 )
 from lionmpc.control.sqp.iterate import (
     Evaluation,
