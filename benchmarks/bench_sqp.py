@@ -19,8 +19,9 @@ and prints per variant the median, p95, p99 and max step (solve) time, the whole
 wall time, the ratios against collocation, max |dU| against collocation per step
 [A/m^2] and, for RTI, its deviation from the converged closed loop (current [A/m^2],
 SOC [%], plant V_max [V]). Then: the SQP step time against p = 2..16 (Formulation IV,
-m = 1, a warm-started step at 50 % SOC) with the fitted exponent t ~ p^k, for SQP and
-collocation; the QP solvers (qpOASES against HPIPM) on the same QPs; a thin-film step.
+m = 1, a warm-started step at 50 % SOC) with the fitted exponent t ~ p^k, for SQP (also
+``jit=True``: each p compiles once, ~30-40 s) and collocation; the QP solvers (qpOASES
+against HPIPM) on the same QPs; a thin-film step.
 
 The machine may be loaded: compare the ratios (all variants run in this process).
 
@@ -149,19 +150,22 @@ def p_scaling(study: P2DStudy, cells: tuple, quick: bool) -> None:
     ps = [2, 4, 8] if quick else [2, 4, 8, 12, 16]
     print("step time against p (Formulation IV, m = 1, SOC 50 %, warm) [ms]")
     out = {}
-    for tr in ("sqp", "collocation"):
+    for name, changes in (("sqp", {"transcription": "sqp"}),
+                          ("sqp-jit", {"transcription": "sqp", "jit": True}),
+                          ("collocation", {"transcription": "collocation"})):
         ts = []
         for p in ps:
-            cfg = dataclasses.replace(study.config("IV"), p=p, transcription=tr,
-                                      prediction_check="off")
+            cfg = dataclasses.replace(study.config("IV"), p=p, prediction_check="off",
+                                      **changes)
             ts.append(_step_time(model_cell.dae, cfg, x0, z0, 3 if quick else 5))
         k = np.polyfit(np.log(ps), np.log(ts), 1)[0]
-        out[tr] = ts
-        print(f"  {tr:11s} " + " ".join(f"p={p}: {1e3 * t:7.2f}" for p, t in zip(ps, ts,
-                                                                          strict=True))
-              + f"   exponent {k:.2f}")
-    print("  ratio coll/sqp " + " ".join(f"{c / s:6.2f}" for c, s in zip(
-        out["collocation"], out["sqp"], strict=True)))
+        out[name] = ts
+        print(f"  {name:11s} " + " ".join(f"p={p}: {1e3 * t:7.2f}" for p, t in zip(ps, ts,
+                                                                            strict=True))
+              + f"   exponent {k:.2f}", flush=True)
+    for name in ("sqp", "sqp-jit"):
+        print(f"  ratio coll/{name} " + " ".join(f"{c / s:6.2f}" for c, s in zip(
+            out["collocation"], out[name], strict=True)))
 
 
 def qp_solvers(study: P2DStudy, cells: tuple) -> None:

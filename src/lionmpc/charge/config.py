@@ -156,8 +156,9 @@ OPTIONS: tuple[Option, ...] = (
            "sample, feedback delay = one QP (transcription 'sqp' only; measured on the "
            "paper cell: up to 0.9 A/m2 and 0.09 % SOC from the converged plan)"),
     Option("tuning", "jit", bool, False, "compile the SQP's functions with gcc into the "
-           "disk cache (transcription 'sqp' only; the first run compiles for 15-30 s, "
-           "then 0.3-0.35x IPOPT's step instead of 0.4-0.5x)"),
+           "disk cache (transcription 'sqp' only; P2D: the intervals by simplified "
+           "Newton; the first run compiles for 40-75 s, then 0.15-0.23x IPOPT's step "
+           "instead of 0.6-0.75x)"),
     Option("start", "soc0", float, None, "SOC of the rested cell at the start "
            "(default 0 %; not with --from-run)", "%", lo=0.0, hi=100.0),
     Option("start", "from_run", str, "", "start from the end state of this earlier "

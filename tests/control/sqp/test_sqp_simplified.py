@@ -190,3 +190,23 @@ def test_operating_point_is_checked():
         dataclasses.replace(dae, operating_point=(x, z[:-1], u))
     with pytest.raises(ModelError, match="operating_point x"):
         dataclasses.replace(dae, operating_point=(x * np.nan, z, u))
+
+
+@pytest.mark.slow
+def test_jit_closed_loop_uses_the_simplified_intervals_and_matches(tmp_path, monkeypatch):
+    """``jit=True`` on the P2D controller compiles the hybrids (a fresh cache: gcc -O1,
+    ~40 s) and gives the uncompiled exact SQP's closed loop: the applied currents within
+    1e-6 A/m^2 (the Jacobians within 1e-6 relative move the converged moves by at most
+    that; measured 1.2e-4 A/m^2 of both against IPOPT collocation, identical to the
+    digits printed), and the raw plans within 1e-6 A/m^2."""
+    monkeypatch.setenv("LIONMPC_CACHE_DIR", str(tmp_path))
+    study = P2DStudy()
+    cells = study.cells()
+    ref, _ = p2d_loop(study, cells, "IV", 12, transcription="sqp")
+    res, ctrl = p2d_loop(study, cells, "IV", 12, transcription="sqp", jit=True)
+    tr = ctrl.transcription
+    assert tr.simplified, tr.jit_messages
+    assert res.n_steps == ref.n_steps == 12
+    assert not np.any(res.fallback) and not np.any(ref.fallback)
+    assert np.max(np.abs(res.u - ref.u)) < 1e-6
+    assert np.max(np.abs(res.plan - ref.plan)) < 1e-6

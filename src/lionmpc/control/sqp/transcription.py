@@ -71,20 +71,40 @@ solution, loaded machine); the conversion of its outputs (``np.asarray(DM)``, 1.
 
 Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
 with ``rti``, ``prepare`` and ``evaluate``) compiled by :class:`lionmpc.codegen.
-FunctionCache` (gcc -O2, no derivatives). Same results (closed loops identical to
-1e-12). Measured with ``benchmarks/bench_sqp.py`` (same process), median step against
-IPOPT collocation's, without / with jit, on a lightly loaded machine: IV 0.63 / 0.44,
-V 0.61 / 0.49, VI 0.89 / 0.69 (1.3-1.45x from jit; p95 0.70 / 0.53 on IV); in two
-heavily loaded runs the gain was hidden by the noise (IV 0.53 / 0.69 and 0.64 / 0.42,
-V 0.60 / 0.39 and 0.50 / 0.55). Most of the step stays in the sparse QR
-factorizations, which compiling does not speed up. The RTI feedback (the QP) is
-0.56-0.73 ms median (0.02-0.03 of collocation's step) with or without jit, its
-preparation 14-18 ms. Cost: the first build compiles 65-85 s per formulation and mode
-on IV/V (loaded machine; linearize 56 s, simulate 28 s, prepare + evaluate 75-83 s),
-110-155 s on VI; later builds load the libraries from the cache (the controller built
-in 0.7-1.2 s, as without jit).
-Off by default [decision]: a first run waits one to three minutes per configuration
-for a gain of 1.3-1.45x on the converged step.
+FunctionCache` (gcc -O2, no derivatives). Where the model has an ``operating_point``
+(``DAEModel``; the P2D cells) and an interval is one collocation element (the
+default), ``linearize`` and ``simulate`` are the simplified-Newton hybrids of
+:mod:`lionmpc.control.sqp.simplified` instead (gcc -O1): each interval by Radau IIA's
+simplified Newton iteration (one Jacobian per interval, the stage system decoupled into
+two complex 66 x 66 systems on the paper's cell, static-pivot LUs chosen at the
+operating point) and its sensitivities by iterative refinement, the exact path above
+for an interval where that did not converge (residual above 1e-10 or sensitivities
+not settled to 1e-6). Accepted results are the exact path's to 1e-9 in values and
+1e-6 relative in the Jacobians (tests/control/sqp/test_sqp_simplified.py).
+
+Measured on 2026-12-18, quiet machine, one process:
+
+* ``benchmarks/bench_sqp_simplified.py`` (IV, p = 4, the inputs of the first
+  ``linearize`` of a step): ``linearize`` 1.19 ms against 6.17 ms compiled exact (5.2x)
+  from the shifted warm start, 0.85 against 2.17 ms at the solution; ``simulate`` 0.79
+  against 4.29 ms, 0.26 against 0.20 ms at the solution (a converged guess goes to the
+  exact path directly);
+* ``benchmarks/bench_sqp.py`` closed loops (full charges, the servo run), median / p99
+  step: IV 4.57 / 16.2 ms, V 4.22 / 17.1 ms, VI 5.16 / 8.5 ms, 0.15 / 0.15 / 0.23 of
+  IPOPT collocation's median (before, with the exact Functions compiled: 13.6 / 13.1 /
+  12.0 ms median); whole loops 0.8 / 0.7 / 1.6 s (collocation 2.4 / 2.3 / 4.0 s); the
+  same closed loops as without jit (max |dU| against collocation 1.17e-4 / 1.61e-4 A/m^2,
+  VI 5.2e-7 against IPOPT with hard bounds, all as uncompiled). The p99 are the first
+  steps (no warm start).
+
+What is left of a step (IV): 2.1 ``linearize`` calls (2.5 ms), one ``simulate`` (0.26
+ms), two QPs (0.45 ms) and the Python around them (about 1 ms). Cost: the first build
+compiles the hybrids in 25-45 s per formulation (-O1; -O2 took 91 s for 3-5 % more
+speed) besides the other Functions (15-30 s); later builds load them from the cache.
+Without a compiler, or when their compilation fails, the exact Functions are used
+(uncompiled, the hybrids would be slower than they are), and ``jit_messages`` says so.
+Off by default [decision]: a first run compiles for about a minute per configuration
+and needs gcc; the RTI feedback (the QP) is 0.53-0.61 ms median with or without it.
 
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
