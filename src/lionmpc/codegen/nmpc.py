@@ -281,8 +281,9 @@ def preparation_function(transcription: Any, name: str = "nmpc_prepare") -> ca.F
 
     From the iterate after the feedback (``Us_new``, ``S_new`` and the prepared ``K`` as
     Newton guesses): the Newton solves of the new plan (``evaluate``), the shift by one
-    interval (moves clipped to the input bounds, last interval repeated, first node the
-    model's prediction of the next state), and ``prepare`` there (Newton solves,
+    interval (moves clipped to the input bounds, last interval repeated with its
+    collocation states translated by its state change, first node the model's
+    prediction of the next state), and ``prepare`` there (Newton solves,
     linearization, condensing); ``res`` is the largest Newton residual of both (the
     preparation failed when it is above :data:`NEWTON_TOL` or not finite), as
     ``SQPTranscription._prepare_next`` does it."""
@@ -305,7 +306,11 @@ def preparation_function(transcription: Any, name: str = "nmpc_prepare") -> ca.F
     Us_s = ca.fmin(ca.fmax(Us_s, ca.repmat(lb, 1, m)), ca.repmat(ub, 1, m))
     S_s = ca.horzcat(x_end(K_e[:, :1]), S[:, 2:], x_end(K_e[:, -1:]))[:, :p] if p > 1 \
         else x_end(K_e[:, :1])
-    K_s = ca.horzcat(K_e[:, 1:], K_e[:, -1:])
+    # the repeated last interval's collocation states translated by its state change
+    # (lionmpc.control.sqp.iterate.Numerics.shifted)
+    move = ca.vertcat(ca.repmat(x_end(K_e[:, -1:]) - S[:, -1], dne, 1),
+                      ca.MX.zeros(nk - nx * dne, 1))
+    K_s = ca.horzcat(K_e[:, 1:], K_e[:, -1:] + move)
     out = fns.prepare(Kg=K_s, S=S_s, Us=Us_s)
     res = ca.fmax(ca.mmax(res_e), ca.mmax(out["res"]))
     finite = ca.sum1(ca.fabs(ca.vertcat(ca.vec(out["K"]), *[ca.vec(out[k]) for k in
