@@ -210,3 +210,59 @@ def test_jit_closed_loop_uses_the_simplified_intervals_and_matches(tmp_path, mon
     assert not np.any(res.fallback) and not np.any(ref.fallback)
     assert np.max(np.abs(res.u - ref.u)) < 1e-6
     assert np.max(np.abs(res.plan - ref.plan)) < 1e-6
+
+
+def _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch, n=6):
+    from lionmpc.codegen import FunctionCache
+    from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
+    from lionmpc.models.simulator import Simulator
+
+    if not FunctionCache(tmp_path / "probe").available:
+        pytest.skip("no working C compiler")
+    monkeypatch.setenv("LIONMPC_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 2),
+                     output_bounds={"z": (-np.inf, 0.46)}, transcription="sqp")
+    x0, z0 = tf_x0z0
+    # the thin film with an operating point: the simplified path is taken for it too
+    model = dataclasses.replace(tf_model, operating_point=(x0, z0, [1.0]))
+    plant = Simulator(tf_plant_model, 100.0)
+    ref = run_closed_loop(NMPC(tf_model, cfg), plant, x0, z0, n)
+    ctrl = NMPC(model, dataclasses.replace(cfg, jit=True))
+    return ref, ctrl, run_closed_loop(ctrl, plant, x0, z0, n)
+
+
+def test_thin_film_with_an_operating_point_takes_the_compiled_hybrids(
+        tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch):
+    """A model with an operating point gets the compiled hybrids (the thin film: small,
+    compiles in seconds), and its closed loop is the exact uncompiled SQP's (applied
+    currents within 1e-9 A: the same roots to 1e-10)."""
+    ref, ctrl, res = _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path,
+                                      monkeypatch)
+    tr = ctrl.transcription
+    assert tr.simplified and tr.fns.linearize.class_name() == "External", tr.jit_messages
+    assert not res.fallback.any() and not ref.fallback.any()
+    np.testing.assert_allclose(res.u, ref.u, atol=1e-9, rtol=0)
+
+
+def test_a_failed_simplified_build_falls_back_to_the_exact_functions(
+        tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch):
+    """When the hybrids cannot be built (here: a structurally zero pivot, injected),
+    the controller says so and compiles the exact Functions; same closed loop."""
+    import lionmpc.control.sqp.transcription as T
+
+    real = T.build_functions
+
+    def failing(*args, **kwargs):
+        if kwargs.get("simplified") is not None:
+            raise ValueError("structurally zero pivot at step 0: injected")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(T, "build_functions", failing)
+    ref, ctrl, res = _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path,
+                                      monkeypatch)
+    tr = ctrl.transcription
+    assert not tr.simplified
+    assert any("simplified Newton: not built (structurally zero pivot" in m
+               for m in tr.jit_messages), tr.jit_messages
+    assert tr.fns.linearize.class_name() == "External"
+    np.testing.assert_allclose(res.u, ref.u, atol=1e-12, rtol=0)

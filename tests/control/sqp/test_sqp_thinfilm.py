@@ -149,6 +149,8 @@ def test_jit_same_closed_loop_and_cached(tf_model, tf_plant_model, tf_x0z0, tmp_
     ctrl = NMPC(tf_model, dataclasses.replace(cfg, jit=True))
     tr = ctrl.transcription
     assert tr.jit_messages == []
+    # the thin film has no operating point: the exact Newton Functions are compiled
+    assert tf_model.operating_point is None and not tr.simplified
     for name in ("linearize", "simulate", "feedback", "prepare", "evaluate"):
         assert getattr(tr.fns, name).class_name() == "External", name
     libs = sorted(p.name for p in (tmp_path / "cache").glob("*.so"))

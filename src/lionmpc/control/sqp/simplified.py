@@ -174,6 +174,8 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     if cfg.collocation_elements != 1:
         raise ValueError("the simplified interval needs collocation_elements = 1, got "
                          f"{cfg.collocation_elements}")
+    if model.nz < 1:
+        raise ValueError("the simplified interval needs algebraic states (nz >= 1)")
     d, h = cfg.collocation_degree, float(cfg.dt)
     nx, nz, nu = model.nx, model.nz, model.nu
     n = nx + nz

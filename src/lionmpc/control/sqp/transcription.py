@@ -250,7 +250,7 @@ class SQPTranscription(ConvergedSQP, Transcription):
     def _use_simplified(self, model: DAEModel) -> bool:
         cfg = self.config
         return (self.simplified_newton and model.operating_point is not None
-                and cfg.collocation_elements == 1)
+                and cfg.collocation_elements == 1 and model.nz > 0)
 
     def _compile_simplified(self, model: DAEModel, problem: ResolvedProblem, newton: str,
                             names: tuple[str, ...]) -> tuple[str, ...]:
@@ -258,8 +258,14 @@ class SQPTranscription(ConvergedSQP, Transcription):
         :data:`SIMPLIFIED_FLAGS`) and take them; the names still to compile (all of
         ``names`` when that compilation failed: the exact Functions are then used, since
         the hybrids are slower than them uncompiled)."""
-        hyb = build_functions(model, problem, newton, newton_correction=self.newton_correction,
-                              simplified=SimplifiedNewton(model.operating_point))
+        try:
+            hyb = build_functions(model, problem, newton,
+                                  newton_correction=self.newton_correction,
+                                  simplified=SimplifiedNewton(model.operating_point))
+        except (ValueError, RuntimeError) as err:  # e.g. a structurally zero pivot
+            self.jit_messages.append(f"simplified Newton: not built ({str(err)[:200]}), "
+                                     "the exact Newton Functions are used")
+            return names
         fast, msgs = compiled(hyb, ("linearize", "simulate"),
                               FunctionCache(flags=SIMPLIFIED_FLAGS))
         self.jit_messages += msgs

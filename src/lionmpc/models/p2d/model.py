@@ -409,8 +409,20 @@ class P2DCell:
             name=f"{self.name}_cv" if voltage_controlled else self.name,
             parameters=self.params,
             operating_point=(None if voltage_controlled or n_factors or params is not None
-                             else (*self.initial_state(50.0), [self.params.one_c_current])),
+                             else self._operating_point()),
         )
+
+    def _operating_point(self) -> tuple[Any, Any, Any] | None:
+        """The model's ``DAEModel.operating_point``: rested at 50 % SOC with a 1C charge
+        current; None when the rest state cannot be computed (the point only serves
+        optional compiled solvers: building the model must not fail for it)."""
+        try:
+            x, z = self.initial_state(50.0)
+            point = (x, z, [float(self.params.one_c_current)])
+        except (ValueError, RuntimeError, ArithmeticError):
+            return None
+        finite = all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in point)
+        return point if finite else None
 
     def _x_names(self) -> list[str]:
         lay = self.layout
