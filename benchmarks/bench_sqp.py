@@ -14,6 +14,9 @@ loop (study plant, controller model, state map) is run with
   through the disk cache ``$LIONMPC_CACHE_DIR``; the build/compile time of each
   controller is printed: cold the first time, a cache load later; ``--cold`` compiles
   into a fresh temporary cache);
+* ``sqp-jit+plant``: ``sqp-jit`` with the plant's IDAS compiled as well (the same
+  settings, so the same plant to round-off): the whole loop's time with both halves
+  compiled;
 
 and prints per variant the median, p95, p99 and max step (solve) time, the whole loop's
 wall time, the ratios against collocation, max |dU| against collocation per step
@@ -52,15 +55,22 @@ VARIANTS = {"collocation": {"transcription": "collocation"},
             "sqp": {"transcription": "sqp"},
             "sqp-jit": {"transcription": "sqp", "jit": True},
             "rti": {"transcription": "sqp", "rti": True},
-            "rti-jit": {"transcription": "sqp", "rti": True, "jit": True}}
+            "rti-jit": {"transcription": "sqp", "rti": True, "jit": True},
+            # the same converged SQP, the plant's IDAS compiled too (same settings and
+            # accuracy, IntegratorOptions(jit=True)): the whole loop's other half
+            "sqp-jit+plant": {"transcription": "sqp", "jit": True, "plant_jit": True}}
 
 
 def loop(study: P2DStudy, cells: tuple, form: str, n_steps: int, **changes: object):
     plant_cell, model_cell = cells
+    changes = dict(changes)
+    plant_jit = bool(changes.pop("plant_jit", False))
     cfg = dataclasses.replace(study.config(form), **changes)
     t_build = time.perf_counter()
     ctrl = NMPC(model_cell.dae, cfg)
-    plant = Simulator(plant_cell.dae, study.dt, DEFAULT_OPTIONS, substeps=study.substeps)
+    plant = Simulator(plant_cell.dae, study.dt, dataclasses.replace(DEFAULT_OPTIONS,
+                                                                    jit=plant_jit),
+                      substeps=study.substeps)
     x0, z0 = plant_cell.initial_state(study.soc0)
     stop = None
     if form in ("IV", "V"):

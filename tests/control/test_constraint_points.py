@@ -235,3 +235,30 @@ def test_prediction_check_matches_an_independent_simulation(tf_model, tf_x0z0):
         assert max(ey) > 1e-6  # measured 1.75e-6 at the first interval
         assert sol.prediction_error["z"] == pytest.approx(max(ez), rel=1e-4, abs=1e-9)
         assert sol.prediction_error["y"] == pytest.approx(max(ey), rel=1e-4, abs=1e-9)
+
+
+def test_prediction_check_with_jit_compiles_its_integrator_same_errors(
+        tf_model, tf_x0z0, tmp_path, monkeypatch):
+    """``jit=True`` compiles the check's IDAS (residual and Jacobian): the reported
+    errors on the same plan are the uncompiled check's to round-off."""
+    from lionmpc.codegen import FunctionCache
+    from lionmpc.control.controller import PredictionCheck
+
+    if not FunctionCache(tmp_path / "probe").available:
+        pytest.skip("no working C compiler")
+    monkeypatch.setenv("LIONMPC_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 3),
+                     output_bounds={"z": (-np.inf, 0.44)}, transcription="collocation",
+                     collocation_degree=1, prediction_check="horizon")
+    sol = NMPC(tf_model, cfg).step(0.0, *tf_x0z0, np.zeros(1)).solution
+    plain = PredictionCheck(tf_model, cfg.resolve(tf_model))
+    fast = PredictionCheck(tf_model, dataclasses.replace(
+        cfg, jit=True, solver="sqpmethod").resolve(tf_model))
+    assert not plain.options.jit and fast.options.jit
+    # the compiled integrator is stored in the cache (serialized with its binary)
+    assert [p.name for p in (tmp_path / "cache").glob("*.casadi")
+            if p.name.startswith(f"{tf_model.name}_check")]
+    a, b = plain.errors(*tf_x0z0, sol), fast.errors(*tf_x0z0, sol)
+    assert a.keys() == b.keys() and a["y"] > 1e-6  # an error to measure (1.75e-6)
+    for k in a:
+        assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-15), k

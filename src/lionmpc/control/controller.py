@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -79,7 +80,11 @@ class PredictionCheck:
         self.model, self.problem = model, problem
         n = cfg.constraint_substeps
         grid = cfg.dt * np.arange(1, n + 1) / n
-        self._F = make_integrator(model, grid if n > 1 else cfg.dt, CHECK_INTEGRATOR,
+        #: the check's integrator settings: :data:`CHECK_INTEGRATOR`, its residual and
+        #: Jacobian compiled with ``NMPCConfig.jit`` (same results to round-off; on the
+        #: P2D controller's 30 s interval 4.3 ms uncompiled, measured)
+        self.options = dataclasses.replace(CHECK_INTEGRATOR, jit=bool(cfg.jit))
+        self._F = make_integrator(model, grid if n > 1 else cfg.dt, self.options,
                                   name=f"{model.name}_check")
 
     def errors(self, x0: np.ndarray, z0: np.ndarray, sol: StepSolution) -> dict[str, float]:

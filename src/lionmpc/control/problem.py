@@ -113,10 +113,12 @@ class NMPCConfig:
             disk cache :class:`lionmpc.codegen.FunctionCache`. One meaning: only the speed
             changes; the results are those of ``jit=False`` to round-off, and a compiled
             solve that fails is redone uncompiled. Without a C compiler the Functions run
-            uncompiled (slower; the reason is logged). With ``transcription="sqp"``: the
-            SQP's Functions (the first build compiles for one to three minutes on the P2D,
-            loaded machine; later runs load the cached libraries, about 0.1 s each;
-            measured gain in :mod:`lionmpc.control.sqp`). With
+            uncompiled (slower; the reason is logged). Also the prediction check's IDAS
+            (``prediction_check``: its residual and Jacobian, ``IntegratorOptions(jit=
+            True)``). With ``transcription="sqp"``: the SQP's Functions, on P2D cells
+            with the intervals by simplified Newton (the first build compiles for about
+            a minute per configuration; later runs load the cached libraries, about
+            0.1 s each; measured gain in :mod:`lionmpc.control.sqp`). With
             ``transcription="collocation"`` and ``solver="sqpmethod"``: the whole solver
             (``sqpmethod`` with ``qrqp``, the predictions and the KKT residuals) as one
             compiled Function called once per step; generated code reports no success
