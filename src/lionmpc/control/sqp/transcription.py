@@ -90,12 +90,14 @@ Measured on 2026-12-18, quiet machine, one process:
   against 4.29 ms, 0.26 against 0.20 ms at the solution (a converged guess goes to the
   exact path directly);
 * ``benchmarks/bench_sqp.py`` closed loops (full charges, the servo run), median / p99
-  step: IV 4.57 / 16.2 ms, V 4.22 / 17.1 ms, VI 5.16 / 8.5 ms, 0.15 / 0.15 / 0.23 of
+  step: IV 4.21 / 16.1 ms, V 4.30 / 16.6 ms, VI 5.22 / 9.1 ms, 0.14 / 0.15 / 0.23 of
   IPOPT collocation's median (before, with the exact Functions compiled: 13.6 / 13.1 /
-  12.0 ms median); whole loops 0.8 / 0.7 / 1.6 s (collocation 2.4 / 2.3 / 4.0 s); the
-  same closed loops as without jit (max |dU| against collocation 1.17e-4 / 1.61e-4 A/m^2,
-  VI 5.2e-7 against IPOPT with hard bounds, all as uncompiled). The p99 are the first
-  steps (no warm start).
+  12.0 ms median); whole loops 0.6 / 0.6 / 1.3 s, 0.5 / 0.5 / 1.1 s with the plant's
+  IDAS compiled too (collocation 2.4 / 2.3 / 3.9 s); the same closed loops as without
+  jit (max |dU| against collocation 1.17e-4 / 1.61e-4 A/m^2, VI 5.2e-7 against IPOPT
+  with hard bounds, all as uncompiled). The p99 are the first steps (no warm start).
+  Against the horizon (IV, m = 1, a warm step at 50 % SOC): 6.1 / 7.7 / 12.1 / 15.4 /
+  15.2 ms at p = 2 / 4 / 8 / 12 / 16, t ~ p^0.48 (collocation p^1.07, 2.7-10x slower).
 
 What is left of a step (IV): 2.1 ``linearize`` calls (2.5 ms), one ``simulate`` (0.26
 ms), two QPs (0.45 ms) and the Python around them (about 1 ms). Cost: the first build
