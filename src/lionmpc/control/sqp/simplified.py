@@ -1,5 +1,6 @@
 """The SQP interval solved by the simplified Newton iteration of Radau IIA (one Jacobian,
-the stage system decoupled by the eigenvectors of ``A^{-1}``), as straight-line SX.
+the stage system decoupled by the eigenvectors of ``A^{-1}``), as code-generable
+CasADi Functions, and the hybrid that falls back to the exact Newton path per interval.
 
 An interval of the SQP (one Radau IIA element of degree ``d``, see
 :func:`lionmpc.control.sqp.functions.interval_residual`) has the collocation unknowns
@@ -22,14 +23,22 @@ steps of iterative refinement of the sensitivities ``dK = -R_K^{-1} R_q D`` (the
 ``R_K`` times the iterate, the simplified matrix as the preconditioner: the implicit
 function theorem's derivatives at the root, converging at the rate of the Newton
 iteration). The right limit's ``g_z`` (nz x nz) the same way. Three SX Functions, the
-factorization, one iteration and one preconditioner application, called a fixed
-number of times from an MX Function (no branch: a fixed count), so the generated code
-holds each once (for the P2D controller, 66 states: ~30 k instructions per iteration).
+factorization, one iteration and one preconditioner application, are called from an
+MX Function at most ``iterations`` / ``refinements`` times, in blocks of
+:data:`BLOCK` that stop early once converged (conditional calls), so the generated
+code holds each once (for the P2D controller, 66 states: 42 k / 31 k / 21 k
+instructions).
+
+Why (measured, ``benchmarks/bench_sqp_simplified.py``, docs/codegen.md): the exact
+path takes 3-5 sparse QR factorizations of the 297-unknown dR/dK per interval; this one
+factorization of two 66 x 66 complex systems: ``linearize`` 5.2x, the converged SQP step
+about 3x faster, compiled both.
 
 Which Jacobian: the stages' mean state of the guess (``K`` in), so the iteration's
 contraction is the variation of ``J`` over the interval, not its change over a step.
 The result is valid when the returned residual (``res``, max |R| as the exact path's)
-is small; the caller checks it and uses the exact Newton functions otherwise.
+is small: :func:`hybrid` checks it (and the sensitivities' last step) and takes the
+exact Newton path for that interval otherwise.
 """
 
 from __future__ import annotations
