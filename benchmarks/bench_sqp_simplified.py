@@ -45,17 +45,13 @@ from lionmpc.control.sqp.simplified import SIMPLIFIED_FLAGS, SimplifiedNewton
 from lionmpc.estimation.state_map import P2DStateMap
 from lionmpc.models.p2d.simulate import DEFAULT_OPTIONS
 from lionmpc.models.simulator import Simulator
+from lionmpc.studies._report import call_times
 from lionmpc.studies.p2d_nmpc import P2DStudy
 
 
 def stats(f, repeats: int) -> tuple[float, float, float]:
-    f()
-    t = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f()
-        t.append(time.perf_counter() - t0)
-    a = 1e3 * np.array(t)
+    """(median, p95, max) of ``repeats`` calls after one warm-up [ms]."""
+    a = 1e3 * call_times(f, repeats)
     return float(np.median(a)), float(np.percentile(a, 95)), float(a.max())
 
 

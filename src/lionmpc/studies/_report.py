@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 
 
-def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` calls [s] (after ``warmup`` calls)."""
+def call_times(fn: Callable[[], object], repeats: int = 20, warmup: int = 1) -> np.ndarray:
+    """Wall times of ``repeats`` calls of ``fn()`` [s] (after ``warmup`` calls)."""
     for _ in range(warmup):
         fn()
     times = []
@@ -20,7 +20,12 @@ def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 1) ->
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return np.array(times)
+
+
+def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls [s] (after ``warmup`` calls)."""
+    return float(np.median(call_times(fn, repeats, warmup)))
 
 
 def fmt_time(seconds: float) -> str:
