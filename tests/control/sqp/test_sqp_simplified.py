@@ -248,7 +248,7 @@ def test_a_failed_simplified_build_falls_back_to_the_exact_functions(
         tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch):
     """When the hybrids cannot be built (here: a structurally zero pivot, injected),
     the controller says so and compiles the exact Functions; same closed loop."""
-    import lionmpc.control.sqp.transcription as T
+    import lionmpc.control.sqp.compile as T
 
     real = T.build_functions
 

@@ -1,11 +1,60 @@
-"""Compilation of the SQP's Functions (``NMPCConfig.jit``) through the disk cache."""
+"""Compilation of the SQP's Functions (``NMPCConfig.jit``) through the disk cache,
+with the simplified-Newton hybrids where the model allows them."""
 
 from __future__ import annotations
 
 import dataclasses
 from typing import Any
 
-from lionmpc.control.sqp.functions import SQPFunctions
+from lionmpc.control.problem import ResolvedProblem
+from lionmpc.control.sqp.functions import (
+    RTI_FUNCTIONS,
+    SOLVE_FUNCTIONS,
+    SQPFunctions,
+    build_functions,
+)
+from lionmpc.control.sqp.simplified import SIMPLIFIED_FLAGS, SimplifiedNewton
+from lionmpc.models.dae import DAEModel
+
+
+def compile_functions(model: DAEModel, problem: ResolvedProblem, fns: SQPFunctions,
+                      newton: str, newton_correction: bool, simplified: bool,
+                      ) -> tuple[SQPFunctions, list[str], bool]:
+    """``(fns compiled, messages, hybrids taken)``: the SQP's Functions for ``jit``
+    (``SOLVE_FUNCTIONS``, with ``rti`` also ``RTI_FUNCTIONS``); ``linearize`` and
+    ``simulate`` the simplified-Newton hybrids (gcc :data:`SIMPLIFIED_FLAGS`) when
+    ``simplified`` and the model has an ``operating_point``, algebraic states and one
+    collocation element per interval, and they build and compile; otherwise the exact
+    ones (uncompiled, the hybrids would be slower than those: without a compiler the
+    exact Functions stay)."""
+    cfg = problem.config
+    names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
+    notes: list[str] = []
+    taken = False
+    if (simplified and model.operating_point is not None and cfg.collocation_elements == 1
+            and model.nz > 0):
+        try:
+            hyb = build_functions(model, problem, newton, newton_correction=newton_correction,
+                                  simplified=SimplifiedNewton(model.operating_point))
+        except (ValueError, RuntimeError) as err:  # e.g. a structurally zero pivot
+            notes.append(f"simplified Newton: not built ({str(err)[:200]}), the exact "
+                         "Newton Functions are used")
+        else:
+            from lionmpc.codegen.cache import FunctionCache
+
+            fast, msgs = compiled(hyb, ("linearize", "simulate"),
+                                  FunctionCache(flags=SIMPLIFIED_FLAGS))
+            notes += msgs
+            if fast.linearize is hyb.linearize or fast.simulate is hyb.simulate:
+                notes.append("simplified Newton: not compiled, the exact Newton Functions "
+                             "are used")
+            else:
+                fns = dataclasses.replace(fns, linearize=fast.linearize,
+                                          simulate=fast.simulate)
+                names = tuple(n for n in names if n not in ("linearize", "simulate"))
+                taken = True
+    fns, msgs = compiled(fns, names)
+    return fns, [*notes, *msgs], taken
 
 
 def compiled(fns: SQPFunctions, names: tuple[str, ...], cache: Any = None,

@@ -134,17 +134,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.codegen.cache import FunctionCache
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.sqp.buffered import Buffered
-from lionmpc.control.sqp.compile import compiled
+from lionmpc.control.sqp.compile import compile_functions
 from lionmpc.control.sqp.converged import ConvergedSQP
-from lionmpc.control.sqp.functions import (
-    RTI_FUNCTIONS,
-    SOLVE_FUNCTIONS,
-    SQPFunctions,
-    build_functions,
-)
+from lionmpc.control.sqp.functions import SQPFunctions, build_functions
 from lionmpc.control.sqp.iterate import (
     Evaluation,
     IntervalFailure,
@@ -153,7 +147,6 @@ from lionmpc.control.sqp.iterate import (
     evaluation,
     x_end_of,
 )
-from lionmpc.control.sqp.simplified import SIMPLIFIED_FLAGS, SimplifiedNewton
 from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import make_integrator
@@ -205,11 +198,9 @@ class SQPTranscription(ConvergedSQP, Transcription):
         #: whether ``linearize``/``simulate`` are the compiled simplified-Newton hybrids
         self.simplified = False
         if cfg.jit:
-            names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
-            if self._use_simplified(model):
-                names = self._compile_simplified(model, problem, newton, names)
-            self.fns, msgs = compiled(self.fns, names)
-            self.jit_messages += msgs
+            self.fns, self.jit_messages, self.simplified = compile_functions(
+                model, problem, self.fns, newton, self.newton_correction,
+                self.simplified_newton)
         self.lay = self.fns.layout
         # the converged SQP's chained intervals, evaluated into NumPy arrays
         self._linearize_b = Buffered(self.fns.linearize)
@@ -248,37 +239,6 @@ class SQPTranscription(ConvergedSQP, Transcription):
         self._set_constraints(lo, hi, 0, keys)
         self._u_slice = slice(0, self.lay.nu * self.lay.m)
         self._slack_slice = slice(0, 0)
-
-    def _use_simplified(self, model: DAEModel) -> bool:
-        cfg = self.config
-        return (self.simplified_newton and model.operating_point is not None
-                and cfg.collocation_elements == 1 and model.nz > 0)
-
-    def _compile_simplified(self, model: DAEModel, problem: ResolvedProblem, newton: str,
-                            names: tuple[str, ...]) -> tuple[str, ...]:
-        """Compile the simplified-Newton ``linearize`` and ``simulate`` (gcc
-        :data:`SIMPLIFIED_FLAGS`) and take them; the names still to compile (all of
-        ``names`` when that compilation failed: the exact Functions are then used, since
-        the hybrids are slower than them uncompiled)."""
-        try:
-            hyb = build_functions(model, problem, newton,
-                                  newton_correction=self.newton_correction,
-                                  simplified=SimplifiedNewton(model.operating_point))
-        except (ValueError, RuntimeError) as err:  # e.g. a structurally zero pivot
-            self.jit_messages.append(f"simplified Newton: not built ({str(err)[:200]}), "
-                                     "the exact Newton Functions are used")
-            return names
-        fast, msgs = compiled(hyb, ("linearize", "simulate"),
-                              FunctionCache(flags=SIMPLIFIED_FLAGS))
-        self.jit_messages += msgs
-        if fast.linearize is hyb.linearize or fast.simulate is hyb.simulate:
-            self.jit_messages.append("simplified Newton: not compiled, the exact Newton "
-                                     "Functions are used")
-            return names
-        self.fns = dataclasses.replace(self.fns, linearize=fast.linearize,
-                                       simulate=fast.simulate)
-        self.simplified = True
-        return tuple(n for n in names if n not in ("linearize", "simulate"))
 
     # -- exported Functions ---------------------------------------------------------------
     def functions(self) -> dict[str, ca.Function]:
