@@ -123,7 +123,7 @@ def closed_loops(study: P2DStudy, cells: tuple, quick: bool,
                   f"{1e3 * s['p95']:8.2f} {1e3 * s['p99']:8.2f} {1e3 * s['max']:8.2f} "
                   f"{wall:7.1f} {s['median'] / s_ref['median']:8.3f} {wall / t_ref:9.3f} "
                   f"{du:9.2e} {int(res.fallback.sum()):6d}")
-            if name == "rti" and prep.size:
+            if name.startswith("rti") and prep.size:
                 print(f"{'':16s} RTI preparation (after the feedback): median "
                       f"{1e3 * np.nanmedian(prep):.2f} ms, max {1e3 * np.nanmax(prep):.2f} ms")
         if "coll-hard" in runs:

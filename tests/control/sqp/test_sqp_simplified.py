@@ -212,7 +212,8 @@ def test_jit_closed_loop_uses_the_simplified_intervals_and_matches(tmp_path, mon
     assert np.max(np.abs(res.plan - ref.plan)) < 1e-6
 
 
-def _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch, n=6):
+def _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch, n=6,
+                     rti=False):
     from lionmpc.codegen import FunctionCache
     from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
     from lionmpc.models.simulator import Simulator
@@ -221,7 +222,7 @@ def _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch, n
         pytest.skip("no working C compiler")
     monkeypatch.setenv("LIONMPC_CACHE_DIR", str(tmp_path / "cache"))
     cfg = NMPCConfig(p=3, m=3, dt=100.0, controlled="y", setpoint=0.9, u_bounds=(0, 2),
-                     output_bounds={"z": (-np.inf, 0.46)}, transcription="sqp")
+                     output_bounds={"z": (-np.inf, 0.46)}, transcription="sqp", rti=rti)
     x0, z0 = tf_x0z0
     # the thin film with an operating point: the simplified path is taken for it too
     model = dataclasses.replace(tf_model, operating_point=(x0, z0, [1.0]))
@@ -241,6 +242,20 @@ def test_thin_film_with_an_operating_point_takes_the_compiled_hybrids(
     tr = ctrl.transcription
     assert tr.simplified and tr.fns.linearize.class_name() == "External", tr.jit_messages
     assert not res.fallback.any() and not ref.fallback.any()
+    np.testing.assert_allclose(res.u, ref.u, atol=1e-9, rtol=0)
+
+
+def test_rti_with_jit_prepares_with_the_hybrid_evaluation(
+        tf_model, tf_plant_model, tf_x0z0, tmp_path, monkeypatch):
+    """With ``rti`` the preparation's evaluation of the new plan is the compiled hybrid
+    too; the real-time iterations' closed loop is the uncompiled exact one's."""
+    ref, ctrl, res = _thin_film_loops(tf_model, tf_plant_model, tf_x0z0, tmp_path,
+                                      monkeypatch, n=8, rti=True)
+    tr = ctrl.transcription
+    assert tr.simplified, tr.jit_messages
+    assert tr.fns.evaluate.class_name() == "External"
+    assert not res.fallback.any() and not ref.fallback.any()
+    assert sum(s.startswith("rti") for s in res.status) >= 6  # real-time iterations ran
     np.testing.assert_allclose(res.u, ref.u, atol=1e-9, rtol=0)
 
 

@@ -22,11 +22,11 @@ def compile_functions(model: DAEModel, problem: ResolvedProblem, fns: SQPFunctio
                       ) -> tuple[SQPFunctions, list[str], bool]:
     """``(fns compiled, messages, hybrids taken)``: the SQP's Functions for ``jit``
     (``SOLVE_FUNCTIONS``, with ``rti`` also ``RTI_FUNCTIONS``); ``linearize`` and
-    ``simulate`` the simplified-Newton hybrids (gcc :data:`SIMPLIFIED_FLAGS`) when
-    ``simplified`` and the model has an ``operating_point``, algebraic states and one
-    collocation element per interval, and they build and compile; otherwise the exact
-    ones (uncompiled, the hybrids would be slower than those: without a compiler the
-    exact Functions stay)."""
+    ``simulate`` (with ``rti`` also ``evaluate``) the simplified-Newton hybrids (gcc
+    :data:`SIMPLIFIED_FLAGS`) when ``simplified`` and the model has an
+    ``operating_point``, algebraic states and one collocation element per interval, and
+    they build and compile; otherwise the exact ones (uncompiled, the hybrids would be
+    slower than those: without a compiler the exact Functions stay)."""
     cfg = problem.config
     names = SOLVE_FUNCTIONS + (RTI_FUNCTIONS if cfg.rti else ())
     notes: list[str] = []
@@ -42,16 +42,16 @@ def compile_functions(model: DAEModel, problem: ResolvedProblem, fns: SQPFunctio
         else:
             from lionmpc.codegen.cache import FunctionCache
 
-            fast, msgs = compiled(hyb, ("linearize", "simulate"),
-                                  FunctionCache(flags=SIMPLIFIED_FLAGS))
+            # with rti also the preparation's evaluation of the new plan
+            hyb_names = ("linearize", "simulate") + (("evaluate",) if cfg.rti else ())
+            fast, msgs = compiled(hyb, hyb_names, FunctionCache(flags=SIMPLIFIED_FLAGS))
             notes += msgs
-            if fast.linearize is hyb.linearize or fast.simulate is hyb.simulate:
+            if any(getattr(fast, n) is getattr(hyb, n) for n in hyb_names):
                 notes.append("simplified Newton: not compiled, the exact Newton Functions "
                              "are used")
             else:
-                fns = dataclasses.replace(fns, linearize=fast.linearize,
-                                          simulate=fast.simulate)
-                names = tuple(n for n in names if n not in ("linearize", "simulate"))
+                fns = dataclasses.replace(fns, **{n: getattr(fast, n) for n in hyb_names})
+                names = tuple(n for n in names if n not in hyb_names)
                 taken = True
     fns, msgs = compiled(fns, names)
     return fns, [*notes, *msgs], taken

@@ -190,9 +190,10 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
     """Build the SQP's Functions for ``problem`` on ``model``.
 
     ``simplified``: a :class:`~lionmpc.control.sqp.simplified.SimplifiedNewton`, or
-    None: ``linearize`` and ``simulate`` solve each interval by the simplified Newton
-    iteration and fall back to the exact path per interval where it did not converge
-    (:func:`~lionmpc.control.sqp.simplified.hybrid`); the other Functions are unchanged.
+    None: ``linearize``, ``simulate`` and ``evaluate`` solve each interval by the
+    simplified Newton iteration and fall back to the exact path per interval where it
+    did not converge (:func:`~lionmpc.control.sqp.simplified.hybrid`); the other
+    Functions are unchanged.
 
     ``newton_correction``: ``linearize``'s interval solves stop at
     :data:`NEWTON_LIN_ABSTOL` and take their last Newton step on the sensitivities'
@@ -271,6 +272,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         lin_dir = hybrid(lin_s, lin_dir, "interval_lin_dir_hybrid")
         res_g = ca.Function("guess_residual", [Ksx, ssx, usx], [_res_norm(R)])
         one_chain = hybrid(one_s, one, "interval_hybrid", res_g)
+        evaluate = one_chain.map("evaluate", "serial", p, [], [])
 
     nb = len(bidx)
     nv = len(cidx)
