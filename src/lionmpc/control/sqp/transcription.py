@@ -105,8 +105,11 @@ compiles the hybrids in 25-45 s per formulation (-O1; -O2 took 91 s for 3-5 % mo
 speed) besides the other Functions (15-30 s); later builds load them from the cache.
 Without a compiler, or when their compilation fails, the exact Functions are used
 (uncompiled, the hybrids would be slower than they are), and ``jit_messages`` says so.
+With ``rti`` the preparation's evaluation of the new plan is the hybrid too: the
+preparation takes 10.5 / 10.5 / 8.1 ms on IV / V / VI with jit against 19.3 / 18.9 /
+14.4 ms uncompiled (same run; RTI whole loops 1.0 / 1.1 / 1.9 s).
 Off by default [decision]: a first run compiles for about a minute per configuration
-and needs gcc; the RTI feedback (the QP) is 0.53-0.61 ms median with or without it.
+and needs gcc; the RTI feedback (the QP) is 0.51-0.64 ms median with or without it.
 
 Real-time iterations (``NMPCConfig.rti``): one SQP iteration per sample, no line search.
 The *preparation* (evaluation of the new plan, shift, linearization and condensing at the
