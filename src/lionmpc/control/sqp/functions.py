@@ -178,6 +178,24 @@ SOLVE_FUNCTIONS = ("linearize", "simulate", "feedback")
 RTI_FUNCTIONS = ("prepare", "evaluate")
 
 
+def interval_jacobian(eq: ca.Function, problem: ResolvedProblem) -> ca.Function:
+    """``(K, s, u) -> (R_K, R_q, o_K, o_q, R)`` of the interval equations ``eq``
+    (:func:`interval_residual`), ``q = (s, u)``, with the outputs ``o`` whose
+    sensitivities the SQP needs: ``x_end``, the bounded outputs at the points j = 0..n
+    (stacked by point), the controlled outputs at the interval end (SX)."""
+    Ksx = ca.SX.sym("K", eq.size1_in(0))
+    ssx, usx = ca.SX.sym("s", eq.size1_in(1)), ca.SX.sym("u", eq.size1_in(2))
+    bidx = [int(i) for i in problem.bounded_index]
+    cidx = [int(i) for i in problem.controlled_index]
+    qsx = ca.vertcat(ssx, usx)
+    R_sx, xe_sx, Y_sx = eq(Ksx, ssx, usx)
+    o_sx = ca.vertcat(xe_sx, ca.vec(Y_sx[bidx, :]) if bidx else ca.SX(0, 1),
+                      Y_sx[cidx, problem.config.constraint_substeps])
+    return ca.Function("interval_jac", [Ksx, ssx, usx],
+                       [ca.jacobian(R_sx, Ksx), ca.jacobian(R_sx, qsx),
+                        ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx), R_sx])
+
+
 def _res_norm(R: Any) -> Any:
     """``max |R|``, infinite if any entry is NaN (``fmax`` alone would drop a NaN)."""
     total = ca.sum1(R)
@@ -232,13 +250,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
     # linearization of one interval: x_end and the bounded/controlled outputs
     # sensitivities by the implicit function theorem, written out (one sparse QR of
     # dR/dK at the root, nx + nu right-hand sides): d out/dq = out_q - out_K R_K^-1 R_q
-    qsx = ca.vertcat(ssx, usx)
-    R_sx, xe_sx, Y_sx = eq(Ksx, ssx, usx)
-    o_sx = ca.vertcat(xe_sx, ca.vec(Y_sx[bidx, :]) if bidx else ca.SX(0, 1),
-                      Y_sx[cidx, n])
-    jac = ca.Function("interval_jac", [Ksx, ssx, usx],
-                      [ca.jacobian(R_sx, Ksx), ca.jacobian(R_sx, qsx),
-                       ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx), R_sx])
+    jac = interval_jacobian(eq, problem)
     RK, Rq, oK, oq, _ = jac(K, s, u)
     J_all = oq - oK @ ca.solve(RK, Rq, "qr")
     lin = ca.Function("interval_lin", [Kg, s, u], [K, x_end, Y, res, J_all])
@@ -268,7 +280,8 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         from lionmpc.control.sqp.simplified import hybrid, simplified_interval
 
         lin_s, one_s = simplified_interval(model, problem, eq, nd, simplified.pivot_point,
-                                           simplified.iterations, simplified.refinements)
+                                           simplified.iterations, simplified.refinements,
+                                           jac=jac)
         lin_dir = hybrid(lin_s, lin_dir, "interval_lin_dir_hybrid")
         res_g = ca.Function("guess_residual", [Ksx, ssx, usx], [_res_norm(R)])
         one_chain = hybrid(one_s, one, "interval_hybrid", res_g)

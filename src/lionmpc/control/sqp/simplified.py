@@ -52,6 +52,7 @@ import numpy as np
 
 from lionmpc.codegen.sparse_lu import StaticLU, factorize, pivot_order
 from lionmpc.control.problem import ResolvedProblem
+from lionmpc.control.sqp.functions import _res_norm, interval_jacobian
 from lionmpc.models.dae import DAEModel
 
 #: compiler flags of the simplified Functions: -O1 (measured on the P2D controller,
@@ -170,7 +171,8 @@ def pivot_orders(model: DAEModel, pivot_point: tuple, h: float, shift: float,
 
 def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Function,
                         nd: int, pivot_point: tuple, iterations: int = 12,
-                        refinements: int = 8) -> tuple[ca.Function, ca.Function]:
+                        refinements: int = 8, jac: ca.Function | None = None,
+                        ) -> tuple[ca.Function, ca.Function]:
     """``(lin_dir, one)``: the SQP interval by the simplified Newton iteration (module
     docstring), with the inputs and outputs of the exact path's
     ``interval_lin_dir(Kg, s, u, D) -> (K, x_end, Y, res, J D, dK)`` (``nd`` seed
@@ -178,7 +180,9 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
 
     ``eq``: :func:`~lionmpc.control.sqp.functions.interval_residual` of the problem
     (one element only); ``pivot_point``: ``(x, z, u)``, a representative state and
-    input for the static pivot orders (:func:`pivot_orders`)."""
+    input for the static pivot orders (:func:`pivot_orders`); ``jac``: the exact path's
+    :func:`~lionmpc.control.sqp.functions.interval_jacobian` of ``eq`` (built when
+    None)."""
     cfg = problem.config
     if cfg.collocation_elements != 1:
         raise ValueError("the simplified interval needs collocation_elements = 1, got "
@@ -190,10 +194,6 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     n = nx + nz
     nk = n * d + nz
     Ainv, T, Ti, blocks = radau_decomposition(d)
-    bidx = [int(i) for i in problem.bounded_index]
-    cidx = [int(i) for i in problem.controlled_index]
-    nb_pts = cfg.constraint_substeps
-
     w = ca.SX.sym("w", n)
     usym = ca.SX.sym("u", nu)
     ode, alg = model.dae_function(w[:nx], w[nx:], usym)
@@ -279,20 +279,13 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     L = factor_fn(KgM, sM, uM)
     K = _blocks(step_fn, eq, iterations, nk, nx, nu, Lsym.numel())(KgM, sM, uM, L)
     R, x_end, Y = eq(K, sM, uM)
-    res = ca.if_else(ca.sum1(R) == ca.sum1(R), ca.norm_inf(R), np.inf)
+    res = _res_norm(R)
     one = ca.Function("interval_simplified", [KgM, sM, uM], [K, x_end, Y, res],
                       ["Kg", "s", "u"], ["K", "x_end", "Y", "res"])
 
     # sensitivities: R_K dK = -R_q D by refinement, the simplified matrix preconditioning
-    Ksx, ssx, usx = ca.SX.sym("K", nk), ca.SX.sym("s", nx), ca.SX.sym("u", nu)
-    R_sx, xe_sx, Y_sx = eq(Ksx, ssx, usx)
-    qsx = ca.vertcat(ssx, usx)
-    o_sx = ca.vertcat(xe_sx, ca.vec(Y_sx[bidx, :]) if bidx else ca.SX(0, 1),
-                      Y_sx[cidx, nb_pts])
-    jac = ca.Function("interval_jac", [Ksx, ssx, usx],
-                      [ca.jacobian(R_sx, Ksx), ca.jacobian(R_sx, qsx),
-                       ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx)])
-    RK, Rq, oK, oq = jac(K, sM, uM)
+    jac = jac if jac is not None else interval_jacobian(eq, problem)
+    RK, Rq, oK, oq, _ = jac(K, sM, uM)
 
     def precond(V: Any) -> Any:
         return ca.horzcat(*[precond_fn(V[:, c], L) for c in range(nd)])
@@ -337,8 +330,7 @@ def _blocks(step_fn: ca.Function, eq: ca.Function, iterations: int, nk: int, nx:
         k: Any = K
         for _ in range(n):
             k = step_fn(k, s, u, L)
-        R = eq(k, s, u)[0]
-        r = ca.if_else(ca.sum1(R) == ca.sum1(R), ca.norm_inf(R), np.inf)
+        r = _res_norm(eq(k, s, u)[0])
         fns.append(ca.Function(f"simplified_block{i}", [K, s, u, L], [k, r]))
     out, res = K, None
     for i, f in enumerate(fns):
