@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.codegen.cache import CompileError, FunctionCache, default_cache_dir
+from lionmpc.codegen.nan_safe import finite_norm_inf
 
 
 def function_cache(cache_dir: str | None, compiler: str) -> FunctionCache:
@@ -66,7 +67,7 @@ def compiled_initializer(model: Any, compiler: str = "gcc", cache_dir: str | Non
     zg = ca.MX.sym("z", model.nz)
     xs, us = ca.MX.sym("x", model.nx), ca.MX.sym("u", model.nu)
     z = rf(zg, ca.vertcat(xs, us))
-    res = ca.norm_inf(g(z, ca.vertcat(xs, us)))
+    res = finite_norm_inf(g(z, ca.vertcat(xs, us)), z)
     f = ca.Function(f"{model.name}_init", [zg, xs, us], [z, res], ["z_guess", "x", "u"],
                     ["z", "residual"])
     try:

@@ -34,6 +34,7 @@ import numpy as np
 
 from lionmpc.codegen.cache import CompileError
 from lionmpc.codegen.integrators import compiled_initializer, function_cache
+from lionmpc.codegen.nan_safe import finite_norm_inf
 from lionmpc.codegen.stepper import ITERATIONS_RANGE, radau_iia_tableau, simplified_radau_step
 from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.simulator import (
@@ -421,7 +422,7 @@ class CompiledSimulator:
         the interval start (compiled residual norm, from the cache)."""
         if self._g_norm is None:
             m = self.model
-            f = ca.Function(f"{m.name}_alg_norm", [m.x, m.z, m.u], [ca.norm_inf(m.alg)])
+            f = ca.Function(f"{m.name}_alg_norm", [m.x, m.z, m.u], [finite_norm_inf(m.alg)])
             settings = self.stepper.settings
             with contextlib.suppress(CompileError):  # uncompiled then: same value
                 f = function_cache(settings.cache_dir, settings.compiler).compile(f, ())

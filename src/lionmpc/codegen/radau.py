@@ -22,6 +22,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.nan_safe import finite_norm_inf
 from lionmpc.models.dae import DAEModel
 
 #: Allowed finite elements per step and collocation degrees.
@@ -90,7 +91,7 @@ def radau_step(model: DAEModel, dt: float, elements: int = 3, degree: int = 3,
         guess = ca.vertcat(ca.repmat(x, d, 1), ca.repmat(z, d, 1))
         p = ca.vertcat(x, us)
         v = rf(guess, p)
-        worst = ca.fmax(worst, ca.norm_inf(G(v, p)))
+        worst = ca.fmax(worst, finite_norm_inf(G(v, p), v))
         x, z = v[(d - 1) * nx:d * nx], v[d * nx + (d - 1) * nz:]
     return ca.Function(nm, [xs, zs, us], [x, z, worst], ["x0", "z0", "u"],
                        ["xf", "zf", "residual"])

@@ -36,6 +36,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.nan_safe import finite_norm_inf
 from lionmpc.codegen.sparse_lu import factorize, pivot_order
 from lionmpc.models.dae import DAEModel
 
@@ -144,7 +145,8 @@ def simplified_radau_step(model: DAEModel, pivot_point: tuple, iterations: int =
         r = [Fs[i] - (1.0 / h) * sum(Ai[i, j] * (Mv * Z[j]) for j in range(3) if Ai[i, j])
              for i in range(3)]
         if it == iterations:  # x rows times h: state units, like the z rows' g
-            residual = ca.norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:]) for ri in r]))
+            residual = finite_norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:])
+                                                    for ri in r]))
             break
         rt = [sum(Ti[i, j] * r[j] for j in range(3)) for i in range(3)]
         d1 = lu1.solve(rt[0])

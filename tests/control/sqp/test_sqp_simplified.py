@@ -182,6 +182,40 @@ def test_hybrid_linearize_and_simulate_equal_the_exact_functions(p2d, iterations
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-9)
 
 
+def test_a_simplified_iterate_with_nan_is_not_accepted(p2d):
+    """From the cold start (held zero current), the guesses a trial step of 0.687 (scaled
+    move) predicts by the sensitivities send the simplified iteration out of the model's
+    domain: NaN in its stage unknowns. Its residual must say so (infinite), and the
+    hybrid must take the exact path: equal to the exact Functions. (Before the fix the
+    residual's NaN test ``total == total`` was folded to 1 by CasADi, norm_inf dropped
+    the NaN, the iterate passed with a residual of 1.5e-12 and the SQP's first step of a
+    charge took 114 iterations on NaN merits.)"""
+    cell, tr, eq, _warm = p2d
+    x0, z0 = cell.initial_state(P2DStudy().soc0)
+    cold = tr._simulated(x0, z0, np.zeros((tr.lay.p, tr.lay.nu)))
+    names = tr.fns.linearize.name_out()
+    ex0 = dict(zip(names, (np.asarray(v) for v in tr.fns.linearize(cold.K, x0, cold.Us)),
+                   strict=True))
+    us = np.array([[0.687]])
+    Kg = ex0["K"] + ex0["dK"] * (us[0, 0] - cold.Us[0, 0])
+    _lin, one = simplified_interval(cell.dae, tr.problem, eq, tr.lay.nu * tr.lay.m,
+                                    cell.dae.operating_point)
+    K_s, _xe, _Y, res_s = one(Kg[:, 0], x0, tr.problem.u_scale * us[:, 0])
+    assert np.isnan(np.asarray(K_s)).any()  # the case this test is about
+    assert float(res_s) == np.inf
+    hyb = build_functions(cell.dae, tr.problem,
+                          simplified=SimplifiedNewton(cell.dae.operating_point))
+    ex = dict(zip(names, (np.asarray(v) for v in tr.fns.linearize(Kg, x0, us)), strict=True))
+    hy = dict(zip(names, (np.asarray(v) for v in hyb.linearize(Kg, x0, us)), strict=True))
+    assert float(np.max(ex["res"])) <= 1e-10
+    # the exact path from the same guess: the same roots, 1e-9 as above (measured
+    # 5e-13 in Y, 2e-12 in Ju)
+    for k in ("K", "X_end", "Y", "yb0", "rho0"):
+        np.testing.assert_allclose(hy[k], ex[k], rtol=1e-10, atol=1e-9, err_msg=k)
+    for k in ("Ju", "Yu"):
+        assert np.max(np.abs(hy[k] - ex[k])) <= 1e-6 * np.max(np.abs(ex[k])), k
+
+
 def test_operating_point_is_checked():
     study = P2DStudy()
     dae = study.cells()[1].dae

@@ -42,6 +42,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.nan_safe import finite_norm_inf
 from lionmpc.control.problem import ResolvedProblem
 from lionmpc.models.dae import DAEModel
 
@@ -197,9 +198,10 @@ def interval_jacobian(eq: ca.Function, problem: ResolvedProblem) -> ca.Function:
 
 
 def _res_norm(R: Any) -> Any:
-    """``max |R|``, infinite if any entry is NaN (``fmax`` alone would drop a NaN)."""
-    total = ca.sum1(R)
-    return ca.if_else(total == total, ca.norm_inf(R), np.inf)
+    """``max |R|``, infinite if any entry is NaN or infinite
+    (:func:`lionmpc.codegen.nan_safe.finite_norm_inf`: ``norm_inf`` alone drops a NaN,
+    and CasADi simplifies the test ``x == x`` to 1)."""
+    return finite_norm_inf(R)
 
 
 def build_functions(model: DAEModel, problem: ResolvedProblem,

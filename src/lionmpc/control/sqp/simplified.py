@@ -50,6 +50,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.nan_safe import all_finite
 from lionmpc.codegen.sparse_lu import StaticLU, factorize, pivot_order
 from lionmpc.control.problem import ResolvedProblem
 from lionmpc.control.sqp.functions import _res_norm, interval_jacobian
@@ -299,7 +300,8 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
         step = ca.horzcat(*[precond_fn((RKs @ d_k + Bs)[:, c], Ls) for c in range(nd)])
         d_k = d_k - step
     rel = ca.mmax(ca.fabs(step)) / ca.fmax(ca.mmax(ca.fabs(d_k)), 1e-300)
-    rel = ca.if_else(rel == rel, rel, np.inf)
+    # NaN or inf anywhere: not converged (mmax drops a NaN)
+    rel = ca.if_else(all_finite(step, d_k), rel, np.inf)
     rs = ca.MX.sym("r")
     refine = ca.Function("simplified_refine", [dKs, RKs, Bs, Ls, rs], [d_k, rel])
     keep = ca.Function("simplified_refine_done", [dKs, RKs, Bs, Ls, rs], [dKs, rs])
