@@ -63,6 +63,7 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.sqp.functions import NEWTON_FAIL
+from lionmpc.control.sqp.qp import KKT_TOL, kkt_error
 
 #: qrqp options of the generated QPs (quiet; failures are judged by the KKT error)
 QRQP_OPTIONS = {"print_iter": False, "print_header": False, "print_info": False,
@@ -88,49 +89,8 @@ MAX_ELASTIC = 8
 #: becomes elastic
 VIOL_TOL = 1e-9
 
-#: a KKT error up to this accepts a QP solution
-KKT_TOL = 1e-8
-
 #: a Newton residual above this fails the preparation (the transcription's threshold)
 NEWTON_TOL = NEWTON_FAIL
-
-
-def kkt_error(h: Any, g: Any, a: Any, lba: Any, uba: Any, lbx: Any, ubx: Any, x: Any,
-              lam_x: Any, lam_a: Any) -> Any:
-    """KKT error of ``min 1/2 x'hx + g'x, lba <= ax <= uba, lbx <= x <= ubx`` at ``(x,
-    lam_x, lam_a)`` (CasADi's sign convention: positive multipliers on upper bounds), the
-    largest of
-
-    * primal infeasibility (absolute: the QP's own units),
-    * stationarity per component, ``|r_i| / (sum_j |h_ij| + |g_i| + |(hx)_i| +
-      |(a'lam_a)_i| + |lam_x,i|)`` with ``r = hx + g + a'lam_a + lam_x``: each
-      variable's residual relative to the terms of its own row (``sum_j |h_ij|``: the
-      gradient change of a unit step, in place of an absolute 1 that would not scale
-      with the cost), so that the penalty in the slacks' rows (``c = 1e4`` by default)
-      does not loosen the moves' rows (a row of zeros has ``r_i = 0``: error 0),
-    * complementarity per constraint, ``|lam_j| min(gap_j, 1) / (1 + |lam_j|)`` (for the
-      wrong-signed part of each multiplier the gap is the other bound's, i.e. a
-      multiplier of the wrong sign counts in full),
-
-    ``inf`` if any value (point, multipliers or data) is NaN or the point or multipliers
-    are infinite (``fmax``/``mmax`` would drop a NaN)."""
-    hx, ax, atl = ca.mtimes(h, x), ca.mtimes(a, x), ca.mtimes(a.T, lam_a)
-    v, lb, ub = ca.vertcat(x, ax), ca.vertcat(lbx, lba), ca.vertcat(ubx, uba)
-    lam = ca.vertcat(lam_x, lam_a)
-    pr = ca.mmax(ca.fmax(ca.fmax(lb - v, v - ub), 0))
-    r = hx + g + atl + lam_x
-    h_row = ca.mtimes(ca.fabs(h), ca.DM.ones(h.size2(), 1))
-    st_scale = h_row + ca.fabs(g) + ca.fabs(hx) + ca.fabs(atl) + ca.fabs(lam_x)
-    st = ca.mmax(ca.fabs(r) / ca.fmax(st_scale, np.finfo(float).tiny))
-    comp = ca.mmax((ca.fmax(lam, 0) * ca.fmin(ub - v, 1) + ca.fmax(-lam, 0)
-                    * ca.fmin(v - lb, 1)) / (1 + ca.fabs(lam)))
-    err = ca.fmax(pr, ca.fmax(st, comp))
-    finite = ca.sum1(ca.fabs(ca.vertcat(v, lam))) < np.inf
-    # NaN anywhere in the data (x <= inf is false only for NaN; comparisons give 0/1)
-    data = ca.vertcat(ca.vec(h.nz[:]) if h.nnz() else ca.DM(0, 1), g,
-                      ca.vec(a.nz[:]) if a.nnz() else ca.DM(0, 1), lb, ub, r)
-    no_nan = ca.mmin(ca.vertcat(ca.le(data, np.inf), 1))
-    return ca.if_else(ca.logic_and(finite, no_nan), err, np.inf)
 
 
 @dataclass(frozen=True)

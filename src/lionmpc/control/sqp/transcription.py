@@ -150,15 +150,10 @@ from lionmpc.control.sqp.iterate import (
     evaluation,
     x_end_of,
 )
+from lionmpc.control.sqp.qp import CondensedQP
 from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import make_integrator
-
-#: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
-QP_OPTIONS: dict[str, dict[str, Any]] = {
-    "qpoases": {"printLevel": "none", "error_on_fail": False},
-    "hpipm": {"error_on_fail": False, "hpipm.iter_max": 100},
-}
 
 
 @dataclass
@@ -208,13 +203,9 @@ class SQPTranscription(ConvergedSQP, Transcription):
         # the converged SQP's chained intervals, evaluated into NumPy arrays
         self._linearize_b = Buffered(self.fns.linearize)
         self._simulate = Buffered(self.fns.simulate)
-        self._feedback = Buffered(self.fns.feedback)
         self.num = Numerics(self.fns, problem)
-        fb = self.fns.feedback
         self._qp_solver = qp_solver
-        self._qp = ca.conic("sqp_qp", qp_solver,
-                            {"h": fb.sparsity_out("h"), "a": fb.sparsity_out("a")},
-                            QP_OPTIONS[qp_solver])
+        self._qp = CondensedQP(self.fns.feedback, qp_solver)
         self._prep_names = self.fns.prepare.name_out()
         self._t_con = problem.constraint_times()
         self._con_cols = np.array([i * (self.lay.n + 1) + j for i, j in
@@ -250,7 +241,7 @@ class SQPTranscription(ConvergedSQP, Transcription):
         intervals), ``feedback`` (the QP's data, affine in the sample's state, setpoint,
         bias and back-off), ``qp`` (the ``ca.conic``), ``evaluate`` (nonlinear values
         only) and ``rootfinder`` (one interval's Newton solve)."""
-        return {**self.fns.as_dict(), "qp": self._qp}
+        return {**self.fns.as_dict(), "qp": self._qp.solver}
 
     # -- pieces ---------------------------------------------------------------------------
     def _prepare(self, it: Iterate) -> tuple[dict[str, np.ndarray], Evaluation]:
@@ -264,29 +255,7 @@ class SQPTranscription(ConvergedSQP, Transcription):
         """The condensed QP at the sample's data: (solution or None, status, wall time)."""
         args = [prep[k] for k in ("rho0", "Jx", "Ju", "yb0", "Yx", "Yu")]
         args += [it.S[:, 0], it.Us, x0, u_prev, np.asarray(v_set).T, bias, backoff]
-        if self.buffered:
-            fb = self._feedback
-            q: dict[str, Any] = fb.named(*args)
-            q["h"], q["a"] = fb.dm("h"), fb.dm("a")
-        else:
-            q = dict(zip(self.fns.feedback.name_out(), self.fns.feedback(*args), strict=True))
-        t0 = time.perf_counter()
-        try:
-            sol = self._qp(h=q["h"], g=q["g"], a=q["a"], lba=q["lba"], uba=q["uba"],
-                           lbx=q["lbx"], ubx=q["ubx"])
-            stats = self._qp.stats()
-        except RuntimeError as exc:
-            return None, f"QP failed: {str(exc).strip().splitlines()[-1][:120]}", \
-                time.perf_counter() - t0
-        elapsed = time.perf_counter() - t0
-        if not stats.get("success", False):
-            return None, f"QP failed: {stats.get('return_status', 'unknown')}", elapsed
-        res = {k: np.asarray(v).ravel() for k, v in sol.items()}
-        res["rho"] = np.asarray(q["rho"]).ravel()
-        x = res["x"]
-        if not np.all(np.isfinite(x)):
-            return None, "QP failed: non-finite step", elapsed
-        return res, "ok", elapsed
+        return self._qp.solve(args, fused=self.buffered)
 
     def _expand(self, prep: dict, it: Iterate, dUs: np.ndarray, x0: np.ndarray,
                 alpha: float) -> Iterate:
