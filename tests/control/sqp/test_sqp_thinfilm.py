@@ -193,3 +193,24 @@ def test_output_correction_as_collocation(tf_model, tf_plant_model, tf_x0z0, rti
     # measured max |dU| 5.7e-7 (converged), 8.8e-5 (RTI); plant z max 0.4 - 2.4e-8 in both
     assert np.max(np.abs(res.u - ref.u)) < (1e-3 if rti else 1e-5)
     assert res.output("z").max() <= 0.40 + 1e-6
+
+
+def test_contraction_test_stops_earlier_at_the_same_closed_loop(tf_model, tf_plant_model,
+                                                                tf_x0z0, monkeypatch):
+    """The converged SQP's contraction test (``ConvergedSQP.contraction_test``) saves
+    linearizations but not accuracy: the applied inputs equal those of the SQP that
+    iterates until a step below the tolerance, within twice the tolerance's input
+    equivalent."""
+    cfg = dataclasses.replace(BOUNDED, u_bounds=(0, 2), output_bounds={"z": (-np.inf, 0.46)},
+                              transcription="sqp")
+    plant = Simulator(tf_plant_model, 100.0)
+    runs = {}
+    for on in (True, False):
+        monkeypatch.setattr(SQPTranscription, "contraction_test", on)
+        runs[on] = run_closed_loop(NMPC(tf_model, cfg), plant, *tf_x0z0, 20)
+        assert all(s.startswith("sqp: converged") for s in runs[on].status), runs[on].status
+    # fewer QPs with it (measured 36 against 41 here)
+    assert np.sum(runs[True].iterations) < np.sum(runs[False].iterations)
+    # each stop is within 100 tol (scaled moves) of the optimum by the contraction bound;
+    # u_scale 1 here: 2e-6 (measured 7e-12)
+    assert np.max(np.abs(runs[True].u - runs[False].u)) <= 2 * 100 * cfg.tol

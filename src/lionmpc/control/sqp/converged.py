@@ -67,6 +67,9 @@ class ConvergedSQP:
     #: (:mod:`lionmpc.control.sqp.simplified`; needs ``DAEModel.operating_point`` and
     #: one collocation element per interval)
     simplified_newton: bool = True
+    #: stop after a full step whose contraction bound puts the solution within the
+    #: tolerance (:meth:`_sqp`), instead of linearizing once more to see a step below it
+    contraction_test: bool = True
 
     config: Any
     problem: Any
@@ -144,6 +147,7 @@ class ConvergedSQP:
             (it, prep, ev), theta = restored
             note = f" (from the plan scaled toward the safe input by {theta:g}: {exc} at " \
                 "the warm start)"
+        last_full = 0.0  # |dU| of the previous iteration when it was a full step
         for k in range(1, cfg.max_iter + 1):
             qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
             t_qp += tq
@@ -155,22 +159,35 @@ class ConvergedSQP:
                 nu_pen = max(nu_pen, 1.1 * float(np.max(np.abs(qp["lam_a"]), initial=0.0)))
             phi0, _ = num.merit(ev, it, u_prev, v_set, bias, backoff, nu_pen)
             decrease = max(phi0 - self._model_value(qp, rho_new), 0.0)
-            small = float(np.max(np.abs(dUs), initial=0.0)) <= tol
-            alpha = 1.0
+            step = float(np.max(np.abs(dUs), initial=0.0))
+            small = step <= tol
+            # contraction test: after two full steps, the distance left after this one is
+            # at most theta / (1 - theta) |dU| (theta = |dU_k| / |dU_k-1|, the observed
+            # contraction; a Newton-type iteration's a-posteriori bound); within the
+            # tolerance, this step is the last and needs no derivatives
+            theta = step / last_full if last_full else np.inf
+            settles = (self.contraction_test and not small and theta < 0.5
+                       and theta / (1.0 - theta) * step <= tol)
+            alpha, second = 1.0, False
             while True:
                 Us = it.Us + alpha * dUs.reshape(self.lay.nu, self.lay.m, order="F")
                 # Newton guesses predicted to first order (one iteration or two each)
                 Kg = it.K + alpha * np.einsum("kij,j->ki", prep["dK"].reshape(
                     self.lay.nk, self.lay.p, nU), dUs)
+                last = small or (settles and alpha == 1.0)
                 try:
                     # the last step (below the tolerance) needs no derivatives
-                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us, values_only=small)
+                    trial, prep_t, ev_t = self._linearize(Kg, x0, Us, values_only=last)
                     phi, _ = num.merit(ev_t, trial, u_prev, v_set, bias, backoff, nu_pen)
                     # a step below the tolerance is taken whole: its merit change is
                     # rounding (the Newton solves' 1e-10)
                     ok = small or phi <= phi0 - ARMIJO * alpha * decrease + 1e-10 * abs(phi0)
                 except (IntervalFailure, RuntimeError):
                     ok, trial = False, None
+                if last and not small and not ok:
+                    # the settling step was rejected: an ordinary iteration from here
+                    settles = False
+                    continue
                 if not ok and alpha == 1.0 and trial is not None and self.second_order \
                         and self.lay.n_rows:
                     soc, tq = self._second_order(prep, prep_t, it, dUs, x0, u_prev, v_set,
@@ -178,7 +195,7 @@ class ConvergedSQP:
                                                  * decrease + 1e-10 * abs(phi0))
                     t_qp += tq
                     if soc is not None:
-                        (trial, prep_t, ev_t), ok = soc, True
+                        (trial, prep_t, ev_t), ok, second = soc, True, True
                 if ok or alpha <= ALPHA_MIN:
                     break
                 alpha *= 0.5
@@ -187,9 +204,10 @@ class ConvergedSQP:
                 return it, ev, f"sqp: Newton failed along the step at iteration {k}", k, \
                     False, t_qp, n_ls
             it, prep, ev = trial, prep_t, ev_t
-            if small:
+            if small or (settles and alpha == 1.0):
                 return it, ev, f"sqp: converged in {k} iteration(s){note}", k, True, t_qp, \
                     n_ls
+            last_full = step if alpha == 1.0 and not second else 0.0
             if time.perf_counter() - t_start > cfg.deadline:
                 return it, ev, f"sqp: deadline reached after {k} iteration(s)", k, False, \
                     t_qp, n_ls
