@@ -148,16 +148,25 @@ class ConvergedSQP:
             note = f" (from the plan scaled toward the safe input by {theta:g}: {exc} at " \
                 "the warm start)"
         last_full = 0.0  # |dU| of the previous iteration when it was a full step
+        known: tuple[float, float] | None = None  # (merit, its nu_pen) at the iterate
         for k in range(1, cfg.max_iter + 1):
             qp, status, tq = self._solve_qp(prep, it, x0, u_prev, v_set, bias, backoff)
             t_qp += tq
             if qp is None:
                 return it, ev, f"sqp: {status} at iteration {k}", k, False, t_qp, n_ls
             dUs = qp["x"][:nU]
+            if not np.any(dUs):
+                # a zero step (the moves at their bounds, e.g. a constant-current phase):
+                # the point is the linearization's own, evaluated already
+                return it, ev, f"sqp: converged in {k} iteration(s){note}", k, True, t_qp, \
+                    n_ls
             rho_new = qp["rho"] + prep["Ju"] @ dUs
             if not num.soft:  # hard rows: the merit's weight above their multipliers
                 nu_pen = max(nu_pen, 1.1 * float(np.max(np.abs(qp["lam_a"]), initial=0.0)))
-            phi0, _ = num.merit(ev, it, u_prev, v_set, bias, backoff, nu_pen)
+            if known is not None and known[1] == nu_pen:  # the accepted trial's merit
+                phi0 = known[0]
+            else:
+                phi0, _ = num.merit(ev, it, u_prev, v_set, bias, backoff, nu_pen)
             decrease = max(phi0 - self._model_value(qp, rho_new), 0.0)
             step = float(np.max(np.abs(dUs), initial=0.0))
             small = step <= tol
@@ -204,6 +213,7 @@ class ConvergedSQP:
                 return it, ev, f"sqp: Newton failed along the step at iteration {k}", k, \
                     False, t_qp, n_ls
             it, prep, ev = trial, prep_t, ev_t
+            known = None if second else (phi, nu_pen)
             if small or (settles and alpha == 1.0):
                 return it, ev, f"sqp: converged in {k} iteration(s){note}", k, True, t_qp, \
                     n_ls

@@ -114,6 +114,9 @@ class Numerics:
         self.row_jb = np.array([r[1] * nb + r[2] for r in lay.rows], dtype=int)
         self.row_int = np.array([r[0] for r in lay.rows], dtype=int)
         self.nq = factor(problem.Q).shape[0]  # tracking residuals per interval
+        # the controlled outputs at the interval ends, as index arrays into Y
+        self._end_cols = (np.arange(lay.p) * (lay.n + 1) + lay.n)[None, :]
+        self._ctrl_rows = np.asarray(problem.controlled_index, dtype=int)[:, None]
 
     # -- values ---------------------------------------------------------------------------
     def evaluate(self, it: Iterate) -> Evaluation:
@@ -140,13 +143,13 @@ class Numerics:
     def costs(self, ev: Evaluation, it: Iterate, u_prev: np.ndarray,
               v_set: np.ndarray) -> tuple[float, float]:
         """(tracking, move) costs (unscaled) at an evaluated iterate."""
-        prob, lay = self.prob, self.lay
-        cols = np.arange(lay.p) * (lay.n + 1) + lay.n
-        e = ev.Y[prob.controlled_index][:, cols] - np.asarray(v_set).T
-        J_t = float(np.einsum("ip,ij,jp->", e, prob.Q, e))
-        U = self.plan(it.Us)[: lay.m]
-        dU = np.diff(np.vstack([u_prev, U]), axis=0)
-        J_m = float(np.einsum("ki,ij,kj->", dU, prob.R, dU))
+        prob = self.prob
+        e = ev.Y[self._ctrl_rows, self._end_cols] - np.asarray(v_set).T
+        J_t = float(np.sum(e * (prob.Q @ e)))
+        # moves in input units (nu, m), each minus the one before (u_prev first)
+        U = it.Us * prob.u_scale[:, None]
+        dU = U - np.hstack([np.reshape(u_prev, (-1, 1)), U[:, :-1]])
+        J_m = float(np.sum(dU * (prob.R @ dU)))
         return J_t, J_m
 
     def merit(self, ev: Evaluation, it: Iterate, u_prev: np.ndarray, v_set: np.ndarray,
