@@ -15,7 +15,7 @@ import numpy as np
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.transcription import StepSolution, Transcription
 from lionmpc.models.dae import ConsistencyError, DAEModel
-from lionmpc.models.simulator import IntegratorOptions, make_integrator
+from lionmpc.models.simulator import IntegratorOptions, Simulator
 
 
 def make_transcription(model: DAEModel, config: NMPCConfig) -> Transcription:
@@ -79,35 +79,38 @@ class PredictionCheck:
         cfg = problem.config
         self.model, self.problem = model, problem
         n = cfg.constraint_substeps
-        grid = cfg.dt * np.arange(1, n + 1) / n
         #: the check's integrator settings: :data:`CHECK_INTEGRATOR`, its residual and
-        #: Jacobian compiled with ``NMPCConfig.jit`` (same results to round-off; on the
-        #: P2D controller's 30 s interval 4.3 ms uncompiled, measured)
+        #: Jacobian (and the consistent initialization after the input change) compiled
+        #: with ``NMPCConfig.jit`` (same results to round-off; on the P2D controller's
+        #: 30 s interval 4.3 ms uncompiled, 1.2 ms IDAS + 0.03 ms initialization
+        #: compiled, measured)
         self.options = dataclasses.replace(CHECK_INTEGRATOR, jit=bool(cfg.jit))
-        self._F = make_integrator(model, grid if n > 1 else cfg.dt, self.options,
-                                  name=f"{model.name}_check")
+        self._sim = Simulator(model, cfg.dt, self.options, substeps=n, role="check")
+        # the outputs at the interval start (after the input change) and its n points
+        # in one call: columns of (x, z) with the interval's input
+        xs, zs = ca.MX.sym("x", model.nx, n + 1), ca.MX.sym("z", model.nz, n + 1)
+        us = ca.MX.sym("u", model.nu)
+        h = model.output_function.map(n + 1)
+        self._outputs = ca.Function("check_outputs", [xs, zs, us],
+                                    [h(xs, zs, ca.repmat(us, 1, n + 1))])
 
     def errors(self, x0: np.ndarray, z0: np.ndarray, sol: StepSolution) -> dict[str, float]:
         """``{output name: max |prediction - IDAS|}`` [output units] over the first
         interval or the whole horizon (``NMPCConfig.prediction_check``)."""
-        model, prob, cfg = self.model, self.problem, self.problem.config
-        n, nx, nz = cfg.constraint_substeps, model.nx, model.nz
-        h = model.output_function
+        prob, cfg = self.problem, self.problem.config
         x, z = np.ravel(x0), np.ravel(z0)
         y_con, y_end = [], []
         n_int = cfg.p if cfg.prediction_check == "horizon" else 1
         for i in range(n_int):
-            u = sol.U[i]
-            if i < cfg.m:
-                z = model.consistent_algebraic(x, u, z)
-                y_con.append(np.asarray(h(x, z, u)).ravel())
-            res = self._F(x0=x, z0=z, p=u)
-            X = np.asarray(res["xf"]).reshape(nx, n, order="F")
-            Z = np.asarray(res["zf"]).reshape(nz, n, order="F")
-            for j in range(n):
-                y_con.append(np.asarray(h(X[:, j], Z[:, j], u)).ravel())
-            x, z = X[:, -1], Z[:, -1]
-            y_end.append(y_con[-1])
+            u = np.ravel(sol.U[i])
+            # the start state made consistent with u (the transcription's point j = 0
+            # of a move interval), then the interval's points
+            X, Z, z_start = self._sim.step_dense(x, z, u)
+            Y = np.asarray(self._outputs(np.column_stack([x, X.T]),
+                                         np.column_stack([z_start, Z.T]), u)).T
+            y_con += list(Y if i < cfg.m else Y[1:])
+            x, z = X[-1], Z[-1]
+            y_end.append(Y[-1])
         err: dict[str, float] = {}
         if sol.y_con is not None and len(prob.bounded_index):
             d = np.abs(np.asarray(sol.y_con)[: len(y_con)] - np.array(y_con))

@@ -184,11 +184,13 @@ class Simulator:
         options: integrator options (IDAS by default).
         substeps: number of evenly spaced output points per interval returned by
             :meth:`step_dense` (used to check constraints between samples), 1..10000.
+        role: names the integrator ``f"{model.name}_{role}"`` (its compiled functions'
+            cache entries under ``jit``), e.g. ``"plant"`` or ``"check"``.
     """
 
     def __init__(
         self, model: DAEModel, dt: float, options: IntegratorOptions | None = None,
-        substeps: int = 1,
+        substeps: int = 1, role: str = "plant",
     ) -> None:
         if not isinstance(model, DAEModel):
             raise TypeError(f"model must be a DAEModel, got {type(model).__name__}")
@@ -201,7 +203,7 @@ class Simulator:
         self.options = options or IntegratorOptions()
         self.t_sub = self.dt * np.arange(1, self.substeps + 1) / self.substeps
         grid = self.t_sub if self.substeps > 1 else self.dt
-        self._F = make_integrator(model, grid, self.options, name=f"{model.name}_plant")
+        self._F = make_integrator(model, grid, self.options, name=f"{model.name}_{role}")
         self._init = None
         if self.options.jit:  # compiled consistent initialization (None: no compiler)
             from lionmpc.codegen.integrators import compiled_initializer
