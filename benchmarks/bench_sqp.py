@@ -58,19 +58,29 @@ VARIANTS = {"collocation": {"transcription": "collocation"},
             "rti-jit": {"transcription": "sqp", "rti": True, "jit": True},
             # the same converged SQP, the plant's IDAS compiled too (same settings and
             # accuracy, IntegratorOptions(jit=True)): the whole loop's other half
-            "sqp-jit+plant": {"transcription": "sqp", "jit": True, "plant_jit": True}}
+            "sqp-jit+plant": {"transcription": "sqp", "jit": True, "plant_jit": True},
+            # the plant on the compiled Radau IIA stepper (lionmpc.codegen.CompiledSimulator,
+            # RadauSettings(): tolerance 1e-5, as accurate as the IDAS default; opt-in)
+            "sqp-jit+radau": {"transcription": "sqp", "jit": True, "plant_radau": True}}
 
 
 def loop(study: P2DStudy, cells: tuple, form: str, n_steps: int, **changes: object):
     plant_cell, model_cell = cells
     changes = dict(changes)
     plant_jit = bool(changes.pop("plant_jit", False))
+    plant_radau = bool(changes.pop("plant_radau", False))
     cfg = dataclasses.replace(study.config(form), **changes)
     t_build = time.perf_counter()
     ctrl = NMPC(model_cell.dae, cfg)
-    plant = Simulator(plant_cell.dae, study.dt, dataclasses.replace(DEFAULT_OPTIONS,
-                                                                    jit=plant_jit),
-                      substeps=study.substeps)
+    if plant_radau:
+        from lionmpc.codegen.plant import CompiledSimulator, RadauSettings
+
+        plant = CompiledSimulator(plant_cell.dae, study.dt, plant_cell.dae.operating_point,
+                                  RadauSettings(), substeps=study.substeps)
+    else:
+        plant = Simulator(plant_cell.dae, study.dt, dataclasses.replace(DEFAULT_OPTIONS,
+                                                                        jit=plant_jit),
+                          substeps=study.substeps)
     x0, z0 = plant_cell.initial_state(study.soc0)
     stop = None
     if form in ("IV", "V"):
@@ -103,9 +113,11 @@ def stats(t: np.ndarray) -> dict[str, float]:
 def closed_loops(study: P2DStudy, cells: tuple, quick: bool,
                  forms: tuple[str, ...] = ("IV", "V", "VI")) -> None:
     print("closed loops (step = NMPC solve time; RTI: feedback delay) [ms]")
-    print(f"{'form':4s} {'variant':11s} {'steps':>5s} {'median':>8s} {'p95':>8s} {'p99':>8s} "
-          f"{'max':>8s} {'loop s':>7s} {'med/coll':>8s} {'loop/coll':>9s} {'max|dU|':>9s} "
-          f"{'fallbk':>6s}")
+    print("(p99w: p99 of the steps after the first, which starts cold; NMPC: the whole "
+          "NMPC.step, solve + prediction check, median)")
+    print(f"{'form':4s} {'variant':13s} {'steps':>5s} {'median':>8s} {'p95':>8s} {'p99':>8s} "
+          f"{'p99w':>8s} {'max':>8s} {'NMPC':>7s} {'loop s':>7s} {'med/coll':>8s} "
+          f"{'loop/coll':>9s} {'max|dU|':>9s} {'fallbk':>6s}")
     for form in forms:
         n = round((300.0 if quick else VI_DURATION_S) / study.dt) if form == "VI" else (
             10 if quick else round(study.t_max / study.dt))
@@ -119,9 +131,11 @@ def closed_loops(study: P2DStudy, cells: tuple, quick: bool,
             s = stats(res.solve_time)
             k = min(res.n_steps, ref.n_steps)
             du = float(np.max(np.abs(res.u[:k] - ref.u[:k])))
-            print(f"{form:4s} {name:11s} {res.n_steps:5d} {1e3 * s['median']:8.2f} "
-                  f"{1e3 * s['p95']:8.2f} {1e3 * s['p99']:8.2f} {1e3 * s['max']:8.2f} "
-                  f"{wall:7.1f} {s['median'] / s_ref['median']:8.3f} {wall / t_ref:9.3f} "
+            p99w = float(np.percentile(res.solve_time[1:], 99))
+            print(f"{form:4s} {name:13s} {res.n_steps:5d} {1e3 * s['median']:8.2f} "
+                  f"{1e3 * s['p95']:8.2f} {1e3 * s['p99']:8.2f} {1e3 * p99w:8.2f} "
+                  f"{1e3 * s['max']:8.2f} {1e3 * np.median(res.step_time):7.2f} "
+                  f"{wall:7.2f} {s['median'] / s_ref['median']:8.3f} {wall / t_ref:9.3f} "
                   f"{du:9.2e} {int(res.fallback.sum()):6d}")
             if name.startswith("rti") and prep.size:
                 print(f"{'':16s} RTI preparation (after the feedback): median "

@@ -74,15 +74,29 @@ def kkt_error(h: Any, g: Any, a: Any, lba: Any, uba: Any, lbx: Any, ubx: Any, x:
 
 class CondensedQP:
     """The QP of ``feedback``'s outputs solved by the ``ca.conic`` plugin ``solver``
-    (:data:`QP_OPTIONS`): :meth:`solve` takes ``feedback``'s inputs (NumPy arrays)."""
+    (:data:`QP_OPTIONS`): :meth:`solve` takes ``feedback``'s inputs (NumPy arrays).
+
+    qpOASES hot-starts from its previous solution, and after a QP with NaN data its
+    later solutions carry NaN multipliers (measured: ``lam_x`` NaN on every later call
+    of the same instance). So non-finite data never reach the solver, and after an
+    uncertified or failed solution both solver instances (the fused one and the
+    ordinary one) are built again: the next QP starts cold."""
 
     def __init__(self, feedback: ca.Function, solver: str = "qpoases") -> None:
         if solver not in QP_OPTIONS:
             raise ValueError(f"qp_solver must be one of {sorted(QP_OPTIONS)}, got {solver!r}")
-        self.solver = ca.conic("sqp_qp", solver, {"h": feedback.sparsity_out("h"),
-                                                  "a": feedback.sparsity_out("a")},
-                               QP_OPTIONS[solver])
+        self._fb_fn, self._plugin = feedback, solver
         self._feedback = Buffered(feedback)
+        #: QP solutions not certified by the fused call (solved again by the ordinary
+        #: call; its status decides)
+        self.uncertified = 0
+        self._build()
+
+    def _build(self) -> None:
+        feedback = self._fb_fn
+        self.solver = ca.conic("sqp_qp", self._plugin, {"h": feedback.sparsity_out("h"),
+                                                        "a": feedback.sparsity_out("a")},
+                               QP_OPTIONS[self._plugin])
         ins = [ca.MX.sym(feedback.name_in(i), feedback.sparsity_in(i))
                for i in range(feedback.n_in())]
         q = dict(zip(feedback.name_out(), feedback(*ins), strict=True))
@@ -93,9 +107,6 @@ class CondensedQP:
         self._fused = Buffered(ca.Function(
             "sqp_feedback_qp", ins, [sol["x"], sol["lam_a"], q["rho"], kkt],
             feedback.name_in(), ["x", "lam_a", "rho", "kkt"]))
-        #: QP solutions not certified by the fused call (solved again by the ordinary
-        #: call; its status decides)
-        self.uncertified = 0
 
     def solve(self, args: list[Any], fused: bool = True,
               ) -> tuple[dict[str, np.ndarray] | None, str, float]:
@@ -105,12 +116,15 @@ class CondensedQP:
         (5 us). ``fused`` False: the ordinary call only (``ConvergedSQP.buffered`` off, to
         measure without)."""
         t0 = time.perf_counter()
+        if not all(np.all(np.isfinite(a)) for a in args):
+            return None, "QP failed: non-finite QP data", time.perf_counter() - t0
         if fused:
             x, lam_a, rho, kkt = self._fused(*args)
             if float(kkt[0, 0]) <= KKT_TOL:  # NaN compares False: not certified
                 return ({"x": x.ravel(), "lam_a": lam_a.ravel(), "rho": rho.ravel()}, "ok",
                         time.perf_counter() - t0)
             self.uncertified += 1
+            self._build()  # cold start for the second opinion and the next QP
         fb = self._feedback
         q: dict[str, Any] = fb.named(*args)
         q["h"], q["a"] = fb.dm("h"), fb.dm("a")
@@ -119,13 +133,16 @@ class CondensedQP:
                               lbx=q["lbx"], ubx=q["ubx"])
             stats = self.solver.stats()
         except RuntimeError as exc:
+            self._build()
             return None, f"QP failed: {str(exc).strip().splitlines()[-1][:120]}", \
                 time.perf_counter() - t0
         elapsed = time.perf_counter() - t0
-        if not stats.get("success", False):
-            return None, f"QP failed: {stats.get('return_status', 'unknown')}", elapsed
         res = {k: np.asarray(v).ravel() for k, v in sol.items()}
         res["rho"] = np.asarray(q["rho"]).ravel()
-        if not np.all(np.isfinite(res["x"])):
-            return None, "QP failed: non-finite step", elapsed
+        if not stats.get("success", False):
+            self._build()
+            return None, f"QP failed: {stats.get('return_status', 'unknown')}", elapsed
+        if not all(np.all(np.isfinite(res[k])) for k in ("x", "lam_a", "lam_x")):
+            self._build()
+            return None, "QP failed: non-finite solution", elapsed
         return res, "ok", elapsed

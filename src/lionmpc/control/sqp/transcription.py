@@ -12,14 +12,21 @@ only the solver differs:
   L1 penalty is linear in the slacks: no exact or BFGS Hessian is needed), one slack per
   bound row, condensed onto the m free moves (+ slacks): a dense QP, qpOASES
   (``ca.conic``; HPIPM measured in ``benchmarks/bench_sqp.py``: it failed on these
-  QPs with their one slack per row);
+  QPs with their one slack per row; DAQP, proxQP as well, qrqp was 2-4x slower), called
+  fused with the Function that forms it and certified by its KKT error
+  (:mod:`lionmpc.control.sqp.qp`);
 * the converged SQP chains the intervals from the measured state (each node the previous
   interval's end: the continuity defects are zero at every iterate, and the sensitivities
   are taken along the ``nu m`` move directions only); line search (Armijo, backtracking)
   on the L1 merit function, cost + ``soft_penalty`` * violations (hard bounds: a weight
   above the QP's row multipliers), with the QP's predicted decrease;
 * converged when the QP step moves no scaled input by more than ``100 tol``
-  (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2); otherwise
+  (``NMPCConfig.tol`` 1e-8: 1e-6, i.e. 6e-5 A/m^2 at ``u_scale`` 63 A/m^2), when the
+  step is exactly zero (the moves at their bounds: the linearized point is the
+  solution, not evaluated again), or after a full step whose contraction bound puts the
+  solution within that tolerance (``theta / (1 - theta) |dU|``, ``theta`` the ratio of
+  two successive full steps: Deuflhard's a-posteriori estimate for Newton-type
+  iterations; that step evaluated without derivatives); otherwise
   (``max_iter``, the deadline, a failed QP or Newton solve) the IPOPT collocation solve of
   the same problem is the fallback, and ``StepSolution.status`` says why
   (``"sqp: not converged in max_iter = 1 iteration(s); fallback ipopt: Solve_Succeeded"``);
