@@ -274,3 +274,30 @@ def test_compiled_step_equals_uncompiled(tmp_path):
     # measured 3e-14 (y) and 1.3e-12 V (z) in one compiled call (IDAS's default: 3.5e-12 /
     # 3.0e-12); bound 1e-9
     assert abs(xs[0] - xr[0]) < 1e-9 and abs(zs[0] - zr[0]) < 1e-9
+
+
+@needs_gcc
+def test_compiled_simulator_is_a_closed_loop_plant(tmp_path):
+    """``CompiledSimulator`` satisfies :class:`lionmpc.plants.Plant` (its ``options``
+    are the stepper's settings): a thin-film closed loop on it applies the currents of
+    the same loop on IDAS to the plants' agreement (the controller is the same)."""
+    from lionmpc.control import NMPC, NMPCConfig, run_closed_loop
+
+    model = thin_film_model()
+    x0, z0 = thin_film_initial_state(model, 0.05, 0.0)
+    cfg = NMPCConfig(p=3, m=2, dt=100.0, controlled="y", setpoint=0.2, u_bounds=(0, 3),
+                     transcription="sqp", prediction_check="off")
+    settings = RadauSettings(abstol=1e-8, reltol=1e-8, newton_tol=1e-8,
+                             cache_dir=str(tmp_path))
+    radau = CompiledSimulator(model, 100.0, (x0, z0, [1.0]), settings, substeps=2)
+    assert radau.options is settings
+    runs = [run_closed_loop(NMPC(model, cfg), plant, x0, z0, 8)
+            for plant in (radau, Simulator(model, 100.0, REF, substeps=2))]
+    assert runs[0].completed and runs[0].n_steps == 8
+    # the plants agree to their tolerances (1e-8) and the SQP's moves to 1e-6: measured
+    # 1.4e-9 in u and in the outputs at the samples, bound 1e-6
+    assert np.max(np.abs(runs[0].u - runs[1].u)) < 1e-6
+    assert np.max(np.abs(runs[0].y - runs[1].y)) < 1e-6
+    # between the samples the Radau plant's states are its collocation polynomial
+    # (order 3, the documented dense output), not a converged solve: measured 4e-5
+    assert np.max(np.abs(runs[0].y_dense - runs[1].y_dense)) < 2e-4

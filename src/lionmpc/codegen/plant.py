@@ -380,6 +380,12 @@ class CompiledSimulator:
         """Work counters (compiled calls, rejected steps, IDAS fallbacks)."""
         return self.stepper.stats
 
+    @property
+    def options(self) -> RadauSettings:
+        """The stepper's numerical settings (:class:`lionmpc.plants.Plant`'s ``options``:
+        a closed loop's set-up summary, compared on resume)."""
+        return self.stepper.settings
+
     def _consistent(self, x: np.ndarray, u: np.ndarray, z: Any) -> np.ndarray:
         """``z`` consistent with ``(x, u)`` (compiled Newton, else
         :meth:`DAEModel.consistent_algebraic`), as :class:`Simulator` does."""
