@@ -113,10 +113,10 @@ def stats(t: np.ndarray) -> dict[str, float]:
 def closed_loops(study: P2DStudy, cells: tuple, quick: bool,
                  forms: tuple[str, ...] = ("IV", "V", "VI")) -> None:
     print("closed loops (step = NMPC solve time; RTI: feedback delay) [ms]")
-    print("(p99w: p99 of the steps after the first, which starts cold; NMPC: the whole "
-          "NMPC.step, solve + prediction check, median)")
+    print("(p99w: p99 of the steps after the first, which starts cold; loop: the whole "
+          "loop step, estimate + NMPC solve + prediction check + plant, median)")
     print(f"{'form':4s} {'variant':13s} {'steps':>5s} {'median':>8s} {'p95':>8s} {'p99':>8s} "
-          f"{'p99w':>8s} {'max':>8s} {'NMPC':>7s} {'loop s':>7s} {'med/coll':>8s} "
+          f"{'p99w':>8s} {'max':>8s} {'loop':>7s} {'loop s':>7s} {'med/coll':>8s} "
           f"{'loop/coll':>9s} {'max|dU|':>9s} {'fallbk':>6s}")
     for form in forms:
         n = round((300.0 if quick else VI_DURATION_S) / study.dt) if form == "VI" else (
