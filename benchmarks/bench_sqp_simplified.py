@@ -13,7 +13,7 @@ Variants (``linearize(Kg, x0, Us)``, p intervals chained):
 * ``exact VM`` / ``exact jit``: ``fast_newton`` rootfinders and one sparse QR of dR/dK
   per interval for the sensitivities (CasADi's virtual machine / compiled, gcc -O2);
 * ``hybrid jit``: each interval by the simplified Newton iteration (one Jacobian,
-  ``ceil(d/2)`` static-pivot LUs of size nx + nz, 12 iterations and 8 refinement steps
+  ``ceil(d/2)`` static-pivot LUs of size nx + nz, up to 20 iterations and 8 refinement steps
   of the sensitivities), the exact path for an interval where it did not
   converge (``SQPTranscription`` with ``jit``; gcc ``SIMPLIFIED_FLAGS``, ``--flags``);
   the compile times are printed.

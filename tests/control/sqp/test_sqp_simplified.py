@@ -130,7 +130,7 @@ def test_simplified_interval_reaches_the_exact_root_and_sensitivities(p2d):
         assert np.max(np.abs(np.asarray(JD) - JD_ex)) < 1e-6 * np.max(np.abs(JD_ex))
     # the first p - 1 intervals' guesses are the last solution's (first moved by the
     # node change): residuals ~1e-12 after 8 iterations; the last interval's guess is
-    # the old last one translated: 1.7e-8 after 8, 7.5e-12 after the default 12
+    # the old last one translated: 1.7e-8 after 8, 7.5e-12 after 12 (default 20)
     # (measured); all accepted
     assert converged == list(range(lay.p))
 

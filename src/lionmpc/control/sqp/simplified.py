@@ -86,12 +86,16 @@ class SimplifiedNewton:
     Attributes:
         pivot_point: ``(x, z, u)`` of the static pivot orders (:func:`pivot_orders`;
             ``DAEModel.operating_point``).
-        iterations: simplified Newton iterations (a fixed count), 1..30.
-        refinements: refinement steps of the sensitivities (a fixed count), 1..30.
+        iterations: most simplified Newton iterations (in blocks of :data:`BLOCK`, a
+            block only while not converged), 1..30. 20: on Formulation V's closed loop,
+            6 of the 9 first-call intervals that did not converge within 12 (the exact
+            path then, 4-6 ms) converge within 20 (measured).
+        refinements: most refinement steps of the sensitivities (in blocks of
+            :data:`BLOCK` likewise), 1..30.
     """
 
     pivot_point: tuple
-    iterations: int = 12
+    iterations: int = 20
     refinements: int = 8
 
     def __post_init__(self) -> None:
@@ -171,7 +175,7 @@ def pivot_orders(model: DAEModel, pivot_point: tuple, h: float, shift: float,
 
 
 def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Function,
-                        nd: int, pivot_point: tuple, iterations: int = 12,
+                        nd: int, pivot_point: tuple, iterations: int = 20,
                         refinements: int = 8, jac: ca.Function | None = None,
                         ) -> tuple[ca.Function, ca.Function]:
     """``(lin_dir, one)``: the SQP interval by the simplified Newton iteration (module

@@ -106,8 +106,14 @@ Measured on 2026-12-18, quiet machine, one process:
   Against the horizon (IV, m = 1, a warm step at 50 % SOC): 6.1 / 7.7 / 12.1 / 15.4 /
   15.2 ms at p = 2 / 4 / 8 / 12 / 16, t ~ p^0.48 (collocation p^1.07, 2.7-10x slower).
 
-What is left of a step (IV): 2.1 ``linearize`` calls (2.5 ms), one ``simulate`` (0.26
-ms), two QPs (0.45 ms) and the Python around them (about 1 ms). Cost: the first build
+What was left of a step (IV) then: 2.1 ``linearize`` calls (2.5 ms), one ``simulate``
+(0.26 ms), two QPs (0.45 ms) and the Python around them (about 1 ms). Since (sixth run,
+docs/codegen.md): the contraction test and zero steps (IV 1.8 QPs and 0.5 ``simulate``
+calls per step), the fused QP (0.30 ms per step for the QP path against 1.26), median
+steps 3.47 / 4.54 / 4.14 ms (0.095 / 0.134 / 0.158 of IPOPT collocation in the same
+run, the machine slower than before), the applied currents within 4.1e-5 A/m^2 of
+IPOPT with hard bounds on VI (the contraction test stops inside the tolerance, 6.3e-5
+A/m^2; 5.2e-7 before). Cost: the first build
 compiles the hybrids in 25-45 s per formulation (-O1; -O2 took 91 s for 3-5 % more
 speed) besides the other Functions (15-30 s); later builds load them from the cache.
 Without a compiler, or when their compilation fails, the exact Functions are used
