@@ -94,10 +94,15 @@ def test_same_closed_loop_formulation_vi(study, cells):
     # VI's servo optimum is interior and flat; IPOPT's soft problem stops up to
     # 0.0095 A/m^2 from it (its scaled dual infeasibility is relative to the 1e6 slack
     # multipliers), so the reference is IPOPT collocation with hard bounds (inactive
-    # here): measured max |dU| 7.3e-8 A/m^2 over 40 steps (the soft one differs most,
-    # by 0.0095 A/m^2, at step 9)
+    # here). The SQP stops within its tolerance, 100 tol in the scaled moves (6.3e-5
+    # A/m^2 at u_scale 63): on this flat optimum Gauss-Newton converges linearly and
+    # the contraction test stops inside that tolerance (measured 3.2e-5 A/m^2 over 20
+    # steps; 7.3e-8 before the contraction test); bound twice the tolerance
     coll, _ = p2d_loop(study, cells, "VI", 20, transcription="collocation",
                        soft_constraints=False)
-    sqp, _ = p2d_loop(study, cells, "VI", 20, transcription="sqp")
+    sqp, ctrl = p2d_loop(study, cells, "VI", 20, transcription="sqp")
     assert not coll.fallback.any() and not sqp.fallback.any()
-    assert np.max(np.abs(sqp.u - coll.u)) <= 1e-5
+    cfg = ctrl.config
+    bound = 2 * 100 * cfg.tol * float(np.max(ctrl.problem.u_scale))
+    assert bound < 1e-3  # the "same optimum"
+    assert np.max(np.abs(sqp.u - coll.u)) <= bound

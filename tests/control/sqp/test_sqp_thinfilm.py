@@ -154,11 +154,15 @@ def test_jit_same_closed_loop_and_cached(tf_model, tf_plant_model, tf_x0z0, tmp_
     for name in ("linearize", "simulate", "feedback", "prepare", "evaluate"):
         assert getattr(tr.fns, name).class_name() == "External", name
     libs = sorted(p.name for p in (tmp_path / "cache").glob("*.so"))
-    assert len(libs) == 5
+    # the five SQP Functions, and the prediction check's compiled consistent
+    # initialization (its IDAS functions are serialized, *.casadi)
+    prefixes = ("sqp_linearize", "sqp_simulate", "sqp_feedback", "sqp_prepare", "evaluate",
+                f"{tf_model.name}_init")
+    assert sorted(n.rsplit("_", 1)[0] for n in libs) == sorted(prefixes), libs
     res = run_closed_loop(ctrl, plant, *tf_x0z0, 6)
     assert not res.fallback.any() and not ref.fallback.any()
     np.testing.assert_allclose(res.u, ref.u, atol=1e-12, rtol=0)
-    # a second controller loads the five libraries: nothing compiled again
+    # a second controller loads the libraries: nothing compiled again
     again = NMPC(tf_model, dataclasses.replace(cfg, jit=True)).transcription
     assert sorted(p.name for p in (tmp_path / "cache").glob("*.so")) == libs
     assert again.fns.linearize.class_name() == "External"
