@@ -17,6 +17,9 @@ BASE = {"p": 3, "m": 3, "dt": 100.0, "controlled": "y", "setpoint": 0.9, "u_boun
         ({"p": 0, "m": 1}, r"p \(prediction horizon\) must be an integer >= 1"),
         ({"dt": 0.0}, r"dt \(sampling time\) must be > 0 s"),
         ({"dt": -5.0}, r"dt \(sampling time\) must be > 0 s"),
+        ({"dt": 2e7}, r"dt \(sampling time\) must be in \[1e-06, 1e\+07\] s"),
+        ({"constraint_substeps": 20000}, r"constraint_substeps must be an integer in "
+                                         r"\[1, 10000\]"),
         ({"transcription": "magic"}, "transcription must be 'shooting' or 'collocation'"),
         ({"solver": "fmincon"}, "solver must be 'ipopt' or 'sqpmethod'"),
         ({"output_bounds": {"z": (1.0, 0.0)}}, "lower bound .* above upper bound"),

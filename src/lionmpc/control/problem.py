@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from lionmpc.models.dae import DAEModel
-from lionmpc.models.simulator import IntegratorOptions
+from lionmpc.models.simulator import DT_RANGE, SUBSTEPS_RANGE, IntegratorOptions
 
 Setpoint = float | Sequence[float] | np.ndarray | Callable[[float], Any]
 
@@ -256,6 +256,9 @@ class NMPCConfig:
                                      f", got {self.m!r}")
         if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
             raise ConfigurationError(f"dt (sampling time) must be > 0 s, got {self.dt!r}")
+        if not DT_RANGE[0] <= self.dt <= DT_RANGE[1]:  # the plant's and the check's range
+            raise ConfigurationError(f"dt (sampling time) must be in [{DT_RANGE[0]:g}, "
+                                     f"{DT_RANGE[1]:g}] s, got {self.dt!r}")
         if isinstance(self.controlled, str):
             object.__setattr__(self, "controlled", (self.controlled,))
         else:
@@ -263,8 +266,9 @@ class NMPCConfig:
         if not self.controlled:
             raise ConfigurationError("controlled must name at least one model output")
         if (not isinstance(self.constraint_substeps, int | np.integer)
-                or self.constraint_substeps < 1):
-            raise ConfigurationError("constraint_substeps must be an integer >= 1, got "
+                or not SUBSTEPS_RANGE[0] <= self.constraint_substeps <= SUBSTEPS_RANGE[1]):
+            raise ConfigurationError("constraint_substeps must be an integer in "
+                                     f"[{SUBSTEPS_RANGE[0]}, {SUBSTEPS_RANGE[1]}], got "
                                      f"{self.constraint_substeps!r}")
         if self.transcription not in ("shooting", "collocation", "sqp"):
             raise ConfigurationError("transcription must be 'shooting' or 'collocation' or "

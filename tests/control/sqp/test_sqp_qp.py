@@ -42,11 +42,12 @@ def _ordinary(tr, args):
 
 
 def test_fused_call_equals_the_ordinary_call(qp_case):
+    """Both from cold solvers (a fresh CondensedQP each: no hot start from the other)."""
     tr, args = qp_case
     ref = _ordinary(tr, args)
-    before = tr._qp.uncertified
-    res, status, _ = tr._qp.solve(args)
-    assert status == "ok" and tr._qp.uncertified == before  # certified: no second call
+    fresh = qp_mod.CondensedQP(tr.fns.feedback)
+    res, status, _ = fresh.solve(args)
+    assert status == "ok" and fresh.uncertified == 0  # certified: no second call
     # the same solver on the same data (measured: identical)
     np.testing.assert_allclose(res["x"], ref["x"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(res["lam_a"], ref["lam_a"], rtol=0, atol=1e-9)
@@ -59,6 +60,22 @@ def test_uncertified_solution_is_solved_again_with_its_status(qp_case, monkeypat
     before = tr._qp.uncertified
     res, status, _ = tr._qp.solve(args)
     assert status == "ok" and tr._qp.uncertified == before + 1
+    np.testing.assert_allclose(res["x"], ref["x"], rtol=0, atol=1e-12)
+
+
+def test_an_error_inside_the_fused_call_gets_the_ordinary_call(qp_case, monkeypatch):
+    """A solver error raised inside the fused call is not a failure of the step: the
+    ordinary call decides (as an uncertified solution)."""
+    tr, args = qp_case
+    ref = _ordinary(tr, args)
+    fresh = qp_mod.CondensedQP(tr.fns.feedback)
+
+    def broken(*a):
+        raise RuntimeError("Error in Function::call for 'sqp_qp'")
+    monkeypatch.setattr(fresh, "_fused", broken)
+    monkeypatch.setattr(fresh, "_build", lambda: None)  # keep the broken fused call
+    res, status, _ = fresh.solve(args)
+    assert status == "ok" and fresh.uncertified == 1
     np.testing.assert_allclose(res["x"], ref["x"], rtol=0, atol=1e-12)
 
 

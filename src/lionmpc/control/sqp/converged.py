@@ -194,9 +194,12 @@ class ConvergedSQP:
                 except (IntervalFailure, RuntimeError):
                     ok, trial = False, None
                 if last and not small and not ok:
-                    # the settling step was rejected: an ordinary iteration from here
+                    # the settling step was rejected: an ordinary iteration from here;
+                    # the full step again with derivatives only for the second-order
+                    # correction (it needs the bound rows' values), else halve now
                     settles = False
-                    continue
+                    if trial is not None and self.second_order and self.lay.n_rows:
+                        continue
                 if not ok and alpha == 1.0 and trial is not None and self.second_order \
                         and self.lay.n_rows:
                     soc, tq = self._second_order(prep, prep_t, it, dUs, x0, u_prev, v_set,

@@ -3,8 +3,8 @@ into one buffered call, each solution certified by its KKT error.
 
 Why fused (measured on Formulation IV's closed loop, jit): a QP call through
 ``conic(h=..., g=..., ...)`` with NumPy arguments converts each argument to a ``DM``,
-reads ``stats()`` and converts the solution back: 0.36 ms per QP in all, of which
-qpOASES itself is 0.07-0.12 ms (16 x 16, 15 rows; ``benchmarks/bench_sqp.py``). The fused
+reads ``stats()`` and converts the solution back: 0.59 ms per QP in all (median), of
+which qpOASES itself is 0.07-0.12 ms (16 x 16, 15 rows; ``benchmarks/bench_sqp.py``). The fused
 Function ``(feedback inputs) -> (x, lam_a, rho, kkt)`` is evaluated into preallocated
 arrays (:class:`~lionmpc.control.sqp.buffered.Buffered`) in one call.
 
@@ -78,9 +78,10 @@ class CondensedQP:
 
     qpOASES hot-starts from its previous solution, and after a QP with NaN data its
     later solutions carry NaN multipliers (measured: ``lam_x`` NaN on every later call
-    of the same instance). So non-finite data never reach the solver, and after an
-    uncertified or failed solution both solver instances (the fused one and the
-    ordinary one) are built again: the next QP starts cold."""
+    of the same instance). So non-finite inputs never reach the solver (the feedback's
+    outputs are its affine functions), the solver (and the fused Function calling it)
+    is built again before the second opinion on an uncertified solution, and before
+    the next QP after a failed one: those start cold."""
 
     def __init__(self, feedback: ca.Function, solver: str = "qpoases") -> None:
         if solver not in QP_OPTIONS:
@@ -90,6 +91,7 @@ class CondensedQP:
         #: QP solutions not certified by the fused call (solved again by the ordinary
         #: call; its status decides)
         self.uncertified = 0
+        self._stale = False  # rebuild before the next QP (after a failed one)
         self._build()
 
     def _build(self) -> None:
@@ -113,36 +115,46 @@ class CondensedQP:
         """``(solution, status, wall time [s])``: ``solution`` has ``x`` (moves, then
         slacks), ``lam_a`` and ``rho`` (the residuals at the linearization), or is None
         with the failure in ``status``. The time includes the feedback's evaluation
-        (5 us). ``fused`` False: the ordinary call only (``ConvergedSQP.buffered`` off, to
-        measure without)."""
+        (5 us). ``fused`` False: the ordinary calls only (``ConvergedSQP.buffered`` off,
+        to measure without: the feedback an ordinary call too)."""
         t0 = time.perf_counter()
         if not all(np.all(np.isfinite(a)) for a in args):
             return None, "QP failed: non-finite QP data", time.perf_counter() - t0
+        if self._stale:  # after a failure: a cold start
+            self._build()
+            self._stale = False
         if fused:
-            x, lam_a, rho, kkt = self._fused(*args)
-            if float(kkt[0, 0]) <= KKT_TOL:  # NaN compares False: not certified
+            try:
+                x, lam_a, rho, kkt = self._fused(*args)
+                certified = float(kkt[0, 0]) <= KKT_TOL  # NaN compares False
+            except RuntimeError:  # a solver error inside the call: not certified
+                certified = False
+            if certified:
                 return ({"x": x.ravel(), "lam_a": lam_a.ravel(), "rho": rho.ravel()}, "ok",
                         time.perf_counter() - t0)
             self.uncertified += 1
-            self._build()  # cold start for the second opinion and the next QP
-        fb = self._feedback
-        q: dict[str, Any] = fb.named(*args)
-        q["h"], q["a"] = fb.dm("h"), fb.dm("a")
+            self._build()  # cold start for the second opinion
+        if fused:
+            fb = self._feedback
+            q: dict[str, Any] = fb.named(*args)
+            q["h"], q["a"] = fb.dm("h"), fb.dm("a")
+        else:
+            q = dict(zip(self._fb_fn.name_out(), self._fb_fn(*args), strict=True))
         try:
             sol = self.solver(h=q["h"], g=q["g"], a=q["a"], lba=q["lba"], uba=q["uba"],
                               lbx=q["lbx"], ubx=q["ubx"])
             stats = self.solver.stats()
         except RuntimeError as exc:
-            self._build()
+            self._stale = True
             return None, f"QP failed: {str(exc).strip().splitlines()[-1][:120]}", \
                 time.perf_counter() - t0
         elapsed = time.perf_counter() - t0
         res = {k: np.asarray(v).ravel() for k, v in sol.items()}
         res["rho"] = np.asarray(q["rho"]).ravel()
         if not stats.get("success", False):
-            self._build()
+            self._stale = True
             return None, f"QP failed: {stats.get('return_status', 'unknown')}", elapsed
         if not all(np.all(np.isfinite(res[k])) for k in ("x", "lam_a", "lam_x")):
-            self._build()
+            self._stale = True
             return None, "QP failed: non-finite solution", elapsed
         return res, "ok", elapsed

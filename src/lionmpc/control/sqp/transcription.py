@@ -113,7 +113,7 @@ calls per step), the fused QP (0.30 ms per step for the QP path against 1.26), m
 steps 3.47 / 4.54 / 4.14 ms (0.095 / 0.134 / 0.158 of IPOPT collocation in the same
 run, the machine slower than before), the applied currents within 4.1e-5 A/m^2 of
 IPOPT with hard bounds on VI (the contraction test stops inside the tolerance, 6.3e-5
-A/m^2; 5.2e-7 before). Cost: the first build
+A/m^2; 5.2e-7 over the servo run before). Cost: the first build
 compiles the hybrids in 25-45 s per formulation (-O1; -O2 took 91 s for 3-5 % more
 speed) besides the other Functions (15-30 s); later builds load them from the cache.
 Without a compiler, or when their compilation fails, the exact Functions are used
