@@ -109,9 +109,10 @@ Measured on 2026-12-18, quiet machine, one process:
 What was left of a step (IV) then: 2.1 ``linearize`` calls (2.5 ms), one ``simulate``
 (0.26 ms), two QPs (0.45 ms) and the Python around them (about 1 ms). Since (sixth run,
 docs/codegen.md): the contraction test and zero steps (IV 1.8 QPs and 0.5 ``simulate``
-calls per step), the fused QP (0.30 ms per step for the QP path against 1.26), median
-steps 3.47 / 4.54 / 4.14 ms (0.095 / 0.134 / 0.158 of IPOPT collocation in the same
-run, the machine slower than before), the applied currents within 4.1e-5 A/m^2 of
+calls per step), the fused QP (0.30 ms per step for the QP path against 1.26), up to 20
+simplified iterations: median steps 3.08 / 3.01 / 3.54 ms (0.091 / 0.105 / 0.149 of
+IPOPT collocation in the same run, the machine a little slower than before; 2.5-3.2 ms
+in its compiled-plant loops), the applied currents within 4.1e-5 A/m^2 of
 IPOPT with hard bounds on VI (the contraction test stops inside the tolerance, 6.3e-5
 A/m^2; 5.2e-7 over the servo run before). Cost: the first build
 compiles the hybrids in 25-45 s per formulation (-O1; -O2 took 91 s for 3-5 % more
