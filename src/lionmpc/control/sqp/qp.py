@@ -78,10 +78,10 @@ class CondensedQP:
 
     qpOASES hot-starts from its previous solution, and after a QP with NaN data its
     later solutions carry NaN multipliers (measured: ``lam_x`` NaN on every later call
-    of the same instance). So non-finite inputs never reach the solver (the feedback's
-    outputs are its affine functions), the solver (and the fused Function calling it)
-    is built again before the second opinion on an uncertified solution, and before
-    the next QP after a failed one: those start cold."""
+    of the same instance). So the solver (and the fused Function calling it) is built
+    again before the second opinion on an uncertified solution (NaN data give a NaN KKT
+    error), non-finite inputs never reach the ordinary call (the feedback's outputs are
+    its affine functions), and the next QP after a failed one starts cold as well."""
 
     def __init__(self, feedback: ca.Function, solver: str = "qpoases") -> None:
         if solver not in QP_OPTIONS:
@@ -118,12 +118,12 @@ class CondensedQP:
         (5 us). ``fused`` False: the ordinary calls only (``ConvergedSQP.buffered`` off,
         to measure without: the feedback an ordinary call too)."""
         t0 = time.perf_counter()
-        if not all(np.all(np.isfinite(a)) for a in args):
-            return None, "QP failed: non-finite QP data", time.perf_counter() - t0
         if self._stale:  # after a failure: a cold start
             self._build()
             self._stale = False
         if fused:
+            # NaN data give a NaN KKT error: not certified (the data are checked below;
+            # testing them first would cost 85 us per QP, four times the call)
             try:
                 x, lam_a, rho, kkt = self._fused(*args)
                 certified = float(kkt[0, 0]) <= KKT_TOL  # NaN compares False
@@ -133,7 +133,9 @@ class CondensedQP:
                 return ({"x": x.ravel(), "lam_a": lam_a.ravel(), "rho": rho.ravel()}, "ok",
                         time.perf_counter() - t0)
             self.uncertified += 1
-            self._build()  # cold start for the second opinion
+            self._build()  # cold start for the second opinion (and after NaN data)
+        if not all(np.all(np.isfinite(a)) for a in args):
+            return None, "QP failed: non-finite QP data", time.perf_counter() - t0
         if fused:
             fb = self._feedback
             q: dict[str, Any] = fb.named(*args)
