@@ -236,7 +236,10 @@ class SQPTranscription(ConvergedSQP, Transcription):
         tau = np.asarray(ca.collocation_points(cfg.collocation_degree, "radau"))
         h = cfg.dt / cfg.collocation_elements
         grid = np.concatenate([e * h + h * tau for e in range(cfg.collocation_elements)])
-        self._guess_F = make_integrator(model, grid, cfg.integrator,
+        # the cold start's simulation of the held input: with ``jit`` its IDAS functions
+        # compiled too (P2D, IV: 4.8 ms uncompiled for the p intervals, measured)
+        guess_opts = dataclasses.replace(cfg.integrator, jit=cfg.integrator.jit or cfg.jit)
+        self._guess_F = make_integrator(model, grid, guess_opts,
                                         name=f"{model.name}_sqp_guess")
         self._prepared: _Prepared | None = None
         # the QP's bound rows, in the base class's terms (for the back-off interface)
