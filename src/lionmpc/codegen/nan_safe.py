@@ -9,7 +9,8 @@ Two CasADi behaviours hide a NaN from a convergence test, both checked on CasADi
 
 So a residual that is NaN in some rows (a Newton iteration that left the model's
 domain) would pass as converged. :func:`all_finite` compares against a constant
-instead (``|sum| < inf`` is false for NaN and for an infinite entry), which CasADi keeps.
+instead (``sum |x| < inf`` is false for NaN and for an infinite entry), which CasADi
+keeps.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def all_finite(*values: Any) -> Any:
     parts = [ca.vec(v) for v in values if v.numel()]
     if not parts:
         return ca.DM(1)
-    return ca.fabs(ca.sum1(ca.vertcat(*parts))) < np.inf
+    return ca.sum1(ca.fabs(ca.vertcat(*parts))) < np.inf
 
 
 def finite_norm_inf(R: Any, *also: Any) -> Any:

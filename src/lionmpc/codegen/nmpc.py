@@ -62,6 +62,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.nan_safe import all_finite
 from lionmpc.control.sqp.functions import NEWTON_FAIL
 from lionmpc.control.sqp.qp import KKT_TOL, kkt_error
 
@@ -273,9 +274,7 @@ def preparation_function(transcription: Any, name: str = "nmpc_prepare") -> ca.F
     K_s = ca.horzcat(K_e[:, 1:], K_e[:, -1:] + move)
     out = fns.prepare(Kg=K_s, S=S_s, Us=Us_s)
     res = ca.fmax(ca.mmax(res_e), ca.mmax(out["res"]))
-    finite = ca.sum1(ca.fabs(ca.vertcat(ca.vec(out["K"]), *[ca.vec(out[k]) for k in
-                                                                 PREPARED]))) < np.inf
-    res = ca.if_else(finite, res, np.inf)
+    res = ca.if_else(all_finite(out["K"], *[out[k] for k in PREPARED]), res, np.inf)
     return ca.Function(name, [Us, S, K], [*[out[k] for k in PREPARED], Us_s, S_s, out["K"],
                                           res],
                        ["Us", "S", "K"], [*PREPARED, "Us_next", "S_next", "K_next", "res"])

@@ -197,13 +197,6 @@ def interval_jacobian(eq: ca.Function, problem: ResolvedProblem) -> ca.Function:
                         ca.jacobian(o_sx, Ksx), ca.jacobian(o_sx, qsx), R_sx])
 
 
-def _res_norm(R: Any) -> Any:
-    """``max |R|``, infinite if any entry is NaN or infinite
-    (:func:`lionmpc.codegen.nan_safe.finite_norm_inf`: ``norm_inf`` alone drops a NaN,
-    and CasADi simplifies the test ``x == x`` to 1)."""
-    return finite_norm_inf(R)
-
-
 def build_functions(model: DAEModel, problem: ResolvedProblem,
                     newton: str = "fast_newton", newton_correction: bool = True,
                     simplified: Any = None) -> SQPFunctions:
@@ -245,7 +238,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
     Kg, s, u = ca.MX.sym("Kg", nk), ca.MX.sym("s", nx), ca.MX.sym("u", nu)
     K = rf(Kg, ca.vertcat(s, u))
     Rk, x_end, Y = eq(K, s, u)
-    res = _res_norm(Rk)
+    res = finite_norm_inf(Rk)
     one = ca.Function("interval", [Kg, s, u], [K, x_end, Y, res])
     evaluate = one.map("evaluate", "serial", p, [], [])
 
@@ -271,7 +264,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
         dK = -sol[:, 1:]
         Rk3, x_end3, Y3 = eq(K3, s, u)
         lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
-                              [K3, x_end3, Y3, _res_norm(Rk3), oq2 @ Dq + oK2 @ dK, dK])
+                              [K3, x_end3, Y3, finite_norm_inf(Rk3), oq2 @ Dq + oK2 @ dK, dK])
     else:
         dK = -ca.solve(RK, Rq @ Dq, "qr")
         lin_dir = ca.Function("interval_lin_dir", [Kg, s, u, Dq],
@@ -285,7 +278,7 @@ def build_functions(model: DAEModel, problem: ResolvedProblem,
                                            simplified.iterations, simplified.refinements,
                                            jac=jac)
         lin_dir = hybrid(lin_s, lin_dir, "interval_lin_dir_hybrid")
-        res_g = ca.Function("guess_residual", [Ksx, ssx, usx], [_res_norm(R)])
+        res_g = ca.Function("guess_residual", [Ksx, ssx, usx], [finite_norm_inf(R)])
         one_chain = hybrid(one_s, one, "interval_hybrid", res_g)
         evaluate = one_chain.map("evaluate", "serial", p, [], [])
 

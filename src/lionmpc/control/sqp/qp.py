@@ -22,6 +22,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc.codegen.nan_safe import all_finite
 from lionmpc.control.sqp.buffered import Buffered
 
 #: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
@@ -64,7 +65,7 @@ def kkt_error(h: Any, g: Any, a: Any, lba: Any, uba: Any, lbx: Any, ubx: Any, x:
     comp = ca.mmax((ca.fmax(lam, 0) * ca.fmin(ub - v, 1) + ca.fmax(-lam, 0)
                     * ca.fmin(v - lb, 1)) / (1 + ca.fabs(lam)))
     err = ca.fmax(pr, ca.fmax(st, comp))
-    finite = ca.sum1(ca.fabs(ca.vertcat(v, lam))) < np.inf
+    finite = all_finite(v, lam)
     # NaN anywhere in the data (x <= inf is false only for NaN; comparisons give 0/1)
     data = ca.vertcat(ca.vec(h.nz[:]) if h.nnz() else ca.DM(0, 1), g,
                       ca.vec(a.nz[:]) if a.nnz() else ca.DM(0, 1), lb, ub, r)

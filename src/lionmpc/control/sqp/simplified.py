@@ -50,10 +50,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lionmpc.codegen.nan_safe import all_finite
+from lionmpc.codegen.nan_safe import all_finite, finite_norm_inf
 from lionmpc.codegen.sparse_lu import StaticLU, factorize, pivot_order
 from lionmpc.control.problem import ResolvedProblem
-from lionmpc.control.sqp.functions import _res_norm, interval_jacobian
+from lionmpc.control.sqp.functions import interval_jacobian
 from lionmpc.models.dae import DAEModel
 
 #: compiler flags of the simplified Functions: -O1 (measured on the P2D controller,
@@ -284,7 +284,7 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     L = factor_fn(KgM, sM, uM)
     K = _blocks(step_fn, eq, iterations, nk, nx, nu, Lsym.numel())(KgM, sM, uM, L)
     R, x_end, Y = eq(K, sM, uM)
-    res = _res_norm(R)
+    res = finite_norm_inf(R)
     one = ca.Function("interval_simplified", [KgM, sM, uM], [K, x_end, Y, res],
                       ["Kg", "s", "u"], ["K", "x_end", "Y", "res"])
 
@@ -336,7 +336,7 @@ def _blocks(step_fn: ca.Function, eq: ca.Function, iterations: int, nk: int, nx:
         k: Any = K
         for _ in range(n):
             k = step_fn(k, s, u, L)
-        r = _res_norm(eq(k, s, u)[0])
+        r = finite_norm_inf(eq(k, s, u)[0])
         fns.append(ca.Function(f"simplified_block{i}", [K, s, u, L], [k, r]))
     out, res = K, None
     for i, f in enumerate(fns):
