@@ -43,6 +43,7 @@ from lionmpc.models.simulator import (
     Simulator,
     check_compiler_options,
     check_sampling,
+    consistent_z,
     open_loop,
 )
 
@@ -392,13 +393,8 @@ class CompiledSimulator:
         if self._init is None:
             self._init = compiled_initializer(self.model, self.stepper.settings.compiler,
                                               self.stepper.settings.cache_dir) or False
-        if self._init:
-            zc, res = self._init(np.ravel(z), x, u)
-            zc, res = np.asarray(zc).ravel(), float(res)
-            if math.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(zc)):
-                return zc
         try:
-            return self.model.consistent_algebraic(x, u, z)
+            return consistent_z(self._init or None, self.model, x, u, z)
         except ConsistencyError as err:
             raise SimulationError(str(err)) from err
 

@@ -175,6 +175,20 @@ def make_integrator(
     return build_integrator(name, model.integrator_dae(), tf, options)
 
 
+def consistent_z(init: Any, model: DAEModel, x: Any, u: Any, z_guess: Any) -> np.ndarray:
+    """``z`` consistent with ``(x, u)``: the compiled plain Newton ``init`` (``(z_guess,
+    x, u) -> (z, |g|_inf)``, :func:`lionmpc.codegen.integrators.compiled_initializer`)
+    when there is one and it converged (|g|_inf <= 1e-8, the tolerance of
+    ``consistent_algebraic``), else :meth:`DAEModel.consistent_algebraic` (with its
+    line-search fallback; raises ``ConsistencyError``)."""
+    if init is not None:
+        zc, res = init(np.ravel(z_guess), np.ravel(x), np.ravel(u))
+        zc, res = np.asarray(zc).ravel(), float(res)
+        if math.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(zc)):
+            return zc
+    return model.consistent_algebraic(x, u, z_guess)
+
+
 class Simulator:
     """Plant simulator: one call advances the DAE by ``dt`` with a constant input.
 
@@ -212,15 +226,8 @@ class Simulator:
                                               self.options.cache_dir)
 
     def _consistent(self, x: Any, u: np.ndarray, z: Any) -> np.ndarray:
-        """``z`` consistent with ``(x, u)``: the compiled Newton if there is one and it
-        converged (|g|_inf <= 1e-8, the tolerance of ``consistent_algebraic``), else
-        :meth:`DAEModel.consistent_algebraic` (with its line-search fallback)."""
-        if self._init is not None:
-            zc, res = self._init(np.ravel(z), np.ravel(x), u)
-            zc, res = np.asarray(zc).ravel(), float(res)
-            if math.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(zc)):
-                return zc
-        return self.model.consistent_algebraic(x, u, z)
+        """``z`` consistent with ``(x, u)`` (:func:`consistent_z`)."""
+        return consistent_z(self._init, self.model, x, u, z)
 
     def step(self, x: Any, z: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
         """Advance one interval from ``(x, z)`` under input ``u``.

@@ -14,7 +14,7 @@ import numpy as np
 
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.p2d.model import P2DCell
-from lionmpc.models.simulator import IntegratorOptions, build_integrator
+from lionmpc.models.simulator import IntegratorOptions, build_integrator, consistent_z
 
 
 class _Buffered:
@@ -107,12 +107,7 @@ class _Consistent:
             self.f = compiled_initializer(dae, options.compiler, options.cache_dir)
 
     def __call__(self, x: Any, u: Any, z_guess: Any) -> np.ndarray:
-        if self.f is not None:
-            z, res = self.f(np.ravel(z_guess), np.ravel(x), np.ravel(u))
-            z, res = np.asarray(z).ravel(), float(res)
-            if np.isfinite(res) and res <= 1e-8 and np.all(np.isfinite(z)):
-                return z
-        return self.dae.consistent_algebraic(x, u, z_guess)
+        return consistent_z(self.f, self.dae, x, u, z_guess)
 
 
 def _consistent(cell: P2DCell, dae: DAEModel, options: IntegratorOptions) -> _Consistent:
