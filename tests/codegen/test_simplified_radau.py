@@ -301,3 +301,42 @@ def test_compiled_simulator_is_a_closed_loop_plant(tmp_path):
     # between the samples the Radau plant's states are its collocation polynomial
     # (order 3, the documented dense output), not a converged solve: measured 4e-5
     assert np.max(np.abs(runs[0].y_dense - runs[1].y_dense)) < 2e-4
+
+
+def test_generated_code_holds_one_newton_iteration(tmp_path):
+    """The Newton iteration is one SX Function that the step calls ``iterations`` times,
+    so the generated C grows by one call line per iteration, not by the iteration's
+    arithmetic (the unrolled step's did: the P2D library was 2.7 MB, now 1.5 MB, and
+    compiled about 3x longer). Measured on the thin film: 10 more iterations add 2.2 k
+    characters to 20.9 k (unrolled: 32.1 k to 18.9 k); bound a quarter of the source."""
+    model = thin_film_model()
+    x0, z0 = thin_film_initial_state(model, 0.05, 1.0)
+    sizes = {}
+    for k in (2, 12):
+        f = simplified_radau_step(model, (x0, z0, [1.0]), k)
+        gen = ca.CodeGenerator(f"step{k}.c")
+        gen.add(f)
+        sizes[k] = len(gen.dump())
+    assert sizes[12] - sizes[2] < 0.25 * sizes[2]
+    # and the iteration count still acts: measured residual 0.139 after 1 iteration,
+    # 2.1e-3 after 3 (a 50 s step from the constant guess); bound a tenth
+    res = [float(simplified_radau_step(model, (x0, z0, [1.0]), k)(
+        x0, z0, 1.0, 50.0, np.zeros(3 * (model.nx + model.nz)), np.r_[x0, z0], 1e-6,
+        1e-6)[2]) for k in (1, 3)]
+    assert res[1] < 0.1 * res[0]
+
+
+def test_non_finite_stages_are_rejected():
+    """A Newton guess with NaN: the NaN-safe residual is inf, so the step is rejected
+    with the reason (the caller relies on a finite residual meaning finite stages)."""
+    model = thin_film_model()
+    x0, z0 = thin_film_initial_state(model, 0.05, 1.0)
+    stepper = RadauStepper(model, (x0, z0, [1.0]), _vm())
+    guess = np.zeros((3, model.nx + model.nz))
+    guess[1, -1] = np.nan
+    Z, res, _, why = stepper.attempt(x0, z0, np.array([1.0]), 5.0, guess)
+    assert res == np.inf and "Newton residual inf" in why
+    assert stepper.stats.rejected == 1
+    # the same step from a finite guess is accepted
+    Z, res, _, why = stepper.attempt(x0, z0, np.array([1.0]), 5.0, np.zeros_like(guess))
+    assert why == "" and np.isfinite(res) and np.all(np.isfinite(Z))

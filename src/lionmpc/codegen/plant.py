@@ -187,6 +187,7 @@ class RadauStepper:
         self.model = model
         self.settings = settings
         self.pivot_point = pivot_point
+        self._nx = model.nx
         self.n = model.nx + model.nz
         cache = function_cache(settings.cache_dir, settings.compiler)
         self.compiled = cache.available
@@ -221,7 +222,7 @@ class RadauStepper:
         else:
             a[4][:] = np.ravel(Z_guess)
         if w_jac is None:
-            a[5][:self.model.nx], a[5][self.model.nx:] = x, z
+            a[5][:self._nx], a[5][self._nx:] = x, z
         else:
             a[5][:] = w_jac
         o = self._fb()
@@ -258,10 +259,11 @@ class RadauStepper:
         ``why`` empty when converged."""
         xf, zf, res, err, th, Z = self(x, z, u, h, guess)
         tol = self.settings.newton_tol
-        if not (math.isfinite(res) and res <= tol) and math.isfinite(res) and th < 1.0 \
-                and np.all(np.isfinite(Z)):
+        # ``residual`` is NaN-safe (inf when any residual entry, so any of Z, is not
+        # finite): a finite residual means finite stages
+        if math.isfinite(res) and res > tol and th < 1.0:
             xf, zf, res, err, th, Z = self(x, z, u, h, Z, np.concatenate([xf, zf]))
-        if not (math.isfinite(res) and res <= tol and np.all(np.isfinite(Z))):
+        if not (math.isfinite(res) and res <= tol):
             self.stats.rejected += 1
             return Z, res, err, (f"Newton residual {res:.2e} > {tol:g} (contraction "
                                  f"{th:.2f}) at h = {h:.3g} s")
@@ -272,7 +274,7 @@ class RadauStepper:
         """One adaptive step from ``w`` at ``t`` [s] with length ``h``: ``(step, h_next,
         why)``; ``step`` None (rejected: ``why`` says why, ``h_next`` is shorter) or the
         accepted :class:`Step` with the next step length by RADAU5's controller."""
-        nx = self.model.nx
+        nx = self._nx
         Z, _, err, why = self.attempt(w[:nx], w[nx:], u, h, self.predict(last, h))
         if why or not math.isfinite(err) or err > 1.0:
             if not why:
@@ -437,7 +439,7 @@ class CompiledSimulator:
         tries the length that the first step after the previous change took (the
         transient of a current change needs ~10 s steps; learnt, not fixed), else the
         length carried over from the last step."""
-        nx = self.model.nx
+        nx = self.stepper._nx
         rejected = self.stats.rejected
         try:
             steps, h_next = self.stepper.advance(x, z, u, self.dt,
@@ -457,8 +459,11 @@ class CompiledSimulator:
                 self._idas = Simulator(self.model, self.dt, self.fallback_options,
                                        self.substeps)
             return self._idas.step_dense(x, z, u)
+        if self.substeps == 1:  # the last step ends at dt (to round-off)
+            w = steps[-1].end
+            return w[None, :nx], w[None, nx:], z
         ends = np.array([st.t0 + st.h for st in steps])
-        W = np.empty((self.substeps, nx + self.model.nz))
+        W = np.empty((self.substeps, self.stepper.n))
         for k, t in enumerate(self.t_sub):
             i = min(int(np.searchsorted(ends, t - 1e-9 * self.dt)), len(steps) - 1)
             st = steps[i]

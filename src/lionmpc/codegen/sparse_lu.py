@@ -19,7 +19,9 @@ as pairs ``(re, im)`` of SX with structurally zero imaginary parts skipped.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -173,3 +175,49 @@ def factorize(A_re: ca.SX, A_im: ca.SX | None, rows: np.ndarray, cols: np.ndarra
         a[k] = {}
     return StaticLU(n, np.asarray(rows), np.asarray(cols), lower, upper, inv_pivot,
                     A_im is not None)
+
+
+def entries(lus: list[StaticLU]) -> list[Any]:
+    """The SX entries of the factors (real parts, and imaginary where present), in the
+    order :func:`with_entries` reads them."""
+    out: list[Any] = []
+
+    def add(e: Any) -> None:
+        out.append(e[0])
+        if e[1] is not None:
+            out.append(e[1])
+
+    for lu in lus:
+        for row in lu.lower:
+            for _k, e in row:
+                add(e)
+        for row in lu.upper:
+            for _j, e in row:
+                add(e)
+        for e in lu.inv_pivot:
+            add(e)
+    return out
+
+
+def with_entries(lus: list[StaticLU], vec: Any) -> list[StaticLU]:
+    """Copies of ``lus`` whose entries are the elements of ``vec`` (the order of
+    :func:`entries`)."""
+    pos = 0
+
+    def take(e: Any) -> Any:
+        nonlocal pos
+        re = vec[pos]
+        pos += 1
+        im = None
+        if e[1] is not None:
+            im = vec[pos]
+            pos += 1
+        return (re, im)
+
+    out = []
+    for lu in lus:
+        lower = [[(k, take(e)) for k, e in row] for row in lu.lower]
+        upper = [[(j, take(e)) for j, e in row] for row in lu.upper]
+        inv = [take(e) for e in lu.inv_pivot]
+        out.append(dataclasses.replace(lu, lower=lower, upper=upper, inv_pivot=inv))
+    return out

@@ -37,7 +37,7 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.codegen.nan_safe import finite_norm_inf
-from lionmpc.codegen.sparse_lu import factorize, pivot_order
+from lionmpc.codegen.sparse_lu import entries, factorize, pivot_order, with_entries
 from lionmpc.models.dae import DAEModel
 
 #: Allowed Newton iterations per step (unrolled in the generated code).
@@ -120,11 +120,11 @@ def simplified_radau_step(model: DAEModel, pivot_point: tuple, iterations: int =
     xp, zp, up = (np.ravel(np.asarray(v, dtype=float)) for v in pivot_point)
     rows, cols = _pivots(Jw, np.r_[xp, zp], up, float(pivot_h), gam, Msel)
 
-    x0, z0 = ca.SX.sym("x0", nx), ca.SX.sym("z0", nz)
+    # three SX Functions, called from an MX one: the Jacobian and the two factorizations
+    # (the factors as data), one simplified Newton iteration (called ``iterations``
+    # times: its code is generated once) and the residual with the error estimate
     u, h = ca.SX.sym("u", nu), ca.SX.sym("h")
     w_jac = ca.SX.sym("w_jac", n)
-    abstol, reltol = ca.SX.sym("abstol"), ca.SX.sym("reltol")
-    w0 = ca.vertcat(x0, z0)
     J = Jw(w_jac, u)
     Mh = ca.SX(ca.Sparsity.diag(n), 0)  # pattern holder for the diagonal
     Md = ca.diag(ca.SX(ca.DM(Msel)))
@@ -133,39 +133,52 @@ def simplified_radau_step(model: DAEModel, pivot_point: tuple, iterations: int =
     E1 = ca.project(gam / h * Md, pattern) + negJ
     E2r = ca.project(al / h * Md, pattern) + negJ
     E2i = -be / h * Md  # Lambda = [[alpha, beta], [-beta, alpha]]: (E2r - i beta/h M)
-    lu1 = factorize(E1, None, rows, cols)
-    lu2 = factorize(E2r, E2i, rows, cols)
+    lus = [factorize(E1, None, rows, cols), factorize(E2r, E2i, rows, cols)]
+    factors = entries(lus)
+    factor_fn = ca.Function("sradau_factor", [w_jac, u, h], [ca.vertcat(*factors)])
+    Lsym = ca.SX.sym("LU", len(factors))
+    lu1, lu2 = with_entries(lus, Lsym)
     Mv = ca.DM(Msel)
-    Zg = ca.SX.sym("Z_guess", 3 * n)
-    Z = [Zg[i * n:(i + 1) * n] for i in range(3)]
-    F0 = Fw(w0, u)
-    incr = []
-    for it in range(iterations + 1):
-        Fs = [Fw(w0 + Z[i], u) for i in range(3)]
-        r = [Fs[i] - (1.0 / h) * sum(Ai[i, j] * (Mv * Z[j]) for j in range(3) if Ai[i, j])
-             for i in range(3)]
-        if it == iterations:  # x rows times h: state units, like the z rows' g
-            residual = finite_norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:])
-                                                    for ri in r]))
-            break
-        rt = [sum(Ti[i, j] * r[j] for j in range(3)) for i in range(3)]
-        d1 = lu1.solve(rt[0])
-        d2, d3 = lu2.solve((rt[1], rt[2]))
-        dW = [d1, d2, d3]
-        dZ = [sum(T[i, j] * dW[j] for j in range(3)) for i in range(3)]
-        Z = [Z[i] + dZ[i] for i in range(3)]
-        incr.append(ca.norm_inf(ca.vertcat(*dZ)))
-    contraction = incr[-1] / ca.fmax(incr[-2], 1e-300) if len(incr) > 1 else ca.SX(0)
+    w0 = ca.SX.sym("w0", n)
+    Zs = ca.SX.sym("Z", 3 * n)
+    Z = [Zs[i * n:(i + 1) * n] for i in range(3)]
+    r = [Fw(w0 + Z[i], u) - (1.0 / h) * sum(Ai[i, j] * (Mv * Z[j]) for j in range(3)
+                                             if Ai[i, j]) for i in range(3)]
+    rt = [sum(Ti[i, j] * r[j] for j in range(3)) for i in range(3)]
+    d1 = lu1.solve(rt[0])
+    d2, d3 = lu2.solve((rt[1], rt[2]))
+    dZ = [sum(T[i, j] * [d1, d2, d3][j] for j in range(3)) for i in range(3)]
+    iteration = ca.Function("sradau_iteration", [Zs, w0, u, h, Lsym],
+                            [ca.vertcat(*[Z[i] + dZ[i] for i in range(3)]),
+                             ca.norm_inf(ca.vertcat(*dZ))])
+    # x rows times h: state units, like the z rows' g
+    residual = finite_norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:]) for ri in r]))
+    abstol, reltol = ca.SX.sym("abstol"), ca.SX.sym("reltol")
     e = ERROR_WEIGHTS
     f2 = (1.0 / h) * (Mv * (e[0] * Z[0] + e[1] * Z[1] + e[2] * Z[2]))
-    cont = lu1.solve(F0 + f2)
+    cont = lu1.solve(Fw(w0, u) + f2)
     cont = lu1.solve(Fw(w0 + cont, u) + f2)  # RADAU5's refined estimate (stiff-proof)
-    wf = w0 + Z[2]
-    scale = abstol + reltol * ca.fabs(x0)
+    scale = abstol + reltol * ca.fabs(w0[:nx])
     error = ca.sqrt(ca.sumsqr(cont[:nx] / scale) / nx)
+    final = ca.Function("sradau_final", [Zs, w0, u, h, Lsym, abstol, reltol],
+                        [residual, error])
+
+    x0, z0 = ca.MX.sym("x0", nx), ca.MX.sym("z0", nz)
+    uM, hM = ca.MX.sym("u", nu), ca.MX.sym("h")
+    Zg, wj = ca.MX.sym("Z_guess", 3 * n), ca.MX.sym("w_jac", n)
+    at, rt_ = ca.MX.sym("abstol"), ca.MX.sym("reltol")
+    w0M = ca.vertcat(x0, z0)
+    L = factor_fn(wj, uM, hM)
+    Zk, incr = Zg, []
+    for _ in range(iterations):
+        Zk, dn = iteration(Zk, w0M, uM, hM, L)
+        incr.append(dn)
+    res, err = final(Zk, w0M, uM, hM, L, at, rt_)
+    contraction = incr[-1] / ca.fmax(incr[-2], 1e-300) if len(incr) > 1 else ca.MX(0)
+    wf = w0M + Zk[2 * n:]
     nm = name or f"{model.name}_sradau{iterations}"
-    return ca.Function(nm, [x0, z0, u, h, Zg, w_jac, abstol, reltol],
-                       [wf[:nx], wf[nx:], residual, error, contraction, ca.vertcat(*Z)],
+    return ca.Function(nm, [x0, z0, uM, hM, Zg, wj, at, rt_],
+                       [wf[:nx], wf[nx:], res, err, contraction, Zk],
                        ["x0", "z0", "u", "h", "Z_guess", "w_jac", "abstol", "reltol"],
                        ["xf", "zf", "residual", "error", "contraction", "Z"])
 

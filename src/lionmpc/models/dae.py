@@ -122,17 +122,17 @@ class DAEModel:
             ) from err
 
     # ----- sizes and names -------------------------------------------------------------
-    @property
+    @cached_property
     def nx(self) -> int:
         """Number of differential states."""
         return int(self.x.numel())
 
-    @property
+    @cached_property
     def nz(self) -> int:
         """Number of algebraic states."""
         return int(self.z.numel())
 
-    @property
+    @cached_property
     def nu(self) -> int:
         """Number of inputs."""
         return int(self.u.numel())

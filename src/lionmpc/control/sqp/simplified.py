@@ -43,7 +43,6 @@ exact Newton path for that interval otherwise.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,7 +50,7 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.codegen.nan_safe import all_finite, finite_norm_inf
-from lionmpc.codegen.sparse_lu import StaticLU, factorize, pivot_order
+from lionmpc.codegen.sparse_lu import StaticLU, entries, factorize, pivot_order, with_entries
 from lionmpc.control.problem import ResolvedProblem
 from lionmpc.control.sqp.functions import interval_jacobian
 from lionmpc.models.dae import DAEModel
@@ -237,10 +236,10 @@ def simplified_interval(model: DAEModel, problem: ResolvedProblem, eq: ca.Functi
     # the factors are data: computed once (``factor``), passed to the iteration and the
     # preconditioner Functions, which the MX graph calls repeatedly (their code is
     # generated once: compile time and code size do not grow with the counts)
-    entries = _entries(lus)
-    factor_fn = ca.Function("simplified_factor", [Kg, s, u], [ca.vertcat(*entries)])
-    Lsym = ca.SX.sym("LU", len(entries))
-    lus_s = _with_entries(lus, Lsym)
+    entries_ = entries(lus)
+    factor_fn = ca.Function("simplified_factor", [Kg, s, u], [ca.vertcat(*entries_)])
+    Lsym = ca.SX.sym("LU", len(entries_))
+    lus_s = with_entries(lus, Lsym)
     lu_stage, lu0 = lus_s[:-1], lus_s[-1]
     mvec = ca.DM(np.r_[np.ones(nx), np.zeros(nz)])
 
@@ -349,52 +348,6 @@ def _blocks(step_fn: ca.Function, eq: ca.Function, iterations: int, nk: int, nx:
         res = ca.if_else(res <= NEWTON_EXIT, res, res2)
         out = out2
     return ca.Function("simplified_newton", [K, s, u, L], [out])
-
-
-def _entries(lus: list[StaticLU]) -> list[Any]:
-    """The SX entries of the factors (real parts, and imaginary where present), in the
-    order :func:`_with_entries` reads them."""
-    out: list[Any] = []
-
-    def add(e: Any) -> None:
-        out.append(e[0])
-        if e[1] is not None:
-            out.append(e[1])
-
-    for lu in lus:
-        for row in lu.lower:
-            for _k, e in row:
-                add(e)
-        for row in lu.upper:
-            for _j, e in row:
-                add(e)
-        for e in lu.inv_pivot:
-            add(e)
-    return out
-
-
-def _with_entries(lus: list[StaticLU], vec: Any) -> list[StaticLU]:
-    """Copies of ``lus`` whose entries are the elements of ``vec`` (the order of
-    :func:`_entries`)."""
-    pos = 0
-
-    def take(e: Any) -> Any:
-        nonlocal pos
-        re = vec[pos]
-        pos += 1
-        im = None
-        if e[1] is not None:
-            im = vec[pos]
-            pos += 1
-        return (re, im)
-
-    out = []
-    for lu in lus:
-        lower = [[(k, take(e)) for k, e in row] for row in lu.lower]
-        upper = [[(j, take(e)) for j, e in row] for row in lu.upper]
-        inv = [take(e) for e in lu.inv_pivot]
-        out.append(dataclasses.replace(lu, lower=lower, upper=upper, inv_pivot=inv))
-    return out
 
 
 def hybrid(simplified: ca.Function, exact: ca.Function, name: str,
