@@ -16,6 +16,7 @@ from lionmpc.control.problem import NMPCConfig, ResolvedProblem
 from lionmpc.control.transcription import StepSolution, Transcription
 from lionmpc.models.dae import ConsistencyError, DAEModel
 from lionmpc.models.simulator import IntegratorOptions, Simulator
+from lionmpc.numerics.buffered import PerThread
 
 
 def make_transcription(model: DAEModel, config: NMPCConfig) -> Transcription:
@@ -91,8 +92,8 @@ class PredictionCheck:
         xs, zs = ca.MX.sym("x", model.nx, n + 1), ca.MX.sym("z", model.nz, n + 1)
         us = ca.MX.sym("u", model.nu)
         h = model.output_function.map(n + 1)
-        self._outputs = ca.Function("check_outputs", [xs, zs, us],
-                                    [h(xs, zs, ca.repmat(us, 1, n + 1))])
+        self._outputs = PerThread(ca.Function("check_outputs", [xs, zs, us],
+                                              [h(xs, zs, ca.repmat(us, 1, n + 1))]))
 
     def errors(self, x0: np.ndarray, z0: np.ndarray, sol: StepSolution) -> dict[str, float]:
         """``{output name: max |prediction - IDAS|}`` [output units] over the first
@@ -106,8 +107,8 @@ class PredictionCheck:
             # the start state made consistent with u (the transcription's point j = 0
             # of a move interval), then the interval's points
             X, Z, z_start = self._sim.step_dense(x, z, u)
-            Y = np.asarray(self._outputs(np.column_stack([x, X.T]),
-                                         np.column_stack([z_start, Z.T]), u)).T
+            Y = self._outputs(np.column_stack([x, X.T]), np.column_stack([z_start, Z.T]),
+                              u)[0].T
             y_con += list(Y if i < cfg.m else Y[1:])
             x, z = X[-1], Z[-1]
             y_end.append(Y[-1])
@@ -255,7 +256,7 @@ class NMPC:
                 and last is self._last_good and np.all(np.isfinite(last.y_pred[0]))):
             return np.ravel(y_meas)[idx] - last.y_pred[0][idx]
         z = self.model.consistent_algebraic(x, u_prev, z)
-        y_model = np.asarray(self.model.output_function(x, z, u_prev)).ravel()
+        y_model = self.model.outputs_at(x, z, u_prev)
         return np.ravel(y_meas)[idx] - y_model[idx]
 
     def step(

@@ -44,6 +44,7 @@ from lionmpc.control.loop_setup import (
     _resumability,
     _setup_summary,
     _StepFailure,
+    output_values,
 )
 from lionmpc.control.recording import (
     FORMAT,
@@ -140,7 +141,6 @@ def run_closed_loop(
     model, prob, cfg = plant.model, controller.problem, controller.config
     names = tuple(model.output_names)
     ny, nu, p = len(names), model.nu, cfg.p
-    h = model.output_function
     noise_std = np.zeros(ny)
     for name, std in (measurement_noise or {}).items():
         noise_std[model.output_index(name)] = float(std)
@@ -255,7 +255,7 @@ def run_closed_loop(
                     z = model.consistent_algebraic(x, u_prev, z_guess)
                     z0_rec = z
                     y_last = _finite_vector("plant outputs at t = 0",
-                                            np.asarray(h(x, z, u_prev)), ny)
+                                            output_values(model, x, z, u_prev), ny)
                     if folder is not None:
                         stage = "record"
                         header = {"k": -1, "format": FORMAT, "info": info, "x0": x, "z0": z,
@@ -312,8 +312,8 @@ def run_closed_loop(
                     stage = "plant"
                     Xs, Zs, z_start = plant.step_dense(x, z, u)
                     t_d = np.concatenate([[t], t + np.asarray(plant.t_sub, dtype=float)])
-                    y_d = np.array([np.asarray(h(x, z_start, u)).ravel()]
-                                   + [np.asarray(h(xs, zs, u)).ravel()
+                    y_d = np.array([output_values(model, x, z_start, u)]
+                                   + [output_values(model, xs, zs, u)
                                       for xs, zs in zip(Xs, Zs, strict=True)])
                     bad = ~np.all(np.isfinite(y_d), axis=0)
                     if bad.any():

@@ -117,6 +117,15 @@ def _diag_value(v: Any) -> float | str:
     return _one_line(v)
 
 
+def output_values(model: Any, x: Any, z: Any, u: Any) -> np.ndarray:
+    """``h(x, z, u)`` as a vector: a ``DAEModel``'s buffered :meth:`~lionmpc.models.dae.
+    DAEModel.outputs_at`, else the plant model's ``output_function``."""
+    fast = getattr(model, "outputs_at", None)
+    if fast is not None:
+        return fast(x, z, u)
+    return np.ravel(np.asarray(model.output_function(x, z, u), dtype=float))
+
+
 def _estimate_outputs(model: Any, x_hat: np.ndarray, z_hat: np.ndarray,
                       u: np.ndarray) -> np.ndarray:
     """The controller model's outputs at the estimate, algebraic state made consistent
@@ -124,7 +133,7 @@ def _estimate_outputs(model: Any, x_hat: np.ndarray, z_hat: np.ndarray,
     n = len(model.output_names)
     try:
         z = model.consistent_algebraic(x_hat, u, z_hat)
-        y = np.ravel(np.asarray(model.output_function(x_hat, z, u), dtype=float))
+        y = output_values(model, x_hat, z, u)
     except Exception:  # a diagnostic column: never stops the run
         return np.full(n, np.nan)
     return y if y.size == n else np.full(n, np.nan)

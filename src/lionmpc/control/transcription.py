@@ -346,7 +346,7 @@ class Transcription(ABC):
         for u in np.atleast_2d(U):
             res = F(x0=x, z0=z, p=u)
             x, z = np.asarray(res["xf"]).ravel(), np.asarray(res["zf"]).ravel()
-            ys.append(np.asarray(self.model.output_function(x, z, u)).ravel())
+            ys.append(self.model.outputs_at(x, z, u))
         return np.array(ys)
 
 

@@ -22,6 +22,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lionmpc.numerics.buffered import PerThread
+
 
 class ModelError(ValueError):
     """A model was built or used with inconsistent data."""
@@ -192,6 +194,16 @@ class DAEModel:
         """Plain Newton: a few iterations from a good guess (the usual case)."""
         return self._newton(line_search=False)
 
+    @cached_property
+    def _fast(self) -> dict[str, PerThread]:
+        """Buffered evaluation (one buffer per thread) of the Functions the numerical
+        helpers call per sample: an ordinary call's NumPy-to-DM conversions cost more
+        than these small Functions themselves (P2D outputs: 70 us against 3.7 us)."""
+        return {"outputs": PerThread(self.output_function),
+                "dae": PerThread(self.dae_function),
+                "newton": PerThread(self._rootfinder_fast),
+                "newton_ls": PerThread(self._rootfinder)}
+
     def integrator_dae(self) -> dict[str, ca.SX]:
         """The DAE as the dict ``casadi.integrator`` takes (inputs enter as ``p``)."""
         return {"x": self.x, "z": self.z, "p": self.u, "ode": self.ode, "alg": self.alg}
@@ -199,12 +211,16 @@ class DAEModel:
     # ----- numerical helpers -------------------------------------------------------------
     def evaluate_outputs(self, x: Any, z: Any, u: Any) -> dict[str, float]:
         """All outputs at one point, as a name -> float dict."""
-        y = np.asarray(self.output_function(x, z, u)).ravel()
-        return dict(zip(self.output_names, y.tolist(), strict=True))
+        return dict(zip(self.output_names, self.outputs_at(x, z, u).tolist(), strict=True))
+
+    def outputs_at(self, x: Any, z: Any, u: Any) -> np.ndarray:
+        """All outputs at one point, shape ``(ny,)`` in :attr:`output_names` order (the
+        values of :attr:`output_function`, evaluated into a NumPy buffer)."""
+        return self._fast["outputs"](x, z, u)[0].ravel()
 
     def residual(self, x: Any, z: Any, u: Any) -> np.ndarray:
         """Algebraic residual ``g(x, z, u)`` as a NumPy vector."""
-        return np.asarray(self.dae_function(x, z, u)[1]).ravel()
+        return self._fast["dae"](x, z, u)[1].ravel()
 
     def consistent_algebraic(
         self, x: Any, u: Any, z_guess: Any, tol: float = 1e-8
@@ -219,10 +235,11 @@ class DAEModel:
         if self.nz == 0:
             return np.zeros(0)
         xu = np.concatenate([np.ravel(x), np.ravel(u)])
-        z = np.asarray(self._rootfinder_fast(np.ravel(z_guess), xu)).ravel()
+        # buffered: a failure inside the rootfinder shows in the residual checked here
+        z = self._fast["newton"](z_guess, xu)[0].ravel()
         res = np.max(np.abs(self.residual(x, z, u)))
         if not np.isfinite(res) or res > tol:  # plain Newton failed: line search
-            z = np.asarray(self._rootfinder(np.ravel(z_guess), xu)).ravel()
+            z = self._fast["newton_ls"](z_guess, xu)[0].ravel()
             res = np.max(np.abs(self.residual(x, z, u)))
         if not np.isfinite(res) or res > tol:
             raise ConsistencyError(

@@ -6,7 +6,7 @@ Why fused (measured on Formulation IV's closed loop, jit): a QP call through
 reads ``stats()`` and converts the solution back: 0.59 ms per QP in all (median), of
 which qpOASES itself is 0.07-0.12 ms (16 x 16, 15 rows; ``benchmarks/bench_sqp.py``). The fused
 Function ``(feedback inputs) -> (x, lam_a, rho, kkt)`` is evaluated into preallocated
-arrays (:class:`~lionmpc.control.sqp.buffered.Buffered`) in one call.
+arrays (:class:`~lionmpc.numerics.buffered.Buffered`) in one call.
 
 A buffered call returns no solver status, so a solution is accepted when its KKT
 error (:func:`kkt_error`, also the generated RTI's test) is at most :data:`KKT_TOL`;
@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.codegen.nan_safe import all_finite
-from lionmpc.control.sqp.buffered import Buffered
+from lionmpc.numerics.buffered import Buffered
 
 #: the QP solver (``ca.conic`` plugin) and its options: qpOASES on the dense QP
 QP_OPTIONS: dict[str, dict[str, Any]] = {

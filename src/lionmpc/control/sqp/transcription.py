@@ -73,7 +73,7 @@ SQP. On the stress study's (8, 8, 10 s) point (``benchmarks/bench_sqp.py --stres
 3 Newton iterations per interval make 2/3 of a call (101.7 ms against 34.1 ms from the
 solution, loaded machine); the conversion of its outputs (``np.asarray(DM)``, 1.1 ms for
 ``dK`` alone) and of the QP's data are avoided by evaluating into NumPy buffers
-(:class:`~lionmpc.control.sqp.buffered.Buffered`; feedback + QP call 0.32 ms against
+(:class:`~lionmpc.numerics.buffered.Buffered`; feedback + QP call 0.32 ms against
 1.79 ms).
 
 Compiled Functions (``NMPCConfig.jit``): ``linearize``, ``simulate``, ``feedback`` (and,
@@ -152,7 +152,6 @@ import casadi as ca
 import numpy as np
 
 from lionmpc.control.problem import NMPCConfig, ResolvedProblem
-from lionmpc.control.sqp.buffered import Buffered
 from lionmpc.control.sqp.compile import compile_functions
 from lionmpc.control.sqp.converged import ConvergedSQP
 from lionmpc.control.sqp.functions import SQPFunctions, build_functions
@@ -168,6 +167,7 @@ from lionmpc.control.sqp.qp import CondensedQP
 from lionmpc.control.transcription import StepSolution, Transcription, expand_plan
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.simulator import make_integrator
+from lionmpc.numerics.buffered import Buffered
 
 
 @dataclass

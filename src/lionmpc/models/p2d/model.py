@@ -60,6 +60,7 @@ from lionmpc._validation import check_range
 from lionmpc.models.dae import DAEModel
 from lionmpc.models.p2d.discretization import P2DDiscretization, RegionGrid
 from lionmpc.models.p2d.parameters import P2DParameters
+from lionmpc.numerics.buffered import PerThread
 
 #: Guards that keep the equations evaluable just outside the physical domain (below
 #: these values the model is not valid; the simulate module stops before, on events).
@@ -508,6 +509,11 @@ class P2DCell:
         return ca.Function("p2d_profiles", list(self._profile_args),
                            [self._profile_exprs[k] for k in names], ["x", "z", "u"], names)
 
+    @cached_property
+    def _profile_fast(self) -> PerThread:
+        """:attr:`_profile_function` evaluated into NumPy buffers (per thread)."""
+        return PerThread(self._profile_function)
+
     def profiles(self, x: Any, z: Any, u: float = 0.0) -> dict[str, np.ndarray]:
         """Spatial profiles of one state (``z`` of the current-controlled model).
 
@@ -523,8 +529,8 @@ class P2DCell:
         if not (np.all(np.isfinite(xx)) and np.all(np.isfinite(zz)) and np.isfinite(u)):
             raise ValueError("x, z and u must be finite")
         x = xx
-        res = self._profile_function(x=np.ravel(x), z=zz, u=float(u))
-        out = {k: np.asarray(v).ravel() for k, v in res.items()}
+        res = self._profile_fast.named(x, zz, float(u))
+        out = {k: v.ravel() for k, v in res.items()}
         out.update(self.node_positions)
         return out
 

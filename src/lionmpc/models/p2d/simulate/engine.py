@@ -127,7 +127,7 @@ class _Integration:
         return np.asarray(_outputs_map(self.ctx.cell, self.dae, k)(X, Z, self.u)).reshape(-1, k)
 
     def output(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
-        return np.asarray(self.dae.output_function(x, z, self.uu)).ravel()
+        return self.dae.outputs_at(x, z, self.uu)
 
     def g(self, Y: np.ndarray) -> np.ndarray:
         """Event values, shape ``(n_events, n_points)``."""

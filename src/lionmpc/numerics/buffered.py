@@ -1,14 +1,22 @@
 """Evaluation of a CasADi Function into preallocated NumPy arrays.
 
+:class:`Buffered` is one buffer (one caller at a time); :class:`PerThread` gives each
+thread its own, for Functions that models share (a ``DAEModel``'s outputs, its
+consistent initialization), so that a sweep's threads do not overwrite each other's
+arguments.
+
 ``Function.buffer()`` binds the Function's inputs and outputs to fixed memory: a call
 copies the arguments into it, runs the Function and reads the outputs, without the
 ``DM`` objects of an ordinary call and their conversion (``np.asarray(DM)``: 1.1 ms for
 the 297 x 64 ``dK`` of ``linearize`` at p = 8, m = 8; 1.7 ms of a 22 ms call over all
-its outputs, measured on the stress study's (8, 8, 10 s) point).
+its outputs, measured on the stress study's (8, 8, 10 s) point). On small Functions the
+ordinary call's conversions are most of the time: the P2D cell's outputs (474
+instructions) take 70 us by an ordinary call with NumPy arguments and 3.7 us buffered.
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import casadi as ca
@@ -82,3 +90,33 @@ class Buffered:
         a sparse argument of another Function: no dense-to-sparse projection there)."""
         i = self.names.index(name)
         return ca.DM(self.fn.sparsity_out(i), self._res[i])
+
+
+class PerThread:
+    """``fn`` evaluated through a :class:`Buffered` of the calling thread (created on
+    its first call there): the same values as ``Buffered(fn)``, safe to share between
+    threads. Pickled without its buffers (rebuilt where it is unpickled)."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self._local = threading.local()
+
+    def _buffered(self) -> Buffered:
+        b = getattr(self._local, "b", None)
+        if b is None:
+            b = self._local.b = Buffered(self.fn)
+        return b
+
+    def __call__(self, *args: Any) -> list[np.ndarray]:
+        return self._buffered()(*args)
+
+    def named(self, *args: Any) -> dict[str, np.ndarray]:
+        """The outputs by name."""
+        return self._buffered().named(*args)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"fn": self.fn}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.fn = state["fn"]
+        self._local = threading.local()
