@@ -307,7 +307,7 @@ def test_generated_code_holds_one_newton_iteration(tmp_path):
     """The Newton iteration is one SX Function that the step calls ``iterations`` times,
     so the generated C grows by one call line per iteration, not by the iteration's
     arithmetic (the unrolled step's did: the P2D library was 2.7 MB, now 1.5 MB, and
-    compiled about 3x longer). Measured on the thin film: 10 more iterations add 2.2 k
+    compiled in 61 s, now 40 s). Measured on the thin film: 10 more iterations add 2.2 k
     characters to 20.9 k (unrolled: 32.1 k to 18.9 k); bound a quarter of the source."""
     model = thin_film_model()
     x0, z0 = thin_film_initial_state(model, 0.05, 1.0)

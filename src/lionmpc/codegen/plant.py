@@ -123,7 +123,7 @@ class RadauSettings:
     """Settings of the compiled simplified-Newton Radau IIA step.
 
     Attributes:
-        iterations: simplified Newton iterations per element (unrolled), in [1, 30].
+        iterations: simplified Newton iterations per element (a fixed count), in [1, 30].
         abstol, reltol: tolerances of the embedded error estimate (scaled model
             variables), in [1e-14, 0.1].
         newton_tol: largest accepted Newton residual (state units: x rows times the

@@ -12,8 +12,11 @@ once (at ``w_jac``, normally ``(x0, z0)``), and the stage system is decoupled by
 
 each factorized ONCE per step (sparse LU with a static pivot order,
 :mod:`lionmpc.codegen.sparse_lu`) and reused by all ``iterations`` Newton iterations.
-The iterations are unrolled (a fixed count, no branches): the whole step is straight-
-line arithmetic that ``CodeGenerator`` writes as C without allocation.
+The iterations are a fixed count, without branches: one SX Function of one iteration,
+called ``iterations`` times from the step's MX Function (its C code generated once: the
+P2D library 1.5 MB, 2.7 MB when the iterations were unrolled into one SX Function, and
+about 1.5x shorter to compile: 40 against 61 s measured, at the same step time); the step is arithmetic that
+``CodeGenerator`` writes as C without allocation.
 
 Outputs besides the state:
 
@@ -40,7 +43,7 @@ from lionmpc.codegen.nan_safe import finite_norm_inf
 from lionmpc.codegen.sparse_lu import entries, factorize, pivot_order, with_entries
 from lionmpc.models.dae import DAEModel
 
-#: Allowed Newton iterations per step (unrolled in the generated code).
+#: Allowed Newton iterations per step (a fixed count in the generated code).
 ITERATIONS_RANGE = (1, 30)
 SQ6 = float(np.sqrt(6.0))
 #: RADAU5's error-estimate weights (Hairer & Wanner, ``ESTRAD``: DD1, DD2, DD3).
@@ -92,7 +95,7 @@ def simplified_radau_step(model: DAEModel, pivot_point: tuple, iterations: int =
         model: the DAE (index 1, semi-explicit).
         pivot_point: ``(x, z, u)``, a representative state and input at which the static
             pivot order is chosen (SuperLU, partial pivoting).
-        iterations: simplified Newton iterations (unrolled), in [1, 30].
+        iterations: simplified Newton iterations (a fixed count), in [1, 30].
         pivot_h: step length [s] at which the pivot order is chosen.
         name: function name (default ``<model>_sradau<iterations>``).
     """
