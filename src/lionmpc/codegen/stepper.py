@@ -15,8 +15,8 @@ each factorized ONCE per step (sparse LU with a static pivot order,
 The iterations are a fixed count, without branches: one SX Function of one iteration,
 called ``iterations`` times from the step's MX Function (its C code generated once: the
 P2D library 1.5 MB, 2.7 MB when the iterations were unrolled into one SX Function, and
-about 1.5x shorter to compile: 40 against 61 s measured, at the same step time); the step is arithmetic that
-``CodeGenerator`` writes as C without allocation.
+about 1.5x shorter to compile: 40 against 61 s measured, at the same step time); the
+step is arithmetic that ``CodeGenerator`` writes as C without allocation.
 
 Outputs besides the state:
 
