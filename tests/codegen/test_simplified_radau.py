@@ -340,3 +340,42 @@ def test_non_finite_stages_are_rejected():
     # the same step from a finite guess is accepted
     Z, res, _, why = stepper.attempt(x0, z0, np.array([1.0]), 5.0, np.zeros_like(guess))
     assert why == "" and np.isfinite(res) and np.all(np.isfinite(Z))
+
+
+def test_a_stage_hidden_by_fmax_is_still_rejected():
+    """An algebraic unknown that enters its equation only through ``fmax`` (which drops
+    a NaN): a NaN stage leaves the equations finite (here 1e-5, below ``newton_tol``),
+    so the step's residual must test the stages themselves. Without that the step
+    with NaN stages was accepted (measured)."""
+    from lionmpc.models.dae import DAEModel
+
+    x, z, u = ca.SX.sym("x"), ca.SX.sym("z"), ca.SX.sym("u")
+    model = DAEModel(x=x, z=z, u=u, ode=-x + u, alg=ca.fmax(z, x - 1e-5) - x,
+                     outputs={"y": x}, name="masked")
+    stepper = RadauStepper(model, ([1.0], [1.0], [1.0]), _vm())
+    guess = np.zeros((3, 2))
+    guess[:, 1] = np.nan
+    Z, res, _, why = stepper.attempt(np.array([1.0]), np.array([1.0]), np.array([1.0]),
+                                     1.0, guess)
+    assert res == np.inf and "Newton residual inf" in why
+    Z, res, _, why = stepper.attempt(np.array([1.0]), np.array([1.0]), np.array([1.0]),
+                                     1.0, np.zeros((3, 2)))
+    assert why == "" and np.all(np.isfinite(Z))
+
+
+def test_one_point_interval_equals_the_dense_path():
+    """``substeps=1`` takes the last step's end state directly; it equals the end
+    point of the same steps' dense output (``substeps=2``), to the bit."""
+    model = thin_film_model()
+    x0, z0 = thin_film_initial_state(model, 0.05, 0.0)
+    point = (x0, z0, [1.0])
+    one = CompiledSimulator(model, 50.0, point, _vm())
+    two = CompiledSimulator(model, 50.0, point, stepper=one.stepper.retuned(_vm()),
+                            substeps=2)
+    x, z = x0, z0
+    for u in (1.0, 1.0, 2.0):
+        X1, Z1, _ = one.step_dense(x, z, [u])
+        X, Z, _ = two.step_dense(x, z, [u])
+        assert X1.shape == (1, model.nx) and Z1.shape == (1, model.nz)
+        assert np.array_equal(X1[0], X[-1]) and np.array_equal(Z1[0], Z[-1])
+        x, z = X1[0], Z1[0]

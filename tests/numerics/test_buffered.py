@@ -52,7 +52,7 @@ def test_wrong_argument_named():
 def test_per_thread_buffers_do_not_mix_threads():
     """Eight threads evaluating one shared ``PerThread`` with different arguments each
     get their own values (one shared buffer would hand some thread another's
-    arguments' result)."""
+    arguments' result: with ``Buffered`` in its place this fails, 5 runs of 5)."""
     import threading
 
     from lionmpc.numerics.buffered import PerThread
@@ -69,11 +69,24 @@ def test_per_thread_buffers_do_not_mix_threads():
             got = shared(v)[0].ravel()
             errors.append(float(np.max(np.abs(got - 2.0 * np.cumsum(np.sin(v))))))
 
-    threads = [threading.Thread(target=work, args=(s,)) for s in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    import sys
+
+    start = threading.Barrier(8)
+
+    def run(seed: int) -> None:
+        start.wait()
+        work(seed)
+
+    threads = [threading.Thread(target=run, args=(s,)) for s in range(8)]
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads between the copy-in and the evaluation
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
     assert len(errors) == 1600 and max(errors) < 1e-12
 
 
@@ -113,3 +126,18 @@ def test_model_helpers_equal_the_ordinary_calls():
         assert all(np.array_equal(prof[k], np.asarray(v).ravel()) for k, v in ref.items())
     with pytest.raises(ConsistencyError):
         dae.consistent_algebraic(x, [1e9], z)
+
+
+def test_arguments_as_an_ordinary_call_takes_them():
+    """A number broadcasts, a vector input takes any array of its length, a matrix
+    input only its exact shape (a transposed or flattened one would be read in the
+    wrong order): the ordinary call's rules, with the input named."""
+    x, y = ca.MX.sym("x", 2, 3), ca.MX.sym("y", 3)
+    f = ca.Function("f", [x, y], [x @ y], ["X", "y"], ["r"])
+    b = Buffered(f)
+    X, Y = np.arange(6.0).reshape(2, 3), np.array([1.0, 2.0, 3.0])
+    for yv in (Y, Y[None, :], Y[:, None], 2.0):
+        assert np.array_equal(b(X, yv)[0], np.asarray(f(X, yv)))
+    for bad in (X.T, X.ravel()):
+        with pytest.raises(ValueError, match=r"input X needs shape \(2, 3\)"):
+            b(bad, Y)

@@ -129,7 +129,7 @@ class RadauSettings:
         newton_tol: largest accepted Newton residual (state units: x rows times the
             element length, z rows as ``g``), in [1e-14, 0.1].
         compiler: the C compiler (name on ``PATH`` or a path); without a working one
-            the step runs in CasADi's virtual machine (same results, about 10x slower).
+            the step runs in CasADi's virtual machine (same results, about 14x slower).
         cache_dir: folder of the compiled library (None: ``$LIONMPC_CACHE_DIR``, else
             ``~/.cache/lionmpc``).
     """
@@ -259,8 +259,8 @@ class RadauStepper:
         ``why`` empty when converged."""
         xf, zf, res, err, th, Z = self(x, z, u, h, guess)
         tol = self.settings.newton_tol
-        # ``residual`` is NaN-safe (inf when any residual entry, so any of Z, is not
-        # finite): a finite residual means finite stages
+        # ``residual`` is infinite when any residual entry or any stage is not finite
+        # (``simplified_radau_step``): a finite residual means finite stages
         if math.isfinite(res) and res > tol and th < 1.0:
             xf, zf, res, err, th, Z = self(x, z, u, h, Z, np.concatenate([xf, zf]))
         if not (math.isfinite(res) and res <= tol):

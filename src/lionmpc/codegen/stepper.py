@@ -1,4 +1,4 @@
-"""A simplified-Newton Radau IIA step (3 stages, order 5) as one code-generable SX Function.
+"""A simplified-Newton Radau IIA step (3 stages, order 5) as one code-generable Function.
 
 ``simplified_radau_step(model, iterations)`` builds ``(x0, z0, u, h) -> (xf, zf,
 residual, error, contraction)``: one step of length ``h`` [s] of the 3-stage Radau IIA
@@ -21,8 +21,9 @@ step is arithmetic that ``CodeGenerator`` writes as C without allocation.
 Outputs besides the state:
 
 * ``residual``: infinity norm of the collocation equations after the last iteration,
-  the x rows times ``h`` (model units, like the z rows' ``g``); a step is valid when it
-  is small (the caller's tolerance);
+  the x rows times ``h`` (model units, like the z rows' ``g``), infinite when any of it
+  or of the stages is not finite; a step is valid when it is small (the caller's
+  tolerance);
 * ``error``: RADAU5's embedded error estimate, refined (``err = E1^{-1} (F(w0 + e0) +
   f2)``, ``e0 = E1^{-1} (F(w0) + f2)``, ``f2 = M sum_i e_i Z_i / h``), RMS of the x
   components scaled by ``abstol + reltol |x0|`` (inputs): 1 or below when the local
@@ -154,8 +155,10 @@ def simplified_radau_step(model: DAEModel, pivot_point: tuple, iterations: int =
     iteration = ca.Function("sradau_iteration", [Zs, w0, u, h, Lsym],
                             [ca.vertcat(*[Z[i] + dZ[i] for i in range(3)]),
                              ca.norm_inf(ca.vertcat(*dZ))])
-    # x rows times h: state units, like the z rows' g
-    residual = finite_norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:]) for ri in r]))
+    # x rows times h: state units, like the z rows' g; infinite also when a stage is not
+    # finite (a z entry may enter F only through fmax/fmin, which drop a NaN)
+    residual = finite_norm_inf(ca.vertcat(*[ca.vertcat(h * ri[:nx], ri[nx:]) for ri in r]),
+                               Zs)
     abstol, reltol = ca.SX.sym("abstol"), ca.SX.sym("reltol")
     e = ERROR_WEIGHTS
     f2 = (1.0 / h) * (Mv * (e[0] * Z[0] + e[1] * Z[1] + e[2] * Z[2]))

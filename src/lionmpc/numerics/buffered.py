@@ -31,9 +31,16 @@ class Buffered:
     Every input must be dense (a symbol of the SQP's Functions); a sparse output is
     scattered into a dense array (its structural zeros 0). One buffer per instance: not
     for concurrent calls from several threads (a controller is not shared that way).
-    Unlike an ordinary call, a failure inside ``fn`` does not raise (CasADi's buffer
-    returns what was computed): the caller checks the values (the SQP checks every
-    interval's Newton residual and the finiteness of its outputs).
+    Unlike an ordinary call, most failures inside ``fn`` do not raise (CasADi's buffer
+    returns what was computed, e.g. a rootfinder with ``error_on_fail`` False; one with
+    it True raises ``RuntimeError`` as an ordinary call does): the caller checks the
+    values (the SQP checks every interval's Newton residual and the finiteness of its
+    outputs; ``DAEModel.consistent_algebraic`` its residual).
+
+    Arguments as an ordinary call takes them: a number for any input (every entry set
+    to it); for a vector input (one row or one column) any array of its length; for a
+    matrix input an array of its exact shape. Anything else is a ``ValueError`` naming
+    the input and both shapes.
     """
 
     def __init__(self, fn: ca.Function) -> None:
@@ -59,6 +66,7 @@ class Buffered:
                 rows, cols = sp.get_triplet()
                 self._scatter.append((np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)))
         self.names = fn.name_out()
+        self._size_in = [fn.size_in(i) for i in range(fn.n_in())]
 
     def __call__(self, *args: Any) -> list[np.ndarray]:
         if len(args) != len(self._args):
@@ -66,10 +74,14 @@ class Buffered:
                             f"got {len(args)}")
         for i, (a, v) in enumerate(zip(self._args, args, strict=True)):
             v = np.asarray(v, dtype=float)
-            if v.size != a.size:
+            shape = self._size_in[i]
+            if v.size == 1:  # a number: every entry (CasADi broadcasts a scalar)
+                a[:] = v.reshape(())
+            elif v.size == a.size and (min(shape) <= 1 or v.shape == shape):
+                a[:] = v.ravel(order="F")
+            else:
                 raise ValueError(f"{self.fn.name()}: input {self.fn.name_in(i)} needs "
-                                 f"{self.fn.size_in(i)}, got shape {v.shape}")
-            a[:] = v.ravel(order="F")
+                                 f"shape {shape}, got shape {v.shape}")
         self._eval()
         out = []
         for r, shape, sc in zip(self._res, self._shape, self._scatter, strict=True):
