@@ -187,7 +187,6 @@ class RadauStepper:
         self.model = model
         self.settings = settings
         self.pivot_point = pivot_point
-        self._nx = model.nx
         self.n = model.nx + model.nz
         cache = function_cache(settings.cache_dir, settings.compiler)
         self.compiled = cache.available
@@ -222,7 +221,7 @@ class RadauStepper:
         else:
             a[4][:] = np.ravel(Z_guess)
         if w_jac is None:
-            a[5][:self._nx], a[5][self._nx:] = x, z
+            a[5][:self.model.nx], a[5][self.model.nx:] = x, z
         else:
             a[5][:] = w_jac
         o = self._fb()
@@ -274,7 +273,7 @@ class RadauStepper:
         """One adaptive step from ``w`` at ``t`` [s] with length ``h``: ``(step, h_next,
         why)``; ``step`` None (rejected: ``why`` says why, ``h_next`` is shorter) or the
         accepted :class:`Step` with the next step length by RADAU5's controller."""
-        nx = self._nx
+        nx = self.model.nx
         Z, _, err, why = self.attempt(w[:nx], w[nx:], u, h, self.predict(last, h))
         if why or not math.isfinite(err) or err > 1.0:
             if not why:
@@ -439,7 +438,7 @@ class CompiledSimulator:
         tries the length that the first step after the previous change took (the
         transient of a current change needs ~10 s steps; learnt, not fixed), else the
         length carried over from the last step."""
-        nx = self.stepper._nx
+        nx = self.model.nx
         rejected = self.stats.rejected
         try:
             steps, h_next = self.stepper.advance(x, z, u, self.dt,

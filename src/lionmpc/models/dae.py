@@ -194,24 +194,16 @@ class DAEModel:
         """Plain Newton: a few iterations from a good guess (the usual case)."""
         return self._newton(line_search=False)
 
-    # buffered evaluation (one buffer per thread) of the Functions the numerical helpers
-    # call per sample: an ordinary call's NumPy-to-DM conversions cost more than these
-    # small Functions themselves (P2D outputs: 70 us against 3.7 us); each built on use
-    @cached_property
-    def _fast_outputs(self) -> PerThread:
-        return PerThread(self.output_function)
-
-    @cached_property
-    def _fast_dae(self) -> PerThread:
-        return PerThread(self.dae_function)
-
-    @cached_property
-    def _fast_newton(self) -> PerThread:
-        return PerThread(self._rootfinder_fast)
-
-    @cached_property
-    def _fast_newton_ls(self) -> PerThread:
-        return PerThread(self._rootfinder)
+    def _buffered(self, name: str) -> PerThread:
+        """The Function ``getattr(self, name)`` evaluated into NumPy buffers (one per
+        thread), built on first use: the numerical helpers call these small Functions
+        per sample, where an ordinary call's NumPy-to-DM conversions cost more than the
+        Functions themselves (P2D outputs: 70 us against 3.7 us)."""
+        cache = self.__dict__.setdefault("_buffers", {})  # frozen: not via setattr
+        f = cache.get(name)
+        if f is None:
+            f = cache[name] = PerThread(getattr(self, name))
+        return f
 
     def integrator_dae(self) -> dict[str, ca.SX]:
         """The DAE as the dict ``casadi.integrator`` takes (inputs enter as ``p``)."""
@@ -225,11 +217,11 @@ class DAEModel:
     def outputs_at(self, x: Any, z: Any, u: Any) -> np.ndarray:
         """All outputs at one point, shape ``(ny,)`` in :attr:`output_names` order (the
         values of :attr:`output_function`, evaluated into a NumPy buffer)."""
-        return self._fast_outputs(x, z, u)[0].ravel()
+        return self._buffered("output_function")(x, z, u)[0].ravel()
 
     def residual(self, x: Any, z: Any, u: Any) -> np.ndarray:
         """Algebraic residual ``g(x, z, u)`` as a NumPy vector."""
-        return self._fast_dae(x, z, u)[1].ravel()
+        return self._buffered("dae_function")(x, z, u)[1].ravel()
 
     def consistent_algebraic(
         self, x: Any, u: Any, z_guess: Any, tol: float = 1e-8
@@ -245,10 +237,10 @@ class DAEModel:
             return np.zeros(0)
         xu = np.concatenate([np.ravel(x), np.ravel(u)])
         # buffered: a failure inside the rootfinder shows in the residual checked here
-        z = self._fast_newton(z_guess, xu)[0].ravel()
+        z = self._buffered("_rootfinder_fast")(z_guess, xu)[0].ravel()
         res = np.max(np.abs(self.residual(x, z, u)))
         if not np.isfinite(res) or res > tol:  # plain Newton failed: line search
-            z = self._fast_newton_ls(z_guess, xu)[0].ravel()
+            z = self._buffered("_rootfinder")(z_guess, xu)[0].ravel()
             res = np.max(np.abs(self.residual(x, z, u)))
         if not np.isfinite(res) or res > tol:
             raise ConsistencyError(
